@@ -1,0 +1,152 @@
+//! Key expressions, built only here: `dreamfly/<fleet>/<uav>/<topic>`.
+//!
+//! Fleet and UAV names are single key chunks, so they may not contain `/` or any of Zenoh's
+//! wildcard and special characters; [`validate_name`] is the one gate for that.
+
+use std::fmt;
+use std::str::FromStr;
+
+pub const ROOT: &str = "dreamfly";
+pub const MAX_NAME_LEN: usize = 64;
+
+/// The five per-UAV topics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Topic {
+    /// Queryable, served by the cloud: request = observation, reply = plan.
+    Plan,
+    /// Cloud → console, one per decision.
+    Event,
+    /// Edge → console.
+    Telemetry,
+    /// Edge → console, JPEG frames.
+    Camera,
+    /// Console → edge, operator commands.
+    Command,
+}
+
+impl Topic {
+    pub const ALL: [Topic; 5] = [Topic::Plan, Topic::Event, Topic::Telemetry, Topic::Camera, Topic::Command];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Topic::Plan => "plan",
+            Topic::Event => "event",
+            Topic::Telemetry => "telemetry",
+            Topic::Camera => "camera",
+            Topic::Command => "command",
+        }
+    }
+}
+
+impl fmt::Display for Topic {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Topic {
+    type Err = KeyError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Topic::ALL.into_iter().find(|t| t.as_str() == s).ok_or_else(|| KeyError::UnknownTopic(s.to_string()))
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum KeyError {
+    #[error("name is empty")]
+    Empty,
+    #[error("name of {0} bytes exceeds {MAX_NAME_LEN}")]
+    TooLong(usize),
+    #[error("name {0:?} may only use ASCII letters, digits, '-', '_' and '.'")]
+    BadChar(String),
+    #[error("unknown topic {0:?}")]
+    UnknownTopic(String),
+    #[error("key {0:?} is not dreamfly/<fleet>/<uav>/<topic>")]
+    NotDreamfly(String),
+}
+
+/// Checks that a fleet, UAV or episode name is one plain key chunk.
+pub fn validate_name(name: &str) -> Result<(), KeyError> {
+    if name.is_empty() {
+        return Err(KeyError::Empty);
+    }
+    if name.len() > MAX_NAME_LEN {
+        return Err(KeyError::TooLong(name.len()));
+    }
+    if !name.bytes().all(|b| b.is_ascii_alphanumeric() || b"-_.".contains(&b)) {
+        return Err(KeyError::BadChar(name.to_string()));
+    }
+    Ok(())
+}
+
+/// One UAV's place in the key space.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct UavKey {
+    pub fleet: String,
+    pub uav: String,
+}
+
+impl UavKey {
+    pub fn new(fleet: &str, uav: &str) -> Result<Self, KeyError> {
+        validate_name(fleet)?;
+        validate_name(uav)?;
+        Ok(UavKey { fleet: fleet.to_string(), uav: uav.to_string() })
+    }
+
+    /// `dreamfly/<fleet>/<uav>/<topic>`.
+    pub fn key(&self, topic: Topic) -> String {
+        format!("{ROOT}/{}/{}/{topic}", self.fleet, self.uav)
+    }
+
+    /// Splits a concrete key back into its UAV and topic.
+    pub fn parse(key: &str) -> Result<(UavKey, Topic), KeyError> {
+        let not = || KeyError::NotDreamfly(key.to_string());
+        let mut parts = key.split('/');
+        let (Some(ROOT), Some(fleet), Some(uav), Some(topic), None) =
+            (parts.next(), parts.next(), parts.next(), parts.next(), parts.next())
+        else {
+            return Err(not());
+        };
+        Ok((UavKey::new(fleet, uav).map_err(|_| not())?, topic.parse()?))
+    }
+}
+
+/// `dreamfly/<fleet>/*/<topic>`: one topic of every UAV in a fleet (the cloud's queryable).
+pub fn fleet_topic(fleet: &str, topic: Topic) -> Result<String, KeyError> {
+    validate_name(fleet)?;
+    Ok(format!("{ROOT}/{fleet}/*/{topic}"))
+}
+
+/// `dreamfly/<fleet>/**`: everything in a fleet (the console's subscription).
+pub fn fleet_all(fleet: &str) -> Result<String, KeyError> {
+    validate_name(fleet)?;
+    Ok(format!("{ROOT}/{fleet}/**"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builds_and_parses_every_topic() {
+        let k = UavKey::new("fleet-a", "uav_07").unwrap();
+        for t in Topic::ALL {
+            let s = k.key(t);
+            assert_eq!(s, format!("dreamfly/fleet-a/uav_07/{}", t.as_str()));
+            assert_eq!(UavKey::parse(&s).unwrap(), (k.clone(), t));
+        }
+        assert_eq!(fleet_topic("f", Topic::Plan).unwrap(), "dreamfly/f/*/plan");
+        assert_eq!(fleet_all("f").unwrap(), "dreamfly/f/**");
+    }
+
+    #[test]
+    fn rejects_names_that_would_change_the_key() {
+        for bad in ["", "a/b", "*", "**", "a$b", "x?y", "a#b", "sp ace", "é"] {
+            assert!(UavKey::new("f", bad).is_err(), "{bad:?}");
+        }
+        assert!(validate_name(&"a".repeat(65)).is_err());
+        assert!(UavKey::parse("dreamfly/f/u/plan/extra").is_err());
+        assert!(UavKey::parse("other/f/u/plan").is_err());
+        assert!(matches!(UavKey::parse("dreamfly/f/u/nope"), Err(KeyError::UnknownTopic(_))));
+    }
+}

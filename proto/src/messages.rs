@@ -1,0 +1,394 @@
+//! Every message that crosses Zenoh, with its field-level checks.
+//!
+//! Each message carries `version` (= [`PROTOCOL_VERSION`]) first and a timestamp; all are
+//! MessagePack maps with the field names below (see `docs/protocol.md`). Enums travel as
+//! snake_case strings, actions as their OpenFly id, bytes as MessagePack `bin`.
+
+use crate::action::Action;
+use crate::codec::Validate;
+use crate::image::ImagePayload;
+use crate::keys;
+use crate::pose::Pose;
+use serde::{Deserialize, Serialize};
+use serde_bytes::ByteBuf;
+
+/// Bumped on any incompatible change; a receiver refuses other versions.
+pub const PROTOCOL_VERSION: u16 = 1;
+
+/// Longest instruction accepted (bytes of UTF-8). OpenFly's longest are ~2 KB.
+pub const MAX_INSTRUCTION_BYTES: usize = 16 * 1024;
+/// Longest action chunk a reply may carry.
+pub const MAX_CHUNK: usize = 64;
+/// Most memory slots a summary may carry.
+pub const MAX_SLOTS: usize = 64;
+/// Largest opaque memory snapshot, in bytes.
+pub const MAX_SNAPSHOT_BYTES: usize = 4 * 1024 * 1024;
+/// Longest free-text field other than the instruction (reasons, messages, model ids).
+pub const MAX_TEXT_BYTES: usize = 1024;
+
+/// Edge → cloud, as the payload of a `get` on `dreamfly/<fleet>/<uav>/plan`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanRequest {
+    pub version: u16,
+    pub uav: String,
+    /// Episode id chosen by the edge; a new id starts a new memory.
+    pub episode: String,
+    /// Decision step t within the episode, from 0.
+    pub step: u32,
+    pub instruction: String,
+    /// The egocentric observation O_t.
+    pub image: ImagePayload,
+    /// Pose when O_t was taken. For logging and the console only: never a policy input.
+    pub pose: Pose,
+    /// How long the edge waits for the reply before it hovers, in milliseconds.
+    pub deadline_ms: u32,
+    /// When the edge sent the request, microseconds since the Unix epoch.
+    pub sent_at_us: u64,
+    /// The `memory_snapshot` of the previous reply in this episode, returned unchanged, so
+    /// that any cloud instance can continue the episode. Absent on step 0.
+    #[serde(default)]
+    pub memory_snapshot: Option<ByteBuf>,
+}
+
+/// Why an episode ends at this decision, if it does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Termination {
+    /// Keep flying: execute `action`.
+    None,
+    /// LiteStop's p_stop reached the threshold η.
+    LiteStop,
+    /// The first planned action â⁰ is Stop.
+    ActionStop,
+    /// The step limit (100 in the benchmark) was reached.
+    StepLimit,
+}
+
+/// Where the time of one decision went, in milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Timing {
+    /// Waiting for a batch slot in the cloud.
+    pub queue_ms: f32,
+    pub router_ms: f32,
+    pub memory_ms: f32,
+    /// All denoising steps of the origin sampler.
+    pub sampler_ms: f32,
+    pub litestop_ms: f32,
+    /// From request arrival to reply, in the cloud.
+    pub total_ms: f32,
+    /// How many UAVs shared the policy forward.
+    pub batch_size: u32,
+}
+
+/// Operator-facing view of one memory slot (the console draws these).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SlotSummary {
+    pub index: u8,
+    pub valid: bool,
+    /// True when the slot has a prototype besides its anchor (ρ = 1).
+    pub has_prototype: bool,
+    /// δ: decision steps since the slot was last written.
+    pub age: u32,
+    /// Step of the observation the anchor came from.
+    pub source_step: u32,
+    /// Anchor box in that observation, normalised [x0, y0, x1, y1] in 0..=1.
+    pub bbox: [f32; 4],
+    pub utility: f32,
+    /// A small crop of the anchor instance.
+    #[serde(default)]
+    pub crop: Option<ImagePayload>,
+}
+
+/// Cloud → edge, the reply to a [`PlanRequest`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanReply {
+    pub version: u16,
+    pub uav: String,
+    pub episode: String,
+    pub step: u32,
+    /// The K planned actions (â⁰ … â^{K-1}); only the first is ever executed.
+    pub chunk: Vec<Action>,
+    /// What the edge executes now: â⁰, or Stop when `termination` is not `none`.
+    pub action: Action,
+    /// LiteStop's stop probability for this decision.
+    pub p_stop: f32,
+    /// The threshold η it was compared with.
+    pub threshold: f32,
+    pub termination: Termination,
+    pub timing: Timing,
+    /// The memory M_<t the decision read.
+    pub memory: Vec<SlotSummary>,
+    /// Opaque, versioned cloud state after writing O_t (M_<t+1); the edge returns it.
+    #[serde(default)]
+    pub memory_snapshot: Option<ByteBuf>,
+    /// Which checkpoint produced the plan.
+    pub model_id: String,
+    pub replied_at_us: u64,
+}
+
+/// Cloud → edge when a request cannot be planned (sent as a Zenoh error reply).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ErrorReply {
+    pub version: u16,
+    pub code: ErrorCode,
+    pub message: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorCode {
+    /// The request did not decode or failed validation.
+    BadRequest,
+    /// The request's step does not follow the episode's state (e.g. a stale snapshot).
+    OutOfOrder,
+    /// The cloud is shedding load.
+    Overloaded,
+    Internal,
+}
+
+/// What an edge is doing, as the console shows it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "SCREAMING_SNAKE_CASE")]
+pub enum FlightStatus {
+    Idle,
+    TakingOff,
+    Flying,
+    /// No usable plan arrived in time; the vehicle holds position. See `reason`.
+    HoverFallback,
+    /// Hovering on an operator's command.
+    Holding,
+    /// The episode ended (Stop); the vehicle holds where it stopped.
+    Stopped,
+    Landing,
+    Landed,
+    /// The vehicle's own link (MAVLink) is silent; nothing is sent blind.
+    LinkLost,
+}
+
+/// The edge's reply to an operator command, carried in telemetry.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CommandAck {
+    pub command_id: String,
+    pub accepted: bool,
+    pub message: String,
+}
+
+/// Edge → console, on `dreamfly/<fleet>/<uav>/telemetry`, at a fixed rate and on every step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Telemetry {
+    pub version: u16,
+    pub uav: String,
+    pub time_us: u64,
+    /// Increases by one per message from this edge process.
+    pub seq: u64,
+    pub status: FlightStatus,
+    /// Why the status is what it is (the fallback's cause, the failsafe taken...).
+    #[serde(default)]
+    pub reason: Option<String>,
+    pub pose: Pose,
+    /// The backend's own mode name (e.g. "GUIDED", "sim").
+    pub mode: String,
+    #[serde(default)]
+    pub episode: Option<String>,
+    pub step: u32,
+    #[serde(default)]
+    pub instruction: Option<String>,
+    /// Round trip of the last plan request, edge-measured, in milliseconds.
+    #[serde(default)]
+    pub last_latency_ms: Option<f32>,
+    /// Plan misses in a row (timeouts, errors, malformed replies).
+    pub consecutive_misses: u32,
+    pub collisions: u32,
+    #[serde(default)]
+    pub ack: Option<CommandAck>,
+}
+
+/// Cloud → console, on `dreamfly/<fleet>/<uav>/event`, one per decision.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecisionEvent {
+    pub version: u16,
+    pub uav: String,
+    pub episode: String,
+    pub step: u32,
+    pub time_us: u64,
+    pub instruction: String,
+    pub pose: Pose,
+    pub chunk: Vec<Action>,
+    pub action: Action,
+    pub p_stop: f32,
+    pub threshold: f32,
+    pub termination: Termination,
+    pub memory: Vec<SlotSummary>,
+    pub timing: Timing,
+    pub model_id: String,
+}
+
+/// Edge → console, on `dreamfly/<fleet>/<uav>/camera`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraFrame {
+    pub version: u16,
+    pub uav: String,
+    pub time_us: u64,
+    pub step: u32,
+    pub pose: Pose,
+    pub image: ImagePayload,
+}
+
+/// What an operator asks of one UAV.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum CommandKind {
+    StartMission { instruction: String },
+    Hover,
+    Resume,
+    Land,
+}
+
+/// Console → edge, on `dreamfly/<fleet>/<uav>/command`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OperatorCommand {
+    pub version: u16,
+    /// Unique per command; echoed in the edge's [`CommandAck`].
+    pub id: String,
+    /// The authenticated operator who sent it.
+    pub operator: String,
+    pub time_us: u64,
+    pub command: CommandKind,
+}
+
+/// A field that failed validation: which, and why.
+fn invalid(field: &str, why: impl std::fmt::Display) -> String {
+    format!("{field}: {why}")
+}
+
+fn check_text(field: &str, s: &str, max: usize) -> Result<(), String> {
+    if s.len() > max {
+        return Err(invalid(field, format!("{} bytes, at most {max}", s.len())));
+    }
+    Ok(())
+}
+
+fn check_name(field: &str, s: &str) -> Result<(), String> {
+    keys::validate_name(s).map_err(|e| invalid(field, e))
+}
+
+fn check_pose(field: &str, p: &Pose) -> Result<(), String> {
+    if !p.is_finite() {
+        return Err(invalid(field, "not finite"));
+    }
+    Ok(())
+}
+
+fn check_probability(field: &str, p: f32) -> Result<(), String> {
+    if !(0.0..=1.0).contains(&p) {
+        return Err(invalid(field, format!("{p} is not a probability")));
+    }
+    Ok(())
+}
+
+fn check_snapshot(s: &Option<ByteBuf>) -> Result<(), String> {
+    match s {
+        Some(b) if b.len() > MAX_SNAPSHOT_BYTES => {
+            Err(invalid("memory_snapshot", format!("{} bytes, at most {MAX_SNAPSHOT_BYTES}", b.len())))
+        }
+        _ => Ok(()),
+    }
+}
+
+fn check_plan(chunk: &[Action], p_stop: f32, threshold: f32, memory: &[SlotSummary]) -> Result<(), String> {
+    if chunk.is_empty() || chunk.len() > MAX_CHUNK {
+        return Err(invalid("chunk", format!("{} actions, expected 1..={MAX_CHUNK}", chunk.len())));
+    }
+    check_probability("p_stop", p_stop)?;
+    check_probability("threshold", threshold)?;
+    if memory.len() > MAX_SLOTS {
+        return Err(invalid("memory", format!("{} slots, at most {MAX_SLOTS}", memory.len())));
+    }
+    for s in memory {
+        if s.bbox.iter().any(|v| !v.is_finite()) || !s.utility.is_finite() {
+            return Err(invalid("memory.bbox", format!("slot {} is not finite", s.index)));
+        }
+        if let Some(crop) = &s.crop {
+            crop.validate().map_err(|e| invalid("memory.crop", e))?;
+        }
+    }
+    Ok(())
+}
+
+impl Validate for PlanRequest {
+    fn validate(&self) -> Result<(), String> {
+        check_name("uav", &self.uav)?;
+        check_name("episode", &self.episode)?;
+        check_text("instruction", &self.instruction, MAX_INSTRUCTION_BYTES)?;
+        check_pose("pose", &self.pose)?;
+        self.image.validate().map_err(|e| invalid("image", e))?;
+        check_snapshot(&self.memory_snapshot)
+    }
+}
+
+impl Validate for PlanReply {
+    fn validate(&self) -> Result<(), String> {
+        check_name("uav", &self.uav)?;
+        check_name("episode", &self.episode)?;
+        check_plan(&self.chunk, self.p_stop, self.threshold, &self.memory)?;
+        check_text("model_id", &self.model_id, MAX_TEXT_BYTES)?;
+        check_snapshot(&self.memory_snapshot)
+    }
+}
+
+impl Validate for ErrorReply {
+    fn validate(&self) -> Result<(), String> {
+        check_text("message", &self.message, MAX_TEXT_BYTES)
+    }
+}
+
+impl Validate for Telemetry {
+    fn validate(&self) -> Result<(), String> {
+        check_name("uav", &self.uav)?;
+        check_pose("pose", &self.pose)?;
+        check_text("mode", &self.mode, MAX_TEXT_BYTES)?;
+        check_text("reason", self.reason.as_deref().unwrap_or(""), MAX_TEXT_BYTES)?;
+        check_text("instruction", self.instruction.as_deref().unwrap_or(""), MAX_INSTRUCTION_BYTES)?;
+        if let Some(ack) = &self.ack {
+            check_text("ack.message", &ack.message, MAX_TEXT_BYTES)?;
+            check_text("ack.command_id", &ack.command_id, MAX_TEXT_BYTES)?;
+        }
+        Ok(())
+    }
+}
+
+impl Validate for DecisionEvent {
+    fn validate(&self) -> Result<(), String> {
+        check_name("uav", &self.uav)?;
+        check_name("episode", &self.episode)?;
+        check_text("instruction", &self.instruction, MAX_INSTRUCTION_BYTES)?;
+        check_pose("pose", &self.pose)?;
+        check_plan(&self.chunk, self.p_stop, self.threshold, &self.memory)?;
+        check_text("model_id", &self.model_id, MAX_TEXT_BYTES)
+    }
+}
+
+impl Validate for CameraFrame {
+    fn validate(&self) -> Result<(), String> {
+        check_name("uav", &self.uav)?;
+        check_pose("pose", &self.pose)?;
+        self.image.validate().map_err(|e| invalid("image", e))
+    }
+}
+
+impl Validate for OperatorCommand {
+    fn validate(&self) -> Result<(), String> {
+        check_text("id", &self.id, MAX_TEXT_BYTES)?;
+        if self.id.is_empty() {
+            return Err(invalid("id", "empty"));
+        }
+        check_text("operator", &self.operator, MAX_TEXT_BYTES)?;
+        if let CommandKind::StartMission { instruction } = &self.command {
+            check_text("command.instruction", instruction, MAX_INSTRUCTION_BYTES)?;
+            if instruction.trim().is_empty() {
+                return Err(invalid("command.instruction", "empty"));
+            }
+        }
+        Ok(())
+    }
+}
