@@ -1,1 +1,17 @@
+//! The built-in aerial simulator and benchmark: what lets DreamFly be trained, evaluated and
+//! demonstrated on one machine with no download.
+//!
+//! A seeded procedural [`city`] of buildings and landmarks, a software [`render`]er (RGB,
+//! depth, instance ids), OpenFly's [`dynamics`] with a swept collision check, a hybrid-A*
+//! [`expert`], an [`instructions`] generator, OpenFly's [`metrics`], and OpenFly-format
+//! [`dataset`]s with the benchmark's [`splits`].
 
+pub mod city;
+pub mod geometry;
+pub mod grid;
+pub mod palette;
+pub mod render;
+pub mod dynamics;
+pub mod expert;
+pub mod metrics;
+pub mod route;
