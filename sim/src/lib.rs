@@ -15,3 +15,6 @@ pub mod dynamics;
 pub mod expert;
 pub mod metrics;
 pub mod route;
+pub mod instructions;
+pub mod dataset;
+pub mod splits;

@@ -186,3 +186,23 @@ fn goal_beside<R: Rng>(city: &City, l: &Landmark, start_z: f64, rng: &mut R) -> 
         free.then_some(p)
     })
 }
+
+/// Flies a fixed action sequence open-loop through the dynamics and records the trajectory
+/// (the expert check; the closed-loop agent goes through the edge loop instead).
+pub fn fly(city: &City, limits: &Limits, start: Pose, actions: &[Action], goal: [f64; 3]) -> crate::metrics::Trajectory {
+    use crate::metrics::{EndReason, Trajectory};
+    let mut pose = start;
+    let mut traj = Trajectory { start: start.position(), goal, positions: Vec::new(), path_length: 0.0, collisions: 0, end: EndReason::StepLimit };
+    for &a in actions.iter().take(MAX_STEPS) {
+        if a == Action::Stop {
+            traj.end = EndReason::ActionStop;
+            break;
+        }
+        let out = dynamics::step(city, limits, &pose, a);
+        traj.collisions += (out.blocked == Some(dynamics::Blocked::Collision)) as u32;
+        traj.path_length += out.travelled;
+        pose = out.pose;
+        traj.positions.push(pose.position());
+    }
+    traj
+}

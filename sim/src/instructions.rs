@@ -1,0 +1,357 @@
+//! Natural-language instructions from an expert route and what the UAV sees along it.
+//!
+//! The route is cut into manoeuvres (straight runs, turns, climbs, sideways shifts); each is
+//! said with one of many phrasings, landmarks that are actually visible in the rendered frames
+//! along a run are mentioned with their side, and the goal landmark is described by its
+//! attributes {size, colour, type, feature} in a varying subset and order. Sentence plans vary
+//! too (goal first or last, joined or separate), so no fixed pattern is a shortcut.
+
+use crate::city::{City, InstanceRef, Landmark, LandmarkKind};
+use crate::render::{Camera, Frame, render_into};
+use crate::route::Route;
+use dreamfly_proto::{Action, Pose, pose::wrap_yaw};
+use rand::Rng;
+use rand::seq::IndexedRandom;
+use std::collections::BTreeMap;
+
+/// Resolution of the visibility renders.
+const VIS_RES: u32 = 40;
+/// A landmark is "seen" from a pose when it covers this share of the frame.
+const SEEN_SHARE: f64 = 0.01;
+
+#[derive(Debug, Clone, PartialEq)]
+enum Manoeuvre {
+    Straight { metres: f64, seen: Vec<(u32, Side)> },
+    Turn { left: bool, degrees: u32, at_building: Option<u32> },
+    Vertical { up: bool, metres: f64 },
+    Shift { left: bool, metres: f64 },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Side {
+    Left,
+    Right,
+    Ahead,
+}
+
+/// Per-decision visible instances and their pixel share.
+fn visibility(city: &City, route: &Route) -> Vec<BTreeMap<u32, f64>> {
+    let mut frame = Frame::default();
+    route
+        .poses
+        .iter()
+        .map(|p| {
+            render_into(city, &Camera::new(*p, route.pitch_deg, VIS_RES, VIS_RES), &mut frame);
+            let mut counts = BTreeMap::new();
+            for &id in &frame.instance {
+                *counts.entry(id).or_insert(0.0) += 1.0 / frame.instance.len() as f64;
+            }
+            counts
+        })
+        .collect()
+}
+
+fn side_of(pose: &Pose, target: [f64; 2]) -> Side {
+    let bearing = wrap_yaw((target[1] - pose.y).atan2(target[0] - pose.x) - pose.yaw);
+    if bearing.abs() < 20f64.to_radians() {
+        Side::Ahead
+    } else if bearing > 0.0 {
+        Side::Left
+    } else {
+        Side::Right
+    }
+}
+
+fn manoeuvres(city: &City, route: &Route, vis: &[BTreeMap<u32, f64>]) -> Vec<Manoeuvre> {
+    let mut out: Vec<Manoeuvre> = Vec::new();
+    let mut mentioned: Vec<u32> = vec![route.landmark];
+    for (i, &a) in route.actions.iter().enumerate() {
+        let pose = &route.poses[i];
+        match a {
+            Action::Forward3 | Action::Forward6 | Action::Forward9 => {
+                let mut seen = Vec::new();
+                for (&id, &share) in &vis[i] {
+                    if share >= SEEN_SHARE && !mentioned.contains(&id) {
+                        if let Some(l) = city.landmark_by_instance(id) {
+                            seen.push((id, side_of(pose, l.center)));
+                            mentioned.push(id);
+                        }
+                    }
+                }
+                match out.last_mut() {
+                    Some(Manoeuvre::Straight { metres, seen: s }) => {
+                        *metres += a.forward_m();
+                        s.extend(seen);
+                    }
+                    _ => out.push(Manoeuvre::Straight { metres: a.forward_m(), seen }),
+                }
+            }
+            Action::TurnLeft | Action::TurnRight => {
+                let left = a == Action::TurnLeft;
+                let at_building = vis[i]
+                    .iter()
+                    .filter(|(id, share)| **share > 0.2 && matches!(city.instance(**id), InstanceRef::Building(_)))
+                    .max_by(|a, b| a.1.total_cmp(b.1))
+                    .map(|(id, _)| *id);
+                match out.last_mut() {
+                    Some(Manoeuvre::Turn { left: l, degrees, .. }) if *l == left => *degrees += 30,
+                    _ => out.push(Manoeuvre::Turn { left, degrees: 30, at_building }),
+                }
+            }
+            Action::Up | Action::Down => {
+                let up = a == Action::Up;
+                match out.last_mut() {
+                    Some(Manoeuvre::Vertical { up: u, metres }) if *u == up => *metres += 3.0,
+                    _ => out.push(Manoeuvre::Vertical { up, metres: 3.0 }),
+                }
+            }
+            Action::Left | Action::Right => {
+                let left = a == Action::Left;
+                match out.last_mut() {
+                    Some(Manoeuvre::Shift { left: l, metres }) if *l == left => *metres += 3.0,
+                    _ => out.push(Manoeuvre::Shift { left, metres: 3.0 }),
+                }
+            }
+            Action::Stop => {}
+        }
+    }
+    out
+}
+
+fn pick<'a, R: Rng>(rng: &mut R, options: &[&'a str]) -> &'a str {
+    options.choose(rng).copied().unwrap_or("")
+}
+
+fn type_word<R: Rng>(kind: LandmarkKind, rng: &mut R) -> &'static str {
+    let options: &[&'static str] = match kind {
+        LandmarkKind::Tower => &["tower", "TV tower", "tall tower", "radio tower"],
+        LandmarkKind::Dome => &["dome", "domed building", "rotunda"],
+        LandmarkKind::WaterTower => &["water tower", "elevated water tank", "water tank on a stem"],
+        LandmarkKind::Billboard => &["billboard", "advertising board", "big sign"],
+        LandmarkKind::Stadium => &["stadium", "arena", "sports ground"],
+        LandmarkKind::Bridge => &["bridge", "footbridge", "little bridge"],
+        LandmarkKind::Park => &["park", "green space", "patch of greenery"],
+        LandmarkKind::Pond => &["pond", "small lake", "round pool of water"],
+        LandmarkKind::Plaza => &["plaza", "square", "paved square"],
+    };
+    options.choose(rng).copied().unwrap_or(kind.name())
+}
+
+/// "the large red dome with a small lantern on top", with a random subset of attributes.
+pub fn describe_landmark<R: Rng>(l: &Landmark, rng: &mut R) -> String {
+    let mut words = vec!["the".to_string()];
+    if rng.random_bool(0.5) {
+        words.push(l.size.word().to_string());
+    }
+    if rng.random_bool(0.85) {
+        words.push(l.color.word().to_string());
+    }
+    if rng.random_bool(0.25) {
+        words.push(l.shape.clone());
+    }
+    words.push(type_word(l.kind, rng).to_string());
+    if rng.random_bool(0.45) {
+        words.push(l.feature.clone());
+    }
+    words.join(" ")
+}
+
+fn describe_building(city: &City, id: u32, rng: &mut impl Rng) -> Option<String> {
+    let b = city.building_by_instance(id)?;
+    let tall = if b.height > 60.0 {
+        pick(rng, &["tall ", "towering ", "high-rise "])
+    } else if b.height < 15.0 {
+        pick(rng, &["low ", "small ", ""])
+    } else {
+        ""
+    };
+    let noun = pick(rng, &["building", "block", "tower block", "structure"]);
+    Some(format!("the {tall}{} {noun}", b.color.word()))
+}
+
+fn distance_phrase<R: Rng>(metres: f64, rng: &mut R) -> String {
+    let rounded = ((metres / 5.0).round() * 5.0).max(5.0) as u32;
+    match rng.random_range(0..4) {
+        0 if metres < 15.0 => pick(rng, &["a short distance", "a few metres", "a little way"]).to_string(),
+        0 if metres > 90.0 => pick(rng, &["a long way", "quite a distance", "for a good while"]).to_string(),
+        1 => format!("about {rounded} metres"),
+        2 => format!("roughly {rounded} m"),
+        _ => format!("around {rounded} meters"),
+    }
+}
+
+fn side_word<R: Rng>(side: Side, rng: &mut R) -> &'static str {
+    match side {
+        Side::Left => pick(rng, &["on your left", "to your left", "on the left-hand side"]),
+        Side::Right => pick(rng, &["on your right", "to your right", "on the right-hand side"]),
+        Side::Ahead => pick(rng, &["straight ahead", "in front of you", "ahead of you"]),
+    }
+}
+
+fn say<R: Rng>(city: &City, m: &Manoeuvre, rng: &mut R) -> String {
+    match m {
+        Manoeuvre::Straight { metres, seen } => {
+            let verb = pick(rng, &["fly forward", "go straight", "head forward", "continue ahead", "move forward", "keep flying straight", "proceed forward"]);
+            let mut s = format!("{verb} {}", distance_phrase(*metres, rng));
+            for (id, side) in seen.iter().take(2) {
+                if let Some(l) = city.landmark_by_instance(*id) {
+                    let d = describe_landmark(l, rng);
+                    let clause = match rng.random_range(0..3) {
+                        0 => format!(", passing {d} {}", side_word(*side, rng)),
+                        1 => format!(" with {d} {}", side_word(*side, rng)),
+                        _ => format!("; you will see {d} {}", side_word(*side, rng)),
+                    };
+                    s.push_str(&clause);
+                }
+            }
+            s
+        }
+        Manoeuvre::Turn { left, degrees, at_building } => {
+            let dir = if *left { "left" } else { "right" };
+            let core = match degrees {
+                30 => format!("{} {dir}", pick(rng, &["bear slightly", "veer a little to the", "turn slightly", "angle gently"])),
+                60 => format!("{} {dir}", pick(rng, &["turn", "bear", "swing"])),
+                90 => match rng.random_range(0..3) {
+                    0 => format!("turn {dir} 90 degrees"),
+                    1 => format!("make a {dir} turn"),
+                    _ => format!("turn {dir}"),
+                },
+                d if *d >= 180 => pick(rng, &["turn around", "make a U-turn", "turn back the way you came"]).to_string(),
+                d => format!("turn sharply {dir}, about {d} degrees"),
+            };
+            match at_building.and_then(|b| describe_building(city, b, rng)) {
+                Some(b) if rng.random_bool(0.6) => format!("{} {b}, {core}", pick(rng, &["when you reach", "at", "near"])),
+                _ => core,
+            }
+        }
+        Manoeuvre::Vertical { up, metres } => {
+            let verb = if *up {
+                pick(rng, &["climb", "ascend", "rise", "go up", "gain altitude by"])
+            } else {
+                pick(rng, &["descend", "go down", "drop", "lower yourself", "lose altitude by"])
+            };
+            format!("{verb} {}", distance_phrase(*metres, rng))
+        }
+        Manoeuvre::Shift { left, metres } => {
+            let dir = if *left { "left" } else { "right" };
+            let verb = pick(rng, &["shift", "slide", "sidestep", "move sideways to the"]);
+            format!("{verb} {dir} {}", distance_phrase(*metres, rng))
+        }
+    }
+}
+
+fn goal_sentence<R: Rng>(l: &Landmark, final_pose: &Pose, rng: &mut R) -> String {
+    let d = describe_landmark(l, rng);
+    if l.kind.is_flat() {
+        let v = pick(rng, &["stop right above", "hover over", "come to a halt above", "finish directly over", "stop once you are over"]);
+        format!("{v} {d}")
+    } else {
+        let v = pick(rng, &["stop next to", "stop beside", "halt close to", "end your flight near", "stop when you are right by", "come to rest beside"]);
+        let side = side_of(final_pose, l.center);
+        if rng.random_bool(0.4) { format!("{v} {d}, which should be {}", side_word(side, rng)) } else { format!("{v} {d}") }
+    }
+}
+
+fn capitalise(s: &str) -> String {
+    let mut c = s.chars();
+    c.next().map(|f| f.to_uppercase().collect::<String>() + c.as_str()).unwrap_or_default()
+}
+
+/// Writes the instruction for a route. Deterministic given the RNG's state.
+pub fn generate<R: Rng>(city: &City, route: &Route, rng: &mut R) -> String {
+    let vis = visibility(city, route);
+    let steps = manoeuvres(city, route, &vis);
+    let goal = city.landmark_by_instance(route.landmark);
+    let final_pose = route.poses[route.poses.len() - 1];
+    let mut clauses: Vec<String> = steps.iter().map(|m| say(city, m, rng)).collect();
+    let connectors = ["then", "after that", "next", "afterwards", "once done", "from there", "and then"];
+    let mut sentences: Vec<String> = Vec::new();
+    let goal_first = rng.random_bool(0.3);
+    if let (Some(l), true) = (goal, goal_first) {
+        let d = describe_landmark(l, rng);
+        sentences.push(match rng.random_range(0..3) {
+            0 => format!("Your destination is {d}"),
+            1 => format!("You are heading for {d}"),
+            _ => format!("The goal is {d}"),
+        });
+    }
+    let opener = pick(rng, &["", "", "From your current position, ", "Starting here, ", "First, ", "To begin, ", "Okay, "]);
+    let mut current = String::new();
+    for (i, c) in clauses.drain(..).enumerate() {
+        if i == 0 {
+            current = format!("{opener}{c}");
+        } else if rng.random_bool(0.5) {
+            current.push_str(&format!(", {} {c}", pick(rng, &connectors)));
+        } else {
+            sentences.push(std::mem::take(&mut current));
+            current = if rng.random_bool(0.5) { format!("{} {c}", pick(rng, &connectors)) } else { c };
+        }
+    }
+    if !current.is_empty() {
+        sentences.push(current);
+    }
+    if let Some(l) = goal {
+        let g = goal_sentence(l, &final_pose, rng);
+        sentences.push(if rng.random_bool(0.5) { format!("{} {g}", pick(rng, &["Finally,", "At last,", "In the end,", "Lastly,"])) } else { g });
+    }
+    sentences.iter().map(|s| capitalise(s.trim())).filter(|s| !s.is_empty()).collect::<Vec<_>>().join(". ") + "."
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::city::{CitySpec, Style};
+    use crate::dynamics::Limits;
+    use crate::expert::ExpertConfig;
+    use crate::route::{AltitudeClass, DistanceClass, sample};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use std::collections::BTreeSet;
+
+    /// Vocabulary and template statistics over 90 routes in three cities of both styles.
+    #[test]
+    fn instructions_are_varied_and_name_the_goal() {
+        let mut texts = Vec::new();
+        let mut named = 0;
+        for (seed, style) in [(1, Style::BigCity), (2, Style::BigCity), (3, Style::SmallCity)] {
+            let city = City::generate(CitySpec::new(seed, style));
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            for i in 0..30 {
+                let l = &city.landmarks[i % city.landmarks.len()];
+                let Ok(route) = sample(&city, &Limits::default(), l, DistanceClass::ALL[i % 3], AltitudeClass::ALL[i / 3 % 3], &mut rng, &ExpertConfig::default()) else {
+                    continue;
+                };
+                let t = generate(&city, &route, &mut rng);
+                let lower = t.to_lowercase();
+                let kind_words: &[&str] = match l.kind {
+                    LandmarkKind::Tower => &["tower"],
+                    LandmarkKind::Dome => &["dome", "rotunda"],
+                    LandmarkKind::WaterTower => &["water"],
+                    LandmarkKind::Billboard => &["billboard", "board", "sign"],
+                    LandmarkKind::Stadium => &["stadium", "arena", "sports"],
+                    LandmarkKind::Bridge => &["bridge"],
+                    LandmarkKind::Park => &["park", "green"],
+                    LandmarkKind::Pond => &["pond", "lake", "pool"],
+                    LandmarkKind::Plaza => &["plaza", "square"],
+                };
+                named += kind_words.iter().any(|w| lower.contains(w)) as usize;
+                texts.push(t);
+            }
+        }
+        let n = texts.len();
+        assert!(n >= 80, "{n} routes");
+        let words: BTreeSet<String> = texts.iter().flat_map(|t| t.split(|c: char| !c.is_alphanumeric() && c != '-').map(|w| w.to_lowercase())).filter(|w| !w.is_empty()).collect();
+        let lens: Vec<f64> = texts.iter().map(|t| t.split_whitespace().count() as f64).collect();
+        let mean = lens.iter().sum::<f64>() / n as f64;
+        let sd = (lens.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
+        let openings: BTreeSet<String> = texts.iter().map(|t| t.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).collect();
+        let unique: BTreeSet<&String> = texts.iter().collect();
+        println!("{n} instructions, {} distinct words, length {mean:.1} ± {sd:.1} words, {} distinct openings", words.len(), openings.len());
+        println!("example: {}", texts[0]);
+        assert_eq!(unique.len(), n, "every instruction is different");
+        assert!(words.len() >= 150, "{} distinct words", words.len());
+        assert!(openings.len() >= 25, "{} distinct openings", openings.len());
+        assert!(mean > 20.0 && sd > 8.0, "length {mean} ± {sd}");
+        assert!(named * 10 >= n * 9, "goal type named in {named}/{n}");
+    }
+}
