@@ -1,1 +1,52 @@
-fn main() {}
+//! `dreamfly`: one binary for every DreamFly process and job.
+//!
+//! Each subcommand lives in its own module and is a thin shell over the crates: argument
+//! parsing and printing here, the work in `dreamfly-sim` (and, as they land, the edge, cloud
+//! and console crates).
+
+mod config;
+mod datagen;
+mod demo;
+mod progress;
+mod sim_cmd;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "dreamfly", version, about = "Fly UAVs by natural-language instruction (DreamFly)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the whole system on the embedded defaults (today: the simulator and the expert).
+    Demo(demo::DemoArgs),
+    /// The built-in simulator: render, map, fly the expert, benchmark.
+    #[command(subcommand)]
+    Sim(sim_cmd::SimCommand),
+    /// Generate the benchmark splits in OpenFly's annotation format.
+    Datagen(datagen::DatagenArgs),
+    /// Validate a dataset split and replay its expert actions.
+    Check(datagen::CheckArgs),
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result: Result<()> = match cli.command {
+        Command::Demo(a) => demo::run(a),
+        Command::Sim(c) => sim_cmd::run(c),
+        Command::Datagen(a) => datagen::run(a),
+        Command::Check(a) => datagen::check(a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -453,7 +453,7 @@ impl Builder {
             }
         }
         let max_xy = p.half_extent + p.block_pitch;
-        let grid = Grid::build(&self.primitives, max_xy, 8.0);
+        let grid = Grid::build(&self.primitives, max_xy, 24.0);
         let az: f32 = self.rng.random_range(0.0..std::f32::consts::TAU);
         let el: f32 = 50f32.to_radians();
         City {

@@ -6,6 +6,7 @@
 //! primitive indices in one flat array (CSR), which keeps the walk cache-friendly.
 
 use crate::city::Primitive;
+use crate::geometry::Shape;
 
 #[derive(Debug, Clone)]
 pub struct Grid {
@@ -15,6 +16,9 @@ pub struct Grid {
     pub n: usize,
     offsets: Vec<u32>,
     items: Vec<u32>,
+    /// `shapes[k]` is the shape of primitive `items[k]`, copied so the ray walk reads one
+    /// contiguous run per cell instead of chasing indices into the primitive array.
+    shapes: Vec<Shape>,
     /// Highest point of anything in each cell (0 for empty cells).
     pub top: Vec<f32>,
     /// Highest point in the whole city.
@@ -45,13 +49,21 @@ impl Grid {
             items.extend_from_slice(b);
             offsets.push(items.len() as u32);
         }
+        let shapes = items.iter().map(|&i| primitives[i as usize].shape).collect();
         let max_top = top.iter().copied().fold(0.0, f32::max);
-        Grid { origin, cell, n, offsets, items, top, max_top }
+        Grid { origin, cell, n, offsets, items, shapes, top, max_top }
     }
 
     #[inline]
     pub fn cell_items(&self, index: usize) -> &[u32] {
         &self.items[self.offsets[index] as usize..self.offsets[index + 1] as usize]
+    }
+
+    /// Primitive indices of a cell with their shapes.
+    #[inline]
+    pub fn cell_shapes(&self, index: usize) -> (&[u32], &[Shape]) {
+        let (a, b) = (self.offsets[index] as usize, self.offsets[index + 1] as usize);
+        (&self.items[a..b], &self.shapes[a..b])
     }
 
     /// Upper bound of the grid in x and y.

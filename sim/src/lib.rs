@@ -18,3 +18,4 @@ pub mod route;
 pub mod instructions;
 pub mod dataset;
 pub mod splits;
+pub mod map;

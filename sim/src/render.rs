@@ -167,9 +167,9 @@ pub fn trace(city: &City, ray: &Ray) -> Option<Hit> {
         let idx = cy * g.n + cx;
         let z_low = (oz + dz * t_enter).min(oz + dz * t_exit);
         if z_low <= g.top[idx] {
-            for &pi in g.cell_items(idx) {
-                let prim = &city.primitives[pi as usize];
-                if let Some(hit) = prim.shape.intersect(ray, 1e-3, best_t) {
+            let (ids, shapes) = g.cell_shapes(idx);
+            for (&pi, shape) in ids.iter().zip(shapes) {
+                if let Some(hit) = shape.intersect(ray, 1e-3, best_t) {
                     best_t = hit.t;
                     best = Some(Hit { t: hit.t, normal: hit.normal, primitive: Some(pi) });
                 }

@@ -1,0 +1,50 @@
+//! Configuration files: TOML, unknown keys rejected, every error naming the file, the key
+//! and the reason. Each process has an embedded default so that it runs with no file at all.
+
+use anyhow::{Context, Result};
+use serde::de::DeserializeOwned;
+use std::path::Path;
+
+/// The default datagen config, as shipped in `config/datagen.toml`.
+pub const DATAGEN_DEFAULT: &str = include_str!("../config/datagen.toml");
+
+/// Parses TOML text; `origin` names where it came from in errors.
+pub fn parse<T: DeserializeOwned>(text: &str, origin: &str) -> Result<T> {
+    // toml's message carries the line, column and key path of the offending entry.
+    toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))
+}
+
+/// Reads a config file, or the embedded default when `path` is `None`.
+pub fn load<T: DeserializeOwned>(path: Option<&Path>, default: &str, default_name: &str) -> Result<T> {
+    match path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read config {}", p.display()))?;
+            parse(&text, &p.display().to_string())
+        }
+        None => parse(default, default_name),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dreamfly_sim::splits::DatagenConfig;
+
+    #[test]
+    fn embedded_default_parses() {
+        let c: DatagenConfig = parse(DATAGEN_DEFAULT, "datagen.toml").unwrap();
+        assert_eq!(c.split.len(), 4);
+        let cal = c.split.iter().find(|s| s.name == "calibration").unwrap();
+        assert_eq!(cal.cities().len() * cal.routes_per_env, 64);
+    }
+
+    #[test]
+    fn errors_name_file_key_and_reason() {
+        let bad = "[[split]]\nname = \"x\"\nroutes_per_env = 1\nroute_seed = 1\ncolour = 3\nenvs = []\n";
+        let e = parse::<DatagenConfig>(bad, "my.toml").unwrap_err().to_string();
+        assert!(e.contains("my.toml") && e.contains("colour"), "{e}");
+        let bad_style = "[[split]]\nname = \"x\"\nroutes_per_env = 1\nroute_seed = 1\nenvs = [{ style = \"megacity\", seeds = [1] }]\n";
+        let e = parse::<DatagenConfig>(bad_style, "my.toml").unwrap_err().to_string();
+        assert!(e.contains("megacity") && e.contains("bigcity"), "{e}");
+    }
+}
