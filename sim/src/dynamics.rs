@@ -9,7 +9,11 @@ use serde::{Deserialize, Serialize};
 /// Radius of the sphere the UAV is checked as, in metres.
 pub const UAV_RADIUS: f64 = 1.5;
 /// Spacing of the swept check's samples along a move.
-const SWEEP_SPACING: f64 = 0.75;
+pub const SWEEP_SPACING: f64 = 0.75;
+/// Clearance the expert plans with: one sample spacing more than the UAV, so that any way of
+/// cutting its path into moves (3 m steps while planning, 9 m merged moves when replayed)
+/// passes the swept check at [`UAV_RADIUS`].
+pub const EXPERT_CLEARANCE: f64 = UAV_RADIUS + SWEEP_SPACING;
 
 /// Allowed altitudes (metres above ground).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -45,6 +49,11 @@ pub struct StepOutcome {
 
 /// Applies one action with the checks. Turns and Stop are never blocked.
 pub fn step(city: &City, limits: &Limits, pose: &Pose, action: Action) -> StepOutcome {
+    step_with_clearance(city, limits, pose, action, UAV_RADIUS)
+}
+
+/// [`step`] with the UAV checked as a sphere of `radius`.
+pub fn step_with_clearance(city: &City, limits: &Limits, pose: &Pose, action: Action, radius: f64) -> StepOutcome {
     let next = action.apply(pose);
     if !action.translates() {
         return StepOutcome { pose: next, blocked: None, travelled: 0.0 };
@@ -53,7 +62,7 @@ pub fn step(city: &City, limits: &Limits, pose: &Pose, action: Action) -> StepOu
         Some(Blocked::Altitude)
     } else if !city.in_bounds(next.x, next.y) {
         Some(Blocked::OutOfBounds)
-    } else if !segment_free(city, pose.position(), next.position()) {
+    } else if !segment_free(city, pose.position(), next.position(), radius) {
         Some(Blocked::Collision)
     } else {
         None
@@ -64,14 +73,14 @@ pub fn step(city: &City, limits: &Limits, pose: &Pose, action: Action) -> StepOu
     }
 }
 
-/// True when the UAV sphere can move from `a` to `b` touching nothing.
-pub fn segment_free(city: &City, a: [f64; 3], b: [f64; 3]) -> bool {
+/// True when a sphere of `radius` can move from `a` to `b` touching nothing.
+pub fn segment_free(city: &City, a: [f64; 3], b: [f64; 3], radius: f64) -> bool {
     let len = dreamfly_proto::pose::distance(a, b);
     let n = (len / SWEEP_SPACING).ceil().max(1.0) as usize;
     (1..=n).all(|i| {
         let s = i as f64 / n as f64;
         let p = [a[0] + (b[0] - a[0]) * s, a[1] + (b[1] - a[1]) * s, a[2] + (b[2] - a[2]) * s];
-        !city.occupied(p, UAV_RADIUS)
+        !city.occupied(p, radius)
     })
 }
 

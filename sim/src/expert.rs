@@ -85,7 +85,7 @@ fn bucket(p: &Pose, start_yaw: f64) -> (i64, i64, i64, i64) {
 /// Atomic actions (3 m moves and 30° turns) from `start` to within `tolerance` of `target`,
 /// without the final Stop.
 pub fn search(city: &City, limits: &Limits, start: Pose, target: [f64; 3], cfg: &ExpertConfig) -> Result<Vec<Action>, ExpertError> {
-    if city.occupied(start.position(), dynamics::UAV_RADIUS) {
+    if city.occupied(start.position(), dynamics::EXPERT_CLEARANCE) {
         return Err(ExpertError::BlockedStart);
     }
     let h = |p: &Pose| dreamfly_proto::pose::distance(p.position(), target) / 3.0 * CONTINUED_FORWARD_COST;
@@ -115,7 +115,7 @@ pub fn search(city: &City, limits: &Limits, start: Pose, target: [f64; 3], cfg: 
             break;
         }
         for (action, cost) in MOVES {
-            let out = dynamics::step(city, limits, &pose, action);
+            let out = dynamics::step_with_clearance(city, limits, &pose, action, dynamics::EXPERT_CLEARANCE);
             if out.blocked.is_some() {
                 continue;
             }

@@ -121,6 +121,8 @@ pub enum RouteError {
     Expert(#[from] expert::ExpertError),
     #[error("expert route has {0} decisions, over the limit")]
     TooLong(usize),
+    #[error("merged expert action {index} ({action}) is blocked ({blocked:?}) on replay")]
+    Blocked { index: usize, action: Action, blocked: dynamics::Blocked },
 }
 
 /// Decision limit of an episode (OpenFly's MAX_STEP); expert routes must fit in it.
@@ -151,7 +153,7 @@ pub fn sample<R: Rng>(
         .find(|p| {
             p.x.abs() < city.half_extent - margin
                 && p.y.abs() < city.half_extent - margin
-                && !city.occupied(p.position(), dynamics::UAV_RADIUS + 1.5)
+                && !city.occupied(p.position(), dynamics::EXPERT_CLEARANCE + 1.0)
         })
         .ok_or(RouteError::NoStart)?;
     let actions = expert::plan(city, limits, start, target, cfg)?;
@@ -160,9 +162,13 @@ pub fn sample<R: Rng>(
     }
     let mut poses = Vec::with_capacity(actions.len());
     let mut pose = start;
-    for &a in &actions {
+    for (index, &action) in actions.iter().enumerate() {
         poses.push(pose);
-        pose = dynamics::step(city, limits, &pose, a).pose;
+        let out = dynamics::step(city, limits, &pose, action);
+        if let Some(blocked) = out.blocked {
+            return Err(RouteError::Blocked { index, action, blocked });
+        }
+        pose = out.pose;
     }
     Ok(Route { landmark: landmark.instance, distance, altitude, pitch_deg: altitude.camera_pitch_deg(), target, actions, poses })
 }
