@@ -5,13 +5,13 @@ use crate::config;
 use crate::progress;
 use anyhow::{Context, Result, bail};
 use clap::Args;
+use dreamfly_proto::Action;
 use dreamfly_sim::city::City;
 use dreamfly_sim::dataset::{self, Envs, FrameSource};
 use dreamfly_sim::dynamics::Limits;
 use dreamfly_sim::metrics::Summary;
 use dreamfly_sim::route;
 use dreamfly_sim::splits::{self, DatagenConfig, SplitData};
-use dreamfly_proto::Action;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -53,7 +53,9 @@ fn replay(cities: &BTreeMap<String, City>, episodes: &[dataset::Episode]) -> Res
     let limits = Limits::default();
     let mut ms = Vec::with_capacity(episodes.len());
     for e in episodes {
-        let city = cities.get(&e.env).with_context(|| format!("{}: environment {} is not in envs.json", e.image_path, e.env))?;
+        let city = cities
+            .get(&e.env)
+            .with_context(|| format!("{}: environment {} is not in envs.json", e.image_path, e.env))?;
         ms.push(route::fly(city, &limits, e.start(), &e.actions, e.goal()).metrics());
     }
     Ok(Summary::of(&ms))
@@ -67,19 +69,28 @@ fn action_histogram(episodes: &[dataset::Episode]) -> String {
         }
     }
     let total: usize = counts.iter().sum();
-    Action::ALL.iter().map(|a| format!("{} {:.1}%", a.name(), 100.0 * counts[a.id() as usize] as f64 / total.max(1) as f64)).collect::<Vec<_>>().join(", ")
+    Action::ALL
+        .iter()
+        .map(|a| format!("{} {:.1}%", a.name(), 100.0 * counts[a.id() as usize] as f64 / total.max(1) as f64))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 pub fn run(a: DatagenArgs) -> Result<()> {
-    let cfg: DatagenConfig = config::load(a.config.as_deref(), config::DATAGEN_DEFAULT, "config/datagen.toml (embedded)")?;
+    let cfg: DatagenConfig =
+        config::load(a.config.as_deref(), config::DATAGEN_DEFAULT, "config/datagen.toml (embedded)")?;
     for name in &a.only {
         if !cfg.split.iter().any(|s| &s.name == name) {
-            bail!("--only {name}: no such split; the config has {}", cfg.split.iter().map(|s| s.name.as_str()).collect::<Vec<_>>().join(", "));
+            bail!(
+                "--only {name}: no such split; the config has {}",
+                cfg.split.iter().map(|s| s.name.as_str()).collect::<Vec<_>>().join(", ")
+            );
         }
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let chosen: Vec<_> = cfg.split.iter().filter(|s| a.only.is_empty() || a.only.contains(&s.name)).collect();
-    let mut envs: Envs = if a.out.join("envs.json").exists() { dataset::load_envs(&a.out.join("envs.json"))? } else { Envs::new() };
+    let mut envs: Envs =
+        if a.out.join("envs.json").exists() { dataset::load_envs(&a.out.join("envs.json"))? } else { Envs::new() };
     let mut done: Vec<SplitData> = Vec::new();
     for spec in &chosen {
         let t = Instant::now();
@@ -91,7 +102,8 @@ pub fn run(a: DatagenArgs) -> Result<()> {
         }
         let records: Vec<_> = data.episodes.iter().map(dataset::to_record).collect();
         write_json(&a.out.join(format!("{}.json", spec.name)), &records)?;
-        let cities: BTreeMap<String, City> = spec.cities().into_iter().map(|c| (splits::env_name(&c), City::generate(c))).collect();
+        let cities: BTreeMap<String, City> =
+            spec.cities().into_iter().map(|c| (splits::env_name(&c), City::generate(c))).collect();
         let summary = replay(&cities, &data.episodes)?;
         let decisions: usize = data.episodes.iter().map(|e| e.actions.len()).sum();
         println!(

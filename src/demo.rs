@@ -19,7 +19,11 @@ pub struct DemoArgs {
 
 pub fn run(a: DemoArgs) -> Result<()> {
     println!("planner not trained yet: the DreamFly policy is not in models/; flying the expert instead.\n");
-    let flights = [("uav0", 0, "bigcity", "short", "low"), ("uav1", 3, "bigcity", "average", "medium"), ("uav2", 100, "smallcity", "long", "high")];
+    let flights = [
+        ("uav0", 0, "bigcity", "short", "low"),
+        ("uav1", 3, "bigcity", "average", "medium"),
+        ("uav2", 100, "smallcity", "long", "high"),
+    ];
     let mut results = Vec::new();
     for (uav, seed, style, distance, altitude) in flights {
         println!("== {uav}");

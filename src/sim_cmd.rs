@@ -130,7 +130,8 @@ fn save_rgb(path: &Path, rgb: &[u8], w: u32, h: u32) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
-    image::save_buffer(path, rgb, w, h, image::ExtendedColorType::Rgb8).with_context(|| format!("cannot write {}", path.display()))
+    image::save_buffer(path, rgb, w, h, image::ExtendedColorType::Rgb8)
+        .with_context(|| format!("cannot write {}", path.display()))
 }
 
 fn render_cmd(a: RenderArgs) -> Result<()> {
@@ -146,28 +147,54 @@ fn render_cmd(a: RenderArgs) -> Result<()> {
     let f = render(&city, &Camera::new(pose, a.pitch, a.width, a.height));
     save_rgb(&a.out, &f.rgb, a.width, a.height)?;
     if let Some(p) = &a.depth {
-        let grey: Vec<u8> = f.depth.iter().flat_map(|d| {
-            let v = (255.0 * (1.0 - (d / 300.0).min(1.0))) as u8;
-            [v, v, v]
-        }).collect();
+        let grey: Vec<u8> = f
+            .depth
+            .iter()
+            .flat_map(|d| {
+                let v = (255.0 * (1.0 - (d / 300.0).min(1.0))) as u8;
+                [v, v, v]
+            })
+            .collect();
         save_rgb(p, &grey, a.width, a.height)?;
     }
     if let Some(p) = &a.instances {
-        let colours: Vec<u8> = f.instance.iter().flat_map(|&id| {
-            let h = id.wrapping_mul(2_654_435_761);
-            [(h >> 24) as u8, (h >> 16) as u8, (h >> 8) as u8]
-        }).collect();
+        let colours: Vec<u8> = f
+            .instance
+            .iter()
+            .flat_map(|&id| {
+                let h = id.wrapping_mul(2_654_435_761);
+                [(h >> 24) as u8, (h >> 16) as u8, (h >> 8) as u8]
+            })
+            .collect();
         save_rgb(p, &colours, a.width, a.height)?;
     }
-    println!("wrote {} ({}x{}, {} at ({:.1}, {:.1}, {:.1}), yaw {}°, pitch {}°)", a.out.display(), a.width, a.height, city.spec.style, pose.x, pose.y, pose.z, a.yaw, a.pitch);
+    println!(
+        "wrote {} ({}x{}, {} at ({:.1}, {:.1}, {:.1}), yaw {}°, pitch {}°)",
+        a.out.display(),
+        a.width,
+        a.height,
+        city.spec.style,
+        pose.x,
+        pose.y,
+        pose.z,
+        a.yaw,
+        a.pitch
+    );
     Ok(())
 }
 
-fn sample_route(city: &City, route_seed: u64, distance: DistanceClass, altitude: AltitudeClass) -> Result<(Route, rand_chacha::ChaCha8Rng)> {
+fn sample_route(
+    city: &City,
+    route_seed: u64,
+    distance: DistanceClass,
+    altitude: AltitudeClass,
+) -> Result<(Route, rand_chacha::ChaCha8Rng)> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(route_seed);
     for _ in 0..16 {
         let l = &city.landmarks[rng.random_range(0..city.landmarks.len())];
-        if let Ok(r) = route::sample(city, &Limits::default(), l, distance, altitude, &mut rng, &ExpertConfig::default()) {
+        if let Ok(r) =
+            route::sample(city, &Limits::default(), l, distance, altitude, &mut rng, &ExpertConfig::default())
+        {
             return Ok((r, rng));
         }
     }
@@ -190,8 +217,10 @@ fn map_cmd(a: MapArgs) -> Result<()> {
 /// Flies the expert on one sampled route; returns its metrics (the demo prints a table).
 pub fn fly_cmd(a: FlyArgs) -> Result<metrics::EpisodeMetrics> {
     let city = a.city.city()?;
-    let distance = DistanceClass::from_name(&a.distance).with_context(|| format!("unknown distance class {:?} (short, average, long)", a.distance))?;
-    let altitude = AltitudeClass::from_name(&a.altitude).with_context(|| format!("unknown altitude class {:?} (low, medium, high)", a.altitude))?;
+    let distance = DistanceClass::from_name(&a.distance)
+        .with_context(|| format!("unknown distance class {:?} (short, average, long)", a.distance))?;
+    let altitude = AltitudeClass::from_name(&a.altitude)
+        .with_context(|| format!("unknown altitude class {:?} (low, medium, high)", a.altitude))?;
     let (route, mut rng) = sample_route(&city, a.route_seed, distance, altitude)?;
     let instruction = instructions::generate(&city, &route, &mut rng);
     let traj = route::fly(&city, &Limits::default(), route.start(), &route.actions, route.goal());
@@ -206,11 +235,24 @@ pub fn fly_cmd(a: FlyArgs) -> Result<metrics::EpisodeMetrics> {
     map.start_and_goal(route.start().position(), route.goal());
     map.save(&a.out_dir.join("map.png")).context("cannot write map.png")?;
     let m = traj.metrics();
-    let landmark = city.landmark_by_instance(route.landmark).map(|l| format!("{} {}", l.color.word(), l.kind.name())).unwrap_or_default();
-    println!("city {} seed {}  route {}/{}  goal: {landmark}  {} decisions", city.spec.style, city.spec.seed, altitude.name(), distance.name(), route.actions.len());
+    let landmark = city
+        .landmark_by_instance(route.landmark)
+        .map(|l| format!("{} {}", l.color.word(), l.kind.name()))
+        .unwrap_or_default();
+    println!(
+        "city {} seed {}  route {}/{}  goal: {landmark}  {} decisions",
+        city.spec.style,
+        city.spec.seed,
+        altitude.name(),
+        distance.name(),
+        route.actions.len()
+    );
     println!("instruction: {instruction}");
     println!("actions: {}", route.actions.iter().map(|a| a.name()).collect::<Vec<_>>().join(" "));
-    println!("expert: NE {:.2} m  success {}  oracle {}  SPL {:.3}  collisions {}", m.ne, m.success, m.oracle_success, m.spl, m.collisions);
+    println!(
+        "expert: NE {:.2} m  success {}  oracle {}  SPL {:.3}  collisions {}",
+        m.ne, m.success, m.oracle_success, m.spl, m.collisions
+    );
     println!("wrote {} frames and map.png to {}", route.poses.len(), a.out_dir.display());
     Ok(m)
 }

@@ -65,10 +65,7 @@ impl Action {
     }
 
     pub fn from_id(id: i64) -> Result<Action, ActionError> {
-        usize::try_from(id)
-            .ok()
-            .and_then(|i| Action::ALL.get(i).copied())
-            .ok_or(ActionError::UnknownId(id))
+        usize::try_from(id).ok().and_then(|i| Action::ALL.get(i).copied()).ok_or(ActionError::UnknownId(id))
     }
 
     /// The snake_case name used in logs, the console and instructions' tests.

@@ -62,8 +62,12 @@ impl ImagePayload {
         }
         let mut data = Vec::new();
         let result = match encoding {
-            ImageEncoding::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut data, 90)
-                .encode(rgb, width, height, image::ExtendedColorType::Rgb8),
+            ImageEncoding::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut data, 90).encode(
+                rgb,
+                width,
+                height,
+                image::ExtendedColorType::Rgb8,
+            ),
             ImageEncoding::Png => {
                 use image::ImageEncoder;
                 image::codecs::png::PngEncoder::new(&mut data).write_image(
@@ -94,7 +98,8 @@ impl ImagePayload {
             ImageEncoding::Jpeg => image::ImageFormat::Jpeg,
             ImageEncoding::Png => image::ImageFormat::Png,
         };
-        let not_image = |e: image::ImageError| ImageError::NotAnImage { encoding: self.encoding, reason: e.to_string() };
+        let not_image =
+            |e: image::ImageError| ImageError::NotAnImage { encoding: self.encoding, reason: e.to_string() };
         let mut reader = image::ImageReader::with_format(std::io::Cursor::new(&self.data), format);
         // Refuse decompression bombs: the header's size must already match before pixels are read.
         let mut limits = image::Limits::default();

@@ -9,7 +9,8 @@ fn name() -> impl Strategy<Value = String> {
 }
 
 fn pose() -> impl Strategy<Value = Pose> {
-    (-1e4..1e4f64, -1e4..1e4f64, -10.0..500.0f64, -3.14..3.14f64).prop_map(|(x, y, z, yaw)| Pose { x, y, z, yaw })
+    (-1e4..1e4f64, -1e4..1e4f64, -10.0..500.0f64, -std::f64::consts::PI..std::f64::consts::PI)
+        .prop_map(|(x, y, z, yaw)| Pose { x, y, z, yaw })
 }
 
 fn action() -> impl Strategy<Value = Action> {
@@ -17,7 +18,12 @@ fn action() -> impl Strategy<Value = Action> {
 }
 
 fn image() -> impl Strategy<Value = ImagePayload> {
-    (prop_oneof![Just(ImageEncoding::Jpeg), Just(ImageEncoding::Png)], 1..512u32, 1..512u32, prop::collection::vec(any::<u8>(), 0..256))
+    (
+        prop_oneof![Just(ImageEncoding::Jpeg), Just(ImageEncoding::Png)],
+        1..512u32,
+        1..512u32,
+        prop::collection::vec(any::<u8>(), 0..256),
+    )
         .prop_map(|(encoding, width, height, data)| ImagePayload { encoding, width, height, data })
 }
 
@@ -43,7 +49,16 @@ fn timing() -> impl Strategy<Value = Timing> {
 }
 
 fn slot() -> impl Strategy<Value = SlotSummary> {
-    (0..16u8, any::<bool>(), any::<bool>(), any::<u32>(), any::<u32>(), prop::array::uniform4(0.0..1.0f32), 0.0..10.0f32, prop::option::of(image()))
+    (
+        0..16u8,
+        any::<bool>(),
+        any::<bool>(),
+        any::<u32>(),
+        any::<u32>(),
+        prop::array::uniform4(0.0..1.0f32),
+        0.0..10.0f32,
+        prop::option::of(image()),
+    )
         .prop_map(|(index, valid, has_prototype, age, source_step, bbox, utility, crop)| SlotSummary {
             index,
             valid,
@@ -80,10 +95,22 @@ fn plan_request() -> impl Strategy<Value = PlanRequest> {
 fn plan_reply() -> impl Strategy<Value = PlanReply> {
     (
         (name(), name(), any::<u32>(), prop::collection::vec(action(), 1..8), action()),
-        (0.0..=1.0f32, 0.0..=1.0f32, termination(), timing(), prop::collection::vec(slot(), 0..16), snapshot(), ".{0,40}", any::<u64>()),
+        (
+            0.0..=1.0f32,
+            0.0..=1.0f32,
+            termination(),
+            timing(),
+            prop::collection::vec(slot(), 0..16),
+            snapshot(),
+            ".{0,40}",
+            any::<u64>(),
+        ),
     )
         .prop_map(
-            |((uav, episode, step, chunk, action), (p_stop, threshold, termination, timing, memory, memory_snapshot, model_id, replied_at_us))| {
+            |(
+                (uav, episode, step, chunk, action),
+                (p_stop, threshold, termination, timing, memory, memory_snapshot, model_id, replied_at_us),
+            )| {
                 PlanReply {
                     version: PROTOCOL_VERSION,
                     uav,
@@ -121,11 +148,22 @@ fn status() -> impl Strategy<Value = FlightStatus> {
 fn telemetry() -> impl Strategy<Value = Telemetry> {
     (
         (name(), any::<u64>(), any::<u64>(), status(), prop::option::of(".{0,40}"), pose(), "[A-Z]{1,10}"),
-        (prop::option::of(name()), any::<u32>(), prop::option::of(".{0,80}"), prop::option::of(0.0..1e4f32), any::<u32>(), any::<u32>()),
+        (
+            prop::option::of(name()),
+            any::<u32>(),
+            prop::option::of(".{0,80}"),
+            prop::option::of(0.0..1e4f32),
+            any::<u32>(),
+            any::<u32>(),
+        ),
         prop::option::of((".{1,20}", any::<bool>(), ".{0,20}")),
     )
         .prop_map(
-            |((uav, time_us, seq, status, reason, pose, mode), (episode, step, instruction, last_latency_ms, consecutive_misses, collisions), ack)| {
+            |(
+                (uav, time_us, seq, status, reason, pose, mode),
+                (episode, step, instruction, last_latency_ms, consecutive_misses, collisions),
+                ack,
+            )| {
                 Telemetry {
                     version: PROTOCOL_VERSION,
                     uav,
@@ -263,7 +301,10 @@ fn wrong_types_and_missing_fields_are_malformed() {
     struct NoVersion {
         uav: String,
     }
-    assert!(matches!(decode::<PlanRequest>(&encode(&NoVersion { uav: "a".into() }).unwrap()), Err(DecodeError::Malformed { .. })));
+    assert!(matches!(
+        decode::<PlanRequest>(&encode(&NoVersion { uav: "a".into() }).unwrap()),
+        Err(DecodeError::Malformed { .. })
+    ));
     assert_eq!(decode::<PlanRequest>(&[]), Err(DecodeError::Empty));
 }
 

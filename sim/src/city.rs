@@ -100,7 +100,15 @@ const BIG: StyleParams = StyleParams {
     lots: &[1, 1, 2, 2, 4],
     landmarks: 14,
     facades: &[Pattern::Windows, Pattern::Glass, Pattern::Bands, Pattern::Stripes, Pattern::Glass],
-    colors: &[ColorName::Grey, ColorName::White, ColorName::DarkGrey, ColorName::Beige, ColorName::Glass, ColorName::Silver, ColorName::Brown],
+    colors: &[
+        ColorName::Grey,
+        ColorName::White,
+        ColorName::DarkGrey,
+        ColorName::Beige,
+        ColorName::Glass,
+        ColorName::Silver,
+        ColorName::Brown,
+    ],
     roof_color: ColorName::DarkGrey,
     lot_color: ColorName::Grey,
     tall: (1.0, 1.6),
@@ -114,7 +122,15 @@ const SMALL: StyleParams = StyleParams {
     lots: &[2, 4, 4, 4],
     landmarks: 12,
     facades: &[Pattern::Windows, Pattern::Plain, Pattern::Windows, Pattern::Bands],
-    colors: &[ColorName::Brick, ColorName::Cream, ColorName::Yellow, ColorName::Pink, ColorName::Beige, ColorName::White, ColorName::Terracotta],
+    colors: &[
+        ColorName::Brick,
+        ColorName::Cream,
+        ColorName::Yellow,
+        ColorName::Pink,
+        ColorName::Beige,
+        ColorName::White,
+        ColorName::Terracotta,
+    ],
     roof_color: ColorName::Terracotta,
     lot_color: ColorName::Beige,
     tall: (1.0, 1.0),
@@ -353,12 +369,10 @@ impl City {
         if p[2] - radius <= 0.0 {
             return true;
         }
-        self.grid
-            .candidates_near(p[0] as f32, p[1] as f32, radius as f32)
-            .any(|i| {
-                let prim = &self.primitives[i as usize];
-                prim.solid && prim.shape.contains(p, radius)
-            })
+        self.grid.candidates_near(p[0] as f32, p[1] as f32, radius as f32).any(|i| {
+            let prim = &self.primitives[i as usize];
+            prim.solid && prim.shape.contains(p, radius)
+        })
     }
 
     /// True inside the city's horizontal extent.
@@ -368,16 +382,18 @@ impl City {
 
     /// Ground paint at (x, y): asphalt in the streets, the style's lot colour elsewhere.
     pub fn ground_color(&self, x: f32, y: f32) -> [f32; 3] {
-        let pitch = self.block_pitch as f32;
         let half = self.half_extent as f32;
-        let street = self.street as f32;
-        let u = (x + half).rem_euclid(pitch);
-        let v = (y + half).rem_euclid(pitch);
-        let in_street = |w: f32| w < street * 0.5 || w > pitch - street * 0.5;
         if x.abs() > half || y.abs() > half {
-            [0.42, 0.50, 0.34]
-        } else if in_street(u) || in_street(v) {
-            let centre_line = (u - 0.0).abs() < 0.3 || (v - 0.0).abs() < 0.3;
+            return [0.42, 0.50, 0.34];
+        }
+        let pitch = self.block_pitch as f32;
+        let street = self.street as f32;
+        // Offsets within the block pitch; x + half ≥ 0 here, so truncation is the modulo.
+        let modulo = |w: f32| w - ((w / pitch) as i32) as f32 * pitch;
+        let (u, v) = (modulo(x + half), modulo(y + half));
+        let in_street = |w: f32| w < street * 0.5 || w > pitch - street * 0.5;
+        if in_street(u) || in_street(v) {
+            let centre_line = u < 0.3 || v < 0.3;
             if centre_line { [0.85, 0.80, 0.35] } else { [0.24, 0.24, 0.26] }
         } else {
             self.lot_color
@@ -442,7 +458,8 @@ impl Builder {
         }
         for (i, rect) in blocks.iter().enumerate() {
             if is_landmark[i].is_none() {
-                let centre_dist = ((rect[0] + rect[2]).powi(2) + (rect[1] + rect[3]).powi(2)).sqrt() * 0.5 / p.half_extent;
+                let centre_dist =
+                    ((rect[0] + rect[2]).powi(2) + (rect[1] + rect[3]).powi(2)).sqrt() * 0.5 / p.half_extent;
                 self.block_buildings(*rect, centre_dist);
             }
         }
@@ -487,7 +504,12 @@ impl Builder {
             2 => vec![[rect[0], rect[1], rect[2], rect[1] + h / 2.0], [rect[0], rect[1] + h / 2.0, rect[2], rect[3]]],
             _ => {
                 let (mx, my) = (rect[0] + w / 2.0, rect[1] + h / 2.0);
-                vec![[rect[0], rect[1], mx, my], [mx, rect[1], rect[2], my], [rect[0], my, mx, rect[3]], [mx, my, rect[2], rect[3]]]
+                vec![
+                    [rect[0], rect[1], mx, my],
+                    [mx, rect[1], rect[2], my],
+                    [rect[0], my, mx, rect[3]],
+                    [mx, my, rect[2], rect[3]],
+                ]
             }
         };
         for cell in cells {
@@ -511,7 +533,13 @@ impl Builder {
         let bay = self.rng.random_range(2.5..4.5f32);
         let facade = Surface::patterned(color, window, pattern, [bay, floor]);
         let roof_paint = Surface::plain(p.roof_color);
-        self.push(Shape::Box { min: [fp[0], fp[1], 0.0], max: [fp[2], fp[3], height] }, facade, Some(roof_paint), id, true);
+        self.push(
+            Shape::Box { min: [fp[0], fp[1], 0.0], max: [fp[2], fp[3], height] },
+            facade,
+            Some(roof_paint),
+            id,
+            true,
+        );
         let (w, d) = (fp[2] - fp[0], fp[3] - fp[1]);
         let (cx, cy) = ((fp[0] + fp[2]) / 2.0, (fp[1] + fp[3]) / 2.0);
         let r = self.rng.random::<f32>();
@@ -546,7 +574,13 @@ impl Builder {
             Roof::Spire => {
                 let base = m * 0.3;
                 let sh = self.rng.random_range(10.0..25.0f32);
-                self.push(Shape::Cone { cx, cy, r: base, z0: height, z1: height + sh }, Surface::plain(ColorName::Silver), None, id, true);
+                self.push(
+                    Shape::Cone { cx, cy, r: base, z0: height, z1: height + sh },
+                    Surface::plain(ColorName::Silver),
+                    None,
+                    id,
+                    true,
+                );
             }
             Roof::Dome => {
                 self.push(Shape::Sphere { c: [cx, cy, height], r: m * 0.3 }, roof_paint, None, id, true);
@@ -608,7 +642,8 @@ impl Builder {
                 }
                 self.push(Shape::Cone { cx, cy, r: r * 0.8, z0: h, z1: h + 15.0 * scale }, paint, None, id, true);
                 shape = "slender cylindrical";
-                feature = if with_pod { "with a round observation pod" } else { "with a ring-shaped deck near the top" };
+                feature =
+                    if with_pod { "with a round observation pod" } else { "with a ring-shaped deck near the top" };
                 radius = pod;
                 height = h + 15.0 * scale;
                 size = SizeClass::of(height, 70.0, 110.0);
@@ -620,7 +655,13 @@ impl Builder {
                 self.push(Shape::Sphere { c: [cx, cy, drum], r: r * 0.95 }, paint, None, id, true);
                 let lantern = self.rng.random_bool(0.5);
                 if lantern {
-                    self.push(Shape::Cylinder { cx, cy, r: 1.5, z0: drum + r * 0.9, z1: drum + r * 0.95 + 4.0 }, white, None, id, true);
+                    self.push(
+                        Shape::Cylinder { cx, cy, r: 1.5, z0: drum + r * 0.9, z1: drum + r * 0.95 + 4.0 },
+                        white,
+                        None,
+                        id,
+                        true,
+                    );
                 }
                 shape = "hemispherical";
                 feature = if lantern { "with a small lantern on top" } else { "on a white round base" };
@@ -644,11 +685,18 @@ impl Builder {
             }
             LandmarkKind::Billboard => {
                 let z0 = self.rng.random_range(10.0..18.0f32) * scale;
-                let (w, hh) = (self.rng.random_range(14.0..22.0f32) * scale, self.rng.random_range(6.0..10.0f32) * scale);
+                let (w, hh) =
+                    (self.rng.random_range(14.0..22.0f32) * scale, self.rng.random_range(6.0..10.0f32) * scale);
                 let along_x = self.rng.random_bool(0.5);
                 let (ex, ey) = if along_x { (w / 2.0, 0.6) } else { (0.6, w / 2.0) };
                 let panel = Surface::patterned(color, ColorName::White.rgb(), Pattern::Banded, [1.0, hh / 4.0]);
-                self.push(Shape::Box { min: [cx - ex, cy - ey, z0], max: [cx + ex, cy + ey, z0 + hh] }, panel, None, id, true);
+                self.push(
+                    Shape::Box { min: [cx - ex, cy - ey, z0], max: [cx + ex, cy + ey, z0 + hh] },
+                    panel,
+                    None,
+                    id,
+                    true,
+                );
                 let off = w * 0.3;
                 for s in [-1.0f32, 1.0] {
                     let (px, py) = if along_x { (cx + s * off, cy) } else { (cx, cy + s * off) };
@@ -675,13 +723,28 @@ impl Builder {
             }
             LandmarkKind::Bridge => {
                 let water = Surface::plain(ColorName::Blue);
-                self.push(Shape::Box { min: [rect[0], cy - half * 0.45, 0.0], max: [rect[2], cy + half * 0.45, 0.3] }, water, None, id, false);
+                self.push(
+                    Shape::Box { min: [rect[0], cy - half * 0.45, 0.0], max: [rect[2], cy + half * 0.45, 0.3] },
+                    water,
+                    None,
+                    id,
+                    false,
+                );
                 let deck_z = self.rng.random_range(7.0..11.0f32) * scale;
                 let deck = Surface::patterned(color, ColorName::White.rgb(), Pattern::Stripes, [3.0, 1.0]);
-                self.push(Shape::Box { min: [cx - 3.5, rect[1], deck_z], max: [cx + 3.5, rect[3], deck_z + 1.5] }, deck, None, id, true);
+                self.push(
+                    Shape::Box { min: [cx - 3.5, rect[1], deck_z], max: [cx + 3.5, rect[3], deck_z + 1.5] },
+                    deck,
+                    None,
+                    id,
+                    true,
+                );
                 for s in [-0.35f32, 0.35] {
                     self.push(
-                        Shape::Box { min: [cx - 2.5, cy + s * half * 2.0 - 1.0, 0.0], max: [cx + 2.5, cy + s * half * 2.0 + 1.0, deck_z] },
+                        Shape::Box {
+                            min: [cx - 2.5, cy + s * half * 2.0 - 1.0, 0.0],
+                            max: [cx + 2.5, cy + s * half * 2.0 + 1.0, deck_z],
+                        },
                         grey,
                         None,
                         id,
@@ -696,7 +759,13 @@ impl Builder {
             }
             LandmarkKind::Park => {
                 let grass = Surface::plain(ColorName::Green);
-                self.push(Shape::Box { min: [rect[0], rect[1], 0.0], max: [rect[2], rect[3], 0.3] }, grass, None, id, false);
+                self.push(
+                    Shape::Box { min: [rect[0], rect[1], 0.0], max: [rect[2], rect[3], 0.3] },
+                    grass,
+                    None,
+                    id,
+                    false,
+                );
                 let trees = self.rng.random_range(5..10);
                 let crown = Surface::plain(ColorName::Green);
                 let trunk = Surface::plain(ColorName::Brown);
@@ -728,20 +797,39 @@ impl Builder {
             }
             LandmarkKind::Plaza => {
                 let paving = Surface::patterned(ColorName::Cream, ColorName::Beige.rgb(), Pattern::Windows, [4.0, 4.0]);
-                self.push(Shape::Box { min: [rect[0], rect[1], 0.0], max: [rect[2], rect[3], 0.25] }, paving, None, id, false);
+                self.push(
+                    Shape::Box { min: [rect[0], rect[1], 0.0], max: [rect[2], rect[3], 0.25] },
+                    paving,
+                    None,
+                    id,
+                    false,
+                );
                 let obelisk = self.rng.random_bool(0.5);
                 let h;
                 if obelisk {
                     h = self.rng.random_range(16.0..28.0f32) * scale;
-                    self.push(Shape::Box { min: [cx - 1.5, cy - 1.5, 0.0], max: [cx + 1.5, cy + 1.5, h] }, paint, None, id, true);
+                    self.push(
+                        Shape::Box { min: [cx - 1.5, cy - 1.5, 0.0], max: [cx + 1.5, cy + 1.5, h] },
+                        paint,
+                        None,
+                        id,
+                        true,
+                    );
                     self.push(Shape::Cone { cx, cy, r: 2.2, z0: h, z1: h + 3.0 }, paint, None, id, true);
                 } else {
                     h = 3.0;
                     self.push(Shape::Cylinder { cx, cy, r: 6.0, z0: 0.0, z1: 1.2 }, paint, None, id, true);
-                    self.push(Shape::Cylinder { cx, cy, r: 1.0, z0: 1.2, z1: h }, Surface::plain(ColorName::Blue), None, id, true);
+                    self.push(
+                        Shape::Cylinder { cx, cy, r: 1.0, z0: 1.2, z1: h },
+                        Surface::plain(ColorName::Blue),
+                        None,
+                        id,
+                        true,
+                    );
                 }
                 shape = "square paved";
-                feature = if obelisk { "with a tall obelisk in the middle" } else { "with a round fountain in the middle" };
+                feature =
+                    if obelisk { "with a tall obelisk in the middle" } else { "with a round fountain in the middle" };
                 radius = half;
                 height = h + 3.0;
                 size = SizeClass::of(half, 16.0, 22.0);

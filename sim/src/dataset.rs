@@ -109,7 +109,12 @@ pub fn episode_from_record(r: &Record) -> Result<Episode, String> {
             return Err(format!("{name} has {len} entries but action has {n}"));
         }
     }
-    let actions = r.action.iter().enumerate().map(|(i, v)| clean_action(v).map_err(|e| format!("action[{i}]: {e}"))).collect::<Result<Vec<_>, _>>()?;
+    let actions = r
+        .action
+        .iter()
+        .enumerate()
+        .map(|(i, v)| clean_action(v).map_err(|e| format!("action[{i}]: {e}")))
+        .collect::<Result<Vec<_>, _>>()?;
     let poses = r
         .pos
         .iter()
@@ -144,12 +149,21 @@ pub fn episode_from_record(r: &Record) -> Result<Episode, String> {
 /// Loads and validates every record of a split file.
 pub fn load_split(file: &Path) -> Result<Vec<Episode>, DatasetError> {
     let bytes = read(file)?;
-    let records: Vec<Record> = serde_json::from_slice(&bytes).map_err(|e| DatasetError::Json { file: file.to_path_buf(), what: "a list of OpenFly records", reason: e.to_string() })?;
+    let records: Vec<Record> = serde_json::from_slice(&bytes).map_err(|e| DatasetError::Json {
+        file: file.to_path_buf(),
+        what: "a list of OpenFly records",
+        reason: e.to_string(),
+    })?;
     records
         .iter()
         .enumerate()
         .map(|(index, r)| {
-            episode_from_record(r).map_err(|reason| DatasetError::Record { file: file.to_path_buf(), index, image_path: r.image_path.clone(), reason })
+            episode_from_record(r).map_err(|reason| DatasetError::Record {
+                file: file.to_path_buf(),
+                index,
+                image_path: r.image_path.clone(),
+                reason,
+            })
         })
         .collect()
 }
@@ -171,7 +185,11 @@ pub type Envs = BTreeMap<String, CitySpec>;
 
 pub fn load_envs(file: &Path) -> Result<Envs, DatasetError> {
     let bytes = read(file)?;
-    serde_json::from_slice(&bytes).map_err(|e| DatasetError::Json { file: file.to_path_buf(), what: "an environment map", reason: e.to_string() })
+    serde_json::from_slice(&bytes).map_err(|e| DatasetError::Json {
+        file: file.to_path_buf(),
+        what: "an environment map",
+        reason: e.to_string(),
+    })
 }
 
 /// Where an episode's frames come from.
@@ -189,17 +207,28 @@ impl FrameSource {
 
     /// Frame `i` of an episode as RGB8, `width`×`height` (files must already be that size).
     pub fn frame(&self, e: &Episode, i: usize, width: u32, height: u32) -> Result<Vec<u8>, DatasetError> {
-        let pose = e.poses.get(i).ok_or_else(|| DatasetError::Frame { file: PathBuf::from(&e.image_path), reason: format!("no frame {i}") })?;
+        let pose = e.poses.get(i).ok_or_else(|| DatasetError::Frame {
+            file: PathBuf::from(&e.image_path),
+            reason: format!("no frame {i}"),
+        })?;
         match self {
             FrameSource::Render { cities } => {
-                let city = cities.get(&e.env).ok_or_else(|| DatasetError::Frame { file: PathBuf::from("envs.json"), reason: format!("environment {} is not in envs.json", e.env) })?;
+                let city = cities.get(&e.env).ok_or_else(|| DatasetError::Frame {
+                    file: PathBuf::from("envs.json"),
+                    reason: format!("environment {} is not in envs.json", e.env),
+                })?;
                 Ok(render(city, &Camera::new(*pose, e.pitch_deg(), width, height)).rgb)
             }
             FrameSource::Files { root } => {
                 let file = root.join(&e.image_path).join(format!("{}.png", e.frames[i]));
-                let img = image::open(&file).map_err(|err| DatasetError::Frame { file: file.clone(), reason: err.to_string() })?.into_rgb8();
+                let img = image::open(&file)
+                    .map_err(|err| DatasetError::Frame { file: file.clone(), reason: err.to_string() })?
+                    .into_rgb8();
                 if img.dimensions() != (width, height) {
-                    return Err(DatasetError::Frame { file, reason: format!("is {:?}, expected {width}x{height}", img.dimensions()) });
+                    return Err(DatasetError::Frame {
+                        file,
+                        reason: format!("is {:?}, expected {width}x{height}", img.dimensions()),
+                    });
                 }
                 Ok(img.into_raw())
             }
@@ -208,16 +237,26 @@ impl FrameSource {
 }
 
 /// Writes every frame of the episodes as PNG in OpenFly's layout under `root`.
-pub fn export_pngs(cities: &BTreeMap<String, City>, episodes: &[Episode], root: &Path, width: u32, height: u32) -> Result<usize, DatasetError> {
+pub fn export_pngs(
+    cities: &BTreeMap<String, City>,
+    episodes: &[Episode],
+    root: &Path,
+    width: u32,
+    height: u32,
+) -> Result<usize, DatasetError> {
     let mut n = 0;
     for e in episodes {
         let dir = root.join(&e.image_path);
         std::fs::create_dir_all(&dir).map_err(|source| DatasetError::Io { file: dir.clone(), source })?;
-        let city = cities.get(&e.env).ok_or_else(|| DatasetError::Frame { file: dir.clone(), reason: format!("unknown environment {}", e.env) })?;
+        let city = cities.get(&e.env).ok_or_else(|| DatasetError::Frame {
+            file: dir.clone(),
+            reason: format!("unknown environment {}", e.env),
+        })?;
         for (pose, stem) in e.poses.iter().zip(&e.frames) {
             let f: Frame = render(city, &Camera::new(*pose, e.pitch_deg(), width, height));
             let file = dir.join(format!("{stem}.png"));
-            image::save_buffer(&file, &f.rgb, width, height, image::ExtendedColorType::Rgb8).map_err(|err| DatasetError::Frame { file, reason: err.to_string() })?;
+            image::save_buffer(&file, &f.rgb, width, height, image::ExtendedColorType::Rgb8)
+                .map_err(|err| DatasetError::Frame { file, reason: err.to_string() })?;
             n += 1;
         }
     }
@@ -238,7 +277,7 @@ mod tests {
                 "action": [-1, 9, [0, 6, 0, 0, 0, 0, 0, 0], [0, 0, 15, 0, 0, 0, 0, 0], 0, -2],
                 "index_list": ["0", "1", "2", "3", "4", "5"],
                 "pos": [[0, 0, 0], [0, 0, 3], [9, 0, 3], [15, 0, 3, 1.0], [15, 0, 3], [15, 0, 3]],
-                "yaw": [0, 0, 0, 0, 0.5236, 0.5236]
+                "yaw": [0, 0, 0, 0, 0.5, 0.5]
             }
         ])
     }
@@ -253,7 +292,10 @@ mod tests {
         let e = &eps[0];
         use Action::*;
         assert_eq!(e.actions, vec![Up, Forward9, Forward6, TurnLeft, Stop, Down]);
-        assert_eq!((e.env.as_str(), e.altitude, e.distance), ("env_airsim_16", Some(AltitudeClass::High), Some(DistanceClass::Short)));
+        assert_eq!(
+            (e.env.as_str(), e.altitude, e.distance),
+            ("env_airsim_16", Some(AltitudeClass::High), Some(DistanceClass::Short))
+        );
         assert_eq!(e.pitch_deg(), -45.0);
         assert_eq!(e.goal(), [15.0, 0.0, 3.0]);
     }
@@ -286,7 +328,13 @@ mod tests {
         let file = dir.path().join("split.json");
         std::fs::write(&file, v.to_string()).unwrap();
         let msg = load_split(&file).unwrap_err().to_string();
-        assert!(msg.contains("split.json") && msg.contains("record 1") && msg.contains("run_9") && msg.contains("yaw has 2 entries"), "{msg}");
+        assert!(
+            msg.contains("split.json")
+                && msg.contains("record 1")
+                && msg.contains("run_9")
+                && msg.contains("yaw has 2 entries"),
+            "{msg}"
+        );
 
         let mut bad_action = good.clone();
         bad_action["action"][1] = json!(12);

@@ -102,7 +102,8 @@ mod tests {
         assert_eq!((o.blocked, o.pose, o.travelled), (Some(Blocked::Collision), p, 0.0));
         // Swept, not sampled at the end only: 9 m through a 1 m wall would otherwise pass.
         let thin = city.buildings.iter().find(|b| b.footprint[2] - b.footprint[0] > 12.0).unwrap();
-        let q = Pose::new(thin.footprint[0] - 2.0 - UAV_RADIUS, (thin.footprint[1] + thin.footprint[3]) / 2.0, 5.0, 0.0);
+        let q =
+            Pose::new(thin.footprint[0] - 2.0 - UAV_RADIUS, (thin.footprint[1] + thin.footprint[3]) / 2.0, 5.0, 0.0);
         assert_eq!(step(&city, &lim, &q, Action::Forward9).blocked, Some(Blocked::Collision));
         let turned = step(&city, &lim, &p, Action::TurnLeft);
         assert_eq!(turned.blocked, None);

@@ -84,7 +84,13 @@ fn bucket(p: &Pose, start_yaw: f64) -> (i64, i64, i64, i64) {
 
 /// Atomic actions (3 m moves and 30° turns) from `start` to within `tolerance` of `target`,
 /// without the final Stop.
-pub fn search(city: &City, limits: &Limits, start: Pose, target: [f64; 3], cfg: &ExpertConfig) -> Result<Vec<Action>, ExpertError> {
+pub fn search(
+    city: &City,
+    limits: &Limits,
+    start: Pose,
+    target: [f64; 3],
+    cfg: &ExpertConfig,
+) -> Result<Vec<Action>, ExpertError> {
     if city.occupied(start.position(), dynamics::EXPERT_CLEARANCE) {
         return Err(ExpertError::BlockedStart);
     }
@@ -159,7 +165,13 @@ pub fn merge_forward(atomic: &[Action]) -> Vec<Action> {
 }
 
 /// Expert route as OpenFly-style decisions ending in Stop.
-pub fn plan(city: &City, limits: &Limits, start: Pose, target: [f64; 3], cfg: &ExpertConfig) -> Result<Vec<Action>, ExpertError> {
+pub fn plan(
+    city: &City,
+    limits: &Limits,
+    start: Pose,
+    target: [f64; 3],
+    cfg: &ExpertConfig,
+) -> Result<Vec<Action>, ExpertError> {
     search(city, limits, start, target, cfg).map(|a| merge_forward(&a))
 }
 

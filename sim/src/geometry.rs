@@ -133,8 +133,18 @@ fn intersect_box(ray: &Ray, min: Vec3, max: Vec3, tmin: f32, tmax: f32) -> Optio
     Some(Intersection { t: t0, normal })
 }
 
+#[allow(clippy::too_many_arguments)]
 #[inline]
-fn intersect_disc_cap(ray: &Ray, cx: f32, cy: f32, r: f32, z: f32, up: bool, tmin: f32, tmax: f32) -> Option<Intersection> {
+fn intersect_disc_cap(
+    ray: &Ray,
+    cx: f32,
+    cy: f32,
+    r: f32,
+    z: f32,
+    up: bool,
+    tmin: f32,
+    tmax: f32,
+) -> Option<Intersection> {
     if ray.dir[2] == 0.0 || (ray.dir[2] < 0.0) != up {
         return None;
     }
@@ -149,7 +159,16 @@ fn intersect_disc_cap(ray: &Ray, cx: f32, cy: f32, r: f32, z: f32, up: bool, tmi
 
 #[allow(clippy::too_many_arguments)]
 #[inline]
-fn intersect_cylinder(ray: &Ray, cx: f32, cy: f32, r: f32, z0: f32, z1: f32, tmin: f32, tmax: f32) -> Option<Intersection> {
+fn intersect_cylinder(
+    ray: &Ray,
+    cx: f32,
+    cy: f32,
+    r: f32,
+    z0: f32,
+    z1: f32,
+    tmin: f32,
+    tmax: f32,
+) -> Option<Intersection> {
     let (ox, oy) = (ray.origin[0] - cx, ray.origin[1] - cy);
     let (dx, dy) = (ray.dir[0], ray.dir[1]);
     let a = dx * dx + dy * dy;

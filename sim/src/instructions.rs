@@ -191,7 +191,18 @@ fn side_word<R: Rng>(side: Side, rng: &mut R) -> &'static str {
 fn say<R: Rng>(city: &City, m: &Manoeuvre, rng: &mut R) -> String {
     match m {
         Manoeuvre::Straight { metres, seen } => {
-            let verb = pick(rng, &["fly forward", "go straight", "head forward", "continue ahead", "move forward", "keep flying straight", "proceed forward"]);
+            let verb = pick(
+                rng,
+                &[
+                    "fly forward",
+                    "go straight",
+                    "head forward",
+                    "continue ahead",
+                    "move forward",
+                    "keep flying straight",
+                    "proceed forward",
+                ],
+            );
             let mut s = format!("{verb} {}", distance_phrase(*metres, rng));
             for (id, side) in seen.iter().take(2) {
                 if let Some(l) = city.landmark_by_instance(*id) {
@@ -209,18 +220,25 @@ fn say<R: Rng>(city: &City, m: &Manoeuvre, rng: &mut R) -> String {
         Manoeuvre::Turn { left, degrees, at_building } => {
             let dir = if *left { "left" } else { "right" };
             let core = match degrees {
-                30 => format!("{} {dir}", pick(rng, &["bear slightly", "veer a little to the", "turn slightly", "angle gently"])),
+                30 => format!(
+                    "{} {dir}",
+                    pick(rng, &["bear slightly", "veer a little to the", "turn slightly", "angle gently"])
+                ),
                 60 => format!("{} {dir}", pick(rng, &["turn", "bear", "swing"])),
                 90 => match rng.random_range(0..3) {
                     0 => format!("turn {dir} 90 degrees"),
                     1 => format!("make a {dir} turn"),
                     _ => format!("turn {dir}"),
                 },
-                d if *d >= 180 => pick(rng, &["turn around", "make a U-turn", "turn back the way you came"]).to_string(),
+                d if *d >= 180 => {
+                    pick(rng, &["turn around", "make a U-turn", "turn back the way you came"]).to_string()
+                }
                 d => format!("turn sharply {dir}, about {d} degrees"),
             };
             match at_building.and_then(|b| describe_building(city, b, rng)) {
-                Some(b) if rng.random_bool(0.6) => format!("{} {b}, {core}", pick(rng, &["when you reach", "at", "near"])),
+                Some(b) if rng.random_bool(0.6) => {
+                    format!("{} {b}, {core}", pick(rng, &["when you reach", "at", "near"]))
+                }
                 _ => core,
             }
         }
@@ -243,12 +261,35 @@ fn say<R: Rng>(city: &City, m: &Manoeuvre, rng: &mut R) -> String {
 fn goal_sentence<R: Rng>(l: &Landmark, final_pose: &Pose, rng: &mut R) -> String {
     let d = describe_landmark(l, rng);
     if l.kind.is_flat() {
-        let v = pick(rng, &["stop right above", "hover over", "come to a halt above", "finish directly over", "stop once you are over"]);
+        let v = pick(
+            rng,
+            &[
+                "stop right above",
+                "hover over",
+                "come to a halt above",
+                "finish directly over",
+                "stop once you are over",
+            ],
+        );
         format!("{v} {d}")
     } else {
-        let v = pick(rng, &["stop next to", "stop beside", "halt close to", "end your flight near", "stop when you are right by", "come to rest beside"]);
+        let v = pick(
+            rng,
+            &[
+                "stop next to",
+                "stop beside",
+                "halt close to",
+                "end your flight near",
+                "stop when you are right by",
+                "come to rest beside",
+            ],
+        );
         let side = side_of(final_pose, l.center);
-        if rng.random_bool(0.4) { format!("{v} {d}, which should be {}", side_word(side, rng)) } else { format!("{v} {d}") }
+        if rng.random_bool(0.4) {
+            format!("{v} {d}, which should be {}", side_word(side, rng))
+        } else {
+            format!("{v} {d}")
+        }
     }
 }
 
@@ -275,7 +316,8 @@ pub fn generate<R: Rng>(city: &City, route: &Route, rng: &mut R) -> String {
             _ => format!("The goal is {d}"),
         });
     }
-    let opener = pick(rng, &["", "", "From your current position, ", "Starting here, ", "First, ", "To begin, ", "Okay, "]);
+    let opener =
+        pick(rng, &["", "", "From your current position, ", "Starting here, ", "First, ", "To begin, ", "Okay, "]);
     let mut current = String::new();
     for (i, c) in clauses.drain(..).enumerate() {
         if i == 0 {
@@ -292,7 +334,11 @@ pub fn generate<R: Rng>(city: &City, route: &Route, rng: &mut R) -> String {
     }
     if let Some(l) = goal {
         let g = goal_sentence(l, &final_pose, rng);
-        sentences.push(if rng.random_bool(0.5) { format!("{} {g}", pick(rng, &["Finally,", "At last,", "In the end,", "Lastly,"])) } else { g });
+        sentences.push(if rng.random_bool(0.5) {
+            format!("{} {g}", pick(rng, &["Finally,", "At last,", "In the end,", "Lastly,"]))
+        } else {
+            g
+        });
     }
     sentences.iter().map(|s| capitalise(s.trim())).filter(|s| !s.is_empty()).collect::<Vec<_>>().join(". ") + "."
 }
@@ -318,7 +364,15 @@ mod tests {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             for i in 0..30 {
                 let l = &city.landmarks[i % city.landmarks.len()];
-                let Ok(route) = sample(&city, &Limits::default(), l, DistanceClass::ALL[i % 3], AltitudeClass::ALL[i / 3 % 3], &mut rng, &ExpertConfig::default()) else {
+                let Ok(route) = sample(
+                    &city,
+                    &Limits::default(),
+                    l,
+                    DistanceClass::ALL[i % 3],
+                    AltitudeClass::ALL[i / 3 % 3],
+                    &mut rng,
+                    &ExpertConfig::default(),
+                ) else {
                     continue;
                 };
                 let t = generate(&city, &route, &mut rng);
@@ -340,13 +394,22 @@ mod tests {
         }
         let n = texts.len();
         assert!(n >= 80, "{n} routes");
-        let words: BTreeSet<String> = texts.iter().flat_map(|t| t.split(|c: char| !c.is_alphanumeric() && c != '-').map(|w| w.to_lowercase())).filter(|w| !w.is_empty()).collect();
+        let words: BTreeSet<String> = texts
+            .iter()
+            .flat_map(|t| t.split(|c: char| !c.is_alphanumeric() && c != '-').map(|w| w.to_lowercase()))
+            .filter(|w| !w.is_empty())
+            .collect();
         let lens: Vec<f64> = texts.iter().map(|t| t.split_whitespace().count() as f64).collect();
         let mean = lens.iter().sum::<f64>() / n as f64;
         let sd = (lens.iter().map(|l| (l - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
-        let openings: BTreeSet<String> = texts.iter().map(|t| t.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).collect();
+        let openings: BTreeSet<String> =
+            texts.iter().map(|t| t.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).collect();
         let unique: BTreeSet<&String> = texts.iter().collect();
-        println!("{n} instructions, {} distinct words, length {mean:.1} ± {sd:.1} words, {} distinct openings", words.len(), openings.len());
+        println!(
+            "{n} instructions, {} distinct words, length {mean:.1} ± {sd:.1} words, {} distinct openings",
+            words.len(),
+            openings.len()
+        );
         println!("example: {}", texts[0]);
         assert_eq!(unique.len(), n, "every instruction is different");
         assert!(words.len() >= 150, "{} distinct words", words.len());

@@ -7,15 +7,15 @@
 //! [`dataset`]s with the benchmark's [`splits`].
 
 pub mod city;
-pub mod geometry;
-pub mod grid;
-pub mod palette;
-pub mod render;
+pub mod dataset;
 pub mod dynamics;
 pub mod expert;
-pub mod metrics;
-pub mod route;
+pub mod geometry;
+pub mod grid;
 pub mod instructions;
-pub mod dataset;
-pub mod splits;
 pub mod map;
+pub mod metrics;
+pub mod palette;
+pub mod render;
+pub mod route;
+pub mod splits;

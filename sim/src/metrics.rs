@@ -127,7 +127,14 @@ mod tests {
     use super::*;
 
     fn traj(positions: Vec<[f64; 3]>, path_length: f64) -> Trajectory {
-        Trajectory { start: [0.0; 3], goal: [100.0, 0.0, 0.0], positions, path_length, collisions: 0, end: EndReason::ActionStop }
+        Trajectory {
+            start: [0.0; 3],
+            goal: [100.0, 0.0, 0.0],
+            positions,
+            path_length,
+            collisions: 0,
+            end: EndReason::ActionStop,
+        }
     }
 
     #[test]

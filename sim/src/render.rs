@@ -121,7 +121,8 @@ pub fn trace(city: &City, ray: &Ray) -> Option<Hit> {
     let [dx, dy, dz] = ray.dir;
     let t_ground = if dz < 0.0 { -oz / dz } else { f32::INFINITY };
     let mut best_t = t_ground.min(MAX_DIST);
-    let mut best: Option<Hit> = (t_ground <= MAX_DIST).then_some(Hit { t: t_ground, normal: [0.0, 0.0, 1.0], primitive: None });
+    let mut best: Option<Hit> =
+        (t_ground <= MAX_DIST).then_some(Hit { t: t_ground, normal: [0.0, 0.0, 1.0], primitive: None });
 
     // Clip to the grid's box [origin, end]² × [0, max_top].
     let (lo, hi) = (g.origin, g.end());
@@ -145,11 +146,13 @@ pub fn trace(city: &City, ray: &Ray) -> Option<Hit> {
         }
         t0 = t0.max((g.max_top - oz) / dz);
     }
-    if !(t0 < t1) {
+    if t0 >= t1 {
         return best;
     }
 
-    let cell_of = |v: f32| (((v - g.origin) / g.cell).floor().max(0.0) as usize).min(g.n - 1);
+    // `as usize` saturates negatives to 0 and truncates, which is floor for the rest.
+    let inv_cell = 1.0 / g.cell;
+    let cell_of = |v: f32| (((v - g.origin) * inv_cell) as usize).min(g.n - 1);
     let p = ray.at(t0);
     let (mut cx, mut cy) = (cell_of(p[0]), cell_of(p[1]));
     let step = |d: f32| if d > 0.0 { 1isize } else { -1 };
@@ -202,7 +205,11 @@ pub fn trace(city: &City, ray: &Ray) -> Option<Hit> {
 pub fn shade(city: &City, ray: &Ray, hit: Option<Hit>) -> (Vec3, f32, u32) {
     let Some(hit) = hit else {
         let k = ray.dir[2].max(0.0).sqrt();
-        let sky = [HAZE[0] + (ZENITH[0] - HAZE[0]) * k, HAZE[1] + (ZENITH[1] - HAZE[1]) * k, HAZE[2] + (ZENITH[2] - HAZE[2]) * k];
+        let sky = [
+            HAZE[0] + (ZENITH[0] - HAZE[0]) * k,
+            HAZE[1] + (ZENITH[1] - HAZE[1]) * k,
+            HAZE[2] + (ZENITH[2] - HAZE[2]) * k,
+        ];
         return (sky, f32::INFINITY, SKY_ID);
     };
     let p = ray.at(hit.t);
@@ -220,9 +227,12 @@ pub fn shade(city: &City, ray: &Ray, hit: Option<Hit>) -> (Vec3, f32, u32) {
     ([c(0), c(1), c(2)], hit.t, id)
 }
 
+/// Fractional part in [0, 1). Truncation, not `floor`: on baseline x86-64 `floorf` is a
+/// library call, and this runs several times per pixel.
 #[inline]
 fn fract(v: f32) -> f32 {
-    v - v.floor()
+    let f = v - (v as i32) as f32;
+    if f < 0.0 { f + 1.0 } else { f }
 }
 
 fn paint(prim: &Primitive, p: Vec3, n: Vec3) -> Vec3 {
@@ -304,8 +314,16 @@ mod tests {
             let sy = (1.0 - 2.0 * (j as f32 + 0.5) / 24.0) * tan;
             let fwd = [yaw.cos() * pitch.cos(), yaw.sin() * pitch.cos(), pitch.sin()];
             let right = [yaw.sin(), -yaw.cos(), 0.0];
-            let up = [right[1] * fwd[2] - right[2] * fwd[1], right[2] * fwd[0] - right[0] * fwd[2], right[0] * fwd[1] - right[1] * fwd[0]];
-            let d = normalize([fwd[0] + sx * right[0] + sy * up[0], fwd[1] + sx * right[1] + sy * up[1], fwd[2] + sx * right[2] + sy * up[2]]);
+            let up = [
+                right[1] * fwd[2] - right[2] * fwd[1],
+                right[2] * fwd[0] - right[0] * fwd[2],
+                right[0] * fwd[1] - right[1] * fwd[0],
+            ];
+            let d = normalize([
+                fwd[0] + sx * right[0] + sy * up[0],
+                fwd[1] + sx * right[1] + sy * up[1],
+                fwd[2] + sx * right[2] + sy * up[2],
+            ]);
             let ray = Ray::new([-40.0, 25.0, 30.0], d);
             let mut best = if d[2] < 0.0 { -30.0 / d[2] } else { f32::INFINITY };
             for p in &c.primitives {

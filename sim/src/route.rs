@@ -170,7 +170,15 @@ pub fn sample<R: Rng>(
         }
         pose = out.pose;
     }
-    Ok(Route { landmark: landmark.instance, distance, altitude, pitch_deg: altitude.camera_pitch_deg(), target, actions, poses })
+    Ok(Route {
+        landmark: landmark.instance,
+        distance,
+        altitude,
+        pitch_deg: altitude.camera_pitch_deg(),
+        target,
+        actions,
+        poses,
+    })
 }
 
 /// A free point to stop at: above flat landmarks, beside tall ones, on the altitude lattice
@@ -195,10 +203,23 @@ fn goal_beside<R: Rng>(city: &City, l: &Landmark, start_z: f64, rng: &mut R) -> 
 
 /// Flies a fixed action sequence open-loop through the dynamics and records the trajectory
 /// (the expert check; the closed-loop agent goes through the edge loop instead).
-pub fn fly(city: &City, limits: &Limits, start: Pose, actions: &[Action], goal: [f64; 3]) -> crate::metrics::Trajectory {
+pub fn fly(
+    city: &City,
+    limits: &Limits,
+    start: Pose,
+    actions: &[Action],
+    goal: [f64; 3],
+) -> crate::metrics::Trajectory {
     use crate::metrics::{EndReason, Trajectory};
     let mut pose = start;
-    let mut traj = Trajectory { start: start.position(), goal, positions: Vec::new(), path_length: 0.0, collisions: 0, end: EndReason::StepLimit };
+    let mut traj = Trajectory {
+        start: start.position(),
+        goal,
+        positions: Vec::new(),
+        path_length: 0.0,
+        collisions: 0,
+        end: EndReason::StepLimit,
+    };
     for &a in actions.iter().take(MAX_STEPS) {
         if a == Action::Stop {
             traj.end = EndReason::ActionStop;

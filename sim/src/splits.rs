@@ -68,7 +68,9 @@ fn route_rng(split_seed: u64, spec: &CitySpec, index: usize) -> ChaCha8Rng {
         Style::BigCity => 1u64,
         Style::SmallCity => 2,
     };
-    let mut rng = ChaCha8Rng::seed_from_u64(split_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ spec.seed.rotate_left(24) ^ (style << 60));
+    let mut rng = ChaCha8Rng::seed_from_u64(
+        split_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ spec.seed.rotate_left(24) ^ (style << 60),
+    );
     rng.set_stream(index as u64);
     rng
 }
@@ -102,7 +104,8 @@ fn make_episode(city: &City, split_seed: u64, index: usize, attempts: &mut usize
 /// Generates a split; `progress` is called once per route from worker threads.
 pub fn generate(spec: &SplitSpec, progress: &(dyn Fn() + Sync)) -> SplitData {
     let cities: Vec<City> = spec.cities().into_par_iter().map(City::generate).collect();
-    let jobs: Vec<(usize, usize)> = (0..cities.len()).flat_map(|c| (0..spec.routes_per_env).map(move |i| (c, i))).collect();
+    let jobs: Vec<(usize, usize)> =
+        (0..cities.len()).flat_map(|c| (0..spec.routes_per_env).map(move |i| (c, i))).collect();
     let results: Vec<(Option<Episode>, usize)> = jobs
         .par_iter()
         .map(|&(c, i)| {
@@ -114,7 +117,12 @@ pub fn generate(spec: &SplitSpec, progress: &(dyn Fn() + Sync)) -> SplitData {
         .collect();
     let attempts = results.iter().map(|r| r.1).sum();
     let failures = results.iter().filter(|r| r.0.is_none()).count();
-    SplitData { name: spec.name.clone(), episodes: results.into_iter().filter_map(|r| r.0).collect(), failures, attempts }
+    SplitData {
+        name: spec.name.clone(),
+        episodes: results.into_iter().filter_map(|r| r.0).collect(),
+        failures,
+        attempts,
+    }
 }
 
 /// Pairs of episodes (one from each list) in the same environment whose starts are within
@@ -127,7 +135,9 @@ pub fn overlaps(a: &[Episode], b: &[Episode]) -> usize {
     a.iter()
         .filter(|e| {
             by_env.get(e.env.as_str()).is_some_and(|others| {
-                others.iter().any(|o| o.start().distance(&e.start()) < 1.0 && dreamfly_proto::pose::distance(o.goal(), e.goal()) < 1.0)
+                others.iter().any(|o| {
+                    o.start().distance(&e.start()) < 1.0 && dreamfly_proto::pose::distance(o.goal(), e.goal()) < 1.0
+                })
             })
         })
         .count()
@@ -138,7 +148,12 @@ mod tests {
     use super::*;
 
     fn tiny(name: &str, seed: u64, style: Style) -> SplitSpec {
-        SplitSpec { name: name.into(), routes_per_env: 6, route_seed: seed, envs: vec![EnvGroup { style, seeds: vec![0, 1] }] }
+        SplitSpec {
+            name: name.into(),
+            routes_per_env: 6,
+            route_seed: seed,
+            envs: vec![EnvGroup { style, seeds: vec![0, 1] }],
+        }
     }
 
     #[test]

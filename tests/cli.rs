@@ -1,0 +1,130 @@
+//! End-to-end: the `dreamfly` binary as a user runs it, including its errors on bad input.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn dreamfly(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dreamfly")).args(args).current_dir(cwd).output().expect("run dreamfly")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+const TINY: &str = r#"
+[[split]]
+name = "train"
+routes_per_env = 4
+route_seed = 1
+envs = [{ style = "bigcity", seeds = [0] }]
+
+[[split]]
+name = "calibration"
+routes_per_env = 3
+route_seed = 4
+envs = [{ style = "bigcity", seeds = [0] }, { style = "smallcity", seeds = [100] }]
+"#;
+
+#[test]
+fn render_writes_a_frame_with_depth_and_instances() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = dreamfly(
+        &[
+            "sim",
+            "render",
+            "--seed",
+            "3",
+            "--style",
+            "smallcity",
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--pitch",
+            "-45",
+            "--out",
+            "f.png",
+            "--depth",
+            "d.png",
+            "--instances",
+            "i.png",
+        ],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    for f in ["f.png", "d.png", "i.png"] {
+        let img = image::open(dir.path().join(f)).unwrap();
+        assert_eq!((img.width(), img.height()), (64, 48), "{f}");
+    }
+    let rgb = image::open(dir.path().join("f.png")).unwrap().into_rgb8();
+    let distinct: std::collections::BTreeSet<[u8; 3]> = rgb.pixels().map(|p| p.0).collect();
+    assert!(distinct.len() > 50, "a city, not a flat colour: {} colours", distinct.len());
+}
+
+#[test]
+fn unknown_style_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = dreamfly(&["sim", "render", "--style", "megacity"], dir.path());
+    assert!(!o.status.success());
+    let t = text(&o);
+    assert!(t.contains("megacity") && t.contains("bigcity") && t.contains("smallcity"), "{t}");
+}
+
+#[test]
+fn datagen_check_and_corrupt_files() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+    let o = dreamfly(&["datagen", "--config", "tiny.toml", "--out", "data", "--png", "--resolution", "32"], dir.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("collisions   0") && t.contains("calibration"), "{t}");
+    let data = dir.path().join("data");
+    let envs: serde_json::Value = serde_json::from_slice(&std::fs::read(data.join("envs.json")).unwrap()).unwrap();
+    assert!(envs.get("env_sim_bigcity_00").is_some() && envs.get("env_sim_smallcity_100").is_some(), "{envs}");
+    let records: serde_json::Value = serde_json::from_slice(&std::fs::read(data.join("train.json")).unwrap()).unwrap();
+    let first = &records[0];
+    for k in ["image_path", "gpt_instruction", "action", "index_list", "pos", "yaw"] {
+        assert!(first.get(k).is_some(), "record lacks {k}");
+    }
+    let frame = data
+        .join(first["image_path"].as_str().unwrap())
+        .join(format!("{}.png", first["index_list"][0].as_str().unwrap()));
+    assert!(frame.exists(), "PNG export in OpenFly's layout: {}", frame.display());
+
+    let o = dreamfly(&["check", "--data", "data", "--split", "train"], dir.path());
+    assert!(o.status.success() && text(&o).contains("SR 1.000"), "{}", text(&o));
+
+    // A record whose lists disagree: the error names the file and the record.
+    let mut bad = records.clone();
+    bad[2]["yaw"].as_array_mut().unwrap().pop();
+    std::fs::write(data.join("broken.json"), serde_json::to_vec(&bad).unwrap()).unwrap();
+    let o = dreamfly(&["check", "--data", "data", "--split", "broken"], dir.path());
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("broken.json") && t.contains("record 2") && t.contains("yaw has"), "{t}");
+
+    // A truncated file.
+    let bytes = std::fs::read(data.join("train.json")).unwrap();
+    std::fs::write(data.join("cut.json"), &bytes[..bytes.len() / 2]).unwrap();
+    let o = dreamfly(&["check", "--data", "data", "--split", "cut"], dir.path());
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("cut.json") && t.contains("not valid JSON"), "{t}");
+}
+
+#[test]
+fn bad_config_names_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("bad.toml"), TINY.replace("route_seed = 1", "route_seed = 1\nroutes = 9")).unwrap();
+    let o = dreamfly(&["datagen", "--config", "bad.toml", "--out", "d"], dir.path());
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("bad.toml") && t.contains("routes"), "{t}");
+}
+
+#[test]
+fn demo_says_the_planner_is_not_trained_and_flies_the_expert() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = dreamfly(&["demo", "--out-dir", "demo"], dir.path());
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("planner not trained yet") && t.contains("SR 1.000"), "{t}");
+    assert!(dir.path().join("demo/uav0/map.png").exists() && dir.path().join("demo/uav2/000.png").exists());
+}
