@@ -36,6 +36,55 @@ impl Camera {
     }
 }
 
+/// The camera's ray through each pixel centre, with the basis computed once per frame.
+pub struct PixelRays {
+    origin: Vec3,
+    fwd: Vec3,
+    right: Vec3,
+    up: Vec3,
+    /// tan(hfov/2) across, scaled by the aspect ratio down.
+    half_w: f32,
+    half_h: f32,
+    width: f32,
+    height: f32,
+}
+
+impl PixelRays {
+    pub fn new(camera: &Camera) -> Self {
+        let yaw = camera.pose.yaw as f32;
+        let pitch = camera.pitch_deg.to_radians() as f32;
+        let fwd = [yaw.cos() * pitch.cos(), yaw.sin() * pitch.cos(), pitch.sin()];
+        let right = [yaw.sin(), -yaw.cos(), 0.0];
+        let up = [
+            right[1] * fwd[2] - right[2] * fwd[1],
+            right[2] * fwd[0] - right[0] * fwd[2],
+            right[0] * fwd[1] - right[1] * fwd[0],
+        ];
+        let tan = (camera.hfov_deg.to_radians() as f32 * 0.5).tan();
+        let (width, height) = (camera.width as f32, camera.height as f32);
+        PixelRays {
+            origin: [camera.pose.x as f32, camera.pose.y as f32, camera.pose.z as f32],
+            fwd,
+            right,
+            up,
+            half_w: tan,
+            half_h: tan * height / width,
+            width,
+            height,
+        }
+    }
+
+    /// The ray through the centre of pixel (column `i`, row `j`), row 0 at the top.
+    #[inline]
+    pub fn ray(&self, i: usize, j: usize) -> Ray {
+        let sx = (2.0 * (i as f32 + 0.5) / self.width - 1.0) * self.half_w;
+        let sy = (1.0 - 2.0 * (j as f32 + 0.5) / self.height) * self.half_h;
+        let (f, r, u) = (self.fwd, self.right, self.up);
+        let d = normalize([f[0] + sx * r[0] + sy * u[0], f[1] + sx * r[1] + sy * u[1], f[2] + sx * r[2] + sy * u[2]]);
+        Ray::new(self.origin, d)
+    }
+}
+
 /// A rendered frame; all buffers row-major, top row first.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Frame {
@@ -76,28 +125,10 @@ pub fn render_into(city: &City, camera: &Camera, frame: &mut Frame) {
     frame.rgb.resize(w * h * 3, 0);
     frame.depth.resize(w * h, 0.0);
     frame.instance.resize(w * h, 0);
-    let yaw = camera.pose.yaw as f32;
-    let pitch = camera.pitch_deg.to_radians() as f32;
-    let fwd = [yaw.cos() * pitch.cos(), yaw.sin() * pitch.cos(), pitch.sin()];
-    let right = [yaw.sin(), -yaw.cos(), 0.0];
-    let up = [
-        right[1] * fwd[2] - right[2] * fwd[1],
-        right[2] * fwd[0] - right[0] * fwd[2],
-        right[0] * fwd[1] - right[1] * fwd[0],
-    ];
-    let tan = (camera.hfov_deg.to_radians() as f32 * 0.5).tan();
-    let aspect = h as f32 / w as f32;
-    let origin = [camera.pose.x as f32, camera.pose.y as f32, camera.pose.z as f32];
+    let rays = PixelRays::new(camera);
     for j in 0..h {
-        let sy = (1.0 - 2.0 * (j as f32 + 0.5) / h as f32) * tan * aspect;
         for i in 0..w {
-            let sx = (2.0 * (i as f32 + 0.5) / w as f32 - 1.0) * tan;
-            let d = normalize([
-                fwd[0] + sx * right[0] + sy * up[0],
-                fwd[1] + sx * right[1] + sy * up[1],
-                fwd[2] + sx * right[2] + sy * up[2],
-            ]);
-            let ray = Ray::new(origin, d);
+            let ray = rays.ray(i, j);
             let k = j * w + i;
             let (color, depth, id) = shade(city, &ray, trace(city, &ray));
             frame.rgb[3 * k] = to_u8(color[0]);
@@ -305,26 +336,11 @@ mod tests {
         let c = city();
         let cam = Camera::new(Pose::new(-40.0, 25.0, 30.0, 0.7), -20.0, 24, 24);
         let f = render(&c, &cam);
-        let yaw = cam.pose.yaw as f32;
-        let pitch = (-20f32).to_radians();
-        // Re-trace a few pixels against every primitive.
+        let rays = PixelRays::new(&cam);
+        // Re-trace a few pixels against every primitive, with no grid.
         for (k, (i, j)) in [(3usize, 5usize), (12, 12), (20, 18), (0, 23)].into_iter().enumerate() {
-            let tan = 1.0f32;
-            let sx = (2.0 * (i as f32 + 0.5) / 24.0 - 1.0) * tan;
-            let sy = (1.0 - 2.0 * (j as f32 + 0.5) / 24.0) * tan;
-            let fwd = [yaw.cos() * pitch.cos(), yaw.sin() * pitch.cos(), pitch.sin()];
-            let right = [yaw.sin(), -yaw.cos(), 0.0];
-            let up = [
-                right[1] * fwd[2] - right[2] * fwd[1],
-                right[2] * fwd[0] - right[0] * fwd[2],
-                right[0] * fwd[1] - right[1] * fwd[0],
-            ];
-            let d = normalize([
-                fwd[0] + sx * right[0] + sy * up[0],
-                fwd[1] + sx * right[1] + sy * up[1],
-                fwd[2] + sx * right[2] + sy * up[2],
-            ]);
-            let ray = Ray::new([-40.0, 25.0, 30.0], d);
+            let ray = rays.ray(i, j);
+            let d = ray.dir;
             let mut best = if d[2] < 0.0 { -30.0 / d[2] } else { f32::INFINITY };
             for p in &c.primitives {
                 if let Some(h) = p.shape.intersect(&ray, 1e-3, best) {
