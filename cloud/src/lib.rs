@@ -1,4 +1,7 @@
-//! DreamFly cloud: causal memory, the diffusion policy, the origin sampler, LiteStop, serving.
+//! DreamFly cloud: the planner side of the system.
 //!
-//! Empty until the memory and policy issues land; it exists now so the workspace has its
-//! final shape and the layering (cloud → proto, sim; never cloud ↔ edge) is fixed.
+//! Today it holds the causally aligned memory ([`memory`]) and the shared tokenizer
+//! ([`text`]); the diffusion policy, LiteStop and serving land with their issues.
+
+pub mod memory;
+pub mod text;

@@ -1,0 +1,304 @@
+//! F_mem with its temporal boundary enforced by the types.
+//!
+//! [`CausalMemory`] holds M_<t. The only way forward is [`CausalMemory::decide`]: it hands the
+//! decision a read-only [`MemoryView`] of M_<t, lets it run, and only then writes O_t,
+//! consuming the old state and returning M_<t+1 — so nothing derived from O_t can reach the
+//! decision at t. Training (prefix memories along expert trajectories) and deployment (online)
+//! both go through `decide`: one code path.
+//!
+//! Per observation: candidates → track association → promotion → ranking by write utility →
+//! at most `max_writes` slot writes → track expiry.
+//! - Persistent promotion: a track with at least `persistent_support` observations in the FIFO
+//!   window whose mean association similarity is at least `stable_similarity`.
+//! - Single-observation promotion, for a track not yet persistent and not promoted before, when
+//!   all four hold: confidence (score ≥ `confidence`), region validity (box area within
+//!   [`min_area`, `max_area`]), score separation (score beats the runner-up candidate of the same
+//!   observation, or the mean cell relevance if it is alone, by `separation`), and novelty
+//!   (similarity to every valid slot below `novelty_similarity`).
+//! - Write utility: score × (1 + ¼·min(support, 4)) × (1 − ½·max slot similarity).
+
+use super::candidates::{self, Candidate, CandidateConfig};
+use super::router::RouterOutput;
+use super::slots::{CROP, Slot, SlotBank, SlotConfig, Write, WriteOutcome};
+use super::tracks::{TrackConfig, Tracker};
+use dreamfly_proto::SlotSummary;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PromotionConfig {
+    pub persistent_support: usize,
+    pub stable_similarity: f32,
+    pub confidence: f32,
+    pub min_area: f32,
+    pub max_area: f32,
+    pub separation: f32,
+    pub novelty_similarity: f32,
+    pub max_writes: usize,
+}
+
+impl Default for PromotionConfig {
+    fn default() -> Self {
+        PromotionConfig {
+            persistent_support: 3,
+            stable_similarity: 0.85,
+            confidence: 0.7,
+            min_area: 0.01,
+            max_area: 0.5,
+            separation: 0.1,
+            novelty_similarity: 0.85,
+            max_writes: 2,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MemoryConfig {
+    pub candidates: CandidateConfig,
+    pub tracks: TrackConfig,
+    pub promotion: PromotionConfig,
+    pub slots: SlotConfig,
+}
+
+/// One observation as the memory needs it: the router's output and the pixels (for crops).
+pub struct Observation<'a> {
+    pub routed: &'a RouterOutput,
+    pub rgb: &'a [u8],
+    pub width: u32,
+    pub height: u32,
+}
+
+/// The state after t observations, i.e. what the decision at step t may read.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MemoryState {
+    /// t: the number of observations written so far, and the step of the next decision.
+    pub step: u32,
+    pub bank: SlotBank,
+    pub tracker: Tracker,
+    /// Writes made by each observation so far (for the write-limit invariant and the console).
+    pub writes_last_step: usize,
+}
+
+/// The policy-facing memory M_<t: per slot r = [e_anc; e_pro; ρ; log(1+δ)] and validity μ.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SlotTensor {
+    pub slots: usize,
+    /// 2·dim + 2.
+    pub width: usize,
+    /// (slots, width), zero rows for invalid slots.
+    pub rows: Vec<f32>,
+    /// μ: 1 for valid slots.
+    pub valid: Vec<f32>,
+}
+
+/// Read-only M_<t.
+#[derive(Clone, Copy)]
+pub struct MemoryView<'a> {
+    state: &'a MemoryState,
+    dim: usize,
+}
+
+impl<'a> MemoryView<'a> {
+    pub fn step(&self) -> u32 {
+        self.state.step
+    }
+
+    pub fn slots(&self) -> impl Iterator<Item = (usize, &'a Slot)> {
+        self.state.bank.slots.iter().enumerate().filter_map(|(j, s)| s.as_ref().map(|s| (j, s)))
+    }
+
+    pub fn tensor(&self) -> SlotTensor {
+        let width = 2 * self.dim + 2;
+        let n = self.state.bank.slots.len();
+        let mut rows = vec![0.0f32; n * width];
+        let mut valid = vec![0.0f32; n];
+        for (j, s) in self.slots() {
+            let r = &mut rows[j * width..(j + 1) * width];
+            r[..self.dim].copy_from_slice(&s.anchor);
+            if let Some((p, _)) = &s.prototype {
+                r[self.dim..2 * self.dim].copy_from_slice(p);
+                r[2 * self.dim] = 1.0;
+            }
+            r[2 * self.dim + 1] = (1.0 + s.age(self.state.step) as f32).ln();
+            valid[j] = 1.0;
+        }
+        SlotTensor { slots: n, width, rows, valid }
+    }
+
+    /// The operator-facing summary (crops as PNG).
+    pub fn summaries(&self) -> Vec<SlotSummary> {
+        self.state
+            .bank
+            .slots
+            .iter()
+            .enumerate()
+            .map(|(j, s)| match s {
+                Some(s) => SlotSummary {
+                    index: j as u8,
+                    valid: true,
+                    has_prototype: s.prototype.is_some(),
+                    age: s.age(self.state.step),
+                    source_step: s.source_step,
+                    bbox: s.bbox,
+                    utility: s.anchor_utility,
+                    crop: dreamfly_proto::ImagePayload::encode(dreamfly_proto::ImageEncoding::Png, CROP as u32, CROP as u32, &s.crop).ok(),
+                },
+                None => SlotSummary { index: j as u8, valid: false, has_prototype: false, age: 0, source_step: 0, bbox: [0.0; 4], utility: 0.0, crop: None },
+            })
+            .collect()
+    }
+}
+
+/// Holds M_<t; see the module doc.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CausalMemory {
+    state: MemoryState,
+    cfg: MemoryConfig,
+    dim: usize,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SnapshotError {
+    #[error("memory snapshot does not decode: {0}")]
+    Decode(String),
+    #[error("memory snapshot format {got}, this build reads {SNAPSHOT_FORMAT}")]
+    Format { got: u32 },
+    #[error("memory snapshot was made with a different memory config or feature size")]
+    ConfigMismatch,
+}
+
+pub const SNAPSHOT_FORMAT: u32 = 1;
+
+#[derive(Serialize, Deserialize)]
+struct Snapshot {
+    format: u32,
+    config: MemoryConfig,
+    dim: usize,
+    state: MemoryState,
+}
+
+/// A `CROP`×`CROP` nearest-neighbour crop of a normalised box.
+fn crop(rgb: &[u8], width: u32, height: u32, bbox: &[f32; 4]) -> Vec<u8> {
+    let (w, h) = (width as usize, height as usize);
+    let mut out = vec![0u8; CROP * CROP * 3];
+    if rgb.len() != w * h * 3 || w == 0 || h == 0 {
+        return out;
+    }
+    for j in 0..CROP {
+        for i in 0..CROP {
+            let u = bbox[0] + (bbox[2] - bbox[0]) * (i as f32 + 0.5) / CROP as f32;
+            let v = bbox[1] + (bbox[3] - bbox[1]) * (j as f32 + 0.5) / CROP as f32;
+            let x = ((u * w as f32) as usize).min(w - 1);
+            let y = ((v * h as f32) as usize).min(h - 1);
+            out[(j * CROP + i) * 3..(j * CROP + i) * 3 + 3].copy_from_slice(&rgb[(y * w + x) * 3..(y * w + x) * 3 + 3]);
+        }
+    }
+    out
+}
+
+impl CausalMemory {
+    /// An empty memory for a new episode, for router features of `dim` dimensions.
+    pub fn new(cfg: MemoryConfig, dim: usize) -> Self {
+        let state = MemoryState { step: 0, bank: SlotBank::new(cfg.slots.capacity), tracker: Tracker::default(), writes_last_step: 0 };
+        CausalMemory { state, cfg, dim }
+    }
+
+    /// M_<t, read-only.
+    pub fn view(&self) -> MemoryView<'_> {
+        MemoryView { state: &self.state, dim: self.dim }
+    }
+
+    pub fn step(&self) -> u32 {
+        self.state.step
+    }
+
+    pub fn config(&self) -> &MemoryConfig {
+        &self.cfg
+    }
+
+    /// Decision t: `decision` reads M_<t; then O_t is written, giving M_<t+1.
+    pub fn decide<D>(self, obs: &Observation<'_>, decision: impl FnOnce(MemoryView<'_>) -> D) -> (D, CausalMemory) {
+        let d = decision(self.view());
+        (d, self.write(obs))
+    }
+
+    fn write(mut self, obs: &Observation<'_>) -> CausalMemory {
+        let t = self.state.step;
+        let cfg = &self.cfg;
+        let p = &cfg.promotion;
+        let cands: Vec<Candidate> = candidates::build(obs.routed, &cfg.candidates);
+        let of_track = self.state.tracker.observe(t, &cands, &cfg.tracks);
+        let mean_relevance = obs.routed.relevance.iter().sum::<f32>() / obs.routed.relevance.len().max(1) as f32;
+        let mut writes: Vec<(f32, usize, bool)> = Vec::new(); // (utility, candidate, persistent)
+        for (ci, c) in cands.iter().enumerate() {
+            let track = &self.state.tracker.tracks[of_track[ci]];
+            let support = track.support.len();
+            let novelty_sim = self.state.bank.max_similarity(&c.feature);
+            let persistent = support >= p.persistent_support && track.stability() >= p.stable_similarity;
+            let single = !persistent && !track.promoted_once && {
+                let runner_up = cands.iter().enumerate().filter(|(k, _)| *k != ci).map(|(_, o)| o.score).fold(mean_relevance, f32::max);
+                let a = candidates::area(&c.bbox);
+                c.score >= p.confidence
+                    && (p.min_area..=p.max_area).contains(&a)
+                    && c.score - runner_up >= p.separation
+                    && novelty_sim < p.novelty_similarity
+            };
+            if persistent || single {
+                let utility = c.score * (1.0 + 0.25 * support.min(4) as f32) * (1.0 - 0.5 * novelty_sim.clamp(0.0, 1.0));
+                writes.push((utility, ci, persistent));
+            }
+        }
+        writes.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        writes.truncate(p.max_writes);
+        let mut made = 0;
+        for (utility, ci, persistent) in writes {
+            let c = &cands[ci];
+            let w = Write {
+                feature: c.feature.clone(),
+                bbox: c.bbox,
+                score: c.score,
+                utility,
+                persistent,
+                step: t,
+                crop: crop(obs.rgb, obs.width, obs.height, &c.bbox),
+            };
+            if self.state.bank.write(w, &cfg.slots) != WriteOutcome::Dropped {
+                made += 1;
+            }
+            if !persistent {
+                self.state.tracker.tracks[of_track[ci]].promoted_once = true;
+            }
+        }
+        self.state.tracker.expire(t + 1, &cfg.tracks);
+        self.state.writes_last_step = made;
+        self.state.step = t + 1;
+        self
+    }
+
+    /// Versioned bytes another cloud instance can continue from.
+    pub fn snapshot(&self) -> Vec<u8> {
+        let s = Snapshot { format: SNAPSHOT_FORMAT, config: self.cfg.clone(), dim: self.dim, state: self.state.clone() };
+        // Serialising plain data structures into a Vec cannot fail.
+        rmp_serde::to_vec_named(&s).unwrap_or_default()
+    }
+
+    /// Restores a snapshot; it must come from the same memory config and feature size.
+    pub fn restore(bytes: &[u8], cfg: &MemoryConfig, dim: usize) -> Result<CausalMemory, SnapshotError> {
+        #[derive(Deserialize)]
+        struct Probe {
+            format: u32,
+        }
+        let probe: Probe = rmp_serde::from_slice(bytes).map_err(|e| SnapshotError::Decode(e.to_string()))?;
+        if probe.format != SNAPSHOT_FORMAT {
+            return Err(SnapshotError::Format { got: probe.format });
+        }
+        let s: Snapshot = rmp_serde::from_slice(bytes).map_err(|e| SnapshotError::Decode(e.to_string()))?;
+        let shapes_ok = s.state.bank.slots.len() == cfg.slots.capacity
+            && s.state.bank.valid().all(|slot| slot.anchor.len() == dim && slot.prototype.as_ref().is_none_or(|(p, _)| p.len() == dim));
+        if &s.config != cfg || s.dim != dim || !shapes_ok {
+            return Err(SnapshotError::ConfigMismatch);
+        }
+        Ok(CausalMemory { state: s.state, cfg: s.config, dim })
+    }
+}
