@@ -7,6 +7,8 @@ use std::path::Path;
 
 /// The default datagen config, as shipped in `config/datagen.toml`.
 pub const DATAGEN_DEFAULT: &str = include_str!("../config/datagen.toml");
+/// The default memory thresholds, as shipped in `config/memory.toml`.
+pub const MEMORY_DEFAULT: &str = include_str!("../config/memory.toml");
 
 /// Parses TOML text; `origin` names where it came from in errors.
 pub fn parse<T: DeserializeOwned>(text: &str, origin: &str) -> Result<T> {
@@ -36,6 +38,12 @@ mod tests {
         assert_eq!(c.split.len(), 4);
         let cal = c.split.iter().find(|s| s.name == "calibration").unwrap();
         assert_eq!(cal.cities().len() * cal.routes_per_env, 64);
+    }
+
+    #[test]
+    fn memory_default_matches_the_code_defaults() {
+        let c: dreamfly_cloud::memory::MemoryConfig = parse(MEMORY_DEFAULT, "memory.toml").unwrap();
+        assert_eq!(c, dreamfly_cloud::memory::MemoryConfig::default());
     }
 
     #[test]

@@ -7,8 +7,10 @@
 mod config;
 mod datagen;
 mod demo;
+mod memory_cmd;
 mod progress;
 mod sim_cmd;
+mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -31,6 +33,12 @@ enum Command {
     Datagen(datagen::DatagenArgs),
     /// Validate a dataset split and replay its expert actions.
     Check(datagen::CheckArgs),
+    /// The causal memory with the shipped router: benchmark, evaluate, draw.
+    #[command(subcommand)]
+    Memory(memory_cmd::MemoryCommand),
+    /// Train a model shipped in models/.
+    #[command(subcommand)]
+    Train(train::TrainCommand),
 }
 
 fn main() {
@@ -44,6 +52,8 @@ fn main() {
         Command::Sim(c) => sim_cmd::run(c),
         Command::Datagen(a) => datagen::run(a),
         Command::Check(a) => datagen::check(a),
+        Command::Train(c) => train::run(c),
+        Command::Memory(c) => memory_cmd::run(c),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -128,3 +128,34 @@ fn demo_says_the_planner_is_not_trained_and_flies_the_expert() {
     assert!(t.contains("planner not trained yet") && t.contains("SR 1.000"), "{t}");
     assert!(dir.path().join("demo/uav0/map.png").exists() && dir.path().join("demo/uav2/000.png").exists());
 }
+
+#[test]
+fn router_trains_and_memory_commands_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = dreamfly(&["train", "router", "--preset", "tiny", "--out", "router"], dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("AUC"), "{t}");
+    for f in ["router.safetensors", "router.json", "vocab.json"] {
+        assert!(dir.path().join("router").join(f).exists(), "{f}");
+    }
+    let o = dreamfly(&["memory", "bench", "--router", "router", "--routes-per-env", "1"], dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("median") && t.contains("p99"), "{t}");
+    let o = dreamfly(&["memory", "eval", "--router", "router", "--routes-per-env", "1"], dir.path());
+    assert!(o.status.success() && text(&o).contains("valid slot"), "{}", text(&o));
+    // A missing or corrupt checkpoint says which file and how to make one.
+    std::fs::create_dir_all(dir.path().join("empty")).unwrap();
+    let o = dreamfly(&["memory", "bench", "--router", "empty"], dir.path());
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("router.json") && t.contains("dreamfly train router"), "{t}");
+}
+
+#[test]
+fn shipped_router_loads_and_the_memory_keeps_landmarks() {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/router");
+    let dir = tempfile::tempdir().unwrap();
+    let o = dreamfly(&["memory", "eval", "--router", models.to_str().unwrap(), "--routes-per-env", "2"], dir.path());
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("goal landmark in a valid slot"), "{t}");
+}

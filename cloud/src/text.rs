@@ -23,7 +23,9 @@ pub enum VocabError {
 
 /// Splits text into lower-case word tokens.
 pub fn words(text: &str) -> impl Iterator<Item = String> + '_ {
-    text.split(|c: char| !(c.is_alphanumeric() || c == '-')).filter(|w| !w.is_empty() && *w != "-").map(|w| w.to_lowercase())
+    text.split(|c: char| !(c.is_alphanumeric() || c == '-'))
+        .filter(|w| !w.is_empty() && *w != "-")
+        .map(|w| w.to_lowercase())
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -92,7 +94,8 @@ impl Vocab {
     pub fn load(file: &Path) -> Result<Vocab, VocabError> {
         let err = |reason: String| VocabError::File { file: file.display().to_string(), reason };
         let text = std::fs::read_to_string(file).map_err(|e| err(e.to_string()))?;
-        let words: Vec<String> = serde_json::from_str(&text).map_err(|e| err(format!("not a JSON list of words: {e}")))?;
+        let words: Vec<String> =
+            serde_json::from_str(&text).map_err(|e| err(format!("not a JSON list of words: {e}")))?;
         if words.len() < SPECIALS.len() || words[..SPECIALS.len()] != SPECIALS {
             return Err(VocabError::BadSpecials);
         }

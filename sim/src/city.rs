@@ -364,6 +364,14 @@ impl City {
         }
     }
 
+    /// The landmark whose footprint edge is nearest to `p` horizontally: a route's goal
+    /// landmark, given its goal (goals lie beside or above their landmark, and landmarks stand
+    /// in different blocks).
+    pub fn nearest_landmark(&self, p: [f64; 3]) -> Option<&Landmark> {
+        let gap = |l: &Landmark| ((l.center[0] - p[0]).hypot(l.center[1] - p[1]) - l.radius).max(0.0);
+        self.landmarks.iter().min_by(|a, b| gap(a).total_cmp(&gap(b)))
+    }
+
     /// True when a sphere of `radius` at `p` touches any solid.
     pub fn occupied(&self, p: [f64; 3], radius: f64) -> bool {
         if p[2] - radius <= 0.0 {

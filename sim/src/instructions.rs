@@ -122,8 +122,9 @@ fn pick<'a, R: Rng>(rng: &mut R, options: &[&'a str]) -> &'a str {
     options.choose(rng).copied().unwrap_or("")
 }
 
-fn type_word<R: Rng>(kind: LandmarkKind, rng: &mut R) -> &'static str {
-    let options: &[&'static str] = match kind {
+/// The nouns an instruction may use for a landmark type (the router's trainer reads them too).
+pub fn type_words(kind: LandmarkKind) -> &'static [&'static str] {
+    match kind {
         LandmarkKind::Tower => &["tower", "TV tower", "tall tower", "radio tower"],
         LandmarkKind::Dome => &["dome", "domed building", "rotunda"],
         LandmarkKind::WaterTower => &["water tower", "elevated water tank", "water tank on a stem"],
@@ -133,8 +134,11 @@ fn type_word<R: Rng>(kind: LandmarkKind, rng: &mut R) -> &'static str {
         LandmarkKind::Park => &["park", "green space", "patch of greenery"],
         LandmarkKind::Pond => &["pond", "small lake", "round pool of water"],
         LandmarkKind::Plaza => &["plaza", "square", "paved square"],
-    };
-    options.choose(rng).copied().unwrap_or(kind.name())
+    }
+}
+
+fn type_word<R: Rng>(kind: LandmarkKind, rng: &mut R) -> &'static str {
+    type_words(kind).choose(rng).copied().unwrap_or(kind.name())
 }
 
 /// "the large red dome with a small lantern on top", with a random subset of attributes.

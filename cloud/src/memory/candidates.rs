@@ -24,7 +24,7 @@ pub struct CandidateConfig {
 
 impl Default for CandidateConfig {
     fn default() -> Self {
-        CandidateConfig { dense_threshold: 0.5, max_dense: 6, consolidate_overlap: 0.5, consolidate_similarity: 0.75 }
+        CandidateConfig { dense_threshold: 0.2, max_dense: 6, consolidate_overlap: 0.5, consolidate_similarity: 0.75 }
     }
 }
 
@@ -105,7 +105,8 @@ pub fn build(out: &RouterOutput, cfg: &CandidateConfig) -> Vec<Candidate> {
     let mut merged: Vec<Candidate> = Vec::with_capacity(raw.len());
     for c in raw {
         let hit = merged.iter_mut().find(|m| {
-            overlap(&m.bbox, &c.bbox) >= cfg.consolidate_overlap && dot(&m.feature, &c.feature) >= cfg.consolidate_similarity
+            overlap(&m.bbox, &c.bbox) >= cfg.consolidate_overlap
+                && dot(&m.feature, &c.feature) >= cfg.consolidate_similarity
         });
         match hit {
             Some(m) => {
@@ -114,7 +115,12 @@ pub fn build(out: &RouterOutput, cfg: &CandidateConfig) -> Vec<Candidate> {
                     *a = wm * *a + wc * b;
                 }
                 normalize(&mut m.feature);
-                m.bbox = [m.bbox[0].min(c.bbox[0]), m.bbox[1].min(c.bbox[1]), m.bbox[2].max(c.bbox[2]), m.bbox[3].max(c.bbox[3])];
+                m.bbox = [
+                    m.bbox[0].min(c.bbox[0]),
+                    m.bbox[1].min(c.bbox[1]),
+                    m.bbox[2].max(c.bbox[2]),
+                    m.bbox[3].max(c.bbox[3]),
+                ];
                 m.score = m.score.max(c.score);
             }
             None => merged.push(c),
@@ -154,8 +160,7 @@ mod tests {
         // Dissimilar features never merge even when the boxes coincide.
         let mut out2 = output(vec![Region { bbox: [0.0, 0.5, 0.5, 1.0], score: 0.9 }], vec![0.0; 4]);
         out2.features[4..6].copy_from_slice(&[0.0, 1.0]);
-        let mut cfg = CandidateConfig::default();
-        cfg.consolidate_similarity = 1.1;
+        let cfg = CandidateConfig { consolidate_similarity: 1.1, ..Default::default() };
         out2.relevance[2] = 0.9;
         assert_eq!(build(&out2, &cfg).len(), 2);
     }

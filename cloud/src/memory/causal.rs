@@ -42,10 +42,10 @@ impl Default for PromotionConfig {
         PromotionConfig {
             persistent_support: 3,
             stable_similarity: 0.85,
-            confidence: 0.7,
+            confidence: 0.3,
             min_area: 0.01,
             max_area: 0.5,
-            separation: 0.1,
+            separation: 0.05,
             novelty_similarity: 0.85,
             max_writes: 2,
         }
@@ -142,9 +142,24 @@ impl<'a> MemoryView<'a> {
                     source_step: s.source_step,
                     bbox: s.bbox,
                     utility: s.anchor_utility,
-                    crop: dreamfly_proto::ImagePayload::encode(dreamfly_proto::ImageEncoding::Png, CROP as u32, CROP as u32, &s.crop).ok(),
+                    crop: dreamfly_proto::ImagePayload::encode(
+                        dreamfly_proto::ImageEncoding::Png,
+                        CROP as u32,
+                        CROP as u32,
+                        &s.crop,
+                    )
+                    .ok(),
                 },
-                None => SlotSummary { index: j as u8, valid: false, has_prototype: false, age: 0, source_step: 0, bbox: [0.0; 4], utility: 0.0, crop: None },
+                None => SlotSummary {
+                    index: j as u8,
+                    valid: false,
+                    has_prototype: false,
+                    age: 0,
+                    source_step: 0,
+                    bbox: [0.0; 4],
+                    utility: 0.0,
+                    crop: None,
+                },
             })
             .collect()
     }
@@ -200,7 +215,12 @@ fn crop(rgb: &[u8], width: u32, height: u32, bbox: &[f32; 4]) -> Vec<u8> {
 impl CausalMemory {
     /// An empty memory for a new episode, for router features of `dim` dimensions.
     pub fn new(cfg: MemoryConfig, dim: usize) -> Self {
-        let state = MemoryState { step: 0, bank: SlotBank::new(cfg.slots.capacity), tracker: Tracker::default(), writes_last_step: 0 };
+        let state = MemoryState {
+            step: 0,
+            bank: SlotBank::new(cfg.slots.capacity),
+            tracker: Tracker::default(),
+            writes_last_step: 0,
+        };
         CausalMemory { state, cfg, dim }
     }
 
@@ -211,6 +231,11 @@ impl CausalMemory {
 
     pub fn step(&self) -> u32 {
         self.state.step
+    }
+
+    /// Slot writes made by the last observation (never more than `max_writes`).
+    pub fn writes_last_step(&self) -> usize {
+        self.state.writes_last_step
     }
 
     pub fn config(&self) -> &MemoryConfig {
@@ -237,7 +262,12 @@ impl CausalMemory {
             let novelty_sim = self.state.bank.max_similarity(&c.feature);
             let persistent = support >= p.persistent_support && track.stability() >= p.stable_similarity;
             let single = !persistent && !track.promoted_once && {
-                let runner_up = cands.iter().enumerate().filter(|(k, _)| *k != ci).map(|(_, o)| o.score).fold(mean_relevance, f32::max);
+                let runner_up = cands
+                    .iter()
+                    .enumerate()
+                    .filter(|(k, _)| *k != ci)
+                    .map(|(_, o)| o.score)
+                    .fold(mean_relevance, f32::max);
                 let a = candidates::area(&c.bbox);
                 c.score >= p.confidence
                     && (p.min_area..=p.max_area).contains(&a)
@@ -245,7 +275,8 @@ impl CausalMemory {
                     && novelty_sim < p.novelty_similarity
             };
             if persistent || single {
-                let utility = c.score * (1.0 + 0.25 * support.min(4) as f32) * (1.0 - 0.5 * novelty_sim.clamp(0.0, 1.0));
+                let utility =
+                    c.score * (1.0 + 0.25 * support.min(4) as f32) * (1.0 - 0.5 * novelty_sim.clamp(0.0, 1.0));
                 writes.push((utility, ci, persistent));
             }
         }
@@ -278,7 +309,8 @@ impl CausalMemory {
 
     /// Versioned bytes another cloud instance can continue from.
     pub fn snapshot(&self) -> Vec<u8> {
-        let s = Snapshot { format: SNAPSHOT_FORMAT, config: self.cfg.clone(), dim: self.dim, state: self.state.clone() };
+        let s =
+            Snapshot { format: SNAPSHOT_FORMAT, config: self.cfg.clone(), dim: self.dim, state: self.state.clone() };
         // Serialising plain data structures into a Vec cannot fail.
         rmp_serde::to_vec_named(&s).unwrap_or_default()
     }
@@ -295,10 +327,78 @@ impl CausalMemory {
         }
         let s: Snapshot = rmp_serde::from_slice(bytes).map_err(|e| SnapshotError::Decode(e.to_string()))?;
         let shapes_ok = s.state.bank.slots.len() == cfg.slots.capacity
-            && s.state.bank.valid().all(|slot| slot.anchor.len() == dim && slot.prototype.as_ref().is_none_or(|(p, _)| p.len() == dim));
+            && s.state
+                .bank
+                .valid()
+                .all(|slot| slot.anchor.len() == dim && slot.prototype.as_ref().is_none_or(|(p, _)| p.len() == dim));
         if &s.config != cfg || s.dim != dim || !shapes_ok {
             return Err(SnapshotError::ConfigMismatch);
         }
         Ok(CausalMemory { state: s.state, cfg: s.config, dim })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::memory::router::propose_regions;
+
+    /// A 4×4 grid, dim 4: background cells along axis 3, one object (axis `obj`) on `cells`.
+    fn scene(obj: usize, cells: &[usize], relevance: f32) -> RouterOutput {
+        let mut features = Vec::new();
+        let mut rel = vec![0.05f32; 16];
+        for (c, r) in rel.iter_mut().enumerate() {
+            let mut v = [0.0f32; 4];
+            if cells.contains(&c) {
+                v[obj] = 1.0;
+                *r = relevance;
+            } else {
+                v[3] = 1.0;
+            }
+            features.extend(v);
+        }
+        let regions = propose_regions(&rel, 4, 0.5);
+        RouterOutput { grid: 4, dim: 4, features, relevance: rel, regions }
+    }
+
+    fn step(mem: CausalMemory, r: &RouterOutput) -> CausalMemory {
+        let rgb = vec![7u8; 8 * 8 * 3];
+        mem.decide(&Observation { routed: r, rgb: &rgb, width: 8, height: 8 }, |_| ()).1
+    }
+
+    #[test]
+    fn single_observation_then_persistent_promotion() {
+        let mut mem = CausalMemory::new(MemoryConfig::default(), 4);
+        // A confident, separated, novel object: an anchor-only slot at once.
+        mem = step(mem, &scene(0, &[5, 6], 0.9));
+        let slots: Vec<_> = mem.view().slots().map(|(_, s)| s.clone()).collect();
+        assert_eq!(slots.len(), 1, "{slots:?}");
+        assert!(slots[0].prototype.is_none());
+        assert_eq!(mem.view().tensor().rows[2 * 4], 0.0, "ρ = 0");
+        // Seen twice more: persistent support, the same slot gains a prototype (ρ = 1).
+        mem = step(mem, &scene(0, &[5, 6], 0.8));
+        mem = step(mem, &scene(0, &[6, 7], 0.8));
+        let slots: Vec<_> = mem.view().slots().map(|(_, s)| s.clone()).collect();
+        assert_eq!(slots.len(), 1);
+        assert!(slots[0].prototype.is_some());
+        let t = mem.view().tensor();
+        assert_eq!((t.rows[2 * 4], t.rows[2 * 4 + 1]), (1.0, 0.0), "ρ = 1, δ = 0 right after the write");
+        // Unseen for three steps: δ grows, the slot stays.
+        for _ in 0..3 {
+            mem = step(mem, &scene(1, &[], 0.0));
+        }
+        assert_eq!(mem.view().slots().next().map(|(_, s)| s.age(mem.step())), Some(3));
+        assert!((mem.view().tensor().rows[2 * 4 + 1] - 4f32.ln()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn weak_or_unseparated_candidates_are_not_promoted() {
+        let mem = CausalMemory::new(MemoryConfig::default(), 4);
+        let mem = step(mem, &scene(0, &[5], 0.25));
+        assert_eq!(mem.view().slots().count(), 0, "below confidence");
+        let mut flat = scene(0, &[5], 0.9);
+        flat.relevance = vec![0.9; 16]; // nothing stands out
+        let mem = step(mem, &flat);
+        assert_eq!(mem.view().slots().count(), 0, "no score separation");
     }
 }

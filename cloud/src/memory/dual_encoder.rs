@@ -90,10 +90,8 @@ impl ImageEncoder {
         let (b, c, h, w) = images.dims4()?;
         let (ph, pw) = (h / self.patch, w / self.patch);
         let p = self.patch;
-        let patches = images
-            .reshape((b, c, ph, p, pw, p))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .reshape((b, ph * pw, c * p * p))?; // (b, patches, 3·p²)
+        let patches =
+            images.reshape((b, c, ph, p, pw, p))?.permute((0, 2, 4, 1, 3, 5))?.reshape((b, ph * pw, c * p * p))?; // (b, patches, 3·p²)
         let x = self.patch_embed.forward(&patches)?.silu()?; // (b, patches, hidden)
         let x = x.reshape((b, ph, pw, self.hidden))?.permute((0, 3, 1, 2))?.contiguous()?; // (b, hidden, ph, pw)
         let x = self.down.forward(&x)?.silu()?; // (b, hidden, grid, grid)

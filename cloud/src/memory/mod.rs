@@ -10,6 +10,7 @@ pub mod candidates;
 pub mod causal;
 pub mod dual_encoder;
 pub mod router;
+pub mod router_train;
 pub mod slots;
 pub mod tracks;
 

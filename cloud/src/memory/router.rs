@@ -64,7 +64,9 @@ pub struct EncodedInstruction {
 pub enum RouterError {
     #[error("instruction is empty")]
     EmptyInstruction,
-    #[error("observation is {got:?} but the router takes {want}x{want} RGB (resize it at the edge: the policy was trained at this size)")]
+    #[error(
+        "observation is {got:?} but the router takes {want}x{want} RGB (resize it at the edge: the policy was trained at this size)"
+    )]
     WrongSize { got: (u32, u32), want: u32 },
     #[error("router checkpoint {file}: {reason}")]
     Checkpoint { file: String, reason: String },
@@ -76,7 +78,13 @@ pub enum RouterError {
 pub trait Router: Send + Sync {
     fn encode_instruction(&self, instruction: &str) -> Result<EncodedInstruction, RouterError>;
     /// `rgb`: row-major RGB8 of `width`×`height`.
-    fn route(&self, rgb: &[u8], width: u32, height: u32, instruction: &EncodedInstruction) -> Result<RouterOutput, RouterError>;
+    fn route(
+        &self,
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+        instruction: &EncodedInstruction,
+    ) -> Result<RouterOutput, RouterError>;
     /// Side of the square observation the router takes.
     fn image_size(&self) -> u32;
 }
@@ -124,10 +132,18 @@ impl DualEncoderRouter {
         let vocab_file = dir.join("vocab.json");
         let vocab = Vocab::load(&vocab_file).map_err(|e| ck(&vocab_file, e.to_string()))?;
         if vocab.fingerprint() != meta.vocab_fingerprint || vocab.len() != meta.model.vocab_size {
-            return Err(ck(&vocab_file, format!("vocabulary ({} words) does not match the one the router was trained with ({})", vocab.len(), meta.model.vocab_size)));
+            return Err(ck(
+                &vocab_file,
+                format!(
+                    "vocabulary ({} words) does not match the one the router was trained with ({})",
+                    vocab.len(),
+                    meta.model.vocab_size
+                ),
+            ));
         }
         let weights = dir.join("router.safetensors");
-        let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| ck(&weights, e.to_string()))?;
+        let tensors =
+            candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| ck(&weights, e.to_string()))?;
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
         let model = DualEncoder::new(vb, &meta.model).map_err(|e| ck(&weights, e.to_string()))?;
         DualEncoderRouter::new(model, vocab, meta.region_threshold)
@@ -174,7 +190,13 @@ impl Router for DualEncoderRouter {
         Ok(EncodedInstruction { windows: wins.len(), dim: cfg.dim, embeddings: e.flatten_all()?.to_vec1()? })
     }
 
-    fn route(&self, rgb: &[u8], width: u32, height: u32, instruction: &EncodedInstruction) -> Result<RouterOutput, RouterError> {
+    fn route(
+        &self,
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+        instruction: &EncodedInstruction,
+    ) -> Result<RouterOutput, RouterError> {
         let want = self.image_size();
         if width != want || height != want || rgb.len() != (want * want * 3) as usize {
             return Err(RouterError::WrongSize { got: (width, height), want });
@@ -242,7 +264,10 @@ pub fn propose_regions(relevance: &[f32], grid: usize, threshold: f32) -> Vec<Re
             }
         }
         let g = grid as f32;
-        regions.push(Region { bbox: [c0 as f32 / g, r0 as f32 / g, (c1 + 1) as f32 / g, (r1 + 1) as f32 / g], score: peak });
+        regions.push(Region {
+            bbox: [c0 as f32 / g, r0 as f32 / g, (c1 + 1) as f32 / g, (r1 + 1) as f32 / g],
+            score: peak,
+        });
     }
     regions.sort_by(|a, b| b.score.total_cmp(&a.score));
     regions

@@ -175,7 +175,15 @@ mod tests {
     use super::*;
 
     fn w(f: [f32; 2], utility: f32, persistent: bool, step: u32) -> Write {
-        Write { feature: f.to_vec(), bbox: [0.0, 0.0, 0.1, 0.1], score: utility, utility, persistent, step, crop: vec![0; CROP * CROP * 3] }
+        Write {
+            feature: f.to_vec(),
+            bbox: [0.0, 0.0, 0.1, 0.1],
+            score: utility,
+            utility,
+            persistent,
+            step,
+            crop: vec![0; CROP * CROP * 3],
+        }
     }
 
     #[test]
