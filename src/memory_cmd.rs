@@ -4,7 +4,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use clap::{Args, Subcommand};
 use dreamfly_cloud::memory::router::Router;
 use dreamfly_cloud::memory::slots::CROP;
-use dreamfly_cloud::memory::{CausalMemory, DualEncoderRouter, MemoryConfig, Observation};
+use dreamfly_cloud::memory::{CausalMemory, DualEncoderRouter, EncodedInstruction, MemoryConfig, Observation};
 use dreamfly_sim::city::{City, Style};
 use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::render::{Camera, Frame, POLICY_RESOLUTION, render};
@@ -80,6 +80,12 @@ fn load_router(path: &std::path::Path) -> Result<DualEncoderRouter> {
     DualEncoderRouter::load(path).map_err(|e| anyhow!("{e} (train it with `dreamfly train router`)"))
 }
 
+/// Routes one frame and writes it into the memory (no decision reads it here).
+fn write(mem: CausalMemory, router: &DualEncoderRouter, instr: &EncodedInstruction, f: &Frame) -> Result<CausalMemory> {
+    let routed = router.route(&f.rgb, f.width, f.height, instr)?;
+    Ok(mem.decide(&Observation { routed: &routed, rgb: &f.rgb, width: f.width, height: f.height }, |_| ()).1)
+}
+
 fn frames(city: &City, e: &Episode) -> Vec<Frame> {
     e.poses
         .iter()
@@ -99,8 +105,7 @@ fn bench(a: MemoryArgs) -> Result<()> {
         let mut mem = CausalMemory::new(cfg.clone(), router.model().cfg.dim);
         for f in &fs {
             let t = Instant::now();
-            let routed = router.route(&f.rgb, f.width, f.height, &instr)?;
-            mem = mem.decide(&Observation { routed: &routed, rgb: &f.rgb, width: f.width, height: f.height }, |_| ()).1;
+            mem = write(mem, &router, &instr, f)?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
     }
@@ -162,8 +167,7 @@ fn eval(a: MemoryArgs) -> Result<()> {
                 }
             }
             seen |= vis >= 0.01;
-            let routed = router.route(&f.rgb, f.width, f.height, &instr)?;
-            mem = mem.decide(&Observation { routed: &routed, rgb: &f.rgb, width: f.width, height: f.height }, |_| ()).1;
+            mem = write(mem, &router, &instr, f)?;
         }
         for (_, s) in mem.view().slots() {
             slots_total += 1;
@@ -236,8 +240,7 @@ fn figure(a: FigureArgs) -> Result<()> {
                 }
             }
         }
-        let routed = router.route(&f.rgb, f.width, f.height, &instr)?;
-        mem = mem.decide(&Observation { routed: &routed, rgb: &f.rgb, width: f.width, height: f.height }, |_| ()).1;
+        mem = write(mem, &router, &instr, f)?;
     }
     if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;

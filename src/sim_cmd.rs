@@ -6,10 +6,10 @@ use dreamfly_proto::Pose;
 use dreamfly_sim::city::{City, CitySpec, Style};
 use dreamfly_sim::dynamics::Limits;
 use dreamfly_sim::expert::ExpertConfig;
+use dreamfly_sim::instructions;
 use dreamfly_sim::map::MapImage;
 use dreamfly_sim::render::{Camera, Frame, POLICY_RESOLUTION, render, render_into};
 use dreamfly_sim::route::{self, AltitudeClass, DistanceClass, Route};
-use dreamfly_sim::{instructions, metrics};
 use rand::{Rng, SeedableRng};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -27,12 +27,12 @@ pub enum SimCommand {
 }
 
 #[derive(Args, Clone)]
-pub struct CityArgs {
+struct CityArgs {
     #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    seed: u64,
     /// bigcity or smallcity.
     #[arg(long, default_value = "bigcity")]
-    pub style: String,
+    style: String,
 }
 
 impl CityArgs {
@@ -89,20 +89,20 @@ pub struct MapArgs {
 #[derive(Args)]
 pub struct FlyArgs {
     #[command(flatten)]
-    pub city: CityArgs,
+    city: CityArgs,
     #[arg(long, default_value_t = 1)]
-    pub route_seed: u64,
+    route_seed: u64,
     /// short, average or long.
     #[arg(long, default_value = "average")]
-    pub distance: String,
+    distance: String,
     /// low, medium or high (high flies with the −45° camera).
     #[arg(long, default_value = "medium")]
-    pub altitude: String,
+    altitude: String,
     /// Where frames and the map go.
     #[arg(long, default_value = "out/fly")]
-    pub out_dir: PathBuf,
+    out_dir: PathBuf,
     #[arg(long, default_value_t = POLICY_RESOLUTION)]
-    pub resolution: u32,
+    resolution: u32,
 }
 
 #[derive(Args)]
@@ -121,7 +121,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
     match cmd {
         SimCommand::Render(a) => render_cmd(a),
         SimCommand::Map(a) => map_cmd(a),
-        SimCommand::Fly(a) => fly_cmd(a).map(|_| ()),
+        SimCommand::Fly(a) => fly_cmd(a),
         SimCommand::BenchRender(a) => bench_render(a),
     }
 }
@@ -214,8 +214,8 @@ fn map_cmd(a: MapArgs) -> Result<()> {
     Ok(())
 }
 
-/// Flies the expert on one sampled route; returns its metrics (the demo prints a table).
-pub fn fly_cmd(a: FlyArgs) -> Result<metrics::EpisodeMetrics> {
+/// Flies the expert on one sampled route, open loop through the dynamics.
+fn fly_cmd(a: FlyArgs) -> Result<()> {
     let city = a.city.city()?;
     let distance = DistanceClass::from_name(&a.distance)
         .with_context(|| format!("unknown distance class {:?} (short, average, long)", a.distance))?;
@@ -254,7 +254,7 @@ pub fn fly_cmd(a: FlyArgs) -> Result<metrics::EpisodeMetrics> {
         m.ne, m.success, m.oracle_success, m.spl, m.collisions
     );
     println!("wrote {} frames and map.png to {}", route.poses.len(), a.out_dir.display());
-    Ok(m)
+    Ok(())
 }
 
 fn bench_render(a: BenchArgs) -> Result<()> {

@@ -126,7 +126,10 @@ fn demo_says_the_planner_is_not_trained_and_flies_the_expert() {
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(t.contains("planner not trained yet") && t.contains("SR 1.000"), "{t}");
-    assert!(dir.path().join("demo/uav0/map.png").exists() && dir.path().join("demo/uav2/000.png").exists());
+    assert!(t.contains("0 hover fallbacks") && t.contains("collisions   0"), "{t}");
+    for uav in ["uav0", "uav1", "uav2"] {
+        assert!(dir.path().join("demo").join(uav).join("map.png").exists(), "{uav}");
+    }
 }
 
 #[test]

@@ -1,4 +1,12 @@
-//! DreamFly edge: the per-drone process (vehicle backends, the control loop, hover fallback).
+//! DreamFly edge: the per-drone side of the system.
 //!
-//! Empty until the edge–cloud issue lands; it exists now so the workspace has its final
-//! shape and the layering (edge → proto, sim; never edge ↔ cloud) is fixed from the start.
+//! [`flight`] is the control loop (observe → plan with a deadline → execute, or hover),
+//! written once against `dreamfly_proto::Planner` and [`vehicle::Vehicle`], so the same loop
+//! flies in evaluation (in-process planner, simulator) and in deployment (Zenoh planner, a
+//! real or SITL vehicle). [`sim_vehicle`] is the simulator backend; [`replay`] a planner that
+//! replays recorded actions (the expert's), for checking the loop end to end.
+
+pub mod flight;
+pub mod replay;
+pub mod sim_vehicle;
+pub mod vehicle;

@@ -19,6 +19,8 @@ pub enum EndReason {
     LiteStop,
     ActionStop,
     StepLimit,
+    /// The edge gave up after too many plan misses (land or return to start).
+    Failsafe,
 }
 
 /// What happened in one episode: enough to compute every metric.
@@ -81,6 +83,7 @@ pub struct Summary {
     pub ended_by_litestop: usize,
     pub ended_by_action_stop: usize,
     pub ended_by_step_limit: usize,
+    pub ended_by_failsafe: usize,
 }
 
 impl Summary {
@@ -102,13 +105,14 @@ impl Summary {
             ended_by_litestop: count(EndReason::LiteStop),
             ended_by_action_stop: count(EndReason::ActionStop),
             ended_by_step_limit: count(EndReason::StepLimit),
+            ended_by_failsafe: count(EndReason::Failsafe),
         }
     }
 
     /// A one-line table row: `SR OSR SPL NE collisions ends`.
     pub fn row(&self) -> String {
         format!(
-            "episodes {:>4}  SR {:.3}  OSR {:.3}  SPL {:.3}  NE {:7.2} m  collisions {:>3}  ended by LiteStop/Stop/limit {}/{}/{}",
+            "episodes {:>4}  SR {:.3}  OSR {:.3}  SPL {:.3}  NE {:7.2} m  collisions {:>3}  ended by LiteStop/Stop/limit/failsafe {}/{}/{}/{}",
             self.episodes,
             self.sr,
             self.osr,
@@ -117,7 +121,8 @@ impl Summary {
             self.collisions,
             self.ended_by_litestop,
             self.ended_by_action_stop,
-            self.ended_by_step_limit
+            self.ended_by_step_limit,
+            self.ended_by_failsafe
         )
     }
 }

@@ -1,0 +1,102 @@
+//! Prefix memories for training: M_<t at every step of a recorded trajectory.
+//!
+//! Training and deployment share the operator and the temporal boundary; only the history
+//! differs (expert frames here, the agent's own frames in flight). This runs exactly the
+//! deployment path — [`CausalMemory::decide`] — recording what each decision would read.
+
+use super::causal::{CausalMemory, MemoryConfig, Observation, SlotTensor};
+use super::router::{Router, RouterError};
+
+/// One recorded RGB8 frame.
+pub struct RecordedFrame<'a> {
+    pub rgb: &'a [u8],
+    pub width: u32,
+    pub height: u32,
+}
+
+/// `out[t]` is M_<t as decision t reads it, for t = 0..frames.len().
+pub fn prefix_memories(
+    router: &dyn Router,
+    cfg: &MemoryConfig,
+    instruction: &str,
+    frames: &[RecordedFrame<'_>],
+    dim: usize,
+) -> Result<Vec<SlotTensor>, RouterError> {
+    let instr = router.encode_instruction(instruction)?;
+    let mut mem = CausalMemory::new(cfg.clone(), dim);
+    let mut out = Vec::with_capacity(frames.len());
+    for f in frames {
+        let routed = router.route(f.rgb, f.width, f.height, &instr)?;
+        let (tensor, next) = mem
+            .decide(&Observation { routed: &routed, rgb: f.rgb, width: f.width, height: f.height }, |view| {
+                view.tensor()
+            });
+        out.push(tensor);
+        mem = next;
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::memory::router::{EncodedInstruction, RouterOutput, propose_regions};
+
+    /// A test double: relevance and features read straight off the pixels, so that frames
+    /// with a bright patch yield a candidate there.
+    struct PixelRouter;
+
+    impl Router for PixelRouter {
+        fn encode_instruction(&self, instruction: &str) -> Result<EncodedInstruction, RouterError> {
+            if instruction.trim().is_empty() {
+                return Err(RouterError::EmptyInstruction);
+            }
+            Ok(EncodedInstruction { windows: 1, dim: 2, embeddings: vec![1.0, 0.0] })
+        }
+        fn route(
+            &self,
+            rgb: &[u8],
+            width: u32,
+            height: u32,
+            _: &EncodedInstruction,
+        ) -> Result<RouterOutput, RouterError> {
+            if (width, height) != (4, 4) {
+                return Err(RouterError::WrongSize { got: (width, height), want: 4 });
+            }
+            let relevance: Vec<f32> = (0..16).map(|k| rgb[k * 3] as f32 / 255.0).collect();
+            let features = (0..16).flat_map(|k| if rgb[k * 3 + 1] > 128 { [1.0, 0.0] } else { [0.0, 1.0] }).collect();
+            Ok(RouterOutput { grid: 4, dim: 2, features, regions: propose_regions(&relevance, 4, 0.5), relevance })
+        }
+        fn image_size(&self) -> u32 {
+            4
+        }
+    }
+
+    #[test]
+    fn prefix_memories_equal_the_online_run() {
+        let mut frames_px = Vec::new();
+        for t in 0..6u8 {
+            let mut px = vec![10u8; 16 * 3];
+            let k = (t as usize % 3) + 5;
+            px[k * 3] = 240;
+            px[k * 3 + 1] = if t % 2 == 0 { 200 } else { 10 };
+            frames_px.push(px);
+        }
+        let frames: Vec<RecordedFrame> =
+            frames_px.iter().map(|p| RecordedFrame { rgb: p, width: 4, height: 4 }).collect();
+        let cfg = MemoryConfig::default();
+        let prefix = prefix_memories(&PixelRouter, &cfg, "go", &frames, 2).unwrap();
+        assert_eq!(prefix.len(), 6);
+        assert!(prefix[0].valid.iter().all(|v| *v == 0.0), "M_<0 is empty");
+        assert!(prefix[5].valid.contains(&1.0), "the bright patches were written");
+        // Online, one decision at a time, through the same operator.
+        let instr = PixelRouter.encode_instruction("go").unwrap();
+        let mut mem = CausalMemory::new(cfg, 2);
+        for (t, f) in frames.iter().enumerate() {
+            assert_eq!(mem.view().tensor(), prefix[t], "step {t}");
+            let routed = PixelRouter.route(f.rgb, 4, 4, &instr).unwrap();
+            mem = mem.decide(&Observation { routed: &routed, rgb: f.rgb, width: 4, height: 4 }, |_| ()).1;
+        }
+        assert!(prefix_memories(&PixelRouter, &MemoryConfig::default(), " ", &frames, 2).is_err());
+    }
+}

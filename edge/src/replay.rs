@@ -1,0 +1,64 @@
+//! A planner that replays a recorded action sequence, indexed by the request's step.
+//!
+//! It stands in for the cloud where the loop itself is under test (and flies the expert in
+//! the demo until the policy lands); `delay` makes it late on purpose, to exercise the hover
+//! fallback.
+
+use dreamfly_proto::{Action, PROTOCOL_VERSION, PlanError, PlanReply, PlanRequest, Planner, Termination, Timing};
+use std::sync::Mutex;
+use std::time::Duration;
+
+pub struct ReplayPlanner {
+    actions: Vec<Action>,
+    /// Per call: how long to wait before answering (the last value repeats).
+    delays: Mutex<Vec<Duration>>,
+    pub model_id: String,
+}
+
+impl ReplayPlanner {
+    pub fn new(actions: Vec<Action>) -> Self {
+        ReplayPlanner { actions, delays: Mutex::new(Vec::new()), model_id: "replay".into() }
+    }
+
+    /// Answers the n-th call after `delays[n]` (the last delay repeats).
+    pub fn with_delays(self, delays: Vec<Duration>) -> Self {
+        ReplayPlanner { delays: Mutex::new(delays), ..self }
+    }
+
+    fn next_delay(&self) -> Duration {
+        let mut d = self.delays.lock().unwrap_or_else(|p| p.into_inner());
+        match d.len() {
+            0 => Duration::ZERO,
+            1 => d[0],
+            _ => d.remove(0),
+        }
+    }
+}
+
+impl Planner for ReplayPlanner {
+    async fn plan(&self, req: PlanRequest) -> Result<PlanReply, PlanError> {
+        let delay = self.next_delay();
+        if !delay.is_zero() {
+            tokio::time::sleep(delay).await;
+        }
+        let i = req.step as usize;
+        let chunk: Vec<Action> = (i..i + 4).map(|k| self.actions.get(k).copied().unwrap_or(Action::Stop)).collect();
+        let action = chunk[0];
+        Ok(PlanReply {
+            version: PROTOCOL_VERSION,
+            uav: req.uav,
+            episode: req.episode,
+            step: req.step,
+            chunk,
+            action,
+            p_stop: 0.0,
+            threshold: 1.0,
+            termination: if action == Action::Stop { Termination::ActionStop } else { Termination::None },
+            timing: Timing { batch_size: 1, ..Timing::default() },
+            memory: Vec::new(),
+            memory_snapshot: req.memory_snapshot,
+            model_id: self.model_id.clone(),
+            replied_at_us: 0,
+        })
+    }
+}

@@ -1,0 +1,78 @@
+//! The simulator backend: the built-in city, renderer and dynamics as a vehicle.
+
+use crate::vehicle::{Executed, Vehicle, VehicleError};
+use dreamfly_proto::{Action, ImageEncoding, ImagePayload, Pose};
+use dreamfly_sim::city::City;
+use dreamfly_sim::dynamics::{self, Blocked, Limits};
+use dreamfly_sim::render::{Camera, render};
+use std::sync::Arc;
+
+/// A simulated UAV in a city. Hovering is instantaneous; landing puts it on the ground below.
+pub struct SimVehicle {
+    city: Arc<City>,
+    limits: Limits,
+    pose: Pose,
+    start: Pose,
+    pitch_deg: f64,
+    resolution: u32,
+    encoding: ImageEncoding,
+    /// Counts hover commands (tests check that fallbacks really commanded one).
+    pub hovers: u32,
+}
+
+impl SimVehicle {
+    pub fn new(city: Arc<City>, start: Pose, pitch_deg: f64, resolution: u32) -> Self {
+        SimVehicle {
+            city,
+            limits: Limits::default(),
+            pose: start,
+            start,
+            pitch_deg,
+            resolution,
+            encoding: ImageEncoding::Jpeg,
+            hovers: 0,
+        }
+    }
+
+    pub fn with_encoding(mut self, encoding: ImageEncoding) -> Self {
+        self.encoding = encoding;
+        self
+    }
+}
+
+impl Vehicle for SimVehicle {
+    fn mode(&self) -> String {
+        "sim".into()
+    }
+
+    fn pose(&self) -> Pose {
+        self.pose
+    }
+
+    async fn observe(&mut self) -> Result<ImagePayload, VehicleError> {
+        let f = render(&self.city, &Camera::new(self.pose, self.pitch_deg, self.resolution, self.resolution));
+        ImagePayload::encode(self.encoding, f.width, f.height, &f.rgb).map_err(|e| VehicleError::Camera(e.to_string()))
+    }
+
+    async fn execute(&mut self, action: Action) -> Result<Executed, VehicleError> {
+        let out = dynamics::step(&self.city, &self.limits, &self.pose, action);
+        self.pose = out.pose;
+        Ok(Executed { pose: out.pose, collided: out.blocked == Some(Blocked::Collision), travelled: out.travelled })
+    }
+
+    async fn hover(&mut self) -> Result<(), VehicleError> {
+        self.hovers += 1;
+        Ok(())
+    }
+
+    async fn land(&mut self) -> Result<(), VehicleError> {
+        self.pose.z = 0.0;
+        Ok(())
+    }
+
+    async fn return_to_start(&mut self) -> Result<(), VehicleError> {
+        // Simulated return-to-launch: the sim teleports, as OpenFly's evaluation does.
+        self.pose = self.start;
+        Ok(())
+    }
+}

@@ -1,0 +1,133 @@
+//! The edge loop against in-process planners in the simulator: normal flight, late plans,
+//! failsafes and replies that answer the wrong request. Timings are asserted, not hoped for.
+
+use dreamfly_edge::flight::{Failsafe, FlightConfig, Mission, fly};
+use dreamfly_edge::replay::ReplayPlanner;
+use dreamfly_edge::sim_vehicle::SimVehicle;
+use dreamfly_edge::vehicle::Vehicle;
+use dreamfly_proto::{FlightStatus, PlanError, PlanReply, PlanRequest, Planner, Telemetry};
+use dreamfly_sim::city::{City, CitySpec, Style};
+use dreamfly_sim::dataset::Episode;
+use dreamfly_sim::metrics::EndReason;
+use dreamfly_sim::splits::{self, EnvGroup, SplitSpec};
+use std::sync::Arc;
+use std::time::Duration;
+
+fn route() -> (Arc<City>, Episode) {
+    let spec = SplitSpec {
+        name: "t".into(),
+        routes_per_env: 1,
+        route_seed: 5,
+        envs: vec![EnvGroup { style: Style::BigCity, seeds: vec![2] }],
+    };
+    let ep = splits::generate(&spec, &|| {}).episodes.remove(0);
+    (Arc::new(City::generate(CitySpec::new(2, Style::BigCity))), ep)
+}
+
+fn mission(e: &Episode) -> Mission {
+    Mission { uav: "uav0".into(), episode: "ep0".into(), instruction: e.instruction.clone() }
+}
+
+fn vehicle(city: &Arc<City>, e: &Episode) -> SimVehicle {
+    SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), 64)
+}
+
+/// Hover must be commanded within the deadline plus this, every time.
+const HOVER_BOUND: Duration = Duration::from_millis(50);
+
+#[tokio::test]
+async fn expert_replay_flies_the_route_through_the_loop() {
+    let (city, e) = route();
+    let planner = ReplayPlanner::new(e.actions.clone());
+    let mut v = vehicle(&city, &e);
+    let mut statuses = Vec::new();
+    let r = fly(&planner, &mut v, &mission(&e), &FlightConfig::default(), &mut |t: Telemetry| statuses.push(t.status))
+        .await
+        .unwrap();
+    let m = r.trajectory(e.goal()).metrics();
+    assert!(m.success && m.ne < 1e-6, "{m:?}");
+    assert_eq!((r.end, r.collisions, r.fallbacks.len()), (EndReason::ActionStop, 0, 0));
+    assert_eq!(r.poses.len(), e.actions.len() - 1);
+    assert_eq!(statuses.last(), Some(&FlightStatus::Stopped));
+}
+
+#[tokio::test]
+async fn late_plans_hover_within_the_bound_then_resume() {
+    let (city, e) = route();
+    let deadline = Duration::from_millis(120);
+    let late = Duration::from_millis(400);
+    // Two on-time answers, three late ones, then on time again.
+    let delays = vec![Duration::ZERO, Duration::ZERO, late, late, late, Duration::ZERO];
+    let planner = ReplayPlanner::new(e.actions.clone()).with_delays(delays);
+    let mut v = vehicle(&city, &e);
+    let cfg = FlightConfig { deadline_ms: deadline.as_millis() as u32, ..FlightConfig::default() };
+    let mut tel = Vec::new();
+    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |t: Telemetry| tel.push(t)).await.unwrap();
+    assert_eq!(r.fallbacks.len(), 3);
+    for f in &r.fallbacks {
+        assert!(f.hover_issued_after >= deadline, "{:?}", f.hover_issued_after);
+        assert!(
+            f.hover_issued_after <= deadline + HOVER_BOUND,
+            "hover issued {:?} after the request",
+            f.hover_issued_after
+        );
+        assert_eq!(f.step, 2, "retries stay at the step that had no plan");
+        assert!(f.reason.contains("no plan within 120 ms"), "{}", f.reason);
+    }
+    assert!(v.hovers >= 3);
+    let fallback_tel: Vec<&Telemetry> = tel.iter().filter(|t| t.status == FlightStatus::HoverFallback).collect();
+    assert_eq!(fallback_tel.len(), 3);
+    assert!(fallback_tel.iter().all(|t| t.reason.as_deref().is_some_and(|r| r.contains("no plan"))));
+    assert_eq!(fallback_tel.last().map(|t| t.consecutive_misses), Some(3));
+    // It resumed and still reached the goal.
+    assert!(r.trajectory(e.goal()).metrics().success);
+    assert_eq!(r.end, EndReason::ActionStop);
+}
+
+#[tokio::test]
+async fn dead_planner_triggers_the_failsafe() {
+    let (city, e) = route();
+    let planner = ReplayPlanner::new(e.actions.clone()).with_delays(vec![Duration::from_secs(10)]);
+    let mut v = vehicle(&city, &e);
+    let cfg = FlightConfig { deadline_ms: 50, max_misses: 3, failsafe: Failsafe::Land, ..FlightConfig::default() };
+    let mut last = None;
+    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |t: Telemetry| last = Some(t)).await.unwrap();
+    assert_eq!((r.end, r.fallbacks.len(), r.requests), (EndReason::Failsafe, 3, 3));
+    assert_eq!(v.pose().z, 0.0, "landed");
+    assert_eq!(last.map(|t| t.status), Some(FlightStatus::Landed));
+    // With the hover failsafe it keeps trying until the request budget is spent.
+    let mut v = vehicle(&city, &e);
+    let cfg = FlightConfig {
+        deadline_ms: 20,
+        max_misses: 3,
+        failsafe: Failsafe::Hover,
+        max_requests: 8,
+        ..FlightConfig::default()
+    };
+    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |_| {}).await.unwrap();
+    assert_eq!((r.end, r.fallbacks.len()), (EndReason::Failsafe, 8));
+    assert_eq!(v.pose(), e.start(), "never moved without a plan");
+}
+
+/// Answers for the wrong step: a late reply to an earlier request must never be executed.
+struct WrongStep(ReplayPlanner);
+
+impl Planner for WrongStep {
+    async fn plan(&self, req: PlanRequest) -> Result<PlanReply, PlanError> {
+        let mut r = self.0.plan(req).await?;
+        r.step += 1;
+        Ok(r)
+    }
+}
+
+#[tokio::test]
+async fn replies_to_another_request_are_misses() {
+    let (city, e) = route();
+    let planner = WrongStep(ReplayPlanner::new(e.actions.clone()));
+    let mut v = vehicle(&city, &e);
+    let cfg = FlightConfig { max_misses: 2, failsafe: Failsafe::ReturnToStart, ..FlightConfig::default() };
+    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |_| {}).await.unwrap();
+    assert_eq!(r.end, EndReason::Failsafe);
+    assert!(r.fallbacks.iter().all(|f| f.reason.contains("does not answer")), "{:?}", r.fallbacks);
+    assert!(r.poses.is_empty());
+}
