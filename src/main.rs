@@ -4,9 +4,11 @@
 //! parsing and printing here, the work in `dreamfly-sim` (and, as they land, the edge, cloud
 //! and console crates).
 
+mod cloud_cmd;
 mod config;
 mod datagen;
 mod demo;
+mod edge_cmd;
 mod memory_cmd;
 mod progress;
 mod sim_cmd;
@@ -26,6 +28,10 @@ struct Cli {
 enum Command {
     /// Run the whole system on the embedded defaults (today: the simulator and the expert).
     Demo(demo::DemoArgs),
+    /// The plan service on Zenoh (memory + the configured policy).
+    Cloud(cloud_cmd::CloudArgs),
+    /// One simulated UAV flying a benchmark route against the cloud over Zenoh.
+    Edge(edge_cmd::EdgeArgs),
     /// The built-in simulator: render, map, fly the expert, benchmark.
     #[command(subcommand)]
     Sim(sim_cmd::SimCommand),
@@ -43,12 +49,16 @@ enum Command {
 
 fn main() {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
     let result: Result<()> = match cli.command {
         Command::Demo(a) => demo::run(a),
+        Command::Cloud(a) => cloud_cmd::run(a),
+        Command::Edge(a) => edge_cmd::run(a),
         Command::Sim(c) => sim_cmd::run(c),
         Command::Datagen(a) => datagen::run(a),
         Command::Check(a) => datagen::check(a),

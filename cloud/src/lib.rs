@@ -4,4 +4,5 @@
 //! ([`text`]); the diffusion policy, LiteStop and serving land with their issues.
 
 pub mod memory;
+pub mod serve;
 pub mod text;

@@ -213,6 +213,11 @@ pub async fn fly<P: Planner, V: Vehicle>(
                     );
                     break;
                 }
+                // An early failure (no cloud reachable, a refusal) must not turn into a
+                // request storm: retry no sooner than one deadline after the last request.
+                if let Some(rest) = deadline.checked_sub(sent.elapsed()) {
+                    tokio::time::sleep(rest).await;
+                }
                 (FlightStatus::HoverFallback, Some(reason))
             }
         };

@@ -10,3 +10,4 @@ pub mod flight;
 pub mod replay;
 pub mod sim_vehicle;
 pub mod vehicle;
+pub mod zenoh_planner;

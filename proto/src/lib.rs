@@ -13,6 +13,8 @@ pub mod keys;
 pub mod messages;
 pub mod planner;
 pub mod pose;
+#[cfg(feature = "zenoh")]
+pub mod transport;
 
 pub use action::{Action, ActionError};
 pub use codec::{DecodeError, Validate, decode, encode};

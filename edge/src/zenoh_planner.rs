@@ -1,0 +1,44 @@
+//! The cloud, seen from the edge: a `Planner` that asks over Zenoh.
+//!
+//! One `get` on `dreamfly/<fleet>/<uav>/plan` per decision, with the request's deadline as the
+//! query timeout and the best-matching queryable as target (one cloud answers).
+
+use dreamfly_proto::keys::{Topic, UavKey};
+use dreamfly_proto::{ErrorReply, PlanError, PlanReply, PlanRequest, Planner, decode, encode};
+use std::time::Duration;
+use zenoh::Session;
+use zenoh::query::QueryTarget;
+
+pub struct ZenohPlanner {
+    pub session: Session,
+    pub fleet: String,
+}
+
+impl Planner for ZenohPlanner {
+    async fn plan(&self, req: PlanRequest) -> Result<PlanReply, PlanError> {
+        let key = UavKey::new(&self.fleet, &req.uav).map_err(|e| PlanError::Transport(e.to_string()))?.key(Topic::Plan);
+        let bytes = encode(&req).map_err(|e| PlanError::Transport(e.to_string()))?;
+        let timeout = PlanError::Timeout { after_ms: req.deadline_ms };
+        let replies = self
+            .session
+            .get(&key)
+            .payload(bytes)
+            .target(QueryTarget::BestMatching)
+            .timeout(Duration::from_millis(req.deadline_ms as u64))
+            .await
+            .map_err(|e| PlanError::Transport(e.to_string()))?;
+        let Ok(reply) = replies.recv_async().await else { return Err(timeout) };
+        match reply.into_result() {
+            Ok(sample) => Ok(decode::<PlanReply>(&sample.payload().to_bytes())?),
+            Err(err) => {
+                let raw = err.payload().to_bytes();
+                match decode::<ErrorReply>(&raw) {
+                    Ok(e) => Err(PlanError::Rejected { code: e.code, message: e.message }),
+                    // Zenoh's own error replies ("Timeout") are not ours.
+                    Err(_) if String::from_utf8_lossy(&raw).contains("Timeout") => Err(timeout),
+                    Err(_) => Err(PlanError::Transport(format!("error reply: {}", String::from_utf8_lossy(&raw)))),
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,80 @@
+//! `dreamfly cloud`: the plan service on Zenoh, until Ctrl-C.
+
+use crate::config;
+use anyhow::{Context, Result, anyhow, bail};
+use clap::Args;
+use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
+use dreamfly_cloud::serve::baseline::RandomBaseline;
+use dreamfly_cloud::serve::service::PlanService;
+use dreamfly_cloud::serve::zenoh_server;
+use dreamfly_proto::transport::ZenohSettings;
+use serde::Deserialize;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+pub const CLOUD_DEFAULT: &str = include_str!("../config/cloud.toml");
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CloudConfig {
+    fleet: String,
+    router: PathBuf,
+    policy: String,
+    chunk: usize,
+    max_steps: u32,
+    #[serde(default)]
+    memory: MemoryConfig,
+    zenoh: ZenohSettings,
+}
+
+#[derive(Args)]
+pub struct CloudArgs {
+    /// Defaults to the embedded config/cloud.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+}
+
+pub fn run(a: CloudArgs) -> Result<()> {
+    let cfg: CloudConfig = config::load(a.config.as_deref(), CLOUD_DEFAULT, "config/cloud.toml (embedded)")?;
+    if cfg.policy != "random" {
+        bail!("policy {:?}: only \"random\" exists until the DreamFly policy lands", cfg.policy);
+    }
+    let router =
+        DualEncoderRouter::load(&cfg.router).map_err(|e| anyhow!("{e} (train it with `dreamfly train router`)"))?;
+    let dim = router.model().cfg.dim;
+    let service = Arc::new(PlanService {
+        router: Arc::new(router),
+        memory: cfg.memory,
+        policy: Arc::new(RandomBaseline { k: cfg.chunk, seed: 0 }),
+        dim,
+        max_steps: cfg.max_steps,
+    });
+    let zcfg = cfg.zenoh.to_config()?;
+    let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+    runtime.block_on(async {
+        let session = zenoh::open(zcfg).await.map_err(|e| anyhow!("zenoh: {e}"))?;
+        println!("cloud serving dreamfly/{}/*/plan ({}), Ctrl-C to stop", cfg.fleet, service.policy.model_id());
+        tokio::select! {
+            r = zenoh_server::serve(session.clone(), cfg.fleet.clone(), service) => r.map_err(|e| anyhow!("{e}"))?,
+            _ = tokio::signal::ctrl_c() => println!("shutting down"),
+        }
+        session.close().await.map_err(|e| anyhow!("zenoh close: {e}"))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn embedded_config_parses_and_bad_keys_are_named() {
+        let c: CloudConfig = config::parse(CLOUD_DEFAULT, "cloud.toml").unwrap();
+        assert_eq!((c.fleet.as_str(), c.policy.as_str(), c.chunk), ("fleet0", "random", 4));
+        assert!(c.zenoh.to_config().is_ok());
+        let bad = CLOUD_DEFAULT.replace("mode = \"peer\"", "mode = \"router-ish\"");
+        let c: CloudConfig = config::parse(&bad, "cloud.toml").unwrap();
+        assert!(c.zenoh.to_config().unwrap_err().to_string().contains("mode"));
+        let e = config::parse::<CloudConfig>(&format!("{CLOUD_DEFAULT}\nextra = 1\n"), "cloud.toml").unwrap_err();
+        assert!(e.to_string().contains("extra"), "{e}");
+    }
+}

@@ -1,0 +1,139 @@
+//! Edge and cloud over real Zenoh sessions on loopback: a flight, a cloud killed mid-episode,
+//! a second cloud taking over with the memory intact, and a garbage payload on `plan`.
+
+use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig, MemoryView};
+use dreamfly_cloud::serve::service::{Decision, DecisionPolicy, LocalPlanner, PlanService};
+use dreamfly_cloud::serve::zenoh_server;
+use dreamfly_edge::flight::{FlightConfig, Mission, fly};
+use dreamfly_edge::sim_vehicle::SimVehicle;
+use dreamfly_edge::zenoh_planner::ZenohPlanner;
+use dreamfly_proto::transport::ZenohSettings;
+use dreamfly_proto::{Action, ErrorReply, PlanRequest, Telemetry, Termination, decode};
+use dreamfly_sim::city::{City, CitySpec, Style};
+use dreamfly_sim::dataset::Episode;
+use dreamfly_sim::metrics::EndReason;
+use dreamfly_sim::splits::{self, EnvGroup, SplitSpec};
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Duration;
+
+/// Test double for the policy: replays the expert, so the flight is long and deterministic.
+struct Expert(Vec<Action>);
+
+impl DecisionPolicy for Expert {
+    fn model_id(&self) -> String {
+        "test-expert".into()
+    }
+    fn decide(&self, _: MemoryView<'_>, req: &PlanRequest) -> Decision {
+        let i = req.step as usize;
+        let chunk: Vec<Action> = (i..i + 4).map(|k| self.0.get(k).copied().unwrap_or(Action::Stop)).collect();
+        let termination = if chunk[0] == Action::Stop { Termination::ActionStop } else { Termination::None };
+        Decision { chunk, p_stop: 0.0, threshold: 0.5, termination }
+    }
+}
+
+fn route() -> (Arc<City>, Episode) {
+    let spec = SplitSpec {
+        name: "z".into(),
+        routes_per_env: 2,
+        route_seed: 9,
+        envs: vec![EnvGroup { style: Style::BigCity, seeds: vec![4] }],
+    };
+    let ep = splits::generate(&spec, &|| {}).episodes.into_iter().max_by_key(|e| e.actions.len()).unwrap();
+    (Arc::new(City::generate(CitySpec::new(4, Style::BigCity))), ep)
+}
+
+fn service(e: &Episode) -> Arc<PlanService> {
+    let router = DualEncoderRouter::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/router")).unwrap();
+    let dim = router.model().cfg.dim;
+    Arc::new(PlanService {
+        router: Arc::new(router),
+        memory: MemoryConfig::default(),
+        policy: Arc::new(Expert(e.actions.clone())),
+        dim,
+        max_steps: 100,
+    })
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+async fn open(listen: Vec<String>, connect: Vec<String>) -> zenoh::Session {
+    let s = ZenohSettings { listen, connect, ..ZenohSettings::default() };
+    zenoh::open(s.to_config().unwrap()).await.unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
+    let (city, e) = route();
+    assert!(e.actions.len() > 12, "a route long enough to cut");
+    let mission = Mission { uav: "uav7".into(), episode: "ep-takeover".into(), instruction: e.instruction.clone() };
+    let cfg = FlightConfig { deadline_ms: 400, max_misses: 1000, ..FlightConfig::default() };
+
+    // Reference: the same service in-process, uninterrupted.
+    let local = LocalPlanner(service(&e));
+    let mut v = SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), 128);
+    let reference = fly(&local, &mut v, &mission, &cfg, &mut |_| {}).await.unwrap();
+    assert_eq!(reference.end, EndReason::ActionStop);
+
+    // The edge listens; clouds connect to it, so a replacement needs no new address.
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let edge = open(vec![endpoint.clone()], vec![]).await;
+    let cloud_a = open(vec![], vec![endpoint.clone()]).await;
+    let serving_a = tokio::spawn(zenoh_server::serve(cloud_a.clone(), "f".into(), service(&e)));
+    tokio::time::sleep(Duration::from_millis(500)).await;
+
+    // A garbage payload on `plan`: an error reply, and the cloud keeps serving.
+    let replies = edge
+        .get("dreamfly/f/uav7/plan")
+        .payload(vec![0xc1u8, 0xff, 0x00])
+        .timeout(Duration::from_secs(2))
+        .await
+        .unwrap();
+    let reply = replies.recv_async().await.unwrap();
+    let err = reply.into_result().expect_err("an error reply");
+    let err: ErrorReply = decode(&err.payload().to_bytes()).unwrap();
+    assert_eq!(err.code, dreamfly_proto::ErrorCode::BadRequest);
+
+    // Kill cloud A after step 8; cloud B connects a little later.
+    let steps = Arc::new(AtomicU32::new(0));
+    let watcher = {
+        let steps = steps.clone();
+        let endpoint = endpoint.clone();
+        let svc = service(&e);
+        tokio::spawn(async move {
+            while steps.load(Ordering::SeqCst) < 8 {
+                tokio::time::sleep(Duration::from_millis(5)).await;
+            }
+            cloud_a.close().await.unwrap();
+            let _ = serving_a.await;
+            tokio::time::sleep(Duration::from_millis(600)).await;
+            let cloud_b = open(vec![], vec![endpoint]).await;
+            zenoh_server::serve(cloud_b, "f".into(), svc).await
+        })
+    };
+    let planner = ZenohPlanner { session: edge.clone(), fleet: "f".into() };
+    let mut v = SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), 128);
+    let mut tel: Vec<Telemetry> = Vec::new();
+    let report = fly(&planner, &mut v, &mission, &cfg, &mut |t: Telemetry| {
+        steps.store(t.step, Ordering::SeqCst);
+        tel.push(t);
+    })
+    .await
+    .unwrap();
+    watcher.abort();
+
+    assert!(!report.fallbacks.is_empty(), "the edge hovered while no cloud was up");
+    for f in &report.fallbacks {
+        assert!(f.hover_issued_after <= Duration::from_millis(400 + 50), "hover after {:?}", f.hover_issued_after);
+    }
+    assert_eq!(report.end, EndReason::ActionStop);
+    assert_eq!(report.poses, reference.poses, "same flight");
+    let (a, b) = (report.last_reply.unwrap(), reference.last_reply.unwrap());
+    assert_eq!(a.memory, b.memory, "memory slots after takeover equal the uninterrupted run's");
+    assert_eq!(a.memory_snapshot, b.memory_snapshot);
+    assert!(a.memory.iter().any(|s| s.valid), "the memory did hold something");
+    assert!(tel.iter().any(|t| t.status == dreamfly_proto::FlightStatus::HoverFallback));
+}
