@@ -4,6 +4,7 @@
 //! parsing and printing here, the work in `dreamfly-sim` (and, as they land, the edge, cloud
 //! and console crates).
 
+mod bench_zenoh;
 mod cloud_cmd;
 mod config;
 mod datagen;
@@ -32,6 +33,8 @@ enum Command {
     Cloud(cloud_cmd::CloudArgs),
     /// One simulated UAV flying a benchmark route against the cloud over Zenoh.
     Edge(edge_cmd::EdgeArgs),
+    /// What Zenoh adds to a plan request on loopback, against the same planner in-process.
+    BenchZenoh(bench_zenoh::BenchZenohArgs),
     /// The built-in simulator: render, map, fly the expert, benchmark.
     #[command(subcommand)]
     Sim(sim_cmd::SimCommand),
@@ -58,6 +61,7 @@ fn main() {
     let result: Result<()> = match cli.command {
         Command::Demo(a) => demo::run(a),
         Command::Cloud(a) => cloud_cmd::run(a),
+        Command::BenchZenoh(a) => bench_zenoh::run(a),
         Command::Edge(a) => edge_cmd::run(a),
         Command::Sim(c) => sim_cmd::run(c),
         Command::Datagen(a) => datagen::run(a),

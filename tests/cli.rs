@@ -162,3 +162,16 @@ fn shipped_router_loads_and_the_memory_keeps_landmarks() {
     assert!(o.status.success(), "{t}");
     assert!(t.contains("goal landmark in a valid slot"), "{t}");
 }
+
+#[test]
+fn bench_zenoh_reports_the_added_latency() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string();
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/router");
+    let dir = tempfile::tempdir().unwrap();
+    let o = dreamfly(
+        &["bench-zenoh", "--requests", "10", "--port", &port, "--router", models.to_str().unwrap()],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("added by zenoh: median"), "{t}");
+}

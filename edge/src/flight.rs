@@ -8,13 +8,14 @@
 
 use crate::vehicle::{Vehicle, VehicleError};
 use dreamfly_proto::codec::Validate;
+use dreamfly_proto::now_us;
 use dreamfly_proto::planner::check_reply;
 use dreamfly_proto::{
     Action, FlightStatus, PROTOCOL_VERSION, PlanError, PlanReply, PlanRequest, Planner, Pose, Telemetry, Termination,
 };
 use dreamfly_sim::metrics::{EndReason, Trajectory};
 use serde::{Deserialize, Serialize};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -95,10 +96,6 @@ impl FlightReport {
 pub enum FlightError {
     #[error(transparent)]
     Vehicle(#[from] VehicleError),
-}
-
-fn now_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
 }
 
 /// Asks the planner for one decision within the deadline and checks the reply answers it.

@@ -15,6 +15,11 @@ use serde_bytes::ByteBuf;
 /// Bumped on any incompatible change; a receiver refuses other versions.
 pub const PROTOCOL_VERSION: u16 = 1;
 
+/// Now, in microseconds since the Unix epoch: the unit of every `*_us` field.
+pub fn now_us() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
+}
+
 /// Longest instruction accepted (bytes of UTF-8). OpenFly's longest are ~2 KB.
 pub const MAX_INSTRUCTION_BYTES: usize = 16 * 1024;
 /// Longest action chunk a reply may carry.

@@ -7,12 +7,13 @@
 
 use crate::memory::causal::{CausalMemory, MemoryConfig, Observation, SnapshotError};
 use crate::memory::{MemoryView, Router};
+use dreamfly_proto::now_us;
 use dreamfly_proto::{
     Action, DecisionEvent, ErrorCode, ErrorReply, PROTOCOL_VERSION, PlanReply, PlanRequest, Termination, Timing, decode,
 };
 use serde_bytes::ByteBuf;
 use std::sync::Arc;
-use std::time::{Instant, SystemTime, UNIX_EPOCH};
+use std::time::Instant;
 
 /// What a policy decides at step t from M_<t (and the request's observation and instruction).
 #[derive(Debug, Clone, PartialEq)]
@@ -37,10 +38,6 @@ pub struct PlanService {
     pub dim: usize,
     /// Decisions per episode; a request at this step is answered with `step_limit`.
     pub max_steps: u32,
-}
-
-fn now_us() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
 }
 
 fn refuse(code: ErrorCode, message: impl Into<String>) -> ErrorReply {
