@@ -7,7 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use dreamfly_proto::Action;
 use dreamfly_sim::city::City;
-use dreamfly_sim::dataset::{self, Envs, FrameSource};
+use dreamfly_sim::dataset::{self, Envs};
 use dreamfly_sim::dynamics::Limits;
 use dreamfly_sim::metrics::Summary;
 use dreamfly_sim::route;
@@ -157,7 +157,7 @@ pub fn check(a: CheckArgs) -> Result<()> {
         return Ok(());
     }
     let envs = dataset::load_envs(&envs_file)?;
-    let FrameSource::Render { cities } = FrameSource::render(&envs) else { unreachable!("render source") };
+    let cities: BTreeMap<String, City> = envs.iter().map(|(k, spec)| (k.clone(), City::generate(*spec))).collect();
     println!("expert replay: {}", replay(&cities, &episodes)?.row());
     Ok(())
 }

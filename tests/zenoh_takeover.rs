@@ -85,6 +85,19 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
     let serving_a = tokio::spawn(zenoh_server::serve(cloud_a.clone(), "f".into(), service(&e)));
     tokio::time::sleep(Duration::from_millis(500)).await;
 
+    // The instance is visible by its liveliness token.
+    let live = edge
+        .liveliness()
+        .get(dreamfly_proto::keys::cloud_liveliness_all("f").unwrap())
+        .timeout(Duration::from_secs(2))
+        .await
+        .unwrap();
+    let mut tokens = 0;
+    while let Ok(r) = live.recv_async().await {
+        tokens += r.result().is_ok() as usize;
+    }
+    assert_eq!(tokens, 1, "one live cloud instance");
+
     // A garbage payload on `plan`: an error reply, and the cloud keeps serving.
     let replies = edge
         .get("dreamfly/f/uav7/plan")

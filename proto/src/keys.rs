@@ -117,6 +117,20 @@ pub fn fleet_topic(fleet: &str, topic: Topic) -> Result<String, KeyError> {
     Ok(format!("{ROOT}/{fleet}/*/{topic}"))
 }
 
+/// `dreamfly/<fleet>/_cloud/<instance>`: the liveliness token of one cloud instance (the
+/// `_cloud` chunk cannot clash with a UAV topic key, which has four chunks).
+pub fn cloud_liveliness(fleet: &str, instance: &str) -> Result<String, KeyError> {
+    validate_name(fleet)?;
+    validate_name(instance)?;
+    Ok(format!("{ROOT}/{fleet}/_cloud/{instance}"))
+}
+
+/// `dreamfly/<fleet>/_cloud/*`: every live cloud instance of a fleet.
+pub fn cloud_liveliness_all(fleet: &str) -> Result<String, KeyError> {
+    validate_name(fleet)?;
+    Ok(format!("{ROOT}/{fleet}/_cloud/*"))
+}
+
 /// `dreamfly/<fleet>/**`: everything in a fleet (the console's subscription).
 pub fn fleet_all(fleet: &str) -> Result<String, KeyError> {
     validate_name(fleet)?;

@@ -20,11 +20,15 @@ pub enum ServeError {
     Zenoh(String),
 }
 
-/// Serves until the session closes.
+/// Serves until the session closes, holding a liveliness token
+/// `dreamfly/<fleet>/_cloud/<session id>` for as long as it does.
 pub async fn serve(session: Session, fleet: String, service: Arc<PlanService>) -> Result<(), ServeError> {
     let key = keys::fleet_topic(&fleet, Topic::Plan)?;
-    let queryable = session.declare_queryable(&key).await.map_err(|e| ServeError::Zenoh(e.to_string()))?;
-    tracing::info!(%key, "serving plans");
+    let zerr = |e: zenoh::Error| ServeError::Zenoh(e.to_string());
+    let alive = keys::cloud_liveliness(&fleet, &session.zid().to_string())?;
+    let _token = session.liveliness().declare_token(&alive).await.map_err(zerr)?;
+    let queryable = session.declare_queryable(&key).await.map_err(zerr)?;
+    tracing::info!(%key, %alive, "serving plans");
     while let Ok(query) = queryable.recv_async().await {
         let (session, service) = (session.clone(), service.clone());
         tokio::spawn(async move { answer(session, service, query).await });
