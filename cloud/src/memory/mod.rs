@@ -14,6 +14,8 @@ pub mod prefix;
 pub mod router;
 pub mod router_train;
 pub mod slots;
+#[cfg(test)]
+pub(crate) mod test_router;
 pub mod tracks;
 
 pub use causal::{CausalMemory, MemoryConfig, MemoryView, Observation, SlotTensor};

@@ -40,37 +40,7 @@ pub fn prefix_memories(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::memory::router::{EncodedInstruction, RouterOutput, propose_regions};
-
-    /// A test double: relevance and features read straight off the pixels, so that frames
-    /// with a bright patch yield a candidate there.
-    struct PixelRouter;
-
-    impl Router for PixelRouter {
-        fn encode_instruction(&self, instruction: &str) -> Result<EncodedInstruction, RouterError> {
-            if instruction.trim().is_empty() {
-                return Err(RouterError::EmptyInstruction);
-            }
-            Ok(EncodedInstruction { windows: 1, dim: 2, embeddings: vec![1.0, 0.0] })
-        }
-        fn route(
-            &self,
-            rgb: &[u8],
-            width: u32,
-            height: u32,
-            _: &EncodedInstruction,
-        ) -> Result<RouterOutput, RouterError> {
-            if (width, height) != (4, 4) {
-                return Err(RouterError::WrongSize { got: (width, height), want: 4 });
-            }
-            let relevance: Vec<f32> = (0..16).map(|k| rgb[k * 3] as f32 / 255.0).collect();
-            let features = (0..16).flat_map(|k| if rgb[k * 3 + 1] > 128 { [1.0, 0.0] } else { [0.0, 1.0] }).collect();
-            Ok(RouterOutput { grid: 4, dim: 2, features, regions: propose_regions(&relevance, 4, 0.5), relevance })
-        }
-        fn image_size(&self) -> u32 {
-            4
-        }
-    }
+    use crate::memory::test_router::PixelRouter;
 
     #[test]
     fn prefix_memories_equal_the_online_run() {

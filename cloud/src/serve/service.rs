@@ -36,7 +36,7 @@ pub struct PlanService {
     pub policy: Arc<dyn DecisionPolicy>,
     /// Router feature size (the memory's slot width).
     pub dim: usize,
-    /// Decisions per episode; a request at this step is answered with `step_limit`.
+    /// Decisions per episode; a request at or past this step is answered with `step_limit`.
     pub max_steps: u32,
 }
 
@@ -88,10 +88,17 @@ impl PlanService {
         });
         let t3 = Instant::now();
         let mut decision = decision;
-        if req.step + 1 >= self.max_steps && decision.termination == Termination::None {
+        let Some(&first) = decision.chunk.first() else {
+            return Err(refuse(
+                ErrorCode::Internal,
+                format!("policy {} returned an empty chunk", self.policy.model_id()),
+            ));
+        };
+        // OpenFly's limit counts executed decisions: steps 0..max_steps execute, later ones stop.
+        if req.step >= self.max_steps && decision.termination == Termination::None {
             decision.termination = Termination::StepLimit;
         }
-        let action = if decision.termination == Termination::None { decision.chunk[0] } else { Action::Stop };
+        let action = if decision.termination == Termination::None { first } else { Action::Stop };
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f32() * 1e3;
         let timing = Timing {
             queue_ms: 0.0,
@@ -149,5 +156,85 @@ impl dreamfly_proto::Planner for LocalPlanner {
             .handle(&req)
             .map(|(reply, _)| reply)
             .map_err(|e| dreamfly_proto::PlanError::Rejected { code: e.code, message: e.message })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::memory::test_router::PixelRouter;
+    use crate::serve::baseline::RandomBaseline;
+    use dreamfly_proto::{ImageEncoding, ImagePayload, Pose, encode};
+
+    struct Empty;
+    impl DecisionPolicy for Empty {
+        fn model_id(&self) -> String {
+            "empty".into()
+        }
+        fn decide(&self, _: MemoryView<'_>, _: &PlanRequest) -> Decision {
+            Decision { chunk: vec![], p_stop: 0.0, threshold: 1.0, termination: Termination::None }
+        }
+    }
+
+    fn service(policy: Arc<dyn DecisionPolicy>) -> PlanService {
+        PlanService { router: Arc::new(PixelRouter), memory: MemoryConfig::default(), policy, dim: 2, max_steps: 3 }
+    }
+
+    fn request(step: u32, snapshot: Option<ByteBuf>) -> PlanRequest {
+        let mut px = vec![10u8; 4 * 4 * 3];
+        px[5 * 3] = 250;
+        PlanRequest {
+            version: PROTOCOL_VERSION,
+            uav: "u".into(),
+            episode: "e".into(),
+            step,
+            instruction: "go to the bright thing".into(),
+            image: ImagePayload::encode(ImageEncoding::Png, 4, 4, &px).unwrap(),
+            pose: Pose::default(),
+            deadline_ms: 500,
+            sent_at_us: 0,
+            memory_snapshot: snapshot,
+        }
+    }
+
+    #[test]
+    fn snapshots_chain_and_out_of_order_is_refused() {
+        let svc = service(Arc::new(RandomBaseline { k: 4, seed: 1 }));
+        let (r0, ev) = svc.handle(&request(0, None)).unwrap();
+        assert_eq!((r0.chunk.len(), ev.step, r0.timing.batch_size), (4, 0, 1));
+        let (r1, _) = svc.handle(&request(1, r0.memory_snapshot.clone())).unwrap();
+        assert_eq!(r1.step, 1);
+        // Replaying step 0's snapshot at step 2, or skipping the snapshot, is out of order.
+        assert_eq!(svc.handle(&request(2, r0.memory_snapshot.clone())).unwrap_err().code, ErrorCode::OutOfOrder);
+        assert_eq!(svc.handle(&request(1, None)).unwrap_err().code, ErrorCode::OutOfOrder);
+        assert_eq!(
+            svc.handle(&request(1, Some(ByteBuf::from(vec![1, 2, 3])))).unwrap_err().code,
+            ErrorCode::OutOfOrder
+        );
+    }
+
+    #[test]
+    fn bad_payloads_and_empty_chunks_are_error_replies() {
+        let svc = service(Arc::new(RandomBaseline { k: 4, seed: 1 }));
+        assert_eq!(svc.handle_bytes(b"\x00garbage").unwrap_err().code, ErrorCode::BadRequest);
+        let mut wrong = request(0, None);
+        wrong.image = ImagePayload::encode(ImageEncoding::Png, 8, 8, &[0u8; 8 * 8 * 3]).unwrap();
+        assert_eq!(svc.handle_bytes(&encode(&wrong).unwrap()).unwrap_err().code, ErrorCode::BadRequest);
+        let empty = service(Arc::new(Empty));
+        assert_eq!(empty.handle(&request(0, None)).unwrap_err().code, ErrorCode::Internal);
+    }
+
+    #[test]
+    fn requests_past_the_step_limit_stop() {
+        let svc = service(Arc::new(RandomBaseline { k: 4, seed: 1 }));
+        let mut snap = None;
+        let mut last = None;
+        for step in 0..4 {
+            let (r, _) = svc.handle(&request(step, snap.clone())).unwrap();
+            snap = r.memory_snapshot.clone();
+            last = Some(r);
+        }
+        let last = last.unwrap();
+        assert_eq!((last.termination, last.action), (Termination::StepLimit, Action::Stop));
     }
 }
