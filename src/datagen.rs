@@ -157,7 +157,7 @@ pub fn check(a: CheckArgs) -> Result<()> {
         return Ok(());
     }
     let envs = dataset::load_envs(&envs_file)?;
-    let cities: BTreeMap<String, City> = envs.iter().map(|(k, spec)| (k.clone(), City::generate(*spec))).collect();
+    let cities = dataset::cities(&envs);
     println!("expert replay: {}", replay(&cities, &episodes)?.row());
     Ok(())
 }

@@ -5,6 +5,7 @@ use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig, MemoryView};
 use dreamfly_cloud::serve::service::{Decision, DecisionPolicy, LocalPlanner, PlanService};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
+use dreamfly_edge::replay::replay_chunk;
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
 use dreamfly_proto::transport::ZenohSettings;
@@ -26,8 +27,7 @@ impl DecisionPolicy for Expert {
         "test-expert".into()
     }
     fn decide(&self, _: MemoryView<'_>, req: &PlanRequest) -> Decision {
-        let i = req.step as usize;
-        let chunk: Vec<Action> = (i..i + 4).map(|k| self.0.get(k).copied().unwrap_or(Action::Stop)).collect();
+        let chunk = replay_chunk(&self.0, req.step, 4);
         let termination = if chunk[0] == Action::Stop { Termination::ActionStop } else { Termination::None };
         Decision { chunk, p_stop: 0.0, threshold: 0.5, termination }
     }

@@ -8,6 +8,12 @@ use dreamfly_proto::{Action, PROTOCOL_VERSION, PlanError, PlanReply, PlanRequest
 use std::sync::Mutex;
 use std::time::Duration;
 
+/// The K-step chunk a replay plans at `step`: the recorded actions from there, padded with Stop.
+pub fn replay_chunk(actions: &[Action], step: u32, k: usize) -> Vec<Action> {
+    let i = step as usize;
+    (i..i + k.max(1)).map(|j| actions.get(j).copied().unwrap_or(Action::Stop)).collect()
+}
+
 pub struct ReplayPlanner {
     actions: Vec<Action>,
     /// Per call: how long to wait before answering (the last value repeats).
@@ -41,8 +47,7 @@ impl Planner for ReplayPlanner {
         if !delay.is_zero() {
             tokio::time::sleep(delay).await;
         }
-        let i = req.step as usize;
-        let chunk: Vec<Action> = (i..i + 4).map(|k| self.actions.get(k).copied().unwrap_or(Action::Stop)).collect();
+        let chunk = replay_chunk(&self.actions, req.step, 4);
         let action = chunk[0];
         Ok(PlanReply {
             version: PROTOCOL_VERSION,

@@ -192,6 +192,11 @@ pub fn load_envs(file: &Path) -> Result<Envs, DatasetError> {
     })
 }
 
+/// Every city of a simulator dataset, by environment name.
+pub fn cities(envs: &Envs) -> BTreeMap<String, City> {
+    envs.iter().map(|(k, spec)| (k.clone(), City::generate(*spec))).collect()
+}
+
 /// Where an episode's frames come from.
 pub enum FrameSource {
     /// Re-render from the city (simulator data).
@@ -202,7 +207,7 @@ pub enum FrameSource {
 
 impl FrameSource {
     pub fn render(envs: &Envs) -> Self {
-        FrameSource::Render { cities: envs.iter().map(|(k, spec)| (k.clone(), City::generate(*spec))).collect() }
+        FrameSource::Render { cities: cities(envs) }
     }
 
     /// Frame `i` of an episode as RGB8, `width`×`height` (files must already be that size).

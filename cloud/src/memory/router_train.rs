@@ -81,7 +81,8 @@ struct Frame {
     /// Per landmark (env-qualified key) in view: its share of each cell.
     shares: BTreeMap<(usize, u32), Vec<f32>>,
     env: usize,
-    instruction: String,
+    /// Index of the episode it was rendered from.
+    episode: usize,
 }
 
 fn cell_shares(instance: &[u32], size: usize, grid: usize, city: &City) -> BTreeMap<u32, Vec<f32>> {
@@ -102,7 +103,7 @@ fn frames_for(cities: &[City], episodes: &[Episode], cfg: &TrainConfig, model: &
     let env_of: BTreeMap<String, usize> =
         cities.iter().enumerate().map(|(i, c)| (splits::env_name(&c.spec), i)).collect();
     let mut out = Vec::new();
-    for e in episodes {
+    for (episode, e) in episodes.iter().enumerate() {
         let Some(&env) = env_of.get(&e.env) else { continue };
         for pose in e.poses.iter().step_by(cfg.frame_every.max(1)) {
             let f = render(
@@ -114,7 +115,7 @@ fn frames_for(cities: &[City], episodes: &[Episode], cfg: &TrainConfig, model: &
                 .filter(|(_, s)| s.iter().any(|v| *v >= POSITIVE_SHARE))
                 .map(|(id, s)| ((env, id), s))
                 .collect();
-            out.push(Frame { rgb: f.rgb, shares, env, instruction: e.instruction.clone() });
+            out.push(Frame { rgb: f.rgb, shares, env, episode });
         }
     }
     out
@@ -232,8 +233,8 @@ pub fn train(
                 }
             }
             // Windows of the route's own instruction, labelled by the landmarks they name.
-            let words: Vec<String> = text::words(&f.instruction).collect();
-            let ids = vocab.encode(&f.instruction);
+            let words: Vec<String> = text::words(&eps[f.episode].instruction).collect();
+            let ids = vocab.encode(&eps[f.episode].instruction);
             let spans = text::windows(&ids, model_cfg.window, model_cfg.stride);
             let mut naming = Vec::new();
             let mut background = Vec::new();
@@ -336,15 +337,20 @@ pub fn evaluate(
             phrase.add(&router.route(&f.rgb, size, size, &instr)?.relevance, share);
         }
     }
-    for e in &eps {
-        let Some(env) = cities.iter().position(|c| splits::env_name(&c.spec) == e.env) else { continue };
-        let Some(goal) = cities[env].nearest_landmark(e.goal()) else { continue };
-        let instr = router.encode_instruction(&e.instruction)?;
-        let mine = frames_for(&cities[env..=env], std::slice::from_ref(e), cfg, &model_cfg);
-        for f in &mine {
-            if let Some(share) = f.shares.get(&(0, goal.instance)) {
-                whole.add(&router.route(&f.rgb, size, size, &instr)?.relevance, share);
-            }
+    // Each route's whole instruction, encoded once, and its goal landmark.
+    let queries: Vec<Option<(super::router::EncodedInstruction, u32)>> = eps
+        .iter()
+        .map(|e| {
+            let env = cities.iter().position(|c| splits::env_name(&c.spec) == e.env)?;
+            let goal = cities[env].nearest_landmark(e.goal())?;
+            Some(router.encode_instruction(&e.instruction).map(|i| (i, goal.instance)))
+        })
+        .map(Option::transpose)
+        .collect::<Result<_, _>>()?;
+    for f in &frames {
+        let Some((instr, goal)) = &queries[f.episode] else { continue };
+        if let Some(share) = f.shares.get(&(f.env, *goal)) {
+            whole.add(&router.route(&f.rgb, size, size, instr)?.relevance, share);
         }
     }
     Ok(RouterEval {
