@@ -8,7 +8,8 @@
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
-use dreamfly_cloud::serve::baseline::RandomBaseline;
+use dreamfly_cloud::serve::baseline::SamplingBaseline;
+use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::service::{LocalPlanner, PlanService};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
@@ -44,7 +45,7 @@ pub fn run(a: BenchZenohArgs) -> Result<()> {
     let service = Arc::new(PlanService {
         router: Arc::new(router),
         memory: MemoryConfig::default(),
-        policy: Arc::new(RandomBaseline { k: 4, seed: 0 }),
+        policy: Arc::new(SamplingBaseline::random(4, 0)),
         dim,
         max_steps: 100,
     });
@@ -72,7 +73,9 @@ pub fn run(a: BenchZenohArgs) -> Result<()> {
         };
         let edge = open(vec![endpoint.clone()], vec![]).await?;
         let cloud = open(vec![], vec![endpoint.clone()]).await?;
-        tokio::spawn(zenoh_server::serve(cloud.clone(), "bench".into(), service.clone()));
+        // One UAV: no batching, so the comparison is the transport alone.
+        let batcher = Batcher::spawn(service.clone(), BatchConfig { max_batch: 1, max_wait_ms: 0.0 });
+        tokio::spawn(zenoh_server::serve(cloud.clone(), "bench".into(), batcher));
         tokio::time::sleep(Duration::from_millis(500)).await;
         let local = LocalPlanner(service);
         let remote = ZenohPlanner { session: edge.clone(), fleet: "bench".into() };

@@ -4,8 +4,10 @@ use crate::config;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
-use dreamfly_cloud::serve::baseline::RandomBaseline;
-use dreamfly_cloud::serve::service::PlanService;
+use dreamfly_cloud::policy::DreamFlyPlanner;
+use dreamfly_cloud::serve::baseline::SamplingBaseline;
+use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_proto::transport::ZenohSettings;
 use serde::Deserialize;
@@ -19,9 +21,14 @@ pub const CLOUD_DEFAULT: &str = include_str!("../config/cloud.toml");
 struct CloudConfig {
     fleet: String,
     router: PathBuf,
+    /// "dreamfly" (the checkpoint in `checkpoint`) or "random".
     policy: String,
+    checkpoint: PathBuf,
+    /// Chunk length of the random baseline (the DreamFly checkpoint has its own K).
     chunk: usize,
     max_steps: u32,
+    #[serde(default)]
+    batch: BatchConfig,
     #[serde(default)]
     memory: MemoryConfig,
     zenoh: ZenohSettings,
@@ -36,26 +43,27 @@ pub struct CloudArgs {
 
 pub fn run(a: CloudArgs) -> Result<()> {
     let cfg: CloudConfig = config::load(a.config.as_deref(), CLOUD_DEFAULT, "config/cloud.toml (embedded)")?;
-    if cfg.policy != "random" {
-        bail!("policy {:?}: only \"random\" exists until the DreamFly policy lands", cfg.policy);
-    }
     let router =
         DualEncoderRouter::load(&cfg.router).map_err(|e| anyhow!("{e} (train it with `dreamfly train router`)"))?;
     let dim = router.model().cfg.dim;
-    let service = Arc::new(PlanService {
-        router: Arc::new(router),
-        memory: cfg.memory,
-        policy: Arc::new(RandomBaseline { k: cfg.chunk, seed: 0 }),
-        dim,
-        max_steps: cfg.max_steps,
-    });
+    let policy: Arc<dyn DecisionPolicy> = match cfg.policy.as_str() {
+        "random" => Arc::new(SamplingBaseline::random(cfg.chunk, 0)),
+        "dreamfly" => Arc::new(
+            DreamFlyPlanner::load(&cfg.checkpoint, router.vocab().clone())
+                .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?,
+        ),
+        other => bail!("policy {other:?}: expected \"dreamfly\" or \"random\""),
+    };
+    let service =
+        Arc::new(PlanService { router: Arc::new(router), memory: cfg.memory, policy, dim, max_steps: cfg.max_steps });
+    let batcher = Batcher::spawn(service.clone(), cfg.batch);
     let zcfg = cfg.zenoh.to_config()?;
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     runtime.block_on(async {
         let session = zenoh::open(zcfg).await.map_err(|e| anyhow!("zenoh: {e}"))?;
         println!("cloud serving dreamfly/{}/*/plan ({}), Ctrl-C to stop", cfg.fleet, service.policy.model_id());
         tokio::select! {
-            r = zenoh_server::serve(session.clone(), cfg.fleet.clone(), service) => r.map_err(|e| anyhow!("{e}"))?,
+            r = zenoh_server::serve(session.clone(), cfg.fleet.clone(), batcher) => r.map_err(|e| anyhow!("{e}"))?,
             _ = tokio::signal::ctrl_c() => println!("shutting down"),
         }
         session.close().await.map_err(|e| anyhow!("zenoh close: {e}"))
@@ -69,7 +77,8 @@ mod tests {
     #[test]
     fn embedded_config_parses_and_bad_keys_are_named() {
         let c: CloudConfig = config::parse(CLOUD_DEFAULT, "cloud.toml").unwrap();
-        assert_eq!((c.fleet.as_str(), c.policy.as_str(), c.chunk), ("fleet0", "random", 4));
+        assert_eq!((c.fleet.as_str(), c.policy.as_str(), c.chunk), ("fleet0", "dreamfly", 4));
+        assert_eq!(c.batch.max_batch, 16);
         assert!(c.zenoh.to_config().is_ok());
         let bad = CLOUD_DEFAULT.replace("mode = \"peer\"", "mode = \"router-ish\"");
         let c: CloudConfig = config::parse(&bad, "cloud.toml").unwrap();

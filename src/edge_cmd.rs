@@ -3,10 +3,10 @@
 use crate::config;
 use anyhow::{Context, Result, anyhow};
 use clap::Args;
-use dreamfly_edge::flight::{FlightConfig, Mission, fly};
+use dreamfly_edge::flight::{FlightConfig, Mission};
 use dreamfly_edge::sim_vehicle::SimVehicle;
-use dreamfly_edge::zenoh_planner::ZenohPlanner;
-use dreamfly_proto::keys::{Topic, UavKey};
+use dreamfly_edge::zenoh_edge::fly_over_zenoh;
+use dreamfly_proto::keys::UavKey;
 use dreamfly_proto::transport::ZenohSettings;
 use dreamfly_sim::city::{City, CitySpec, Style};
 use dreamfly_sim::render::POLICY_RESOLUTION;
@@ -51,7 +51,7 @@ pub fn run(a: EdgeArgs) -> Result<()> {
     if let Some(u) = a.uav {
         cfg.uav = u;
     }
-    let key = UavKey::new(&cfg.fleet, &cfg.uav).map_err(|e| anyhow!("fleet/uav: {e}"))?;
+    UavKey::new(&cfg.fleet, &cfg.uav).map_err(|e| anyhow!("fleet/uav: {e}"))?;
     let r = &cfg.route;
     let spec = SplitSpec {
         name: "edge".into(),
@@ -65,31 +65,20 @@ pub fn run(a: EdgeArgs) -> Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     runtime.block_on(async {
         let session = zenoh::open(zcfg).await.map_err(|e| anyhow!("zenoh: {e}"))?;
-        let planner = ZenohPlanner { session: session.clone(), fleet: cfg.fleet.clone() };
         let mut vehicle = SimVehicle::new(city, episode.start(), episode.pitch_deg(), POLICY_RESOLUTION);
-        let mission = Mission { uav: cfg.uav.clone(), episode: format!("{}-{}", cfg.uav, episode.image_path.replace('/', "_")), instruction: episode.instruction.clone() };
+        let mission = Mission {
+            uav: cfg.uav.clone(),
+            episode: format!("{}-{}", cfg.uav, episode.image_path.replace('/', "_")),
+            instruction: episode.instruction.clone(),
+        };
         println!("{} flying {}: {}", cfg.uav, episode.image_path, episode.instruction);
-        let tel_key = key.key(Topic::Telemetry);
-        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
-        let publisher = {
-            let session = session.clone();
-            tokio::spawn(async move {
-                while let Some(t) = rx.recv().await {
-                    if let Ok(bytes) = dreamfly_proto::encode(&t) {
-                        let _ = session.put(&tel_key, bytes).await;
-                    }
-                }
-            })
-        };
-        let mut publish = move |t| {
-            let _ = tx.send(t);
-        };
         let report = tokio::select! {
-            r = fly(&planner, &mut vehicle, &mission, &cfg.flight, &mut publish) => r?,
-            _ = tokio::signal::ctrl_c() => { println!("interrupted"); return Ok(()) }
+            r = fly_over_zenoh(&session, &cfg.fleet, &mut vehicle, &mission, &cfg.flight) => r?,
+            _ = tokio::signal::ctrl_c() => {
+                println!("interrupted");
+                return session.close().await.map_err(|e| anyhow!("zenoh close: {e}"));
+            }
         };
-        drop(publish); // closes the channel, so the publisher drains and ends
-        let _ = publisher.await;
         let m = report.trajectory(episode.goal()).metrics();
         println!(
             "{}: {:?} after {} decisions, {} requests, {} hover fallbacks; NE {:.1} m, success {}, SPL {:.3}, collisions {}",

@@ -4,13 +4,17 @@
 //! parsing and printing here, the work in `dreamfly-sim` (and, as they land, the edge, cloud
 //! and console crates).
 
+mod bench_policy;
 mod bench_zenoh;
 mod cloud_cmd;
 mod config;
 mod datagen;
 mod demo;
 mod edge_cmd;
+mod eval;
 mod memory_cmd;
+mod plots;
+mod policy_data;
 mod progress;
 mod sim_cmd;
 mod train;
@@ -35,6 +39,8 @@ enum Command {
     Edge(edge_cmd::EdgeArgs),
     /// What Zenoh adds to a plan request on loopback, against the same planner in-process.
     BenchZenoh(bench_zenoh::BenchZenohArgs),
+    /// What one DreamFly decision costs: batch 1 latency, forwards, batch-16 throughput.
+    BenchPolicy(bench_policy::BenchPolicyArgs),
     /// The built-in simulator: render, map, fly the expert, benchmark.
     #[command(subcommand)]
     Sim(sim_cmd::SimCommand),
@@ -45,6 +51,8 @@ enum Command {
     /// The causal memory with the shipped router: benchmark, evaluate, draw.
     #[command(subcommand)]
     Memory(memory_cmd::MemoryCommand),
+    /// Closed-loop evaluation on benchmark splits: baselines, checkpoints, ablations.
+    Eval(eval::EvalArgs),
     /// Train a model shipped in models/.
     #[command(subcommand)]
     Train(train::TrainCommand),
@@ -62,11 +70,13 @@ fn main() {
         Command::Demo(a) => demo::run(a),
         Command::Cloud(a) => cloud_cmd::run(a),
         Command::BenchZenoh(a) => bench_zenoh::run(a),
+        Command::BenchPolicy(a) => bench_policy::run(a),
         Command::Edge(a) => edge_cmd::run(a),
         Command::Sim(c) => sim_cmd::run(c),
         Command::Datagen(a) => datagen::run(a),
         Command::Check(a) => datagen::check(a),
         Command::Train(c) => train::run(c),
+        Command::Eval(a) => eval::eval(a),
         Command::Memory(c) => memory_cmd::run(c),
     };
     if let Err(e) = result {

@@ -4,6 +4,8 @@ use crate::progress;
 use anyhow::{Result, anyhow};
 use clap::{Args, Subcommand, ValueEnum};
 use dreamfly_cloud::memory::router_train::{self, TrainConfig};
+use dreamfly_cloud::policy::Config;
+use dreamfly_cloud::policy::train::{PolicyTrainConfig, tiny_model, train_policy};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -11,6 +13,10 @@ use std::time::Instant;
 pub enum TrainCommand {
     /// The memory's router (dual encoder), trained on simulator renders.
     Router(RouterArgs),
+    /// The DreamFly policy with L_act on prefix memories of the train split.
+    Policy(PolicyArgs),
+    /// LiteStop on the frozen policy, then η on the calibration split.
+    Litestop(crate::eval::LiteStopArgs),
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -32,10 +38,73 @@ pub struct RouterArgs {
     out: PathBuf,
 }
 
+#[derive(Args)]
+pub struct PolicyArgs {
+    #[arg(long, value_enum, default_value_t = Preset::Default)]
+    preset: Preset,
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Dataset folder (from `dreamfly datagen`).
+    #[arg(long, default_value = "data")]
+    data: PathBuf,
+    #[arg(long, default_value = "models/router")]
+    router: PathBuf,
+    #[arg(long, default_value = "models/policy")]
+    out: PathBuf,
+    /// Action-chunk length K (1 = the "w/o chunk" ablation).
+    #[arg(long, default_value_t = 4)]
+    k: usize,
+    /// Train without the memory adapter (the "w/o memory" ablation).
+    #[arg(long)]
+    no_memory: bool,
+    /// Continue from the checkpoint in --out.
+    #[arg(long)]
+    resume: bool,
+}
+
 pub fn run(cmd: TrainCommand) -> Result<()> {
     match cmd {
         TrainCommand::Router(a) => router(a),
+        TrainCommand::Policy(a) => policy(a),
+        TrainCommand::Litestop(a) => crate::eval::litestop(a),
     }
+}
+
+fn policy(a: PolicyArgs) -> Result<()> {
+    let router = crate::policy_data::router(&a.router)?;
+    let words = router.vocab().len();
+    let (mut model, mut tc) = match a.preset {
+        Preset::Default => (Config::default_for_vocab(words), PolicyTrainConfig::default_preset()),
+        Preset::Tiny => (tiny_model(words), PolicyTrainConfig::tiny_preset()),
+    };
+    model.k = a.k;
+    model.memory = !a.no_memory;
+    if let Some(s) = a.steps {
+        tc.steps = s;
+    }
+    model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
+    let cache = crate::policy_data::step_cache(&a.data, "train", &a.router, &model)?;
+    let bar = progress::bar(tc.steps as u64, "policy");
+    let t = Instant::now();
+    let mut ema = None::<f32>;
+    let meta = train_policy(&cache, &model, &tc, router.vocab().fingerprint(), &a.out, a.resume, &mut |p| {
+        let e = ema.map_or(p.loss, |e| 0.98 * e + 0.02 * p.loss);
+        ema = Some(e);
+        bar.set_position(p.step as u64);
+        bar.set_message(format!("L_act {e:.3} {:.0}/s", p.samples_per_s));
+    })
+    .map_err(|e| anyhow!("training the policy: {e}"))?;
+    bar.finish();
+    crate::plots::loss_curve(&meta.losses, "L_act", &a.out.join("policy_loss.png"))?;
+    println!(
+        "policy trained to step {} in {:.0} s ({:.0} s in total) -> {}\nfinal L_act {:.4}",
+        meta.step,
+        t.elapsed().as_secs_f64(),
+        meta.seconds,
+        a.out.display(),
+        meta.losses.last().map_or(f32::NAN, |l| l.1)
+    );
+    Ok(())
 }
 
 fn router(a: RouterArgs) -> Result<()> {

@@ -119,17 +119,78 @@ fn bad_config_names_file_and_key() {
     assert!(!o.status.success() && t.contains("bad.toml") && t.contains("routes"), "{t}");
 }
 
+fn repo(path: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(path).display().to_string()
+}
+
+fn free_port() -> String {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string()
+}
+
 #[test]
-fn demo_says_the_planner_is_not_trained_and_flies_the_expert() {
+fn demo_flies_three_uavs_over_zenoh_with_the_shipped_policy() {
     let dir = tempfile::tempdir().unwrap();
-    let o = dreamfly(&["demo", "--out-dir", "demo"], dir.path());
+    let (model, router, port) = (repo("models/policy"), repo("models/router"), free_port());
+    let o =
+        dreamfly(&["demo", "--out-dir", "demo", "--model", &model, "--router", &router, "--port", &port], dir.path());
     let t = text(&o);
     assert!(o.status.success(), "{t}");
-    assert!(t.contains("planner not trained yet") && t.contains("SR 1.000"), "{t}");
-    assert!(t.contains("0 hover fallbacks") && t.contains("collisions   0"), "{t}");
+    assert!(t.contains("DreamFly over Zenoh, 3 UAVs") && t.contains("SR") && t.contains("dreamfly@"), "{t}");
     for uav in ["uav0", "uav1", "uav2"] {
         assert!(dir.path().join("demo").join(uav).join("map.png").exists(), "{uav}");
+        assert!(t.contains(&format!("== {uav}")), "{t}");
     }
+}
+
+#[test]
+fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+    let router = repo("models/router");
+    let o = dreamfly(&["datagen", "--config", "tiny.toml", "--out", "data"], dir.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let o = dreamfly(&["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p"], dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("policy trained to step 20"), "{t}");
+    for f in ["policy.safetensors", "policy.json", "policy_loss.png"] {
+        assert!(dir.path().join("p").join(f).exists(), "{f}");
+    }
+    // Resuming a finished run trains nothing more and keeps the step.
+    let o =
+        dreamfly(&["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p", "--resume"], dir.path());
+    assert!(o.status.success() && text(&o).contains("step 20"), "{}", text(&o));
+    let o = dreamfly(
+        &["train", "litestop", "--preset", "tiny", "--router", &router, "--model", "p", "--parallel", "4"],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("η 0.50") && t.contains("η 0.80") && t.contains("chose η"), "{t}");
+    let o = dreamfly(
+        &[
+            "eval",
+            "--router",
+            &router,
+            "--splits",
+            "calibration",
+            "--method",
+            "random=random",
+            "--method",
+            "tiny=p",
+            "--method",
+            "tiny-nols=p:no-litestop",
+            "--figures",
+            "fig",
+        ],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("| random | calibration | 6 |") && t.contains("| tiny-nols | calibration |"), "{t}");
+    assert!(dir.path().join("fig/sr_by_distance_calibration.png").exists());
+    assert!(dir.path().join("fig/baselines_by_start_calibration.png").exists());
+    // A bad method spec is a clear error.
+    let o = dreamfly(&["eval", "--router", &router, "--method", "x=p:fast"], dir.path());
+    assert!(!o.status.success() && text(&o).contains("fast"), "{}", text(&o));
 }
 
 #[test]

@@ -1,15 +1,16 @@
 //! Edge and cloud over real Zenoh sessions on loopback: a flight, a cloud killed mid-episode,
 //! a second cloud taking over with the memory intact, and a garbage payload on `plan`.
 
-use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig, MemoryView};
-use dreamfly_cloud::serve::service::{Decision, DecisionPolicy, LocalPlanner, PlanService};
+use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
+use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use dreamfly_cloud::serve::service::{Decision, DecisionPolicy, LocalPlanner, PlanService, PolicyInput};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
 use dreamfly_edge::replay::replay_chunk;
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
 use dreamfly_proto::transport::ZenohSettings;
-use dreamfly_proto::{Action, ErrorReply, PlanRequest, Telemetry, Termination, decode};
+use dreamfly_proto::{Action, ErrorReply, Telemetry, Termination, decode};
 use dreamfly_sim::city::{City, CitySpec, Style};
 use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::metrics::EndReason;
@@ -26,10 +27,15 @@ impl DecisionPolicy for Expert {
     fn model_id(&self) -> String {
         "test-expert".into()
     }
-    fn decide(&self, _: MemoryView<'_>, req: &PlanRequest) -> Decision {
-        let chunk = replay_chunk(&self.0, req.step, 4);
-        let termination = if chunk[0] == Action::Stop { Termination::ActionStop } else { Termination::None };
-        Decision { chunk, p_stop: 0.0, threshold: 0.5, termination }
+    fn decide_batch(&self, inputs: &[PolicyInput<'_>]) -> Result<Vec<Decision>, String> {
+        Ok(inputs
+            .iter()
+            .map(|i| {
+                let chunk = replay_chunk(&self.0, i.request.step, 4);
+                let termination = if chunk[0] == Action::Stop { Termination::ActionStop } else { Termination::None };
+                Decision { chunk, p_stop: 0.0, threshold: 0.5, termination, litestop_ms: 0.0 }
+            })
+            .collect())
     }
 }
 
@@ -82,7 +88,11 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let edge = open(vec![endpoint.clone()], vec![]).await;
     let cloud_a = open(vec![], vec![endpoint.clone()]).await;
-    let serving_a = tokio::spawn(zenoh_server::serve(cloud_a.clone(), "f".into(), service(&e)));
+    let serving_a = tokio::spawn(zenoh_server::serve(
+        cloud_a.clone(),
+        "f".into(),
+        Batcher::spawn(service(&e), BatchConfig::default()),
+    ));
     tokio::time::sleep(Duration::from_millis(500)).await;
 
     // The instance is visible by its liveliness token.
@@ -124,7 +134,7 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
             let _ = serving_a.await;
             tokio::time::sleep(Duration::from_millis(600)).await;
             let cloud_b = open(vec![], vec![endpoint]).await;
-            zenoh_server::serve(cloud_b, "f".into(), svc).await
+            zenoh_server::serve(cloud_b, "f".into(), Batcher::spawn(svc, BatchConfig::default())).await
         })
     };
     let planner = ZenohPlanner { session: edge.clone(), fleet: "f".into() };

@@ -1,8 +1,11 @@
 //! DreamFly cloud: the planner side of the system.
 //!
-//! Today it holds the causally aligned memory ([`memory`]) and the shared tokenizer
-//! ([`text`]); the diffusion policy, LiteStop and serving land with their issues.
+//! [`memory`] is the causally aligned memory, [`policy`] the diffusion policy with its
+//! sampler and LiteStop, [`serve`] answers plan requests, [`text`] is the shared tokenizer
+//! and [`rng`] the per-decision seeding.
 
 pub mod memory;
+pub mod policy;
+pub mod rng;
 pub mod serve;
 pub mod text;

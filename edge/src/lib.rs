@@ -10,4 +10,5 @@ pub mod flight;
 pub mod replay;
 pub mod sim_vehicle;
 pub mod vehicle;
+pub mod zenoh_edge;
 pub mod zenoh_planner;

@@ -248,6 +248,21 @@ impl CausalMemory {
         (d, self.write(obs))
     }
 
+    /// Decision t for several episodes at once (one policy forward for many UAVs): every
+    /// `decision` reads its own M_<t, then each O_t is written into its own memory only.
+    pub fn decide_batch<D>(
+        memories: Vec<CausalMemory>,
+        observations: &[Observation<'_>],
+        decision: impl FnOnce(&[MemoryView<'_>]) -> D,
+    ) -> (D, Vec<CausalMemory>) {
+        assert_eq!(memories.len(), observations.len(), "one observation per memory");
+        let d = {
+            let views: Vec<MemoryView> = memories.iter().map(CausalMemory::view).collect();
+            decision(&views)
+        };
+        (d, memories.into_iter().zip(observations).map(|(m, o)| m.write(o)).collect())
+    }
+
     fn write(mut self, obs: &Observation<'_>) -> CausalMemory {
         let t = self.state.step;
         let cfg = &self.cfg;

@@ -5,7 +5,7 @@
 //! deployment path — [`CausalMemory::decide`] — recording what each decision would read.
 
 use super::causal::{CausalMemory, MemoryConfig, Observation, SlotTensor};
-use super::router::{Router, RouterError};
+use super::router::{Router, RouterError, RouterOutput};
 
 /// One recorded RGB8 frame.
 pub struct RecordedFrame<'a> {
@@ -14,24 +14,30 @@ pub struct RecordedFrame<'a> {
     pub height: u32,
 }
 
-/// `out[t]` is M_<t as decision t reads it, for t = 0..frames.len().
+/// Decision t's inputs from the memory side: the router's view of O_t and M_<t.
+pub struct PrefixStep {
+    pub routed: RouterOutput,
+    pub memory: SlotTensor,
+}
+
+/// `out[t]` is what decision t reads, for t = 0..frames.len().
 pub fn prefix_memories(
     router: &dyn Router,
     cfg: &MemoryConfig,
     instruction: &str,
     frames: &[RecordedFrame<'_>],
     dim: usize,
-) -> Result<Vec<SlotTensor>, RouterError> {
+) -> Result<Vec<PrefixStep>, RouterError> {
     let instr = router.encode_instruction(instruction)?;
     let mut mem = CausalMemory::new(cfg.clone(), dim);
     let mut out = Vec::with_capacity(frames.len());
     for f in frames {
         let routed = router.route(f.rgb, f.width, f.height, &instr)?;
-        let (tensor, next) = mem
+        let (memory, next) = mem
             .decide(&Observation { routed: &routed, rgb: f.rgb, width: f.width, height: f.height }, |view| {
                 view.tensor()
             });
-        out.push(tensor);
+        out.push(PrefixStep { routed, memory });
         mem = next;
     }
     Ok(out)
@@ -57,14 +63,15 @@ mod tests {
         let cfg = MemoryConfig::default();
         let prefix = prefix_memories(&PixelRouter, &cfg, "go", &frames, 2).unwrap();
         assert_eq!(prefix.len(), 6);
-        assert!(prefix[0].valid.iter().all(|v| *v == 0.0), "M_<0 is empty");
-        assert!(prefix[5].valid.contains(&1.0), "the bright patches were written");
+        assert!(prefix[0].memory.valid.iter().all(|v| *v == 0.0), "M_<0 is empty");
+        assert!(prefix[5].memory.valid.contains(&1.0), "the bright patches were written");
         // Online, one decision at a time, through the same operator.
         let instr = PixelRouter.encode_instruction("go").unwrap();
         let mut mem = CausalMemory::new(cfg, 2);
         for (t, f) in frames.iter().enumerate() {
-            assert_eq!(mem.view().tensor(), prefix[t], "step {t}");
+            assert_eq!(mem.view().tensor(), prefix[t].memory, "step {t}");
             let routed = PixelRouter.route(f.rgb, 4, 4, &instr).unwrap();
+            assert_eq!(routed, prefix[t].routed);
             mem = mem.decide(&Observation { routed: &routed, rgb: f.rgb, width: 4, height: 4 }, |_| ()).1;
         }
         assert!(prefix_memories(&PixelRouter, &MemoryConfig::default(), " ", &frames, 2).is_err());

@@ -1,32 +1,66 @@
-//! The paper's Random baseline: a uniformly random K-step chunk, seeded per decision.
+//! The paper's stochastic baselines: Random (uniform actions) and Action Sampling (actions
+//! drawn from the training set's empirical distribution), seeded per decision.
 
-use super::service::{Decision, DecisionPolicy};
-use crate::memory::MemoryView;
-use dreamfly_proto::{Action, PlanRequest, Termination};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use super::service::{Decision, DecisionPolicy, PolicyInput};
+use crate::rng::decision_rng;
+use dreamfly_proto::{Action, Termination};
+use rand::Rng;
 
-pub struct RandomBaseline {
+/// Draws each chunk slot from `weights` (uniform for Random).
+pub struct SamplingBaseline {
+    pub name: String,
     pub k: usize,
     pub seed: u64,
+    /// Unnormalised probability of each action id.
+    pub weights: [f64; Action::COUNT],
 }
 
-fn fnv(s: &str, h: u64) -> u64 {
-    s.bytes().fold(h, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
-}
-
-impl DecisionPolicy for RandomBaseline {
-    fn model_id(&self) -> String {
-        "baseline-random".into()
+impl SamplingBaseline {
+    pub fn random(k: usize, seed: u64) -> Self {
+        SamplingBaseline { name: "baseline-random".into(), k, seed, weights: [1.0; Action::COUNT] }
     }
 
-    fn decide(&self, _memory: MemoryView<'_>, req: &PlanRequest) -> Decision {
-        // Same (uav, episode, step) → same chunk: replays and takeovers stay reproducible.
-        let key = fnv(&req.episode, fnv(&req.uav, 0xcbf2_9ce4_8422_2325 ^ self.seed));
-        let mut rng = ChaCha8Rng::seed_from_u64(key);
-        rng.set_stream(req.step as u64);
-        let chunk: Vec<Action> = (0..self.k.max(1)).map(|_| Action::ALL[rng.random_range(0..Action::COUNT)]).collect();
-        let termination = if chunk[0] == Action::Stop { Termination::ActionStop } else { Termination::None };
-        Decision { chunk, p_stop: 0.0, threshold: 1.0, termination }
+    /// Action Sampling: the empirical action distribution of `episodes`' labels.
+    pub fn action_sampling<'a>(k: usize, seed: u64, labels: impl IntoIterator<Item = &'a Action>) -> Self {
+        let mut weights = [0.0; Action::COUNT];
+        for a in labels {
+            weights[a.id() as usize] += 1.0;
+        }
+        SamplingBaseline { name: "baseline-action-sampling".into(), k, seed, weights }
+    }
+
+    fn draw(&self, rng: &mut impl Rng) -> Action {
+        let total: f64 = self.weights.iter().sum();
+        let mut u = rng.random::<f64>() * total;
+        for (i, w) in self.weights.iter().enumerate() {
+            u -= w;
+            if u < 0.0 {
+                return Action::ALL[i];
+            }
+        }
+        Action::Stop
+    }
+}
+
+impl DecisionPolicy for SamplingBaseline {
+    fn model_id(&self) -> String {
+        self.name.clone()
+    }
+
+    fn decide_batch(&self, inputs: &[PolicyInput<'_>]) -> Result<Vec<Decision>, String> {
+        let total: f64 = self.weights.iter().sum();
+        if total.is_nan() || total <= 0.0 {
+            return Err(format!("{}: no action has positive weight", self.name));
+        }
+        Ok(inputs
+            .iter()
+            .map(|input| {
+                // Same (uav, episode, step) → same chunk: replays and takeovers stay reproducible.
+                let mut rng = decision_rng(self.seed, input.request);
+                let chunk: Vec<Action> = (0..self.k.max(1)).map(|_| self.draw(&mut rng)).collect();
+                let termination = if chunk[0] == Action::Stop { Termination::ActionStop } else { Termination::None };
+                Decision { chunk, p_stop: 0.0, threshold: 1.0, termination, litestop_ms: 0.0 }
+            })
+            .collect())
     }
 }

@@ -6,7 +6,9 @@
 //! refused (`out_of_order`) rather than silently re-based.
 
 use crate::memory::causal::{CausalMemory, MemoryConfig, Observation, SnapshotError};
-use crate::memory::{MemoryView, Router};
+use crate::memory::{MemoryView, Router, RouterOutput};
+use dreamfly_proto::Validate;
+use dreamfly_proto::image::Rgb8;
 use dreamfly_proto::now_us;
 use dreamfly_proto::{
     Action, DecisionEvent, ErrorCode, ErrorReply, PROTOCOL_VERSION, PlanReply, PlanRequest, Termination, Timing, decode,
@@ -22,12 +24,23 @@ pub struct Decision {
     pub p_stop: f32,
     pub threshold: f32,
     pub termination: Termination,
+    /// Time in LiteStop, ms (0 for policies without it).
+    pub litestop_ms: f32,
 }
 
-/// The seam between serving and the model.
+/// One decision's inputs: M_<t, the router's view of O_t, and the request.
+pub struct PolicyInput<'a> {
+    pub memory: MemoryView<'a>,
+    pub routed: &'a RouterOutput,
+    pub image: &'a Rgb8,
+    pub request: &'a PlanRequest,
+}
+
+/// The seam between serving and the model. A batch holds different UAVs' decisions; a
+/// policy must answer each from its own input only.
 pub trait DecisionPolicy: Send + Sync {
     fn model_id(&self) -> String;
-    fn decide(&self, memory: MemoryView<'_>, req: &PlanRequest) -> Decision;
+    fn decide_batch(&self, inputs: &[PolicyInput<'_>]) -> Result<Vec<Decision>, String>;
 }
 
 pub struct PlanService {
@@ -46,15 +59,35 @@ fn refuse(code: ErrorCode, message: impl Into<String>) -> ErrorReply {
     ErrorReply { version: PROTOCOL_VERSION, code, message }
 }
 
+pub type Answer = Result<(PlanReply, DecisionEvent), ErrorReply>;
+
+/// A request that passed decoding, memory restore and routing.
+struct Prepared<'a> {
+    req: &'a PlanRequest,
+    img: Rgb8,
+    memory: CausalMemory,
+    routed: RouterOutput,
+    router_ms: f32,
+    arrived: Instant,
+}
+
 impl PlanService {
     /// Decodes and answers one request payload.
-    pub fn handle_bytes(&self, payload: &[u8]) -> Result<(PlanReply, DecisionEvent), ErrorReply> {
+    pub fn handle_bytes(&self, payload: &[u8]) -> Answer {
         let req: PlanRequest = decode(payload).map_err(|e| refuse(ErrorCode::BadRequest, e.to_string()))?;
         self.handle(&req)
     }
 
-    pub fn handle(&self, req: &PlanRequest) -> Result<(PlanReply, DecisionEvent), ErrorReply> {
-        let t0 = Instant::now();
+    pub fn handle(&self, req: &PlanRequest) -> Answer {
+        self.handle_batch(std::slice::from_ref(req), &[0.0])
+            .pop()
+            .unwrap_or_else(|| Err(refuse(ErrorCode::Internal, "no answer")))
+    }
+
+    fn prepare<'a>(&self, req: &'a PlanRequest) -> Result<Prepared<'a>, ErrorReply> {
+        let arrived = Instant::now();
+        // Decoding bytes validates; in-process callers hand over structs, checked here.
+        req.validate().map_err(|e| refuse(ErrorCode::BadRequest, e))?;
         let img = req.image.decode().map_err(|e| refuse(ErrorCode::BadRequest, format!("image: {e}")))?;
         let memory = match &req.memory_snapshot {
             None if req.step == 0 => CausalMemory::new(self.memory.clone(), self.dim),
@@ -72,44 +105,115 @@ impl PlanService {
             .router
             .encode_instruction(&req.instruction)
             .map_err(|e| refuse(ErrorCode::BadRequest, e.to_string()))?;
-        let t1 = Instant::now();
+        let t = Instant::now();
         let routed = self
             .router
             .route(&img.pixels, img.width, img.height, &instr)
             .map_err(|e| refuse(ErrorCode::BadRequest, e.to_string()))?;
-        let t2 = Instant::now();
-        let obs = Observation { routed: &routed, rgb: &img.pixels, width: img.width, height: img.height };
-        let mut sampler_s = 0.0;
-        let ((decision, summaries), next) = memory.decide(&obs, |view| {
+        Ok(Prepared { req, img, memory, routed, router_ms: t.elapsed().as_secs_f32() * 1e3, arrived })
+    }
+
+    /// Answers requests of different UAVs with one policy call; `queued_ms[i]` is how long
+    /// request i waited for its batch. Each request's memory is its own: the batch shares
+    /// only the network forward.
+    pub fn handle_batch(&self, reqs: &[PlanRequest], queued_ms: &[f32]) -> Vec<Answer> {
+        let mut answers: Vec<Option<Answer>> = (0..reqs.len()).map(|_| None).collect();
+        let mut ready = Vec::new();
+        for (i, r) in reqs.iter().enumerate() {
+            match self.prepare(r) {
+                Ok(p) => ready.push((i, p)),
+                Err(e) => answers[i] = Some(Err(e)),
+            }
+        }
+        if ready.is_empty() {
+            return answers
+                .into_iter()
+                .map(|a| a.unwrap_or_else(|| Err(refuse(ErrorCode::Internal, "no answer"))))
+                .collect();
+        }
+        let t_mem = Instant::now();
+        let (index, prepared): (Vec<usize>, Vec<Prepared>) = ready.into_iter().unzip();
+        let mut rest = Vec::with_capacity(prepared.len());
+        let mut mems = Vec::with_capacity(prepared.len());
+        for p in prepared {
+            let Prepared { req, img, memory, routed, router_ms, arrived } = p;
+            mems.push(memory);
+            rest.push((req, img, routed, router_ms, arrived));
+        }
+        let obs: Vec<Observation> = rest
+            .iter()
+            .map(|(_, img, routed, _, _)| Observation {
+                routed,
+                rgb: &img.pixels,
+                width: img.width,
+                height: img.height,
+            })
+            .collect();
+        let mut sampler_ms = 0.0;
+        let ((decided, summaries), next) = CausalMemory::decide_batch(mems, &obs, |views| {
+            let inputs: Vec<PolicyInput> = views
+                .iter()
+                .zip(&rest)
+                .map(|(v, (req, img, routed, _, _))| PolicyInput { memory: *v, routed, image: img, request: req })
+                .collect();
             let s = Instant::now();
-            let d = self.policy.decide(view, req);
-            sampler_s = s.elapsed().as_secs_f32();
-            (d, view.summaries())
+            let d = self.policy.decide_batch(&inputs);
+            sampler_ms = s.elapsed().as_secs_f32() * 1e3;
+            (d, views.iter().map(|v| v.summaries()).collect::<Vec<_>>())
         });
-        let t3 = Instant::now();
-        let mut decision = decision;
+        let memory_ms = t_mem.elapsed().as_secs_f32() * 1e3 - sampler_ms;
+        let decisions = match decided {
+            Ok(d) if d.len() == rest.len() => d,
+            Ok(d) => {
+                let msg = format!("policy {} answered {} of {} requests", self.policy.model_id(), d.len(), rest.len());
+                return self.fail_all(answers, &index, &msg);
+            }
+            Err(e) => return self.fail_all(answers, &index, &format!("policy {}: {e}", self.policy.model_id())),
+        };
+        let model_id = self.policy.model_id();
+        let batch = rest.len() as u32;
+        for ((((i, (req, _, _, router_ms, arrived)), decision), summaries), next) in
+            index.into_iter().zip(rest).zip(decisions).zip(summaries).zip(next)
+        {
+            let timing = Timing {
+                queue_ms: queued_ms.get(i).copied().unwrap_or(0.0),
+                router_ms,
+                memory_ms,
+                sampler_ms: sampler_ms - decision.litestop_ms,
+                litestop_ms: decision.litestop_ms,
+                total_ms: arrived.elapsed().as_secs_f32() * 1e3 + queued_ms.get(i).copied().unwrap_or(0.0),
+                batch_size: batch,
+            };
+            answers[i] = Some(self.reply(req, decision, summaries, next.snapshot(), timing, &model_id));
+        }
+        answers.into_iter().map(|a| a.unwrap_or_else(|| Err(refuse(ErrorCode::Internal, "no answer")))).collect()
+    }
+
+    fn fail_all(&self, mut answers: Vec<Option<Answer>>, index: &[usize], msg: &str) -> Vec<Answer> {
+        tracing::error!("{msg}");
+        for &i in index {
+            answers[i] = Some(Err(refuse(ErrorCode::Internal, msg)));
+        }
+        answers.into_iter().map(|a| a.unwrap_or_else(|| Err(refuse(ErrorCode::Internal, "no answer")))).collect()
+    }
+
+    fn reply(
+        &self,
+        req: &PlanRequest,
+        mut decision: Decision,
+        summaries: Vec<dreamfly_proto::SlotSummary>,
+        snapshot: Vec<u8>,
+        timing: Timing,
+        model_id: &str,
+    ) -> Answer {
         let Some(&first) = decision.chunk.first() else {
-            return Err(refuse(
-                ErrorCode::Internal,
-                format!("policy {} returned an empty chunk", self.policy.model_id()),
-            ));
+            return Err(refuse(ErrorCode::Internal, format!("policy {model_id} returned an empty chunk")));
         };
         // OpenFly's limit counts executed decisions: steps 0..max_steps execute, later ones stop.
         if req.step >= self.max_steps && decision.termination == Termination::None {
             decision.termination = Termination::StepLimit;
         }
         let action = if decision.termination == Termination::None { first } else { Action::Stop };
-        let ms = |a: Instant, b: Instant| (b - a).as_secs_f32() * 1e3;
-        let timing = Timing {
-            queue_ms: 0.0,
-            router_ms: ms(t1, t2),
-            memory_ms: ms(t2, t3) - sampler_s * 1e3,
-            sampler_ms: sampler_s * 1e3,
-            litestop_ms: 0.0,
-            total_ms: ms(t0, Instant::now()),
-            batch_size: 1,
-        };
-        let model_id = self.policy.model_id();
         let reply = PlanReply {
             version: PROTOCOL_VERSION,
             uav: req.uav.clone(),
@@ -122,8 +226,8 @@ impl PlanService {
             termination: decision.termination,
             timing,
             memory: summaries.clone(),
-            memory_snapshot: Some(ByteBuf::from(next.snapshot())),
-            model_id: model_id.clone(),
+            memory_snapshot: Some(ByteBuf::from(snapshot)),
+            model_id: model_id.to_string(),
             replied_at_us: now_us(),
         };
         let event = DecisionEvent {
@@ -141,7 +245,7 @@ impl PlanService {
             termination: decision.termination,
             memory: summaries,
             timing,
-            model_id,
+            model_id: model_id.to_string(),
         };
         Ok((reply, event))
     }
@@ -163,7 +267,7 @@ impl dreamfly_proto::Planner for LocalPlanner {
 mod tests {
     use super::*;
     use crate::memory::test_router::PixelRouter;
-    use crate::serve::baseline::RandomBaseline;
+    use crate::serve::baseline::SamplingBaseline;
     use dreamfly_proto::{ImageEncoding, ImagePayload, Pose, encode};
 
     struct Empty;
@@ -171,8 +275,17 @@ mod tests {
         fn model_id(&self) -> String {
             "empty".into()
         }
-        fn decide(&self, _: MemoryView<'_>, _: &PlanRequest) -> Decision {
-            Decision { chunk: vec![], p_stop: 0.0, threshold: 1.0, termination: Termination::None }
+        fn decide_batch(&self, inputs: &[PolicyInput<'_>]) -> Result<Vec<Decision>, String> {
+            Ok(inputs
+                .iter()
+                .map(|_| Decision {
+                    chunk: vec![],
+                    p_stop: 0.0,
+                    threshold: 1.0,
+                    termination: Termination::None,
+                    litestop_ms: 0.0,
+                })
+                .collect())
         }
     }
 
@@ -199,7 +312,7 @@ mod tests {
 
     #[test]
     fn snapshots_chain_and_out_of_order_is_refused() {
-        let svc = service(Arc::new(RandomBaseline { k: 4, seed: 1 }));
+        let svc = service(Arc::new(SamplingBaseline::random(4, 1)));
         let (r0, ev) = svc.handle(&request(0, None)).unwrap();
         assert_eq!((r0.chunk.len(), ev.step, r0.timing.batch_size), (4, 0, 1));
         let (r1, _) = svc.handle(&request(1, r0.memory_snapshot.clone())).unwrap();
@@ -215,7 +328,7 @@ mod tests {
 
     #[test]
     fn bad_payloads_and_empty_chunks_are_error_replies() {
-        let svc = service(Arc::new(RandomBaseline { k: 4, seed: 1 }));
+        let svc = service(Arc::new(SamplingBaseline::random(4, 1)));
         assert_eq!(svc.handle_bytes(b"\x00garbage").unwrap_err().code, ErrorCode::BadRequest);
         let mut wrong = request(0, None);
         wrong.image = ImagePayload::encode(ImageEncoding::Png, 8, 8, &[0u8; 8 * 8 * 3]).unwrap();
@@ -226,7 +339,7 @@ mod tests {
 
     #[test]
     fn requests_past_the_step_limit_stop() {
-        let svc = service(Arc::new(RandomBaseline { k: 4, seed: 1 }));
+        let svc = service(Arc::new(SamplingBaseline::random(4, 1)));
         let mut snap = None;
         let mut last = None;
         for step in 0..4 {

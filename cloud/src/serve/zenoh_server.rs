@@ -1,14 +1,14 @@
 //! The plan service on a Zenoh queryable, `dreamfly/<fleet>/*/plan`, plus one event per
 //! decision on `dreamfly/<fleet>/<uav>/event`.
 //!
-//! Each query is handled on the blocking pool (the router and policy are CPU work), so a slow
+//! Each query is decoded on arrival and handed to the [`Batcher`], whose worker thread runs
+//! the CPU work (router, memory, policy) for every request that arrived together, so a slow
 //! decision never stalls the queryable; a payload that does not decode, or whose UAV differs
 //! from the key it was sent on, gets an error reply and a log line, and serving goes on.
 
-use super::service::PlanService;
+use super::batcher::Batcher;
 use dreamfly_proto::keys::{self, Topic, UavKey};
-use dreamfly_proto::{ErrorCode, ErrorReply, PROTOCOL_VERSION, encode};
-use std::sync::Arc;
+use dreamfly_proto::{ErrorCode, ErrorReply, PROTOCOL_VERSION, PlanRequest, decode, encode};
 use zenoh::Session;
 use zenoh::query::Query;
 
@@ -22,7 +22,7 @@ pub enum ServeError {
 
 /// Serves until the session closes, holding a liveliness token
 /// `dreamfly/<fleet>/_cloud/<session id>` for as long as it does.
-pub async fn serve(session: Session, fleet: String, service: Arc<PlanService>) -> Result<(), ServeError> {
+pub async fn serve(session: Session, fleet: String, batcher: Batcher) -> Result<(), ServeError> {
     let key = keys::fleet_topic(&fleet, Topic::Plan)?;
     let zerr = |e: zenoh::Error| ServeError::Zenoh(e.to_string());
     let alive = keys::cloud_liveliness(&fleet, &session.zid().to_string())?;
@@ -30,30 +30,23 @@ pub async fn serve(session: Session, fleet: String, service: Arc<PlanService>) -
     let queryable = session.declare_queryable(&key).await.map_err(zerr)?;
     tracing::info!(%key, %alive, "serving plans");
     while let Ok(query) = queryable.recv_async().await {
-        let (session, service) = (session.clone(), service.clone());
-        tokio::spawn(async move { answer(session, service, query).await });
+        let (session, batcher) = (session.clone(), batcher.clone());
+        tokio::spawn(async move { answer(session, batcher, query).await });
     }
     Ok(())
 }
 
-async fn answer(session: Session, service: Arc<PlanService>, query: Query) {
+async fn answer(session: Session, batcher: Batcher, query: Query) {
     let key = query.key_expr().as_str().to_string();
     let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
     let target = UavKey::parse(&key).ok();
-    let handled = tokio::task::spawn_blocking(move || service.handle_bytes(&payload)).await;
-    let outcome = match handled {
-        Ok(Ok((reply, event))) if target.as_ref().is_some_and(|(k, _)| k.uav == reply.uav) => Ok((reply, event)),
-        Ok(Ok((reply, _))) => Err(ErrorReply {
-            version: PROTOCOL_VERSION,
-            code: ErrorCode::BadRequest,
-            message: format!("request for {} sent on {key}", reply.uav),
-        }),
-        Ok(Err(e)) => Err(e),
-        Err(e) => Err(ErrorReply {
-            version: PROTOCOL_VERSION,
-            code: ErrorCode::Internal,
-            message: format!("planner task failed: {e}"),
-        }),
+    let refuse = |message: String| ErrorReply { version: PROTOCOL_VERSION, code: ErrorCode::BadRequest, message };
+    let outcome = match decode::<PlanRequest>(&payload) {
+        Err(e) => Err(refuse(e.to_string())),
+        Ok(req) if target.as_ref().is_none_or(|(k, _)| k.uav != req.uav) => {
+            Err(refuse(format!("request for {} sent on {key}", req.uav)))
+        }
+        Ok(req) => batcher.submit(req).await,
     };
     match outcome {
         Ok((reply, event)) => {

@@ -1,0 +1,183 @@
+//! Policy and LiteStop checkpoints: safetensors weights + JSON metadata, validated on load.
+//!
+//! A directory holds `policy.safetensors` + `policy.json` (model config, sampler, vocabulary
+//! fingerprint, data key, step, loss curve) and, once trained, `litestop.safetensors` +
+//! `litestop.json` (its config, the chosen η and the calibration table).
+
+use super::litestop::{LiteStop, LiteStopConfig};
+use super::model::{Config, DreamFlyPolicy};
+use super::sampler::SamplerConfig;
+use candle_core::{DType, Device};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+pub const POLICY_FORMAT: u32 = 1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyMeta {
+    pub format: u32,
+    pub model: Config,
+    pub sampler: SamplerConfig,
+    pub vocab_fingerprint: u64,
+    /// Key of the training cache (hash of dataset, router and memory config).
+    pub data_key: String,
+    pub step: usize,
+    pub train: serde_json::Value,
+    /// (step, mean L_act over the logging window).
+    pub losses: Vec<(usize, f32)>,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LiteStopMeta {
+    pub format: u32,
+    pub config: LiteStopConfig,
+    /// η, chosen on the calibration split.
+    pub threshold: f32,
+    pub step: usize,
+    pub lambda_pos: f64,
+    pub calibration: serde_json::Value,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("{file}: {reason}")]
+    File { file: PathBuf, reason: String },
+    #[error("{file}: {reason}")]
+    Invalid { file: PathBuf, reason: String },
+    #[error(
+        "{file}: trained with vocabulary {trained:#x}, the router ships {given:#x}; retrain the policy or use the matching router"
+    )]
+    VocabMismatch { file: PathBuf, trained: u64, given: u64 },
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(file: &Path) -> Result<T, CheckpointError> {
+    let text = std::fs::read_to_string(file)
+        .map_err(|e| CheckpointError::File { file: file.to_path_buf(), reason: e.to_string() })?;
+    serde_json::from_str(&text)
+        .map_err(|e| CheckpointError::Invalid { file: file.to_path_buf(), reason: e.to_string() })
+}
+
+pub fn write_json<T: Serialize>(file: &Path, value: &T) -> Result<(), CheckpointError> {
+    let err = |e: &dyn std::fmt::Display| CheckpointError::File { file: file.to_path_buf(), reason: e.to_string() };
+    let text = serde_json::to_string_pretty(value).map_err(|e| err(&e))?;
+    std::fs::write(file, text).map_err(|e| err(&e))
+}
+
+/// Weights for `build` from a safetensors file, with a missing tensor or a wrong shape named.
+fn load_weights<T>(
+    file: &Path,
+    build: impl FnOnce(VarBuilder) -> candle_core::Result<T>,
+) -> Result<T, CheckpointError> {
+    let bytes =
+        std::fs::read(file).map_err(|e| CheckpointError::File { file: file.to_path_buf(), reason: e.to_string() })?;
+    let vb = VarBuilder::from_buffered_safetensors(bytes, DType::F32, &Device::Cpu)
+        .map_err(|e| CheckpointError::Invalid { file: file.to_path_buf(), reason: format!("not safetensors: {e}") })?;
+    build(vb).map_err(|e| CheckpointError::Invalid { file: file.to_path_buf(), reason: e.to_string() })
+}
+
+pub fn load_policy(dir: &Path, vocab_fingerprint: u64) -> Result<(DreamFlyPolicy, PolicyMeta), CheckpointError> {
+    let js = dir.join("policy.json");
+    let meta: PolicyMeta = read_json(&js)?;
+    if meta.format != POLICY_FORMAT {
+        return Err(CheckpointError::Invalid {
+            file: js,
+            reason: format!("format {} (this build reads {POLICY_FORMAT})", meta.format),
+        });
+    }
+    meta.model.validate().map_err(|reason| CheckpointError::Invalid { file: js.clone(), reason })?;
+    meta.sampler.validate().map_err(|reason| CheckpointError::Invalid { file: js.clone(), reason })?;
+    if meta.vocab_fingerprint != vocab_fingerprint {
+        return Err(CheckpointError::VocabMismatch {
+            file: js,
+            trained: meta.vocab_fingerprint,
+            given: vocab_fingerprint,
+        });
+    }
+    let model = load_weights(&dir.join("policy.safetensors"), |vb| DreamFlyPolicy::new(vb, &meta.model))?;
+    Ok((model, meta))
+}
+
+/// LiteStop, if trained; its input must match the policy's K·|A|.
+pub fn load_litestop(dir: &Path, k: usize) -> Result<Option<(LiteStop, LiteStopMeta)>, CheckpointError> {
+    let js = dir.join("litestop.json");
+    if !js.exists() {
+        return Ok(None);
+    }
+    let meta: LiteStopMeta = read_json(&js)?;
+    let want = k * dreamfly_proto::Action::COUNT;
+    if meta.config.input != want {
+        return Err(CheckpointError::Invalid {
+            file: js,
+            reason: format!("LiteStop reads {} logits, the policy gives K·|A| = {want}", meta.config.input),
+        });
+    }
+    if !(0.0..=1.0).contains(&meta.threshold) {
+        return Err(CheckpointError::Invalid {
+            file: js,
+            reason: format!("threshold {} is not in [0, 1]", meta.threshold),
+        });
+    }
+    let head = load_weights(&dir.join("litestop.safetensors"), |vb| LiteStop::new(vb, &meta.config))?;
+    Ok(Some((head, meta)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::test_model::{config, write_checkpoint};
+    use candle_core::Tensor;
+    use std::collections::HashMap;
+
+    #[test]
+    fn a_good_checkpoint_loads() {
+        let dir = tempfile::tempdir().unwrap();
+        write_checkpoint(dir.path(), &config(20), 42, 1);
+        let (model, meta) = load_policy(dir.path(), 42).unwrap();
+        assert_eq!((model.cfg.k, meta.step), (4, 0));
+        assert!(load_litestop(dir.path(), 4).unwrap().is_none());
+    }
+
+    #[test]
+    fn vocabulary_mismatch_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        write_checkpoint(dir.path(), &config(20), 42, 1);
+        let e = load_policy(dir.path(), 43).err().unwrap().to_string();
+        assert!(e.contains("vocabulary") && e.contains("policy.json"), "{e}");
+    }
+
+    #[test]
+    fn missing_tensor_and_wrong_shape_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        write_checkpoint(dir.path(), &config(20), 42, 1);
+        let st = dir.path().join("policy.safetensors");
+        let mut tensors = candle_core::safetensors::load(&st, &Device::Cpu).unwrap();
+        tensors.remove("lm_head.weight");
+        candle_core::safetensors::save(&tensors, &st).unwrap();
+        let e = load_policy(dir.path(), 42).err().unwrap().to_string();
+        assert!(e.contains("lm_head.weight"), "{e}");
+
+        write_checkpoint(dir.path(), &config(20), 42, 1);
+        let mut tensors: HashMap<String, Tensor> = candle_core::safetensors::load(&st, &Device::Cpu).unwrap();
+        tensors.insert("ln_f.weight".into(), Tensor::zeros(7, DType::F32, &Device::Cpu).unwrap());
+        candle_core::safetensors::save(&tensors, &st).unwrap();
+        let e = load_policy(dir.path(), 42).err().unwrap().to_string();
+        assert!(e.contains("ln_f.weight") || e.contains("shape"), "{e}");
+
+        std::fs::write(&st, b"not a checkpoint").unwrap();
+        let e = load_policy(dir.path(), 42).err().unwrap().to_string();
+        assert!(e.contains("policy.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn k_zero_in_the_config_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        write_checkpoint(dir.path(), &config(20), 42, 1);
+        let js = dir.path().join("policy.json");
+        let text = std::fs::read_to_string(&js).unwrap().replace("\"k\": 4", "\"k\": 0");
+        std::fs::write(&js, text).unwrap();
+        let e = load_policy(dir.path(), 42).err().unwrap().to_string();
+        assert!(e.contains("policy.json") && e.contains("k"), "{e}");
+    }
+}

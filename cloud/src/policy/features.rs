@@ -1,0 +1,120 @@
+//! One decision's inputs as plain rows, and batches of them as tensors.
+//!
+//! The training cache stores exactly these rows and the planner builds them from a request,
+//! so what the network sees in training and in flight is produced by the same code.
+
+use super::model::{Config, Inputs, Tokens, downsample_rgb, pixel_tensor};
+use super::tokens::{Layout, pad_rows};
+use crate::memory::{RouterOutput, SlotTensor};
+use candle_core::{Device, Result, Tensor};
+use dreamfly_proto::Action;
+
+/// Borrowed rows of one decision.
+#[derive(Debug, Clone, Copy)]
+pub struct Rows<'a> {
+    /// side × side × 3 RGB8.
+    pub pixels: &'a [u8],
+    /// P × (router_dim + 1): cell feature then relevance.
+    pub cells: &'a [f32],
+    /// slots × slot_width, and μ.
+    pub slots: &'a [f32],
+    pub valid: &'a [f32],
+}
+
+/// Owned rows, as the planner builds them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OwnedRows {
+    pub pixels: Vec<u8>,
+    pub cells: Vec<f32>,
+    pub slots: Vec<f32>,
+    pub valid: Vec<f32>,
+}
+
+impl OwnedRows {
+    pub fn build(
+        cfg: &Config,
+        rgb: &[u8],
+        width: u32,
+        height: u32,
+        routed: &RouterOutput,
+        memory: &SlotTensor,
+    ) -> std::result::Result<Self, String> {
+        if routed.grid * routed.grid != cfg.image_tokens() || routed.dim != cfg.router_dim {
+            return Err(format!(
+                "router gives {}² cells of {} features; the policy expects {} cells of {}",
+                routed.grid,
+                routed.dim,
+                cfg.image_tokens(),
+                cfg.router_dim
+            ));
+        }
+        if memory.slots != cfg.slots || memory.width != cfg.slot_width() {
+            return Err(format!(
+                "memory has {} slots of width {}; the policy expects {} of {}",
+                memory.slots,
+                memory.width,
+                cfg.slots,
+                cfg.slot_width()
+            ));
+        }
+        let mut cells = Vec::with_capacity(cfg.image_tokens() * (cfg.router_dim + 1));
+        for c in 0..routed.grid * routed.grid {
+            cells.extend_from_slice(routed.cell_feature(c));
+            cells.push(routed.relevance[c]);
+        }
+        Ok(OwnedRows {
+            pixels: downsample_rgb(rgb, width, height, cfg.image_size)?,
+            cells,
+            slots: memory.rows.clone(),
+            valid: memory.valid.clone(),
+        })
+    }
+
+    pub fn as_rows(&self) -> Rows<'_> {
+        Rows { pixels: &self.pixels, cells: &self.cells, slots: &self.slots, valid: &self.valid }
+    }
+}
+
+pub fn inputs(cfg: &Config, batch: &[Rows<'_>], device: &Device) -> Result<Inputs> {
+    let b = batch.len();
+    let pixels: Vec<u8> = batch.iter().flat_map(|r| r.pixels.iter().copied()).collect();
+    let cells: Vec<f32> = batch.iter().flat_map(|r| r.cells.iter().copied()).collect();
+    let slots: Vec<f32> = batch.iter().flat_map(|r| r.slots.iter().copied()).collect();
+    let valid: Vec<f32> = batch.iter().flat_map(|r| r.valid.iter().copied()).collect();
+    let p = cfg.image_tokens();
+    Ok(Inputs {
+        pixels: pixel_tensor(&pixels, cfg.image_size, device)?,
+        cells: Tensor::from_vec(cells, (b, p, cfg.router_dim + 1), device)?,
+        slots: Tensor::from_vec(slots, (b, cfg.slots, cfg.slot_width()), device)?,
+        slot_valid: Tensor::from_vec(valid, (b, cfg.slots), device)?,
+    })
+}
+
+/// The token part for a batch: each sample's words and current slot state.
+pub fn tokens(cfg: &Config, words: &[&[u32]], slots: &[Vec<Option<Action>>], device: &Device) -> Result<Tokens> {
+    let vocab = cfg.vocab();
+    let p = cfg.image_tokens();
+    let mut rows = Vec::with_capacity(words.len());
+    let mut layouts = Vec::with_capacity(words.len());
+    for (w, s) in words.iter().zip(slots) {
+        if w.len() > cfg.max_text {
+            candle_core::bail!("instruction of {} tokens is longer than max_text {}", w.len(), cfg.max_text);
+        }
+        let l = Layout { image_tokens: p, text_tokens: w.len(), k: cfg.k };
+        rows.push(l.tokens(&vocab, w, s));
+        layouts.push(l);
+    }
+    let (ids, mask, width) = pad_rows(&rows, p);
+    let total = p + width;
+    let queries: Vec<u32> = layouts
+        .iter()
+        .enumerate()
+        .flat_map(|(i, l)| (0..cfg.k).map(move |h| (i * total + l.query(h)) as u32))
+        .collect();
+    let b = words.len();
+    Ok(Tokens {
+        ids: Tensor::from_vec(ids, (b, width), device)?,
+        key_mask: Tensor::from_vec(mask, (b, total), device)?,
+        queries: Tensor::from_vec(queries, b * cfg.k, device)?,
+    })
+}

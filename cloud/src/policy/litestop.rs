@@ -1,0 +1,70 @@
+//! LiteStop (paper §3.5): ℓ = W₂ SiLU(W₁ LN(vec H^(0)) + b₁) + b₂ on the frozen policy's
+//! all-mask action logits, trained alone with a λ₊-weighted BCE.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{LayerNorm, Linear, VarBuilder, layer_norm, linear};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LiteStopConfig {
+    /// K · |A|.
+    pub input: usize,
+    pub hidden: usize,
+}
+
+pub struct LiteStop {
+    ln: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    pub cfg: LiteStopConfig,
+}
+
+impl LiteStop {
+    pub fn new(vb: VarBuilder, cfg: &LiteStopConfig) -> Result<Self> {
+        if cfg.input == 0 || cfg.hidden == 0 {
+            candle_core::bail!("LiteStop input and hidden must be positive");
+        }
+        Ok(LiteStop {
+            ln: layer_norm(cfg.input, 1e-5, vb.pp("ln"))?,
+            fc1: linear(cfg.input, cfg.hidden, vb.pp("fc1"))?,
+            fc2: linear(cfg.hidden, 1, vb.pp("fc2"))?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// (b, K·|A|) → stop logits (b).
+    pub fn forward(&self, h0: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(&self.ln.forward(h0)?)?.silu()?)?.squeeze(1)
+    }
+}
+
+/// −mean[λ₊ y log σ(ℓ) + (1 − y) log(1 − σ(ℓ))], computed with softplus for stability.
+pub fn stop_loss(logits: &Tensor, labels: &Tensor, lambda_pos: f64) -> Result<Tensor> {
+    // −log σ(ℓ) = softplus(−ℓ), −log(1 − σ(ℓ)) = softplus(ℓ).
+    let softplus = |x: &Tensor| -> Result<Tensor> { x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()? };
+    let pos = (softplus(&logits.neg()?)? * labels)?;
+    let neg = (softplus(logits)? * (1.0 - labels)?)?;
+    ((pos * lambda_pos)? + neg)?.mean_all()
+}
+
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn stop_loss_weights_positives() {
+        let dev = Device::Cpu;
+        let l = Tensor::new(&[0f32, 0.0], &dev).unwrap();
+        let y = Tensor::new(&[1f32, 0.0], &dev).unwrap();
+        let got = stop_loss(&l, &y, 4.0).unwrap().to_scalar::<f32>().unwrap();
+        let want = (4.0 * 2f32.ln() + 2f32.ln()) / 2.0;
+        assert!((got - want).abs() < 1e-5);
+        assert!((sigmoid(0.0) - 0.5).abs() < 1e-7);
+    }
+}

@@ -1,0 +1,24 @@
+//! The DreamFly policy (paper §3.4–§3.5): model, objective, sampler, LiteStop, training.
+//!
+//! `tokens` owns the vocabulary and sequence layout; `model` the network; `features` turns
+//! one decision's inputs into rows and batches into tensors; `loss` is L_act; `sampler` the
+//! origin sampler; `litestop` the termination head; `data` the cached prefix-memory training
+//! set; `train` both training stages; `checkpoint` their files; `planner` the decision the
+//! cloud serves.
+
+pub mod checkpoint;
+pub mod data;
+pub mod features;
+pub mod litestop;
+pub mod loss;
+pub mod model;
+pub mod planner;
+pub mod sampler;
+#[cfg(test)]
+pub(crate) mod test_model;
+pub mod tokens;
+pub mod train;
+
+pub use model::{Config, DreamFlyPolicy};
+pub use planner::DreamFlyPlanner;
+pub use sampler::SamplerConfig;

@@ -1,0 +1,392 @@
+//! The DreamFly policy network (paper §3.3 fusion + §3.4 backbone), candle-transformers style.
+//!
+//! Vision: a patch stem over the policy's own downsampled frame, concatenated per cell with
+//! the frozen router's cell feature and relevance (the router is the frozen vision tower;
+//! its grid and the patch grid coincide), projected to `hidden` → Z_t (b, P, d).
+//! Memory: slot encoder φ (MLP) on r = [e_anc; e_pro; ρ; log(1+δ)], masked multi-head
+//! cross-attention with Z_t as queries, and the gated residual
+//! Z̃ = Z + M_img ⊙ (1 + tanh(Z W_G + b_G)) ⊙ (C W_O), with W_O, W_G, b_G zero-initialised
+//! so the adapter starts as the identity. Backbone: a bidirectional pre-LN transformer over
+//! [Z̃; BOS words ASSIST action slots], then full-vocabulary logits read at the shifted
+//! positions q_h.
+
+use super::tokens::PolicyVocab;
+use candle_core::{D, DType, Device, Module, Result, Tensor};
+use candle_nn::{Embedding, LayerNorm, Linear, VarBuilder, embedding, layer_norm, linear, linear_no_bias};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Words in the shared vocabulary (V adds the action tokens and specials).
+    pub word_vocab: usize,
+    /// Longest instruction in tokens; longer ones are refused, not cut (the goal is at the end).
+    pub max_text: usize,
+    pub hidden: usize,
+    pub heads: usize,
+    pub layers: usize,
+    pub ffn: usize,
+    /// Side of the frame the patch stem sees, and its patch side.
+    pub image_size: usize,
+    pub patch: usize,
+    /// The router's cell feature size; each cell brings `router_dim + 1` numbers (+ relevance).
+    pub router_dim: usize,
+    pub slots: usize,
+    pub memory_heads: usize,
+    /// Action-chunk length K.
+    pub k: usize,
+    /// false = the "w/o memory" ablation: no adapter, Z̃ = Z.
+    pub memory: bool,
+}
+
+impl Config {
+    pub fn default_for_vocab(word_vocab: usize) -> Self {
+        Config {
+            word_vocab,
+            max_text: 384,
+            hidden: 128,
+            heads: 4,
+            layers: 3,
+            ffn: 256,
+            image_size: 64,
+            patch: 8,
+            router_dim: 64,
+            slots: 16,
+            memory_heads: 4,
+            k: 4,
+            memory: true,
+        }
+    }
+
+    pub fn image_tokens(&self) -> usize {
+        let side = self.image_size / self.patch.max(1);
+        side * side
+    }
+
+    pub fn slot_width(&self) -> usize {
+        2 * self.router_dim + 2
+    }
+
+    pub fn vocab(&self) -> PolicyVocab {
+        PolicyVocab::from_word_count(self.word_vocab)
+    }
+
+    pub fn max_len(&self) -> usize {
+        self.image_tokens() + self.max_text + 2 + self.k
+    }
+
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.k == 0 {
+            return Err("k (the action-chunk length) must be at least 1".into());
+        }
+        if self.patch == 0 || self.image_size % self.patch != 0 {
+            return Err(format!("image_size {} is not a multiple of patch {}", self.image_size, self.patch));
+        }
+        if self.heads == 0 || self.hidden % self.heads != 0 {
+            return Err(format!("hidden {} is not divisible by heads {}", self.hidden, self.heads));
+        }
+        if self.memory_heads == 0 || self.hidden % self.memory_heads != 0 {
+            return Err(format!("hidden {} is not divisible by memory_heads {}", self.hidden, self.memory_heads));
+        }
+        if self.layers == 0 || self.ffn == 0 || self.max_text == 0 || self.slots == 0 || self.router_dim == 0 {
+            return Err("layers, ffn, max_text, slots and router_dim must be positive".into());
+        }
+        if self.word_vocab < 2 {
+            return Err("word_vocab must hold at least [PAD] and [UNK]".into());
+        }
+        Ok(())
+    }
+}
+
+/// One batch of decisions, as tensors.
+pub struct Inputs {
+    /// (b, 3, S, S) in [−0.5, 0.5].
+    pub pixels: Tensor,
+    /// (b, P, router_dim + 1): the router's cell features and relevance.
+    pub cells: Tensor,
+    /// (b, slots, 2·router_dim + 2) and (b, slots) validity μ.
+    pub slots: Tensor,
+    pub slot_valid: Tensor,
+}
+
+/// The sequence part after the image tokens, padded: ids (b, L), key mask (b, P + L),
+/// and the flat indices b·T + q_h of the K query positions (b·K).
+pub struct Tokens {
+    pub ids: Tensor,
+    pub key_mask: Tensor,
+    pub queries: Tensor,
+}
+
+fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, heads: usize) -> Result<Tensor> {
+    // q: (b, n, d), k/v: (b, m, d), bias: broadcastable to (b, heads, n, m).
+    let (b, n, d) = q.dims3()?;
+    let m = k.dim(1)?;
+    let hd = d / heads;
+    let split = |x: &Tensor, len: usize| x.reshape((b, len, heads, hd))?.transpose(1, 2)?.contiguous();
+    let (q, k, v) = (split(q, n)?, split(k, m)?, split(v, m)?);
+    let scores = (q.matmul(&k.t()?)? * (1.0 / (hd as f64).sqrt()))?.broadcast_add(bias)?;
+    let w = candle_nn::ops::softmax_last_dim(&scores)?;
+    w.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))
+}
+
+/// Additive attention bias from a (b, m) 0/1 mask: 0 where allowed, −1e9 elsewhere.
+fn key_bias(mask: &Tensor) -> Result<Tensor> {
+    ((mask - 1.0)? * 1e9)?.unsqueeze(1)?.unsqueeze(1)
+}
+
+struct Block {
+    ln1: LayerNorm,
+    qkv: Linear,
+    out: Linear,
+    ln2: LayerNorm,
+    up: Linear,
+    down: Linear,
+    heads: usize,
+}
+
+impl Block {
+    fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
+        let d = cfg.hidden;
+        Ok(Block {
+            ln1: layer_norm(d, 1e-5, vb.pp("ln1"))?,
+            qkv: linear(d, 3 * d, vb.pp("qkv"))?,
+            out: linear(d, d, vb.pp("out"))?,
+            ln2: layer_norm(d, 1e-5, vb.pp("ln2"))?,
+            up: linear(d, cfg.ffn, vb.pp("up"))?,
+            down: linear(cfg.ffn, d, vb.pp("down"))?,
+            heads: cfg.heads,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let d = x.dim(D::Minus1)?;
+        let qkv = self.qkv.forward(&self.ln1.forward(x)?)?;
+        let (q, k, v) = (qkv.narrow(2, 0, d)?, qkv.narrow(2, d, d)?, qkv.narrow(2, 2 * d, d)?);
+        let x = (x + self.out.forward(&attention(&q, &k, &v, bias, self.heads)?)?)?;
+        // SiLU, not GELU: on this CPU GELU costs more than the block's matmuls.
+        let h = self.down.forward(&self.up.forward(&self.ln2.forward(&x)?)?.silu()?)?;
+        x + h
+    }
+}
+
+/// φ, the masked cross-attention and the zero-initialised gated residual.
+struct MemoryAdapter {
+    phi1: Linear,
+    phi2: Linear,
+    wq: Linear,
+    wk: Linear,
+    wv: Linear,
+    wo: Linear,
+    wg: Linear,
+    heads: usize,
+}
+
+impl MemoryAdapter {
+    fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
+        let d = cfg.hidden;
+        let zero = candle_nn::Init::Const(0.0);
+        Ok(MemoryAdapter {
+            phi1: linear(cfg.slot_width(), d, vb.pp("phi1"))?,
+            phi2: linear(d, d, vb.pp("phi2"))?,
+            wq: linear_no_bias(d, d, vb.pp("wq"))?,
+            wk: linear_no_bias(d, d, vb.pp("wk"))?,
+            wv: linear_no_bias(d, d, vb.pp("wv"))?,
+            wo: Linear::new(vb.pp("wo").get_with_hints((d, d), "weight", zero)?, None),
+            wg: Linear::new(
+                vb.pp("wg").get_with_hints((d, d), "weight", zero)?,
+                Some(vb.pp("wg").get_with_hints(d, "bias", zero)?),
+            ),
+            heads: cfg.memory_heads,
+        })
+    }
+
+    /// z: (b, P, d), slots: (b, S, w), valid: (b, S) → Z̃ (b, P, d).
+    fn forward(&self, z: &Tensor, slots: &Tensor, valid: &Tensor) -> Result<Tensor> {
+        let e = self.phi2.forward(&self.phi1.forward(slots)?.silu()?)?; // (b, S, d)
+        let c = attention(
+            &self.wq.forward(z)?,
+            &self.wk.forward(&e)?,
+            &self.wv.forward(&e)?,
+            &key_bias(valid)?,
+            self.heads,
+        )?;
+        // A UAV with an empty memory retrieves nothing (not a uniform mix of empty slots).
+        let any = valid.max_keepdim(1)?.unsqueeze(2)?; // (b, 1, 1)
+        let c = c.broadcast_mul(&any)?;
+        let gate = (self.wg.forward(z)?.tanh()? + 1.0)?;
+        // Every image token is valid here (fixed-size frames), so M_img = 1.
+        z + (gate * self.wo.forward(&c)?)?
+    }
+}
+
+pub struct DreamFlyPolicy {
+    patch_embed: Linear,
+    project: Linear,
+    adapter: Option<MemoryAdapter>,
+    tokens: Embedding,
+    positions: Embedding,
+    blocks: Vec<Block>,
+    ln_f: LayerNorm,
+    lm_head: Linear,
+    pub cfg: Config,
+}
+
+impl DreamFlyPolicy {
+    pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
+        cfg.validate().map_err(candle_core::Error::msg)?;
+        let d = cfg.hidden;
+        let v = cfg.vocab().len();
+        let blocks = (0..cfg.layers).map(|i| Block::new(vb.pp(format!("blocks.{i}")), cfg)).collect::<Result<_>>()?;
+        Ok(DreamFlyPolicy {
+            patch_embed: linear(3 * cfg.patch * cfg.patch, d, vb.pp("patch_embed"))?,
+            project: linear(d + cfg.router_dim + 1, d, vb.pp("project"))?,
+            adapter: if cfg.memory { Some(MemoryAdapter::new(vb.pp("memory"), cfg)?) } else { None },
+            tokens: embedding(v, d, vb.pp("tokens"))?,
+            positions: embedding(cfg.max_len(), d, vb.pp("positions"))?,
+            blocks,
+            ln_f: layer_norm(d, 1e-5, vb.pp("ln_f"))?,
+            lm_head: linear(d, v, vb.pp("lm_head"))?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// Z̃_t (b, P, d): computed once per decision, reused by every denoising step.
+    pub fn encode_context(&self, x: &Inputs) -> Result<Tensor> {
+        let (b, c, h, w) = x.pixels.dims4()?;
+        let p = self.cfg.patch;
+        let (ph, pw) = (h / p, w / p);
+        let patches =
+            x.pixels.reshape((b, c, ph, p, pw, p))?.permute((0, 2, 4, 1, 3, 5))?.reshape((b, ph * pw, c * p * p))?; // (b, P, 3p²)
+        let stem = self.patch_embed.forward(&patches)?.silu()?; // (b, P, d)
+        let z = self.project.forward(&Tensor::cat(&[&stem, &x.cells], 2)?)?; // (b, P, d)
+        match &self.adapter {
+            Some(a) => a.forward(&z, &x.slots, &x.slot_valid),
+            None => Ok(z),
+        }
+    }
+
+    /// Full-vocabulary logits at the K query positions: (b, K, |V|).
+    pub fn forward(&self, context: &Tensor, t: &Tokens) -> Result<Tensor> {
+        let (b, p, d) = context.dims3()?;
+        let l = t.ids.dim(1)?;
+        let total = p + l;
+        if total > self.cfg.max_len() {
+            candle_core::bail!("sequence of {total} positions exceeds max_len {}", self.cfg.max_len());
+        }
+        let x = Tensor::cat(&[context, &self.tokens.forward(&t.ids)?], 1)?; // (b, T, d)
+        let pos = self.positions.forward(&Tensor::arange(0u32, total as u32, context.device())?)?; // (T, d)
+        let mut x = x.broadcast_add(&pos)?;
+        let bias = key_bias(&t.key_mask)?;
+        for blk in &self.blocks {
+            x = blk.forward(&x, &bias)?;
+        }
+        let picked = x.reshape((b * total, d))?.index_select(&t.queries, 0)?; // (b·K, d)
+        let logits = self.lm_head.forward(&self.ln_f.forward(&picked)?)?;
+        logits.reshape((b, self.cfg.k, self.cfg.vocab().len()))
+    }
+}
+
+/// Box-filters an RGB8 frame down to `side`×`side` (the cache and the planner both store
+/// this, so training and flight see the same rounding).
+pub fn downsample_rgb(rgb: &[u8], width: u32, height: u32, side: usize) -> std::result::Result<Vec<u8>, String> {
+    let (w, h) = (width as usize, height as usize);
+    if side == 0 || w % side != 0 || h % side != 0 || rgb.len() != w * h * 3 {
+        return Err(format!("frame {w}×{h} ({} bytes) cannot be reduced to {side}×{side}", rgb.len()));
+    }
+    let (fx, fy) = (w / side, h / side);
+    let n = (fx * fy) as u32;
+    let mut out = Vec::with_capacity(side * side * 3);
+    for y in 0..side {
+        for x in 0..side {
+            for ch in 0..3 {
+                let mut s = 0u32;
+                for dy in 0..fy {
+                    let row = (y * fy + dy) * w;
+                    for dx in 0..fx {
+                        s += rgb[(row + x * fx + dx) * 3 + ch] as u32;
+                    }
+                }
+                out.push(((s + n / 2) / n) as u8);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// `side`×`side` RGB8 frames, concatenated → (b, 3, side, side) in [−0.5, 0.5].
+pub fn pixel_tensor(frames: &[u8], side: usize, device: &Device) -> Result<Tensor> {
+    let per = side * side * 3;
+    if per == 0 || frames.len() % per != 0 {
+        candle_core::bail!("{} bytes are not a whole number of {side}×{side} RGB frames", frames.len());
+    }
+    let b = frames.len() / per;
+    let x: Vec<f32> = frames.iter().map(|&v| v as f32 / 255.0 - 0.5).collect();
+    Tensor::from_vec(x, (b, side, side, 3), device)?.permute((0, 3, 1, 2))?.contiguous()?.to_dtype(DType::F32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::VarMap;
+
+    fn tiny() -> Config {
+        Config {
+            max_text: 16,
+            hidden: 16,
+            heads: 2,
+            layers: 1,
+            ffn: 32,
+            image_size: 8,
+            patch: 4,
+            router_dim: 4,
+            slots: 3,
+            memory_heads: 2,
+            k: 2,
+            ..Config::default_for_vocab(12)
+        }
+    }
+
+    #[test]
+    fn the_adapter_starts_as_the_identity() {
+        let cfg = tiny();
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let model = DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &cfg).unwrap();
+        let x = Inputs {
+            pixels: Tensor::rand(-0.5f32, 0.5, (2, 3, 8, 8), &dev).unwrap(),
+            cells: Tensor::rand(0f32, 1.0, (2, 4, 5), &dev).unwrap(),
+            slots: Tensor::rand(0f32, 1.0, (2, 3, 10), &dev).unwrap(),
+            slot_valid: Tensor::new(&[[1f32, 0., 1.], [0., 0., 0.]], &dev).unwrap(),
+        };
+        let with = model.encode_context(&x).unwrap();
+        let no_mem = DreamFlyPolicy { adapter: None, ..model };
+        let without = no_mem.encode_context(&x).unwrap();
+        let diff = (with - without).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(diff, 0.0);
+    }
+
+    #[test]
+    fn bad_configs_are_refused() {
+        let mut cfg = tiny();
+        cfg.k = 0;
+        assert!(cfg.validate().unwrap_err().contains("k"));
+        let mut cfg = tiny();
+        cfg.heads = 3;
+        assert!(cfg.validate().is_err());
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+        assert!(DreamFlyPolicy::new(vb, &Config { k: 0, ..tiny() }).is_err());
+    }
+
+    #[test]
+    fn pixels_are_box_filtered() {
+        let rgb = [[255u8, 0, 0], [255, 0, 0], [255, 2, 0], [255, 0, 0]].concat(); // 2×2
+        let small = downsample_rgb(&rgb, 2, 2, 1).unwrap();
+        assert_eq!(small, vec![255, 1, 0]);
+        let t = pixel_tensor(&small, 1, &Device::Cpu).unwrap();
+        assert_eq!(t.dims(), &[1, 3, 1, 1]);
+        assert_eq!(t.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0], 0.5);
+        assert!(downsample_rgb(&rgb, 2, 2, 3).is_err());
+        assert!(pixel_tensor(&small[..2], 1, &Device::Cpu).is_err());
+    }
+}

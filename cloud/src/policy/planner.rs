@@ -1,0 +1,218 @@
+//! The DreamFly decision for a batch of UAVs: one context encoding, the origin sampler over
+//! shared forwards, LiteStop on H^(0), termination = LiteStop ∨ â⁰ = Stop.
+
+use super::checkpoint::{CheckpointError, load_litestop, load_policy};
+use super::features::{OwnedRows, Rows, inputs, tokens};
+use super::litestop::{LiteStop, sigmoid};
+use super::model::DreamFlyPolicy;
+use super::sampler::{ActionLogits, SamplerConfig, sample};
+use crate::rng::decision_rng;
+use crate::serve::service::{Decision, DecisionPolicy, PolicyInput};
+use crate::text::Vocab;
+use candle_core::{Device, Tensor};
+use dreamfly_proto::{Action, Termination};
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+pub struct DreamFlyPlanner {
+    pub model: DreamFlyPolicy,
+    /// LiteStop and its η; `None` runs the policy's own Stop only ("w/o LiteStop").
+    pub litestop: Option<(LiteStop, f32)>,
+    pub sampler: SamplerConfig,
+    vocab: Vocab,
+    pub seed: u64,
+    pub name: String,
+    forwards: AtomicU64,
+    decisions: AtomicU64,
+}
+
+/// One decision's raw output.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Planned {
+    pub chunk: Vec<Action>,
+    /// H^(0), K × |A|.
+    pub h0: Vec<f32>,
+    pub p_stop: Option<f32>,
+}
+
+impl DreamFlyPlanner {
+    /// Loads `dir` (policy + LiteStop if present) for the router's vocabulary.
+    pub fn load(dir: &Path, vocab: Vocab) -> Result<Self, CheckpointError> {
+        let (model, meta) = load_policy(dir, vocab.fingerprint())?;
+        let litestop = load_litestop(dir, meta.model.k)?.map(|(h, m)| (h, m.threshold));
+        Ok(DreamFlyPlanner::new(model, litestop, meta.sampler, vocab, format!("dreamfly@{}", meta.step)))
+    }
+
+    pub fn new(
+        model: DreamFlyPolicy,
+        litestop: Option<(LiteStop, f32)>,
+        sampler: SamplerConfig,
+        vocab: Vocab,
+        name: String,
+    ) -> Self {
+        DreamFlyPlanner {
+            model,
+            litestop,
+            sampler,
+            vocab,
+            seed: 0,
+            name,
+            forwards: AtomicU64::new(0),
+            decisions: AtomicU64::new(0),
+        }
+    }
+
+    /// (forwards run, decisions made) since load.
+    pub fn forward_counts(&self) -> (u64, u64) {
+        (self.forwards.load(Ordering::Relaxed), self.decisions.load(Ordering::Relaxed))
+    }
+
+    /// Plans a batch: `rngs[i]` drives decision i only.
+    pub fn plan(
+        &self,
+        rows: &[Rows<'_>],
+        words: &[&[u32]],
+        rngs: &mut [rand_chacha::ChaCha8Rng],
+    ) -> candle_core::Result<(Vec<Planned>, f32)> {
+        let cfg = &self.model.cfg;
+        let dev = Device::Cpu;
+        let ctx = self.model.encode_context(&inputs(cfg, rows, &dev)?)?;
+        let range = cfg.vocab().action_range();
+        let sampled = sample(&self.sampler, cfg.k, rngs, |states| -> candle_core::Result<ActionLogits> {
+            let logits = self.model.forward(&ctx, &tokens(cfg, words, states, &dev)?)?; // (b, K, |V|)
+            // Suppressing every logit outside χ(A) before sampling = sampling from this slice.
+            let acts = logits.narrow(2, range.start, Action::COUNT)?.to_vec3::<f32>()?;
+            Ok(acts
+                .into_iter()
+                .map(|slots| {
+                    slots.into_iter().map(|v| std::array::from_fn(|a| v.get(a).copied().unwrap_or(f32::MIN))).collect()
+                })
+                .collect())
+        })?;
+        self.forwards.fetch_add(sampled.forwards as u64, Ordering::Relaxed);
+        self.decisions.fetch_add(rows.len() as u64, Ordering::Relaxed);
+        // LiteStop runs after the whole chunk is generated, on the kept all-mask logits.
+        let t = Instant::now();
+        let p_stop = match &self.litestop {
+            Some((head, _)) => {
+                let n = sampled.h0.len();
+                let flat: Vec<f32> = sampled.h0.iter().flatten().copied().collect();
+                let x = Tensor::from_vec(flat, (n, cfg.k * Action::COUNT), &dev)?;
+                head.forward(&x)?.to_vec1::<f32>()?.into_iter().map(|l| Some(sigmoid(l))).collect()
+            }
+            None => vec![None; sampled.h0.len()],
+        };
+        let litestop_ms = if self.litestop.is_some() { t.elapsed().as_secs_f32() * 1e3 } else { 0.0 };
+        let planned = sampled
+            .chunks
+            .into_iter()
+            .zip(sampled.h0)
+            .zip(p_stop)
+            .map(|((chunk, h0), p_stop)| Planned { chunk, h0, p_stop })
+            .collect();
+        Ok((planned, litestop_ms))
+    }
+}
+
+impl DecisionPolicy for DreamFlyPlanner {
+    fn model_id(&self) -> String {
+        self.name.clone()
+    }
+
+    fn decide_batch(&self, batch: &[PolicyInput<'_>]) -> Result<Vec<Decision>, String> {
+        let cfg = &self.model.cfg;
+        let owned: Vec<OwnedRows> = batch
+            .iter()
+            .map(|b| {
+                OwnedRows::build(cfg, &b.image.pixels, b.image.width, b.image.height, b.routed, &b.memory.tensor())
+            })
+            .collect::<Result<_, _>>()?;
+        let words: Vec<Vec<u32>> = batch.iter().map(|b| self.vocab.encode(&b.request.instruction)).collect();
+        if let Some(w) = words.iter().find(|w| w.len() > cfg.max_text) {
+            return Err(format!("instruction of {} words is longer than the policy's {}", w.len(), cfg.max_text));
+        }
+        let rows: Vec<Rows> = owned.iter().map(OwnedRows::as_rows).collect();
+        let word_refs: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
+        let mut rngs: Vec<_> = batch.iter().map(|b| decision_rng(self.seed, b.request)).collect();
+        let (planned, litestop_ms) = self.plan(&rows, &word_refs, &mut rngs).map_err(|e| e.to_string())?;
+        let threshold = self.litestop.as_ref().map_or(1.0, |(_, eta)| *eta);
+        Ok(planned
+            .into_iter()
+            .map(|p| {
+                let stop_by_litestop = p.p_stop.is_some_and(|ps| ps >= threshold);
+                let termination = if stop_by_litestop {
+                    Termination::LiteStop
+                } else if p.chunk[0] == Action::Stop {
+                    Termination::ActionStop
+                } else {
+                    Termination::None
+                };
+                Decision { chunk: p.chunk, p_stop: p.p_stop.unwrap_or(0.0), threshold, termination, litestop_ms }
+            })
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::memory::{RouterOutput, SlotTensor};
+    use crate::policy::test_model::{config, write_checkpoint};
+    use crate::text::Vocab;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn observation(seed: u64, cfg: &crate::policy::Config) -> OwnedRows {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let grid = 8;
+        let routed = RouterOutput {
+            grid,
+            dim: cfg.router_dim,
+            features: (0..grid * grid * cfg.router_dim).map(|_| rng.random_range(-0.2f32..0.2)).collect(),
+            relevance: (0..grid * grid).map(|_| rng.random::<f32>()).collect(),
+            regions: vec![],
+        };
+        let mut valid = vec![0f32; cfg.slots];
+        valid[2] = 1.0;
+        let memory = SlotTensor {
+            slots: cfg.slots,
+            width: cfg.slot_width(),
+            rows: (0..cfg.slots * cfg.slot_width()).map(|_| rng.random_range(-0.2f32..0.2)).collect(),
+            valid,
+        };
+        let rgb: Vec<u8> = (0..128 * 128 * 3).map(|_| rng.random()).collect();
+        OwnedRows::build(cfg, &rgb, 128, 128, &routed, &memory).unwrap()
+    }
+
+    fn planner() -> DreamFlyPlanner {
+        let vocab = Vocab::build(["fly to the red tower and stop"], 1);
+        let dir = tempfile::tempdir().unwrap();
+        write_checkpoint(dir.path(), &config(vocab.len()), vocab.fingerprint(), 5);
+        DreamFlyPlanner::load(dir.path(), vocab).unwrap()
+    }
+
+    #[test]
+    fn a_fixed_seed_gives_the_same_chunk_every_run_and_in_any_batch() {
+        let p = planner();
+        let cfg = p.model.cfg.clone();
+        let (a, b) = (observation(1, &cfg), observation(2, &cfg));
+        let words_a = vec![4u32, 5, 6];
+        let words_b = vec![4u32, 7, 8, 9, 2, 3];
+        let run = |rows: &[Rows], words: &[&[u32]], seeds: &[u64]| {
+            let mut rngs: Vec<ChaCha8Rng> = seeds.iter().map(|&s| ChaCha8Rng::seed_from_u64(s)).collect();
+            p.plan(rows, words, &mut rngs).unwrap().0
+        };
+        let alone = run(&[a.as_rows()], &[&words_a], &[9]);
+        assert_eq!(alone, run(&[a.as_rows()], &[&words_a], &[9]), "same seed, same chunk");
+        let together = run(&[b.as_rows(), a.as_rows()], &[&words_b, &words_a], &[3, 9]);
+        assert_eq!(together[1].chunk, alone[0].chunk, "a batch mate changes nothing");
+        for (x, y) in together[1].h0.iter().zip(&alone[0].h0) {
+            assert!((x - y).abs() < 1e-4, "H0 {x} vs {y}");
+        }
+        assert_eq!(alone[0].h0.len(), cfg.k * Action::COUNT);
+        let (forwards, decisions) = p.forward_counts();
+        assert_eq!(decisions, 4);
+        assert!(forwards <= 3 * (cfg.k as u64 + 1), "{forwards} forwards for 3 calls");
+    }
+}

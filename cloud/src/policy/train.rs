@@ -1,0 +1,301 @@
+//! Training: the policy with L_act on cached prefix memories, then LiteStop alone on the
+//! frozen policy's H^(0).
+
+use super::checkpoint::{CheckpointError, LiteStopMeta, POLICY_FORMAT, PolicyMeta, write_json};
+use super::data::StepCache;
+use super::features::{Rows, inputs, tokens};
+use super::litestop::{LiteStop, LiteStopConfig, stop_loss};
+use super::loss::{l_act, slot_weights};
+use super::model::{Config, DreamFlyPolicy};
+use super::sampler::SamplerConfig;
+use super::tokens::Layout;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use dreamfly_proto::Action;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+use std::time::Instant;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyTrainConfig {
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// Linear warm-up steps, then cosine decay to 10 % of `lr`.
+    pub warmup: usize,
+    pub seed: u64,
+    /// β_car of the CAR kernel and γ of the horizon decay.
+    pub beta_car: f64,
+    pub gamma: f64,
+    pub checkpoint_every: usize,
+}
+
+impl PolicyTrainConfig {
+    /// The shipped checkpoint (sized for two CPU cores; see docs/results.md for its time).
+    pub fn default_preset() -> Self {
+        PolicyTrainConfig {
+            steps: 2500,
+            batch: 32,
+            lr: 1e-3,
+            weight_decay: 0.01,
+            warmup: 100,
+            seed: 7,
+            beta_car: 0.1,
+            gamma: 0.7,
+            checkpoint_every: 250,
+        }
+    }
+
+    /// Seconds; for tests.
+    pub fn tiny_preset() -> Self {
+        PolicyTrainConfig { steps: 20, batch: 4, warmup: 2, checkpoint_every: 10, ..Self::default_preset() }
+    }
+
+    fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup {
+            return self.lr * (step + 1) as f64 / self.warmup as f64;
+        }
+        let p = (step - self.warmup) as f64 / (self.steps.saturating_sub(self.warmup)).max(1) as f64;
+        self.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos()))
+    }
+}
+
+/// The tiny model that goes with the tiny preset.
+pub fn tiny_model(word_vocab: usize) -> Config {
+    Config { hidden: 32, heads: 2, layers: 1, ffn: 64, memory_heads: 2, ..Config::default_for_vocab(word_vocab) }
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct Progress {
+    pub step: usize,
+    pub steps: usize,
+    pub loss: f32,
+    pub samples_per_s: f64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+/// One batch of decision steps: inputs, all-mask tokens, targets and slot weights.
+fn batch_tensors(
+    cfg: &Config,
+    cache: &StepCache,
+    idx: &[usize],
+    beta: f64,
+    gamma: f64,
+    dev: &Device,
+) -> candle_core::Result<(super::model::Inputs, super::model::Tokens, Tensor, Tensor)> {
+    let vocab = cfg.vocab();
+    let mut rows: Vec<Rows> = Vec::with_capacity(idx.len());
+    let mut words: Vec<&[u32]> = Vec::with_capacity(idx.len());
+    let mut targets = Vec::with_capacity(idx.len() * cfg.k);
+    let mut weights = Vec::with_capacity(idx.len() * cfg.k);
+    for &i in idx {
+        let (ep, t, r) = cache.step(i);
+        let layout = Layout { image_tokens: cfg.image_tokens(), text_tokens: ep.words.len(), k: cfg.k };
+        let (tg, w) = slot_weights(&layout, &vocab, &ep.actions, t, beta, gamma);
+        targets.extend(tg);
+        weights.extend(w);
+        rows.push(r);
+        words.push(&ep.words);
+    }
+    let masked = vec![vec![None; cfg.k]; idx.len()];
+    let x = inputs(cfg, &rows, dev)?;
+    let tk = tokens(cfg, &words, &masked, dev)?;
+    let n = targets.len();
+    Ok((x, tk, Tensor::from_vec(targets, n, dev)?, Tensor::from_vec(weights, n, dev)?))
+}
+
+/// Trains (or resumes) the policy into `out`; checkpoints every `checkpoint_every` steps.
+pub fn train_policy(
+    cache: &StepCache,
+    model_cfg: &Config,
+    tc: &PolicyTrainConfig,
+    vocab_fingerprint: u64,
+    out: &Path,
+    resume: bool,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<PolicyMeta, TrainError> {
+    model_cfg.validate().map_err(TrainError::Invalid)?;
+    cache.check(model_cfg).map_err(TrainError::Invalid)?;
+    if cache.is_empty() || tc.batch == 0 {
+        return Err(TrainError::Invalid("no training steps (empty cache or batch 0)".into()));
+    }
+    let dev = Device::Cpu;
+    let mut varmap = VarMap::new();
+    let model = DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), model_cfg)?;
+    let weights = out.join("policy.safetensors");
+    let mut meta = PolicyMeta {
+        format: POLICY_FORMAT,
+        model: model_cfg.clone(),
+        sampler: SamplerConfig::default(),
+        vocab_fingerprint,
+        data_key: cache.key().to_string(),
+        step: 0,
+        train: serde_json::to_value(tc).map_err(|e| TrainError::Invalid(e.to_string()))?,
+        losses: Vec::new(),
+        seconds: 0.0,
+    };
+    if resume && weights.exists() {
+        let old: PolicyMeta = serde_json::from_str(
+            &std::fs::read_to_string(out.join("policy.json")).map_err(|e| TrainError::Invalid(e.to_string()))?,
+        )
+        .map_err(|e| TrainError::Invalid(format!("policy.json: {e}")))?;
+        if old.model != *model_cfg || old.data_key != meta.data_key {
+            return Err(TrainError::Invalid("cannot resume: the checkpoint has another model config or data".into()));
+        }
+        varmap.load(&weights)?;
+        meta.step = old.step;
+        meta.losses = old.losses;
+        meta.seconds = old.seconds;
+    }
+    // AdamW's moments are not checkpointed (candle keeps them private): a resumed run
+    // restarts them, which the warm-up-free late phase of the schedule tolerates.
+    let mut opt =
+        AdamW::new(varmap.all_vars(), ParamsAdamW { lr: tc.lr, weight_decay: tc.weight_decay, ..Default::default() })?;
+    std::fs::create_dir_all(out).map_err(|e| TrainError::Invalid(format!("{}: {e}", out.display())))?;
+    let started = Instant::now();
+    let base_seconds = meta.seconds;
+    let mut window = (0.0f64, 0usize);
+    let mut t_window = Instant::now();
+    let save = |meta: &mut PolicyMeta, varmap: &VarMap| -> Result<(), TrainError> {
+        meta.seconds = base_seconds + started.elapsed().as_secs_f64();
+        varmap.save(&weights)?;
+        write_json(&out.join("policy.json"), meta)?;
+        Ok(())
+    };
+    while meta.step < tc.steps {
+        let step = meta.step;
+        // The batch depends only on (seed, step): a resumed run sees the same data.
+        let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let idx: Vec<usize> = (0..tc.batch).map(|_| rng.random_range(0..cache.len())).collect();
+        let (x, tk, targets, w) = batch_tensors(model_cfg, cache, &idx, tc.beta_car, tc.gamma, &dev)?;
+        let ctx = model.encode_context(&x)?;
+        let logits = model.forward(&ctx, &tk)?;
+        let loss = l_act(&logits, &targets, &w)?;
+        opt.set_learning_rate(tc.lr_at(step));
+        opt.backward_step(&loss)?;
+        let l = loss.to_scalar::<f32>()?;
+        window.0 += l as f64;
+        window.1 += 1;
+        meta.step += 1;
+        let sps = tc.batch as f64 / t_window.elapsed().as_secs_f64().max(1e-9);
+        t_window = Instant::now();
+        progress(Progress { step: meta.step, steps: tc.steps, loss: l, samples_per_s: sps });
+        if meta.step % 25 == 0 || meta.step == tc.steps {
+            meta.losses.push((meta.step, (window.0 / window.1.max(1) as f64) as f32));
+            window = (0.0, 0);
+        }
+        if meta.step % tc.checkpoint_every.max(1) == 0 || meta.step == tc.steps {
+            save(&mut meta, &varmap)?;
+        }
+    }
+    Ok(meta)
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LiteStopTrainConfig {
+    /// Decision steps drawn (uniformly, so the Stop rate stays the data's) for H^(0).
+    pub samples: usize,
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub hidden: usize,
+    pub lambda_pos: f64,
+    pub seed: u64,
+}
+
+impl LiteStopTrainConfig {
+    pub fn default_preset() -> Self {
+        LiteStopTrainConfig {
+            samples: 12_000,
+            steps: 1500,
+            batch: 256,
+            lr: 1e-3,
+            hidden: 64,
+            lambda_pos: 4.0,
+            seed: 11,
+        }
+    }
+
+    pub fn tiny_preset() -> Self {
+        LiteStopTrainConfig { samples: 32, steps: 20, batch: 16, ..Self::default_preset() }
+    }
+}
+
+/// H^(0) (n, K·|A|) for the given steps, from single all-mask forwards of the frozen policy.
+pub fn all_mask_logits(model: &DreamFlyPolicy, cache: &StepCache, idx: &[usize]) -> candle_core::Result<Vec<Vec<f32>>> {
+    let cfg = &model.cfg;
+    let dev = Device::Cpu;
+    let range = cfg.vocab().action_range();
+    let mut out = Vec::with_capacity(idx.len());
+    for chunk in idx.chunks(64) {
+        let (x, tk, _, _) = batch_tensors(cfg, cache, chunk, 0.1, 1.0, &dev)?;
+        let logits = model.forward(&model.encode_context(&x)?, &tk)?; // (b, K, |V|)
+        let h = logits.narrow(2, range.start, Action::COUNT)?.flatten_from(1)?; // (b, K·|A|)
+        out.extend(h.to_vec2::<f32>()?);
+    }
+    Ok(out)
+}
+
+/// Trains LiteStop on the frozen policy; η is chosen afterwards on the calibration split.
+pub fn train_litestop(
+    model: &DreamFlyPolicy,
+    cache: &StepCache,
+    tc: &LiteStopTrainConfig,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(VarMap, LiteStop, LiteStopMeta), TrainError> {
+    if cache.is_empty() {
+        return Err(TrainError::Invalid("empty cache".into()));
+    }
+    let dev = Device::Cpu;
+    let mut rng = ChaCha8Rng::seed_from_u64(tc.seed);
+    let idx: Vec<usize> = (0..tc.samples.min(cache.len()).max(1)).map(|_| rng.random_range(0..cache.len())).collect();
+    let h0 = all_mask_logits(model, cache, &idx)?;
+    let labels: Vec<f32> = idx
+        .iter()
+        .map(|&i| {
+            let (ep, t, _) = cache.step(i);
+            // y = 1[a*_t = Stop]: a Stop later in the chunk or in the padding does not count.
+            if ep.actions[t] == Action::Stop { 1.0 } else { 0.0 }
+        })
+        .collect();
+    let width = model.cfg.k * Action::COUNT;
+    let cfg = LiteStopConfig { input: width, hidden: tc.hidden };
+    let varmap = VarMap::new();
+    let head = LiteStop::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &cfg)?;
+    let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: tc.lr, weight_decay: 1e-4, ..Default::default() })?;
+    let t0 = Instant::now();
+    for step in 0..tc.steps {
+        let pick: Vec<usize> = (0..tc.batch).map(|_| rng.random_range(0..h0.len())).collect();
+        let x: Vec<f32> = pick.iter().flat_map(|&i| h0[i].iter().copied()).collect();
+        let y: Vec<f32> = pick.iter().map(|&i| labels[i]).collect();
+        let x = Tensor::from_vec(x, (pick.len(), width), &dev)?;
+        let y = Tensor::from_vec(y, pick.len(), &dev)?;
+        let loss = stop_loss(&head.forward(&x)?, &y, tc.lambda_pos)?;
+        opt.backward_step(&loss)?;
+        let sps = ((step + 1) * tc.batch) as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+        progress(Progress { step: step + 1, steps: tc.steps, loss: loss.to_scalar::<f32>()?, samples_per_s: sps });
+    }
+    let meta = LiteStopMeta {
+        format: POLICY_FORMAT,
+        config: cfg,
+        threshold: 0.5,
+        step: tc.steps,
+        lambda_pos: tc.lambda_pos,
+        calibration: serde_json::Value::Null,
+    };
+    Ok((varmap, head, meta))
+}

@@ -1,0 +1,158 @@
+//! `dreamfly bench-policy`: what one DreamFly decision costs on this machine.
+//!
+//! Replays held-out expert routes as a flying UAV would send them (JPEG observations, the
+//! memory snapshot of the previous reply), through the plan service with the shipped
+//! checkpoint: router + memory + origin sampler + LiteStop per decision at batch 1, the
+//! network forwards actually run, the ratio to one full forward, and throughput when 16
+//! UAVs share each call.
+
+use crate::policy_data;
+use anyhow::{Result, anyhow, bail};
+use clap::Args;
+use dreamfly_cloud::memory::{CausalMemory, Observation, Router};
+use dreamfly_cloud::policy::features::{OwnedRows, inputs, tokens};
+use dreamfly_cloud::policy::{DreamFlyPlanner, SamplerConfig};
+use dreamfly_cloud::serve::service::PlanService;
+use dreamfly_proto::{ImageEncoding, ImagePayload, PROTOCOL_VERSION, PlanRequest, Pose};
+use dreamfly_sim::dataset::Episode;
+use dreamfly_sim::render::POLICY_RESOLUTION;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(Args)]
+pub struct BenchPolicyArgs {
+    #[arg(long, default_value = "models/policy")]
+    model: PathBuf,
+    #[arg(long, default_value = "models/router")]
+    router: PathBuf,
+    #[arg(long, default_value = "data")]
+    data: PathBuf,
+    /// Decisions measured at batch 1.
+    #[arg(long, default_value_t = 300)]
+    decisions: usize,
+    /// Run all S forwards instead of reusing unchanged logits.
+    #[arg(long)]
+    every_step: bool,
+}
+
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Each step of the episodes as the request a UAV would send (snapshots filled in later).
+fn requests(episodes: &[Episode], frames: &dreamfly_sim::dataset::FrameSource, n: usize) -> Result<Vec<PlanRequest>> {
+    let mut out = Vec::new();
+    for (i, e) in episodes.iter().enumerate() {
+        for t in 0..e.actions.len() {
+            let rgb = frames.frame(e, t, POLICY_RESOLUTION, POLICY_RESOLUTION).map_err(|x| anyhow!("{x}"))?;
+            out.push(PlanRequest {
+                version: PROTOCOL_VERSION,
+                uav: format!("bench{i}"),
+                episode: e.image_path.clone(),
+                step: t as u32,
+                instruction: e.instruction.clone(),
+                image: ImagePayload::encode(ImageEncoding::Jpeg, POLICY_RESOLUTION, POLICY_RESOLUTION, &rgb)?,
+                pose: Pose::default(),
+                deadline_ms: 500,
+                sent_at_us: 0,
+                memory_snapshot: None,
+            });
+            if out.len() >= n {
+                return Ok(out);
+            }
+        }
+    }
+    Ok(out)
+}
+
+pub fn run(a: BenchPolicyArgs) -> Result<()> {
+    if a.decisions < 20 {
+        bail!("--decisions must be at least 20");
+    }
+    let router = Arc::new(policy_data::router(&a.router)?);
+    let mut planner = DreamFlyPlanner::load(&a.model, router.vocab().clone()).map_err(|e| anyhow!("{e}"))?;
+    planner.sampler = SamplerConfig { reuse_unchanged: !a.every_step, ..planner.sampler };
+    if planner.litestop.is_none() {
+        eprintln!("note: {} has no LiteStop head; timing the policy alone", a.model.display());
+    }
+    let planner = Arc::new(planner);
+    let (episodes, frames) = policy_data::split(&a.data, "test_unseen")?;
+    let reqs = requests(&episodes, &frames, a.decisions)?;
+    let dim = router.model().cfg.dim;
+    let service = PlanService {
+        router: router.clone(),
+        memory: policy_data::memory_config()?,
+        policy: planner.clone(),
+        dim,
+        max_steps: 100,
+    };
+    // Batch 1, episodes in order, each request carrying the previous reply's snapshot.
+    let mut times = Vec::with_capacity(reqs.len());
+    let mut snapshot = None;
+    for r in &reqs {
+        let mut r = r.clone();
+        r.memory_snapshot = if r.step == 0 { None } else { snapshot.take() };
+        let t = Instant::now();
+        let (reply, _) = service.handle(&r).map_err(|e| anyhow!("{:?}: {}", e.code, e.message))?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+        snapshot = reply.memory_snapshot;
+    }
+    let (forwards, decisions) = planner.forward_counts();
+    // One full forward at batch 1 (context encoding + backbone), on the first observation.
+    let cfg = &planner.model.cfg;
+    let img = reqs[0].image.decode()?;
+    let instr = router.encode_instruction(&reqs[0].instruction).map_err(|e| anyhow!("{e}"))?;
+    let routed = router.route(&img.pixels, img.width, img.height, &instr).map_err(|e| anyhow!("{e}"))?;
+    let mem = CausalMemory::new(policy_data::memory_config()?, dim);
+    let obs = Observation { routed: &routed, rgb: &img.pixels, width: img.width, height: img.height };
+    let rows = mem.decide(&obs, |v| OwnedRows::build(cfg, &img.pixels, img.width, img.height, &routed, &v.tensor())).0;
+    let rows = rows.map_err(|e| anyhow!(e))?;
+    let words = router.vocab().encode(&reqs[0].instruction);
+    let dev = candle_core::Device::Cpu;
+    let mut fwd = Vec::new();
+    for _ in 0..50 {
+        let t = Instant::now();
+        let ctx = planner.model.encode_context(&inputs(cfg, &[rows.as_rows()], &dev)?)?;
+        planner.model.forward(&ctx, &tokens(cfg, &[&words], &[vec![None; cfg.k]], &dev)?)?;
+        fwd.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    fwd.sort_by(f64::total_cmp);
+    times.sort_by(f64::total_cmp);
+    let median = quantile(&times, 0.5);
+    println!(
+        "one decision at batch 1 (router + memory + {}-step origin sampler + LiteStop), {} decisions:\n  median {:.2} ms  p99 {:.2} ms\n  forwards per decision {:.2} (of {} steps); one full forward {:.2} ms median; decision / forward = {:.2}",
+        planner.sampler.steps,
+        times.len(),
+        median,
+        quantile(&times, 0.99),
+        forwards as f64 / decisions.max(1) as f64,
+        planner.sampler.steps,
+        quantile(&fwd, 0.5),
+        median / quantile(&fwd, 0.5)
+    );
+    // Batch 16: sixteen UAVs at the same step of different episodes share each call.
+    let starts: Vec<&PlanRequest> = reqs.iter().filter(|r| r.step == 0).collect();
+    if starts.len() < 16 {
+        bail!("need 16 episodes for the batch benchmark, have {}", starts.len());
+    }
+    let mut batch: Vec<PlanRequest> = starts.iter().take(16).map(|r| (*r).clone()).collect();
+    let t = Instant::now();
+    let mut done = 0usize;
+    for _ in 0..8 {
+        let answers = service.handle_batch(&batch, &[0.0; 16]);
+        for (r, a) in batch.iter_mut().zip(answers) {
+            let (reply, _) = a.map_err(|e| anyhow!("{:?}: {}", e.code, e.message))?;
+            r.step += 1;
+            r.memory_snapshot = reply.memory_snapshot;
+            done += 1;
+        }
+    }
+    println!(
+        "batch 16: {:.1} decisions/s ({} decisions in {:.2} s)",
+        done as f64 / t.elapsed().as_secs_f64(),
+        done,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
