@@ -49,7 +49,7 @@ fn requests(episodes: &[Episode], frames: &dreamfly_sim::dataset::FrameSource, n
             out.push(PlanRequest {
                 version: PROTOCOL_VERSION,
                 uav: format!("bench{i}"),
-                episode: e.image_path.clone(),
+                episode: e.image_path.replace('/', "_"),
                 step: t as u32,
                 instruction: e.instruction.clone(),
                 image: ImagePayload::encode(ImageEncoding::Jpeg, POLICY_RESOLUTION, POLICY_RESOLUTION, &rgb)?,
@@ -98,7 +98,8 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         times.push(t.elapsed().as_secs_f64() * 1e3);
         snapshot = reply.memory_snapshot;
     }
-    let (forwards, decisions) = planner.forward_counts();
+    let c = planner.counters();
+    let (forwards, decisions) = (c.forwards, c.decisions);
     // One full forward at batch 1 (context encoding + backbone), on the first observation.
     let cfg = &planner.model.cfg;
     let img = reqs[0].image.decode()?;
@@ -114,7 +115,7 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     for _ in 0..50 {
         let t = Instant::now();
         let ctx = planner.model.encode_context(&inputs(cfg, &[rows.as_rows()], &dev)?)?;
-        planner.model.forward(&ctx, &tokens(cfg, &[&words], &[vec![None; cfg.k]], &dev)?)?;
+        planner.model.forward(&ctx, &tokens(cfg, &[&words], &[0], &[vec![None; cfg.k]], &dev)?)?;
         fwd.push(t.elapsed().as_secs_f64() * 1e3);
     }
     fwd.sort_by(f64::total_cmp);

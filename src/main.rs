@@ -4,6 +4,7 @@
 //! parsing and printing here, the work in `dreamfly-sim` (and, as they land, the edge, cloud
 //! and console crates).
 
+mod bench_fleet;
 mod bench_policy;
 mod bench_zenoh;
 mod cloud_cmd;
@@ -41,6 +42,8 @@ enum Command {
     BenchZenoh(bench_zenoh::BenchZenohArgs),
     /// What one DreamFly decision costs: batch 1 latency, forwards, batch-16 throughput.
     BenchPolicy(bench_policy::BenchPolicyArgs),
+    /// Many simulated UAVs against one cloud over Zenoh: decisions/s and latency, batching on/off.
+    BenchFleet(bench_fleet::BenchFleetArgs),
     /// The built-in simulator: render, map, fly the expert, benchmark.
     #[command(subcommand)]
     Sim(sim_cmd::SimCommand),
@@ -71,6 +74,7 @@ fn main() {
         Command::Cloud(a) => cloud_cmd::run(a),
         Command::BenchZenoh(a) => bench_zenoh::run(a),
         Command::BenchPolicy(a) => bench_policy::run(a),
+        Command::BenchFleet(a) => bench_fleet::run(a),
         Command::Edge(a) => edge_cmd::run(a),
         Command::Sim(c) => sim_cmd::run(c),
         Command::Datagen(a) => datagen::run(a),

@@ -90,8 +90,14 @@ pub fn inputs(cfg: &Config, batch: &[Rows<'_>], device: &Device) -> Result<Input
     })
 }
 
-/// The token part for a batch: each sample's words and current slot state.
-pub fn tokens(cfg: &Config, words: &[&[u32]], slots: &[Vec<Option<Action>>], device: &Device) -> Result<Tokens> {
+/// The token part for a batch: each sample's words, decision step and current slot state.
+pub fn tokens(
+    cfg: &Config,
+    words: &[&[u32]],
+    steps: &[usize],
+    slots: &[Vec<Option<Action>>],
+    device: &Device,
+) -> Result<Tokens> {
     let vocab = cfg.vocab();
     let p = cfg.image_tokens();
     let mut rows = Vec::with_capacity(words.len());
@@ -112,9 +118,17 @@ pub fn tokens(cfg: &Config, words: &[&[u32]], slots: &[Vec<Option<Action>>], dev
         .flat_map(|(i, l)| (0..cfg.k).map(move |h| (i * total + l.query(h)) as u32))
         .collect();
     let b = words.len();
+    let mut assist = vec![0f32; b * width];
+    for (i, l) in layouts.iter().enumerate() {
+        assist[i * width + l.assist() - p] = 1.0;
+    }
+    let last = cfg.step_buckets.saturating_sub(1);
+    let step_ids: Vec<u32> = (0..b).map(|i| steps.get(i).copied().unwrap_or(0).min(last) as u32).collect();
     Ok(Tokens {
         ids: Tensor::from_vec(ids, (b, width), device)?,
         key_mask: Tensor::from_vec(mask, (b, total), device)?,
         queries: Tensor::from_vec(queries, b * cfg.k, device)?,
+        steps: Tensor::from_vec(step_ids, b, device)?,
+        assist: Tensor::from_vec(assist, (b, width, 1), device)?,
     })
 }

@@ -37,6 +37,11 @@ pub struct Config {
     pub k: usize,
     /// false = the "w/o memory" ablation: no adapter, Z̃ = Z.
     pub memory: bool,
+    /// Decision steps with their own learned embedding, added at [ASSIST] (later steps share
+    /// the last); 0 = none, as in the paper. See docs/policy.md for why the shipped model
+    /// has one.
+    #[serde(default)]
+    pub step_buckets: usize,
 }
 
 impl Config {
@@ -55,6 +60,7 @@ impl Config {
             memory_heads: 4,
             k: 4,
             memory: true,
+            step_buckets: 101,
         }
     }
 
@@ -110,11 +116,14 @@ pub struct Inputs {
 }
 
 /// The sequence part after the image tokens, padded: ids (b, L), key mask (b, P + L),
-/// and the flat indices b·T + q_h of the K query positions (b·K).
+/// the flat indices b·T + q_h of the K query positions (b·K), and each sample's decision
+/// step (b) with a one-hot of its [ASSIST] position (b, L, 1).
 pub struct Tokens {
     pub ids: Tensor,
     pub key_mask: Tensor,
     pub queries: Tensor,
+    pub steps: Tensor,
+    pub assist: Tensor,
 }
 
 fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, heads: usize) -> Result<Tensor> {
@@ -225,6 +234,7 @@ pub struct DreamFlyPolicy {
     adapter: Option<MemoryAdapter>,
     tokens: Embedding,
     positions: Embedding,
+    steps: Option<Embedding>,
     blocks: Vec<Block>,
     ln_f: LayerNorm,
     lm_head: Linear,
@@ -243,6 +253,7 @@ impl DreamFlyPolicy {
             adapter: if cfg.memory { Some(MemoryAdapter::new(vb.pp("memory"), cfg)?) } else { None },
             tokens: embedding(v, d, vb.pp("tokens"))?,
             positions: embedding(cfg.max_len(), d, vb.pp("positions"))?,
+            steps: if cfg.step_buckets > 0 { Some(embedding(cfg.step_buckets, d, vb.pp("steps"))?) } else { None },
             blocks,
             ln_f: layer_norm(d, 1e-5, vb.pp("ln_f"))?,
             lm_head: linear(d, v, vb.pp("lm_head"))?,
@@ -273,7 +284,12 @@ impl DreamFlyPolicy {
         if total > self.cfg.max_len() {
             candle_core::bail!("sequence of {total} positions exceeds max_len {}", self.cfg.max_len());
         }
-        let x = Tensor::cat(&[context, &self.tokens.forward(&t.ids)?], 1)?; // (b, T, d)
+        let mut words = self.tokens.forward(&t.ids)?; // (b, L, d)
+        if let Some(steps) = &self.steps {
+            let s = steps.forward(&t.steps)?.unsqueeze(1)?; // (b, 1, d)
+            words = (words + t.assist.broadcast_mul(&s)?)?;
+        }
+        let x = Tensor::cat(&[context, &words], 1)?; // (b, T, d)
         let pos = self.positions.forward(&Tensor::arange(0u32, total as u32, context.device())?)?; // (T, d)
         let mut x = x.broadcast_add(&pos)?;
         let bias = key_bias(&t.key_mask)?;
@@ -342,6 +358,7 @@ mod tests {
             slots: 3,
             memory_heads: 2,
             k: 2,
+            step_buckets: 4,
             ..Config::default_for_vocab(12)
         }
     }

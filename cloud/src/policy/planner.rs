@@ -25,6 +25,15 @@ pub struct DreamFlyPlanner {
     pub name: String,
     forwards: AtomicU64,
     decisions: AtomicU64,
+    calls: AtomicU64,
+}
+
+/// Work done since load: network forwards, decisions, and policy calls (batches).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Counters {
+    pub forwards: u64,
+    pub decisions: u64,
+    pub calls: u64,
 }
 
 /// One decision's raw output.
@@ -60,12 +69,16 @@ impl DreamFlyPlanner {
             name,
             forwards: AtomicU64::new(0),
             decisions: AtomicU64::new(0),
+            calls: AtomicU64::new(0),
         }
     }
 
-    /// (forwards run, decisions made) since load.
-    pub fn forward_counts(&self) -> (u64, u64) {
-        (self.forwards.load(Ordering::Relaxed), self.decisions.load(Ordering::Relaxed))
+    pub fn counters(&self) -> Counters {
+        Counters {
+            forwards: self.forwards.load(Ordering::Relaxed),
+            decisions: self.decisions.load(Ordering::Relaxed),
+            calls: self.calls.load(Ordering::Relaxed),
+        }
     }
 
     /// Plans a batch: `rngs[i]` drives decision i only.
@@ -73,6 +86,7 @@ impl DreamFlyPlanner {
         &self,
         rows: &[Rows<'_>],
         words: &[&[u32]],
+        steps: &[usize],
         rngs: &mut [rand_chacha::ChaCha8Rng],
     ) -> candle_core::Result<(Vec<Planned>, f32)> {
         let cfg = &self.model.cfg;
@@ -80,7 +94,7 @@ impl DreamFlyPlanner {
         let ctx = self.model.encode_context(&inputs(cfg, rows, &dev)?)?;
         let range = cfg.vocab().action_range();
         let sampled = sample(&self.sampler, cfg.k, rngs, |states| -> candle_core::Result<ActionLogits> {
-            let logits = self.model.forward(&ctx, &tokens(cfg, words, states, &dev)?)?; // (b, K, |V|)
+            let logits = self.model.forward(&ctx, &tokens(cfg, words, steps, states, &dev)?)?; // (b, K, |V|)
             // Suppressing every logit outside χ(A) before sampling = sampling from this slice.
             let acts = logits.narrow(2, range.start, Action::COUNT)?.to_vec3::<f32>()?;
             Ok(acts
@@ -92,6 +106,7 @@ impl DreamFlyPlanner {
         })?;
         self.forwards.fetch_add(sampled.forwards as u64, Ordering::Relaxed);
         self.decisions.fetch_add(rows.len() as u64, Ordering::Relaxed);
+        self.calls.fetch_add(1, Ordering::Relaxed);
         // LiteStop runs after the whole chunk is generated, on the kept all-mask logits.
         let t = Instant::now();
         let p_stop = match &self.litestop {
@@ -135,7 +150,8 @@ impl DecisionPolicy for DreamFlyPlanner {
         let rows: Vec<Rows> = owned.iter().map(OwnedRows::as_rows).collect();
         let word_refs: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
         let mut rngs: Vec<_> = batch.iter().map(|b| decision_rng(self.seed, b.request)).collect();
-        let (planned, litestop_ms) = self.plan(&rows, &word_refs, &mut rngs).map_err(|e| e.to_string())?;
+        let steps: Vec<usize> = batch.iter().map(|b| b.request.step as usize).collect();
+        let (planned, litestop_ms) = self.plan(&rows, &word_refs, &steps, &mut rngs).map_err(|e| e.to_string())?;
         let threshold = self.litestop.as_ref().map_or(1.0, |(_, eta)| *eta);
         Ok(planned
             .into_iter()
@@ -201,7 +217,8 @@ mod tests {
         let words_b = vec![4u32, 7, 8, 9, 2, 3];
         let run = |rows: &[Rows], words: &[&[u32]], seeds: &[u64]| {
             let mut rngs: Vec<ChaCha8Rng> = seeds.iter().map(|&s| ChaCha8Rng::seed_from_u64(s)).collect();
-            p.plan(rows, words, &mut rngs).unwrap().0
+            let steps: Vec<usize> = (0..rows.len()).map(|i| i + 1).rev().collect();
+            p.plan(rows, words, &steps, &mut rngs).unwrap().0
         };
         let alone = run(&[a.as_rows()], &[&words_a], &[9]);
         assert_eq!(alone, run(&[a.as_rows()], &[&words_a], &[9]), "same seed, same chunk");
@@ -211,8 +228,8 @@ mod tests {
             assert!((x - y).abs() < 1e-4, "H0 {x} vs {y}");
         }
         assert_eq!(alone[0].h0.len(), cfg.k * Action::COUNT);
-        let (forwards, decisions) = p.forward_counts();
-        assert_eq!(decisions, 4);
-        assert!(forwards <= 3 * (cfg.k as u64 + 1), "{forwards} forwards for 3 calls");
+        let c = p.counters();
+        assert_eq!((c.decisions, c.calls), (4, 3));
+        assert!(c.forwards <= 2 * (cfg.k as u64 + 1) + 12, "{} forwards for 3 calls", c.forwards);
     }
 }

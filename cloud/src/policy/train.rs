@@ -99,6 +99,7 @@ fn batch_tensors(
     let vocab = cfg.vocab();
     let mut rows: Vec<Rows> = Vec::with_capacity(idx.len());
     let mut words: Vec<&[u32]> = Vec::with_capacity(idx.len());
+    let mut steps = Vec::with_capacity(idx.len());
     let mut targets = Vec::with_capacity(idx.len() * cfg.k);
     let mut weights = Vec::with_capacity(idx.len() * cfg.k);
     for &i in idx {
@@ -109,10 +110,11 @@ fn batch_tensors(
         weights.extend(w);
         rows.push(r);
         words.push(&ep.words);
+        steps.push(t);
     }
     let masked = vec![vec![None; cfg.k]; idx.len()];
     let x = inputs(cfg, &rows, dev)?;
-    let tk = tokens(cfg, &words, &masked, dev)?;
+    let tk = tokens(cfg, &words, &steps, &masked, dev)?;
     let n = targets.len();
     Ok((x, tk, Tensor::from_vec(targets, n, dev)?, Tensor::from_vec(weights, n, dev)?))
 }

@@ -1,0 +1,168 @@
+//! `dreamfly bench-fleet`: many simulated UAVs against one cloud over Zenoh on loopback.
+//!
+//! For each fleet size, one cloud session (the shipped policy behind the batcher, batching on
+//! or off) and one Zenoh session per UAV; every UAV flies benchmark routes back to back in
+//! closed loop (observe → plan → execute) for the measuring window. Reported: decisions/s for
+//! the fleet and per UAV, the edge-measured round trip median and p99, hover fallbacks, and
+//! the mean batch the cloud formed.
+
+use crate::policy_data;
+use anyhow::{Context, Result, anyhow, bail};
+use clap::Args;
+use dreamfly_cloud::policy::DreamFlyPlanner;
+use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use dreamfly_cloud::serve::service::PlanService;
+use dreamfly_cloud::serve::zenoh_server;
+use dreamfly_edge::flight::{FlightConfig, Mission, fly};
+use dreamfly_edge::sim_vehicle::SimVehicle;
+use dreamfly_edge::zenoh_planner::ZenohPlanner;
+use dreamfly_proto::transport::ZenohSettings;
+use dreamfly_proto::{FlightStatus, Telemetry};
+use dreamfly_sim::city::{City, CitySpec, Style};
+use dreamfly_sim::render::POLICY_RESOLUTION;
+use dreamfly_sim::splits::{self, EnvGroup, SplitSpec};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+#[derive(Args)]
+pub struct BenchFleetArgs {
+    #[arg(long, value_delimiter = ',', default_value = "1,8,32,64")]
+    uavs: Vec<usize>,
+    /// Measuring window per run, seconds (after a 3 s warm-up).
+    #[arg(long, default_value_t = 20.0)]
+    seconds: f64,
+    /// Largest batch when batching is on.
+    #[arg(long, default_value_t = 64)]
+    max_batch: usize,
+    #[arg(long, default_value = "models/policy")]
+    model: PathBuf,
+    #[arg(long, default_value = "models/router")]
+    router: PathBuf,
+    #[arg(long, default_value_t = 7470)]
+    port: u16,
+}
+
+#[derive(Default)]
+struct Record {
+    latencies_ms: Vec<f64>,
+    fallbacks: usize,
+}
+
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() { f64::NAN } else { sorted[((sorted.len() - 1) as f64 * q).round() as usize] }
+}
+
+pub fn run(a: BenchFleetArgs) -> Result<()> {
+    if a.uavs.is_empty() || a.uavs.contains(&0) || a.seconds <= 0.0 {
+        bail!("--uavs needs positive fleet sizes and --seconds a positive window");
+    }
+    let router = Arc::new(policy_data::router(&a.router)?);
+    let planner = Arc::new(
+        DreamFlyPlanner::load(&a.model, router.vocab().clone())
+            .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?,
+    );
+    let dim = router.model().cfg.dim;
+    let spec = SplitSpec {
+        name: "fleet".into(),
+        routes_per_env: 16,
+        route_seed: 9,
+        envs: vec![EnvGroup { style: Style::BigCity, seeds: vec![0] }],
+    };
+    let episodes = splits::generate(&spec, &|| {}).episodes;
+    let city = Arc::new(City::generate(CitySpec::new(0, Style::BigCity)));
+    let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+    println!(
+        "| UAVs | batching | decisions/s | per UAV | round trip median (ms) | p99 (ms) | hover fallbacks | mean batch |"
+    );
+    println!("|---:|---|---:|---:|---:|---:|---:|---:|");
+    for &n in &a.uavs {
+        for batching in [false, true] {
+            let service = Arc::new(PlanService {
+                router: router.clone(),
+                memory: policy_data::memory_config()?,
+                policy: planner.clone(),
+                dim,
+                max_steps: 100,
+            });
+            let before = planner.counters();
+            let cfg = BatchConfig { max_batch: if batching { a.max_batch } else { 1 }, max_wait_ms: 0.0 };
+            let record = Arc::new(Mutex::new(Record::default()));
+            let endpoint = format!("tcp/127.0.0.1:{}", a.port);
+            let window = Duration::from_secs_f64(a.seconds);
+            runtime.block_on(async {
+                let open = |listen: Vec<String>, connect: Vec<String>| async move {
+                    let s = ZenohSettings { listen, connect, ..ZenohSettings::default() };
+                    zenoh::open(s.to_config()?).await.map_err(|e| anyhow!("zenoh: {e}"))
+                };
+                let cloud = open(vec![endpoint.clone()], vec![]).await?;
+                let batcher = Batcher::spawn(service, cfg);
+                let serving = tokio::spawn(zenoh_server::serve(cloud.clone(), "fleet".into(), batcher));
+                tokio::time::sleep(Duration::from_millis(300)).await;
+                let start = Instant::now();
+                let measure_from = start + Duration::from_secs(3);
+                let stop_at = measure_from + window;
+                let mut set = tokio::task::JoinSet::new();
+                for u in 0..n {
+                    let edge = open(vec![], vec![endpoint.clone()]).await?;
+                    let (city, episodes, record) = (city.clone(), episodes.clone(), record.clone());
+                    set.spawn(async move {
+                        let planner = ZenohPlanner { session: edge.clone(), fleet: "fleet".into() };
+                        let mut k = u;
+                        while Instant::now() < stop_at {
+                            let e = &episodes[k % episodes.len()];
+                            k += n;
+                            let mut vehicle =
+                                SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), POLICY_RESOLUTION);
+                            let mission = Mission {
+                                uav: format!("u{u}"),
+                                episode: format!("u{u}-{k}"),
+                                instruction: e.instruction.clone(),
+                            };
+                            let mut on_telemetry = |t: Telemetry| {
+                                let now = Instant::now();
+                                if now < measure_from || now > stop_at {
+                                    return;
+                                }
+                                let mut r = record.lock().unwrap_or_else(|p| p.into_inner());
+                                match (t.status, t.last_latency_ms) {
+                                    (FlightStatus::HoverFallback, _) => r.fallbacks += 1,
+                                    (_, Some(ms)) => r.latencies_ms.push(ms as f64),
+                                    _ => {}
+                                }
+                            };
+                            let flight = FlightConfig::default();
+                            let left = stop_at.saturating_duration_since(Instant::now());
+                            let _ = tokio::time::timeout(
+                                left,
+                                fly(&planner, &mut vehicle, &mission, &flight, &mut on_telemetry),
+                            )
+                            .await;
+                        }
+                        let _ = edge.close().await;
+                    });
+                }
+                while set.join_next().await.is_some() {}
+                serving.abort();
+                cloud.close().await.map_err(|e| anyhow!("zenoh close: {e}"))
+            })?;
+            let after = planner.counters();
+            let mut r = record.lock().unwrap_or_else(|p| p.into_inner());
+            r.latencies_ms.sort_by(f64::total_cmp);
+            let rate = r.latencies_ms.len() as f64 / a.seconds;
+            let calls = (after.calls - before.calls).max(1);
+            let mean_batch = (after.decisions - before.decisions) as f64 / calls as f64;
+            println!(
+                "| {n} | {} | {:.1} | {:.2} | {:.1} | {:.1} | {} | {:.1} |",
+                if batching { "on" } else { "off" },
+                rate,
+                rate / n as f64,
+                quantile(&r.latencies_ms, 0.5),
+                quantile(&r.latencies_ms, 0.99),
+                r.fallbacks,
+                mean_batch
+            );
+        }
+    }
+    Ok(())
+}
