@@ -133,11 +133,13 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         median / quantile(&fwd, 0.5)
     );
     // Batch 16: sixteen UAVs at the same step of different episodes share each call.
-    let starts: Vec<&PlanRequest> = reqs.iter().filter(|r| r.step == 0).collect();
-    if starts.len() < 16 {
-        bail!("need 16 episodes for the batch benchmark, have {}", starts.len());
+    if episodes.len() < 16 {
+        bail!("need 16 episodes for the batch benchmark, have {}", episodes.len());
     }
-    let mut batch: Vec<PlanRequest> = starts.iter().take(16).map(|r| (*r).clone()).collect();
+    let mut batch = Vec::with_capacity(16);
+    for e in episodes.chunks(1).take(16) {
+        batch.extend(requests(e, &frames, 1)?);
+    }
     let t = Instant::now();
     let mut done = 0usize;
     for _ in 0..8 {

@@ -78,7 +78,7 @@ mod tests {
     fn embedded_config_parses_and_bad_keys_are_named() {
         let c: CloudConfig = config::parse(CLOUD_DEFAULT, "cloud.toml").unwrap();
         assert_eq!((c.fleet.as_str(), c.policy.as_str(), c.chunk), ("fleet0", "dreamfly", 4));
-        assert_eq!(c.batch.max_batch, 16);
+        assert_eq!(c.batch.max_batch, 1);
         assert!(c.zenoh.to_config().is_ok());
         let bad = CLOUD_DEFAULT.replace("mode = \"peer\"", "mode = \"router-ish\"");
         let c: CloudConfig = config::parse(&bad, "cloud.toml").unwrap();

@@ -6,6 +6,10 @@
 //! answers them with one [`PlanService::handle_batch`]. Requests that arrive while a batch
 //! runs form the next one, so under load batches fill without any wait (`max_wait_ms = 0`,
 //! the default, adds no latency to a lone UAV). `max_batch = 1` turns batching off.
+//!
+//! A request whose edge has stopped waiting (its deadline passed, or it went away) is shed
+//! before planning: the edge is already hovering and will retry with a fresh observation,
+//! so planning the stale one would only delay everyone else's.
 
 use super::service::{Answer, PlanService};
 use dreamfly_proto::{ErrorCode, ErrorReply, PROTOCOL_VERSION, PlanError, PlanReply, PlanRequest, Planner};
@@ -22,8 +26,10 @@ pub struct BatchConfig {
 }
 
 impl Default for BatchConfig {
+    /// Batching off: measured to cost more than it saves with today's batched forward
+    /// (docs/benchmarks.md).
     fn default() -> Self {
-        BatchConfig { max_batch: 16, max_wait_ms: 0.0 }
+        BatchConfig { max_batch: 1, max_wait_ms: 0.0 }
     }
 }
 
@@ -81,6 +87,18 @@ fn work(service: &PlanService, cfg: BatchConfig, rx: &Receiver<Job>) {
                 Ok(j) => jobs.push(j),
                 Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => break,
             }
+        }
+        // The deadline counts from arrival here: edge and cloud clocks are not comparable.
+        let (jobs, shed): (Vec<Job>, Vec<Job>) = jobs.into_iter().partition(|j| {
+            !j.answer.is_closed() && j.arrived.elapsed() < Duration::from_millis(j.req.deadline_ms as u64)
+        });
+        for j in shed {
+            let message = format!("shed: step {} waited past its {} ms deadline", j.req.step, j.req.deadline_ms);
+            tracing::debug!(uav = %j.req.uav, "{message}");
+            let _ = j.answer.send(Err(ErrorReply { version: PROTOCOL_VERSION, code: ErrorCode::Overloaded, message }));
+        }
+        if jobs.is_empty() {
+            continue;
         }
         let queued: Vec<f32> = jobs.iter().map(|j| j.arrived.elapsed().as_secs_f32() * 1e3).collect();
         let (reqs, answers): (Vec<PlanRequest>, Vec<oneshot::Sender<Answer>>) =
