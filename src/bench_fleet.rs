@@ -16,7 +16,6 @@ use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
-use dreamfly_proto::transport::ZenohSettings;
 use dreamfly_proto::{FlightStatus, Telemetry};
 use dreamfly_sim::city::{City, CitySpec, Style};
 use dreamfly_sim::render::POLICY_RESOLUTION;
@@ -91,10 +90,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
             let endpoint = format!("tcp/127.0.0.1:{}", a.port);
             let window = Duration::from_secs_f64(a.seconds);
             runtime.block_on(async {
-                let open = |listen: Vec<String>, connect: Vec<String>| async move {
-                    let s = ZenohSettings { listen, connect, ..ZenohSettings::default() };
-                    zenoh::open(s.to_config()?).await.map_err(|e| anyhow!("zenoh: {e}"))
-                };
+                let open = crate::loopback::session;
                 let cloud = open(vec![endpoint.clone()], vec![]).await?;
                 let batcher = Batcher::spawn(service, cfg);
                 let serving = tokio::spawn(zenoh_server::serve(cloud.clone(), "fleet".into(), batcher));

@@ -13,7 +13,6 @@ use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::service::{LocalPlanner, PlanService};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
-use dreamfly_proto::transport::ZenohSettings;
 use dreamfly_proto::{ImageEncoding, ImagePayload, PROTOCOL_VERSION, PlanRequest, Planner};
 use dreamfly_sim::city::{City, CitySpec, Style};
 use dreamfly_sim::render::{Camera, render};
@@ -67,10 +66,7 @@ pub fn run(a: BenchZenohArgs) -> Result<()> {
     let endpoint = format!("tcp/127.0.0.1:{}", a.port);
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     runtime.block_on(async {
-        let open = |listen: Vec<String>, connect: Vec<String>| async move {
-            let s = ZenohSettings { listen, connect, ..ZenohSettings::default() };
-            zenoh::open(s.to_config()?).await.map_err(|e| anyhow!("zenoh: {e}"))
-        };
+        let open = crate::loopback::session;
         let edge = open(vec![endpoint.clone()], vec![]).await?;
         let cloud = open(vec![], vec![endpoint.clone()]).await?;
         // One UAV: no batching, so the comparison is the transport alone.

@@ -17,7 +17,6 @@ use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::flight::{FlightConfig, Mission};
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::zenoh_edge::fly_over_zenoh;
-use dreamfly_proto::transport::ZenohSettings;
 use dreamfly_sim::city::{City, Style};
 use dreamfly_sim::map::MapImage;
 use dreamfly_sim::metrics::Summary;
@@ -91,10 +90,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let endpoint = format!("tcp/127.0.0.1:{}", a.port);
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     let results = runtime.block_on(async {
-        let open = |listen: Vec<String>, connect: Vec<String>| async move {
-            let s = ZenohSettings { listen, connect, ..ZenohSettings::default() };
-            zenoh::open(s.to_config()?).await.map_err(|e| anyhow!("zenoh: {e}"))
-        };
+        let open = crate::loopback::session;
         let cloud =
             open(vec![endpoint.clone()], vec![]).await.with_context(|| format!("cloud session on {endpoint}"))?;
         let serving = tokio::spawn(zenoh_server::serve(

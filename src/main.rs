@@ -13,6 +13,7 @@ mod datagen;
 mod demo;
 mod edge_cmd;
 mod eval;
+mod loopback;
 mod memory_cmd;
 mod plots;
 mod policy_data;
