@@ -93,8 +93,19 @@ impl DreamFlyPlanner {
         let dev = Device::Cpu;
         let ctx = self.model.encode_context(&inputs(cfg, rows, &dev)?)?;
         let range = cfg.vocab().action_range();
-        let sampled = sample(&self.sampler, cfg.k, rngs, |states| -> candle_core::Result<ActionLogits> {
-            let logits = self.model.forward(&ctx, &tokens(cfg, words, steps, states, &dev)?)?; // (b, K, |V|)
+        let all = rows.len();
+        let sampled = sample(&self.sampler, cfg.k, rngs, |which, states| -> candle_core::Result<ActionLogits> {
+            let (ctx, w, st): (Tensor, Vec<&[u32]>, Vec<usize>) = if which.len() == all {
+                (ctx.clone(), words.to_vec(), steps.to_vec())
+            } else {
+                let idx = Tensor::from_vec(which.iter().map(|&i| i as u32).collect::<Vec<u32>>(), which.len(), &dev)?;
+                (
+                    ctx.index_select(&idx, 0)?,
+                    which.iter().map(|&i| words[i]).collect(),
+                    which.iter().map(|&i| steps[i]).collect(),
+                )
+            };
+            let logits = self.model.forward(&ctx, &tokens(cfg, &w, &st, states, &dev)?)?; // (rows, K, |V|)
             // Suppressing every logit outside χ(A) before sampling = sampling from this slice.
             let acts = logits.narrow(2, range.start, Action::COUNT)?.to_vec3::<f32>()?;
             Ok(acts

@@ -5,8 +5,8 @@
 //! distribution restricted to χ(A); revealed slots are never remasked. H^(0) is the χ(A)
 //! slice of the all-mask forward. The forward is a pure function of the slot state, so a step
 //! in which no slot changed reuses the previous logits instead of running the network again:
-//! the result is the same chunk as running every step, with at most K + 1 forwards for one
-//! UAV (min(S, b·K + 1) for a batch of b, since any changed slot re-runs the batch).
+//! the result is the same chunk as running every step, with at most K + 1 forwards per UAV
+//! (in a batch, only the rows that changed are re-run).
 
 use dreamfly_proto::Action;
 use rand::Rng;
@@ -78,32 +78,45 @@ fn draw(logits: &[f32; Action::COUNT], temperature: f64, rng: &mut ChaCha8Rng) -
     Action::ALL[best]
 }
 
-/// Runs the sampler for a batch; `forward(states)` returns the χ(A) logits for each state.
+/// Runs the sampler for a batch; `forward(rows, states)` returns the χ(A) logits of the
+/// listed rows (indices into the batch) for their states. Only rows whose slots changed since
+/// their last forward are re-run, so a batch costs what its UAVs would cost one by one.
 /// `rngs[i]` drives sample i only, so a sample's chunk does not depend on its batch mates.
 pub fn sample<E>(
     cfg: &SamplerConfig,
     k: usize,
     rngs: &mut [ChaCha8Rng],
-    mut forward: impl FnMut(&[Vec<Option<Action>>]) -> Result<ActionLogits, E>,
+    mut forward: impl FnMut(&[usize], &[Vec<Option<Action>>]) -> Result<ActionLogits, E>,
 ) -> Result<Sampled, E> {
     let b = rngs.len();
     let mut state: Vec<Vec<Option<Action>>> = vec![vec![None; k]; b];
-    let mut logits = forward(&state)?;
+    let all: Vec<usize> = (0..b).collect();
+    let mut logits = forward(&all, &state)?;
     let h0 = logits.iter().map(|slots| slots.iter().flat_map(|a| a.iter().copied()).collect()).collect();
     let mut forwards = 1;
     let omega = cfg.transfer_probabilities();
-    let mut dirty = false;
+    let mut dirty = vec![false; b];
     for (s, &w) in omega.iter().enumerate() {
-        if s > 0 && (dirty || !cfg.reuse_unchanged) {
-            logits = forward(&state)?;
+        let rows: Vec<usize> = if s == 0 {
+            Vec::new()
+        } else if cfg.reuse_unchanged {
+            (0..b).filter(|&i| dirty[i]).collect()
+        } else {
+            all.clone()
+        };
+        if !rows.is_empty() {
+            let states: Vec<Vec<Option<Action>>> = rows.iter().map(|&i| state[i].clone()).collect();
+            for (&i, l) in rows.iter().zip(forward(&rows, &states)?) {
+                logits[i] = l;
+                dirty[i] = false;
+            }
             forwards += 1;
-            dirty = false;
         }
         for (i, rng) in rngs.iter_mut().enumerate() {
             for h in 0..k {
                 if state[i][h].is_none() && (w >= 1.0 || rng.random::<f64>() < w) {
                     state[i][h] = Some(draw(&logits[i][h], cfg.temperature, rng));
-                    dirty = true;
+                    dirty[i] = true;
                 }
             }
         }
@@ -131,7 +144,7 @@ mod tests {
 
     /// A toy "model" whose logits depend on the state: slot h prefers the action after the
     /// one in slot h − 1.
-    fn toy(states: &[Vec<Option<Action>>]) -> Result<ActionLogits, ()> {
+    fn toy(_rows: &[usize], states: &[Vec<Option<Action>>]) -> Result<ActionLogits, ()> {
         Ok(states
             .iter()
             .map(|s| {

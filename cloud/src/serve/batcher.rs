@@ -26,8 +26,8 @@ pub struct BatchConfig {
 }
 
 impl Default for BatchConfig {
-    /// Batching off: measured to cost more than it saves with today's batched forward
-    /// (docs/benchmarks.md).
+    /// Batching off: today's batched forward costs about as much per row as batch 1
+    /// (docs/benchmarks.md), so batching would mostly add queueing.
     fn default() -> Self {
         BatchConfig { max_batch: 1, max_wait_ms: 0.0 }
     }
