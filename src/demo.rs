@@ -1,8 +1,8 @@
 //! `dreamfly demo`: the README's main command.
 //!
 //! Everything on one machine over real Zenoh: a cloud session on loopback serving the shipped
-//! DreamFly checkpoint (router + causal memory + diffusion policy + LiteStop, batched across
-//! UAVs), and three simulated UAVs, each with its own Zenoh session, flying benchmark routes
+//! DreamFly checkpoint (router + causal memory + diffusion policy + LiteStop, behind the
+//! batcher with the cloud's default settings), and three simulated UAVs, each with its own Zenoh session, flying benchmark routes
 //! through the edge loop (deadline, hover fallback, telemetry). It writes each UAV's flown
 //! path on a map and prints the metrics table; Ctrl-C lands everything and closes the
 //! sessions.
