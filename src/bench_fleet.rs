@@ -7,6 +7,7 @@
 //! the mean batch the cloud formed.
 
 use crate::policy_data;
+use crate::stats::quantile;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::policy::DreamFlyPlanner;
@@ -46,10 +47,6 @@ pub struct BenchFleetArgs {
 struct Record {
     latencies_ms: Vec<f64>,
     fallbacks: usize,
-}
-
-fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() { f64::NAN } else { sorted[((sorted.len() - 1) as f64 * q).round() as usize] }
 }
 
 pub fn run(a: BenchFleetArgs) -> Result<()> {

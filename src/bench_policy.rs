@@ -7,6 +7,7 @@
 //! UAVs share each call.
 
 use crate::policy_data;
+use crate::stats::quantile;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::memory::{CausalMemory, Observation, Router};
@@ -34,10 +35,6 @@ pub struct BenchPolicyArgs {
     /// Run all S forwards instead of reusing unchanged logits.
     #[arg(long)]
     every_step: bool,
-}
-
-fn quantile(sorted: &[f64], q: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
 /// Each step of the episodes as the request a UAV would send (snapshots filled in later).

@@ -5,6 +5,7 @@
 //! same machine load; the difference is the transport: encode, TCP loopback, decode, the
 //! queryable, the blocking-pool hop.
 
+use crate::stats::quantile;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
@@ -29,10 +30,6 @@ pub struct BenchZenohArgs {
     /// Loopback port for the edge session to listen on.
     #[arg(long, default_value_t = 7461)]
     port: u16,
-}
-
-fn quantile(sorted: &[f64], q: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
 pub fn run(a: BenchZenohArgs) -> Result<()> {

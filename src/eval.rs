@@ -318,17 +318,14 @@ fn print_tables(table: &[(String, String, Vec<EpisodeResult>)]) {
     println!("\n| method | split | SR short | SR average | SR long | SR start ≤ 20 m | SR start > 20 m |");
     println!("|---|---|---:|---:|---:|---:|---:|");
     for (name, split_name, rows) in table {
-        let by = |c: &str| {
-            let r: Vec<&EpisodeResult> = rows.iter().filter(|r| r.distance_class == c).collect();
-            rate(&r, |r| r.metrics.success)
-        };
+        let by_class = class_rates(rows);
         let inside = rows.iter().filter(|r| r.start_distance <= SUCCESS_RADIUS).count();
         let split = start_split(rows);
         println!(
             "| {name} | {split_name} | {} | {} | {} | {} (n={inside}) | {} (n={}) |",
-            pct(by("short")),
-            pct(by("average")),
-            pct(by("long")),
+            pct(by_class[0]),
+            pct(by_class[1]),
+            pct(by_class[2]),
             pct(split[0]),
             pct(split[1]),
             rows.len() - inside,

@@ -19,6 +19,7 @@ mod plots;
 mod policy_data;
 mod progress;
 mod sim_cmd;
+mod stats;
 mod train;
 
 use anyhow::Result;

@@ -61,6 +61,11 @@ fn refuse(code: ErrorCode, message: impl Into<String>) -> ErrorReply {
 
 pub type Answer = Result<(PlanReply, DecisionEvent), ErrorReply>;
 
+/// Every slot answered; one left empty (a bug) becomes an `internal` error, not a panic.
+fn settled(answers: Vec<Option<Answer>>) -> Vec<Answer> {
+    answers.into_iter().map(|a| a.unwrap_or_else(|| Err(refuse(ErrorCode::Internal, "no answer")))).collect()
+}
+
 /// A request that passed decoding, memory restore and routing.
 struct Prepared<'a> {
     req: &'a PlanRequest,
@@ -126,10 +131,7 @@ impl PlanService {
             }
         }
         if ready.is_empty() {
-            return answers
-                .into_iter()
-                .map(|a| a.unwrap_or_else(|| Err(refuse(ErrorCode::Internal, "no answer"))))
-                .collect();
+            return settled(answers);
         }
         let t_mem = Instant::now();
         let (index, prepared): (Vec<usize>, Vec<Prepared>) = ready.into_iter().unzip();
@@ -186,7 +188,7 @@ impl PlanService {
             };
             answers[i] = Some(self.reply(req, decision, summaries, next.snapshot(), timing, &model_id));
         }
-        answers.into_iter().map(|a| a.unwrap_or_else(|| Err(refuse(ErrorCode::Internal, "no answer")))).collect()
+        settled(answers)
     }
 
     fn fail_all(&self, mut answers: Vec<Option<Answer>>, index: &[usize], msg: &str) -> Vec<Answer> {
@@ -194,7 +196,7 @@ impl PlanService {
         for &i in index {
             answers[i] = Some(Err(refuse(ErrorCode::Internal, msg)));
         }
-        answers.into_iter().map(|a| a.unwrap_or_else(|| Err(refuse(ErrorCode::Internal, "no answer")))).collect()
+        settled(answers)
     }
 
     fn reply(
