@@ -111,6 +111,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                                 uav: format!("u{u}"),
                                 episode: format!("u{u}-{k}"),
                                 instruction: e.instruction.clone(),
+                                goal: None,
                             };
                             let mut on_telemetry = |t: Telemetry| {
                                 let now = Instant::now();

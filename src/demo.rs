@@ -3,9 +3,10 @@
 //! Everything on one machine over real Zenoh: a cloud session on loopback serving the shipped
 //! DreamFly checkpoint (router + causal memory + diffusion policy + LiteStop, behind the
 //! batcher with the cloud's default settings), and three simulated UAVs, each with its own Zenoh session, flying benchmark routes
-//! through the edge loop (deadline, hover fallback, telemetry). It writes each UAV's flown
-//! path on a map and prints the metrics table; Ctrl-C lands everything and closes the
-//! sessions.
+//! through the edge loop (deadline, hover fallback, telemetry, camera, operator commands), and the
+//! operator console on http://127.0.0.1:8080/ with a fresh login token. It writes each UAV's
+//! flown path on a map and prints the metrics table; with `--keep-open` the UAVs then take new
+//! missions from the console until Ctrl-C. Ctrl-C stops everything and closes the sessions.
 
 use crate::policy_data;
 use anyhow::{Context, Result, anyhow};
@@ -14,16 +15,19 @@ use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
 use dreamfly_cloud::serve::zenoh_server;
-use dreamfly_edge::flight::{FlightConfig, Mission};
+use dreamfly_console::config::{ConsoleConfig, OperatorConfig, random_token};
+use dreamfly_edge::flight::{FlightConfig, FlightReport, Mission};
 use dreamfly_edge::sim_vehicle::SimVehicle;
-use dreamfly_edge::zenoh_edge::fly_over_zenoh;
+use dreamfly_edge::zenoh_edge::{LinkConfig, serve_missions};
 use dreamfly_sim::city::{City, Style};
+use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::map::MapImage;
 use dreamfly_sim::metrics::Summary;
 use dreamfly_sim::render::POLICY_RESOLUTION;
 use dreamfly_sim::splits::{self, EnvGroup, SplitSpec};
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::time::Duration;
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -37,6 +41,18 @@ pub struct DemoArgs {
     /// Loopback port of the cloud's Zenoh session.
     #[arg(long, default_value_t = 7460)]
     port: u16,
+    /// The console's HTTP port on 127.0.0.1; 0 runs no console.
+    #[arg(long, default_value_t = 8080)]
+    console_port: u16,
+    /// The console's login token (default: a fresh random one, printed).
+    #[arg(long)]
+    token: Option<String>,
+    /// Wall time each simulated action takes, so the flight can be watched (0: as fast as it plans).
+    #[arg(long, default_value_t = 250)]
+    pace_ms: u64,
+    /// After the episodes, keep the console and the UAVs up (they take new missions) until Ctrl-C.
+    #[arg(long)]
+    keep_open: bool,
 }
 
 const FLEET: &str = "demo";
@@ -88,6 +104,13 @@ pub fn run(a: DemoArgs) -> Result<()> {
         })
         .collect();
     let endpoint = format!("tcp/127.0.0.1:{}", a.port);
+    let token = match a.token.clone() {
+        Some(t) => t,
+        None => random_token().map_err(|e| anyhow!("no randomness for the console token: {e}"))?,
+    };
+    let pace = Duration::from_millis(a.pace_ms);
+    let routes: Vec<(Arc<City>, Episode)> =
+        picks.into_iter().map(|(spec, episode)| (Arc::new(City::generate(spec)), episode)).collect();
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     let results = runtime.block_on(async {
         let open = crate::loopback::session;
@@ -98,57 +121,133 @@ pub fn run(a: DemoArgs) -> Result<()> {
             FLEET.into(),
             Batcher::spawn(service, BatchConfig::default()),
         ));
-        println!(
-            "cloud serving dreamfly/{FLEET}/*/plan on {endpoint}; {} UAVs taking off (Ctrl-C to stop)\n",
-            picks.len()
-        );
+        let console = match a.console_port {
+            0 => None,
+            port => Some(start_console(&endpoint, port, &token).await?),
+        };
+        println!("cloud serving dreamfly/{FLEET}/*/plan on {endpoint}");
+        if let Some(c) = &console {
+            println!("console: {}  (log in with token {token})", c.url);
+        }
+        println!("{} UAVs taking off (Ctrl-C to stop)\n", routes.len());
+        let (done_tx, mut done) = tokio::sync::mpsc::unbounded_channel();
         let mut set = tokio::task::JoinSet::new();
-        for (i, (spec, episode)) in picks.into_iter().enumerate() {
+        let mut edges = Vec::new();
+        for (i, (city, episode)) in routes.iter().enumerate() {
             let edge = open(vec![], vec![endpoint.clone()]).await?;
+            edges.push(edge.clone());
+            let mut vehicle =
+                SimVehicle::new(city.clone(), episode.start(), episode.pitch_deg(), POLICY_RESOLUTION).with_pace(pace);
+            let mission = Mission {
+                uav: format!("uav{i}"),
+                episode: format!("demo-{i}"),
+                instruction: episode.instruction.clone(),
+                goal: Some(episode.goal()),
+            };
+            let done_tx = done_tx.clone();
             set.spawn(async move {
-                let city = Arc::new(City::generate(spec));
-                let mut vehicle =
-                    SimVehicle::new(city.clone(), episode.start(), episode.pitch_deg(), POLICY_RESOLUTION);
-                let mission = Mission {
-                    uav: format!("uav{i}"),
-                    episode: format!("demo-{i}"),
-                    instruction: episode.instruction.clone(),
+                let mut first = true;
+                let mut on_report = |m: &Mission, r: FlightReport| {
+                    if std::mem::take(&mut first) {
+                        let _ = done_tx.send((i, r));
+                    } else {
+                        println!("{}: {} ended by {:?} after {} decisions", m.uav, m.episode, r.end, r.poses.len());
+                    }
                 };
-                let report = fly_over_zenoh(&edge, FLEET, &mut vehicle, &mission, &FlightConfig::default()).await;
-                let _ = edge.close().await;
-                (i, city, episode, report)
+                let served = serve_missions(
+                    &edge,
+                    FLEET,
+                    &mut vehicle,
+                    mission,
+                    &FlightConfig::default(),
+                    LinkConfig::default(),
+                    &mut on_report,
+                )
+                .await;
+                if let Err(e) = served {
+                    tracing::error!("uav{i}: {e}");
+                }
             });
         }
+        drop(done_tx);
         let mut out = Vec::new();
-        let interrupted = loop {
+        let mut interrupted = false;
+        while out.len() < routes.len() {
             tokio::select! {
-                r = set.join_next() => match r {
+                r = done.recv() => match r {
                     Some(r) => out.push(r),
-                    None => break false,
+                    None => break,
                 },
-                _ = tokio::signal::ctrl_c() => break true,
+                _ = tokio::signal::ctrl_c() => { interrupted = true; break }
             }
-        };
-        if interrupted {
-            println!("interrupted: stopping the UAVs and the cloud");
-            set.shutdown().await;
+        }
+        if !interrupted && a.keep_open {
+            print_results(&a, &routes, std::mem::take(&mut out))?;
+            println!("the UAVs take new missions from the console; Ctrl-C to stop");
+            let _ = tokio::signal::ctrl_c().await;
+        }
+        println!("stopping the UAVs, the console and the cloud");
+        set.shutdown().await;
+        if let Some(c) = console {
+            c.stop().await;
+        }
+        for e in edges {
+            let _ = e.close().await;
         }
         serving.abort();
         cloud.close().await.map_err(|e| anyhow!("zenoh close: {e}"))?;
         anyhow::Ok(out)
     })?;
-    let mut metrics = Vec::new();
-    let mut results: Vec<_> = results.into_iter().collect::<Result<Vec<_>, _>>().context("a UAV task failed")?;
+    print_results(&a, &routes, results)
+}
+
+/// A running console: its URL, and how to stop it.
+struct RunningConsole {
+    url: String,
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<()>,
+    session: zenoh::Session,
+}
+
+impl RunningConsole {
+    async fn stop(self) {
+        let _ = self.stop.send(());
+        let _ = self.task.await;
+        let _ = self.session.close().await;
+    }
+}
+
+async fn start_console(endpoint: &str, port: u16, token: &str) -> Result<RunningConsole> {
+    let session = crate::loopback::session(vec![], vec![endpoint.to_string()]).await?;
+    let cfg = ConsoleConfig::new(FLEET, OperatorConfig { name: "operator".into(), token: token.into() });
+    let app = dreamfly_console::App::new(&cfg, session.clone())?;
+    let addr = format!("127.0.0.1:{port}");
+    let listener =
+        tokio::net::TcpListener::bind(&addr).await.with_context(|| format!("console cannot listen on {addr}"))?;
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(async move {
+        let shutdown = async {
+            let _ = stopped.await;
+        };
+        if let Err(e) = dreamfly_console::serve(app, listener, shutdown).await {
+            tracing::error!("console: {e}");
+        }
+    });
+    Ok(RunningConsole { url: format!("http://{addr}/"), stop, task, session })
+}
+
+fn print_results(a: &DemoArgs, routes: &[(Arc<City>, Episode)], mut results: Vec<(usize, FlightReport)>) -> Result<()> {
     if results.is_empty() {
         return Ok(());
     }
+    let mut metrics = Vec::new();
     results.sort_by_key(|r| r.0);
-    for (i, city, episode, report) in results {
-        let report = report.map_err(|e| anyhow!("uav{i}: {e}"))?;
+    for (i, report) in results {
+        let (city, episode) = &routes[i];
         let m = report.trajectory(episode.goal()).metrics();
         let dir = a.out_dir.join(format!("uav{i}"));
         std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-        let mut map = MapImage::of_city(&city, 768);
+        let mut map = MapImage::of_city(city, 768);
         let path: Vec<[f64; 3]> =
             std::iter::once(report.start.position()).chain(report.poses.iter().map(|p| p.position())).collect();
         map.path(&path, [255, 220, 0]);

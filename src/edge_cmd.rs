@@ -5,7 +5,7 @@ use anyhow::{Context, Result, anyhow};
 use clap::Args;
 use dreamfly_edge::flight::{FlightConfig, Mission};
 use dreamfly_edge::sim_vehicle::SimVehicle;
-use dreamfly_edge::zenoh_edge::fly_over_zenoh;
+use dreamfly_edge::zenoh_edge::{LinkConfig, fly_over_zenoh};
 use dreamfly_proto::keys::UavKey;
 use dreamfly_proto::transport::ZenohSettings;
 use dreamfly_sim::city::{City, CitySpec, Style};
@@ -24,6 +24,8 @@ struct EdgeConfig {
     uav: String,
     zenoh: ZenohSettings,
     flight: FlightConfig,
+    #[serde(default)]
+    link: LinkConfig,
     route: RouteChoice,
 }
 
@@ -70,10 +72,11 @@ pub fn run(a: EdgeArgs) -> Result<()> {
             uav: cfg.uav.clone(),
             episode: format!("{}-{}", cfg.uav, episode.image_path.replace('/', "_")),
             instruction: episode.instruction.clone(),
+            goal: Some(episode.goal()),
         };
         println!("{} flying {}: {}", cfg.uav, episode.image_path, episode.instruction);
         let report = tokio::select! {
-            r = fly_over_zenoh(&session, &cfg.fleet, &mut vehicle, &mission, &cfg.flight) => r?,
+            r = fly_over_zenoh(&session, &cfg.fleet, &mut vehicle, &mission, &cfg.flight, cfg.link) => r?,
             _ = tokio::signal::ctrl_c() => {
                 println!("interrupted");
                 return session.close().await.map_err(|e| anyhow!("zenoh close: {e}"));

@@ -152,8 +152,10 @@ pub fn run_episodes(
                     uav: format!("eval{i}"),
                     episode: e.image_path.replace('/', "_"),
                     instruction: e.instruction.clone(),
+                    goal: None,
                 };
-                let report = fly(&batcher, &mut vehicle, &mission, &flight, &mut |_| {}).await;
+                let report =
+                    fly(&batcher, &mut vehicle, &mission, &flight, &mut |_: dreamfly_proto::Telemetry| {}).await;
                 (e, report)
             });
             while set.len() >= parallel.max(1) {

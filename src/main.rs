@@ -9,6 +9,7 @@ mod bench_policy;
 mod bench_zenoh;
 mod cloud_cmd;
 mod config;
+mod console_cmd;
 mod datagen;
 mod demo;
 mod edge_cmd;
@@ -34,10 +35,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the whole system on the embedded defaults (today: the simulator and the expert).
+    /// Run the whole system on the embedded defaults: cloud, three simulated UAVs, the console.
     Demo(demo::DemoArgs),
     /// The plan service on Zenoh (memory + the configured policy).
     Cloud(cloud_cmd::CloudArgs),
+    /// The operator console: the fleet live in the browser, operator commands.
+    Console(console_cmd::ConsoleArgs),
     /// One simulated UAV flying a benchmark route against the cloud over Zenoh.
     Edge(edge_cmd::EdgeArgs),
     /// What Zenoh adds to a plan request on loopback, against the same planner in-process.
@@ -78,6 +81,7 @@ fn main() {
         Command::BenchPolicy(a) => bench_policy::run(a),
         Command::BenchFleet(a) => bench_fleet::run(a),
         Command::Edge(a) => edge_cmd::run(a),
+        Command::Console(a) => console_cmd::run(a),
         Command::Sim(c) => sim_cmd::run(c),
         Command::Datagen(a) => datagen::run(a),
         Command::Check(a) => datagen::check(a),

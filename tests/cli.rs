@@ -130,11 +130,12 @@ fn free_port() -> String {
 #[test]
 fn demo_flies_three_uavs_over_zenoh_with_the_shipped_policy() {
     let dir = tempfile::tempdir().unwrap();
-    let (model, router, port) = (repo("models/policy"), repo("models/router"), free_port());
-    let o =
-        dreamfly(&["demo", "--out-dir", "demo", "--model", &model, "--router", &router, "--port", &port], dir.path());
+    let (model, router, port, console) = (repo("models/policy"), repo("models/router"), free_port(), free_port());
+    let args = ["demo", "--out-dir", "demo", "--model", &model, "--router", &router, "--port", &port];
+    let o = dreamfly(&[&args[..], &["--console-port", &console, "--pace-ms", "0"]].concat(), dir.path());
     let t = text(&o);
     assert!(o.status.success(), "{t}");
+    assert!(t.contains(&format!("console: http://127.0.0.1:{console}/")), "{t}");
     assert!(t.contains("DreamFly over Zenoh, 3 UAVs") && t.contains("SR") && t.contains("dreamfly@"), "{t}");
     for uav in ["uav0", "uav1", "uav2"] {
         assert!(dir.path().join("demo").join(uav).join("map.png").exists(), "{uav}");

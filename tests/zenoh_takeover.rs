@@ -75,13 +75,14 @@ async fn open(listen: Vec<String>, connect: Vec<String>) -> zenoh::Session {
 async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
     let (city, e) = route();
     assert!(e.actions.len() > 12, "a route long enough to cut");
-    let mission = Mission { uav: "uav7".into(), episode: "ep-takeover".into(), instruction: e.instruction.clone() };
+    let mission =
+        Mission { uav: "uav7".into(), episode: "ep-takeover".into(), instruction: e.instruction.clone(), goal: None };
     let cfg = FlightConfig { deadline_ms: 400, max_misses: 1000, ..FlightConfig::default() };
 
     // Reference: the same service in-process, uninterrupted.
     let local = LocalPlanner(service(&e));
     let mut v = SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), 128);
-    let reference = fly(&local, &mut v, &mission, &cfg, &mut |_| {}).await.unwrap();
+    let reference = fly(&local, &mut v, &mission, &cfg, &mut |_: Telemetry| {}).await.unwrap();
     assert_eq!(reference.end, EndReason::ActionStop);
 
     // The edge listens; clouds connect to it, so a replacement needs no new address.

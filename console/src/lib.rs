@@ -1,3 +1,83 @@
-//! DreamFly operator console: the axum server and the web UI.
+//! DreamFly operator console (DESIGN §8): an axum server that watches one fleet on Zenoh and
+//! shows it live in the browser, and the only way operators' commands reach the edges.
 //!
-//! Empty until the console issue lands; it depends on `dreamfly-proto` only, and will stay so.
+//! [`ingest`] folds Zenoh messages into [`state`]; [`hub`] fans changes out to browsers with a
+//! bounded, drop-oldest queue each; [`http`] serves the embedded UI, the JSON API and the
+//! WebSocket; [`auth`] decides who is an operator. docs/console.md has the API.
+
+pub mod auth;
+pub mod config;
+pub mod http;
+pub mod hub;
+pub mod ingest;
+pub mod state;
+
+use auth::Auth;
+use config::ConsoleConfig;
+use hub::Hub;
+use ingest::Shared;
+use state::{Bounds, FleetState};
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use zenoh::Session;
+
+/// What every route handler shares.
+#[derive(Clone)]
+pub struct App {
+    pub fleet: String,
+    pub state: Shared,
+    pub hub: Hub,
+    pub auth: Arc<Auth>,
+    pub session: Session,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConsoleError {
+    #[error(transparent)]
+    Config(#[from] config::ConfigError),
+    #[error("http server: {0}")]
+    Http(#[from] std::io::Error),
+}
+
+impl App {
+    pub fn new(cfg: &ConsoleConfig, session: Session) -> Result<Self, ConsoleError> {
+        cfg.validate()?;
+        let bounds = Bounds {
+            history: cfg.history,
+            path_points: cfg.path_points,
+            offline_after: Duration::from_secs_f64(cfg.offline_after_s),
+        };
+        Ok(App {
+            fleet: cfg.fleet.clone(),
+            state: Arc::new(Mutex::new(FleetState::new(bounds))),
+            hub: Hub::new(cfg.client_queue),
+            auth: Arc::new(Auth::new(cfg.operators.clone(), Duration::from_secs_f64(cfg.session_hours * 3600.0))),
+            session,
+        })
+    }
+}
+
+/// Runs the console on `listener` until `shutdown` completes: the Zenoh subscriber, the
+/// offline sweep and the HTTP server, all stopped together.
+pub async fn serve(
+    app: App,
+    listener: tokio::net::TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ConsoleError> {
+    let ingest = tokio::spawn({
+        let (session, fleet, state, hub) = (app.session.clone(), app.fleet.clone(), app.state.clone(), app.hub.clone());
+        async move {
+            if let Err(e) = ingest::run(session, &fleet, state, hub).await {
+                tracing::error!("console subscriber ended: {e}");
+            }
+        }
+    });
+    let sweep = tokio::spawn(ingest::sweep(app.state.clone(), app.hub.clone()));
+    let routes = http::router(app).into_make_service_with_connect_info::<SocketAddr>();
+    let served = axum::serve(listener, routes).with_graceful_shutdown(shutdown).await;
+    ingest.abort();
+    sweep.abort();
+    Ok(served?)
+}

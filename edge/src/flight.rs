@@ -3,15 +3,18 @@
 //! Per decision: observe → ask the planner with a deadline → execute â⁰, or end the episode
 //! on a termination, or — on a timeout, an error or a reply that does not answer the request
 //! — hover at once, publish HOVER_FALLBACK with the reason, and retry with a fresh
-//! observation. After `max_misses` misses in a row the configured failsafe runs. The loop is
-//! written against `Planner` and `Vehicle` only, so evaluation and flight share it.
+//! observation. After `max_misses` misses in a row the configured failsafe runs. Between
+//! decisions the loop obeys operator commands from its [`Link`] (hover, resume, land) and
+//! acknowledges each in the next telemetry. The loop is written against `Planner`, `Vehicle`
+//! and `Link` only, so evaluation and flight share it.
 
 use crate::vehicle::{Vehicle, VehicleError};
 use dreamfly_proto::codec::Validate;
 use dreamfly_proto::now_us;
 use dreamfly_proto::planner::check_reply;
 use dreamfly_proto::{
-    Action, FlightStatus, PROTOCOL_VERSION, PlanError, PlanReply, PlanRequest, Planner, Pose, Telemetry, Termination,
+    Action, CameraFrame, CommandAck, CommandKind, FlightStatus, OperatorCommand, PROTOCOL_VERSION, PlanError,
+    PlanReply, PlanRequest, Planner, Pose, Telemetry, Termination,
 };
 use dreamfly_sim::metrics::{EndReason, Trajectory};
 use serde::{Deserialize, Serialize};
@@ -52,7 +55,29 @@ pub struct Mission {
     pub uav: String,
     pub episode: String,
     pub instruction: String,
+    /// Where the mission should end, when known (benchmark routes): shown on the console's map.
+    pub goal: Option<[f64; 3]>,
 }
+
+/// What the loop tells the world and hears from it: telemetry out, camera frames out,
+/// operator commands in. A closure over `Telemetry` is a link that ignores the rest.
+pub trait Link: Send {
+    fn telemetry(&mut self, t: Telemetry);
+    fn camera(&mut self, _frame: CameraFrame) {}
+    /// The next operator command, if one is waiting; never blocks.
+    fn command(&mut self) -> Option<OperatorCommand> {
+        None
+    }
+}
+
+impl<F: FnMut(Telemetry) + Send> Link for F {
+    fn telemetry(&mut self, t: Telemetry) {
+        self(t)
+    }
+}
+
+/// How often a holding vehicle checks for the operator's next command.
+const HOLD_POLL: Duration = Duration::from_millis(20);
 
 /// One hover fallback.
 #[derive(Debug, Clone, PartialEq)]
@@ -108,13 +133,14 @@ async fn ask<P: Planner>(planner: &P, req: &PlanRequest, deadline: Duration) -> 
     Ok(reply)
 }
 
-/// Flies one episode. `telemetry` receives a message after every request.
+/// Flies one episode. `link` receives telemetry after every request and every command, and a
+/// camera frame per observation.
 pub async fn fly<P: Planner, V: Vehicle>(
     planner: &P,
     vehicle: &mut V,
     mission: &Mission,
     cfg: &FlightConfig,
-    telemetry: &mut (dyn FnMut(Telemetry) + Send),
+    link: &mut dyn Link,
 ) -> Result<FlightReport, FlightError> {
     let deadline = Duration::from_millis(cfg.deadline_ms as u64);
     let start = vehicle.pose();
@@ -129,9 +155,16 @@ pub async fn fly<P: Planner, V: Vehicle>(
         latencies: Vec::new(),
         last_reply: None,
     };
-    let (mut step, mut misses, mut seq) = (0u32, 0u32, 0u64);
+    let (mut step, mut misses) = (0u32, 0u32);
+    let mut out = Emitter { link, mission, seq: 0, ack: None };
     let mut snapshot = None;
     loop {
+        if let Some(cmd) = out.link.command() {
+            if let Some(end) = obey(cmd, vehicle, &mut out, step, &report).await? {
+                report.end = end;
+                break;
+            }
+        }
         if step >= cfg.max_steps {
             report.end = EndReason::StepLimit;
             break;
@@ -141,6 +174,14 @@ pub async fn fly<P: Planner, V: Vehicle>(
             break;
         }
         let image = vehicle.observe().await?;
+        out.link.camera(CameraFrame {
+            version: PROTOCOL_VERSION,
+            uav: mission.uav.clone(),
+            time_us: now_us(),
+            step,
+            pose: vehicle.pose(),
+            image: image.clone(),
+        });
         let req = PlanRequest {
             version: PROTOCOL_VERSION,
             uav: mission.uav.clone(),
@@ -172,7 +213,7 @@ pub async fn fly<P: Planner, V: Vehicle>(
                 if let Some(end) = end {
                     vehicle.hover().await?;
                     report.end = end;
-                    emit(telemetry, vehicle, mission, &mut seq, step, FlightStatus::Stopped, None, misses, &report);
+                    out.emit(vehicle, step, FlightStatus::Stopped, None, misses, &report);
                     break;
                 }
                 let ex = vehicle.execute(action).await?;
@@ -197,17 +238,8 @@ pub async fn fly<P: Planner, V: Vehicle>(
                     report.end = EndReason::Failsafe;
                     let status =
                         if cfg.failsafe == Failsafe::Land { FlightStatus::Landed } else { FlightStatus::Holding };
-                    emit(
-                        telemetry,
-                        vehicle,
-                        mission,
-                        &mut seq,
-                        step,
-                        status,
-                        Some(format!("failsafe {:?} after {misses} misses", cfg.failsafe)),
-                        misses,
-                        &report,
-                    );
+                    let why = format!("failsafe {:?} after {misses} misses", cfg.failsafe);
+                    out.emit(vehicle, step, status, Some(why), misses, &report);
                     break;
                 }
                 // An early failure (no cloud reachable, a refusal) must not turn into a
@@ -218,39 +250,113 @@ pub async fn fly<P: Planner, V: Vehicle>(
                 (FlightStatus::HoverFallback, Some(reason))
             }
         };
-        emit(telemetry, vehicle, mission, &mut seq, step, status, reason, misses, &report);
+        out.emit(vehicle, step, status, reason, misses, &report);
     }
     Ok(report)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn emit<V: Vehicle>(
-    telemetry: &mut (dyn FnMut(Telemetry) + Send),
-    vehicle: &V,
-    mission: &Mission,
-    seq: &mut u64,
+/// Carries one episode's telemetry out: numbering, and the ack of the last command.
+struct Emitter<'a> {
+    link: &'a mut dyn Link,
+    mission: &'a Mission,
+    seq: u64,
+    ack: Option<CommandAck>,
+}
+
+impl Emitter<'_> {
+    fn emit<V: Vehicle>(
+        &mut self,
+        vehicle: &V,
+        step: u32,
+        status: FlightStatus,
+        reason: Option<String>,
+        misses: u32,
+        report: &FlightReport,
+    ) {
+        self.seq += 1;
+        let m = self.mission;
+        self.link.telemetry(Telemetry {
+            version: PROTOCOL_VERSION,
+            uav: m.uav.clone(),
+            time_us: now_us(),
+            seq: self.seq,
+            status,
+            reason,
+            pose: vehicle.pose(),
+            mode: vehicle.mode(),
+            episode: Some(m.episode.clone()),
+            step,
+            instruction: Some(m.instruction.clone()),
+            last_latency_ms: report.latencies.last().map(|d| d.as_secs_f32() * 1e3),
+            consecutive_misses: misses,
+            collisions: report.collisions,
+            ack: self.ack.take(),
+            goal: m.goal,
+        });
+    }
+
+    fn acknowledge(&mut self, cmd: &OperatorCommand, accepted: bool, message: impl Into<String>) {
+        let message = message.into();
+        tracing::info!(uav = %self.mission.uav, operator = %cmd.operator, accepted, "command {:?}: {message}", cmd.command);
+        self.ack = Some(CommandAck { command_id: cmd.id.clone(), accepted, message });
+    }
+}
+
+/// Carries out an operator command between decisions. Hover holds here until the operator
+/// resumes or lands; returns how the episode ends, if it does.
+async fn obey<V: Vehicle>(
+    cmd: OperatorCommand,
+    vehicle: &mut V,
+    out: &mut Emitter<'_>,
     step: u32,
-    status: FlightStatus,
-    reason: Option<String>,
-    misses: u32,
     report: &FlightReport,
-) {
-    *seq += 1;
-    telemetry(Telemetry {
-        version: PROTOCOL_VERSION,
-        uav: mission.uav.clone(),
-        time_us: now_us(),
-        seq: *seq,
-        status,
-        reason,
-        pose: vehicle.pose(),
-        mode: vehicle.mode(),
-        episode: Some(mission.episode.clone()),
-        step,
-        instruction: Some(mission.instruction.clone()),
-        last_latency_ms: report.latencies.last().map(|d| d.as_secs_f32() * 1e3),
-        consecutive_misses: misses,
-        collisions: report.collisions,
-        ack: None,
-    });
+) -> Result<Option<EndReason>, FlightError> {
+    match cmd.command {
+        CommandKind::Hover => {
+            vehicle.hover().await?;
+            out.acknowledge(&cmd, true, "holding position");
+            let by = format!("operator {}", cmd.operator);
+            out.emit(vehicle, step, FlightStatus::Holding, Some(by.clone()), 0, report);
+            loop {
+                let Some(next) = out.link.command() else {
+                    tokio::time::sleep(HOLD_POLL).await;
+                    continue;
+                };
+                match next.command {
+                    CommandKind::Resume => {
+                        out.acknowledge(&next, true, "resuming the mission");
+                        return Ok(None);
+                    }
+                    CommandKind::Land => return land(next, vehicle, out, step, report).await.map(Some),
+                    CommandKind::Hover => out.acknowledge(&next, true, "already holding"),
+                    CommandKind::StartMission { .. } => {
+                        out.acknowledge(&next, false, "a mission is in progress: land first")
+                    }
+                }
+                out.emit(vehicle, step, FlightStatus::Holding, Some(by.clone()), 0, report);
+            }
+        }
+        CommandKind::Land => land(cmd, vehicle, out, step, report).await.map(Some),
+        CommandKind::Resume => {
+            out.acknowledge(&cmd, false, "not holding: nothing to resume");
+            Ok(None)
+        }
+        CommandKind::StartMission { .. } => {
+            out.acknowledge(&cmd, false, "a mission is in progress: land first");
+            Ok(None)
+        }
+    }
+}
+
+async fn land<V: Vehicle>(
+    cmd: OperatorCommand,
+    vehicle: &mut V,
+    out: &mut Emitter<'_>,
+    step: u32,
+    report: &FlightReport,
+) -> Result<EndReason, FlightError> {
+    vehicle.land().await?;
+    out.acknowledge(&cmd, true, "landed");
+    out.emit(vehicle, step, FlightStatus::Landed, Some(format!("operator {}", cmd.operator)), 0, report);
+    Ok(EndReason::Operator)
 }

@@ -6,6 +6,7 @@ use dreamfly_sim::city::City;
 use dreamfly_sim::dynamics::{self, Blocked, Limits};
 use dreamfly_sim::render::{Camera, render};
 use std::sync::Arc;
+use std::time::Duration;
 
 /// A simulated UAV in a city. Hovering is instantaneous; landing puts it on the ground below.
 pub struct SimVehicle {
@@ -16,6 +17,8 @@ pub struct SimVehicle {
     pitch_deg: f64,
     resolution: u32,
     encoding: ImageEncoding,
+    /// How long each executed action takes (zero: instantly, as evaluation wants).
+    pace: Duration,
     /// Counts hover commands (tests check that fallbacks really commanded one).
     pub hovers: u32,
 }
@@ -30,12 +33,19 @@ impl SimVehicle {
             pitch_deg,
             resolution,
             encoding: ImageEncoding::Jpeg,
+            pace: Duration::ZERO,
             hovers: 0,
         }
     }
 
     pub fn with_encoding(mut self, encoding: ImageEncoding) -> Self {
         self.encoding = encoding;
+        self
+    }
+
+    /// Each action takes `pace` of wall time, so people can watch the flight (the demo).
+    pub fn with_pace(mut self, pace: Duration) -> Self {
+        self.pace = pace;
         self
     }
 }
@@ -55,6 +65,9 @@ impl Vehicle for SimVehicle {
     }
 
     async fn execute(&mut self, action: Action) -> Result<Executed, VehicleError> {
+        if !self.pace.is_zero() {
+            tokio::time::sleep(self.pace).await;
+        }
         let out = dynamics::step(&self.city, &self.limits, &self.pose, action);
         self.pose = out.pose;
         Ok(Executed { pose: out.pose, collided: out.blocked == Some(Blocked::Collision), travelled: out.travelled })

@@ -1,22 +1,161 @@
-//! One UAV on Zenoh: the flight loop with the Zenoh planner, telemetry published on
-//! `dreamfly/<fleet>/<uav>/telemetry` after every request.
+//! One UAV on Zenoh: the flight loop with the Zenoh planner and a [`ZenohLink`] — telemetry on
+//! `dreamfly/<fleet>/<uav>/telemetry` after every request and at a fixed rate, camera frames on
+//! `.../camera` at a low rate, operator commands from `.../command`.
 //!
-//! Telemetry goes through an unbounded channel to a publisher task, so a slow network never
-//! delays a hover command; the task drains and ends when the flight does.
+//! Outgoing messages go through an unbounded channel to a publisher task, so a slow network
+//! never delays a hover command. Which publishers may send commands is Zenoh's access control
+//! (config/zenoh/); a command that does not decode is logged and dropped here.
 
-use crate::flight::{FlightConfig, FlightError, FlightReport, Mission, fly};
+use crate::flight::{FlightConfig, FlightError, FlightReport, Link, Mission, fly};
 use crate::vehicle::Vehicle;
 use crate::zenoh_planner::ZenohPlanner;
-use dreamfly_proto::Telemetry;
 use dreamfly_proto::keys::{KeyError, Topic, UavKey};
+use dreamfly_proto::{
+    CameraFrame, CommandAck, CommandKind, FlightStatus, OperatorCommand, Telemetry, decode, encode, now_us,
+};
+use serde::{Deserialize, Serialize};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+use tokio::sync::mpsc as tokio_mpsc;
 use zenoh::Session;
+use zenoh::pubsub::Subscriber;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EdgeError {
     #[error("fleet/uav name: {0}")]
     Key(#[from] KeyError),
+    #[error("zenoh: {0}")]
+    Zenoh(String),
     #[error(transparent)]
     Flight(#[from] FlightError),
+}
+
+/// How chatty the edge is on Zenoh.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkConfig {
+    /// The latest telemetry is re-sent at this rate even when nothing happens (a heartbeat the
+    /// console's OFFLINE detection relies on).
+    pub telemetry_hz: f64,
+    /// Camera frames per second at most; 0 sends none.
+    pub camera_hz: f64,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        LinkConfig { telemetry_hz: 2.0, camera_hz: 2.0 }
+    }
+}
+
+enum Out {
+    Telemetry(Telemetry),
+    Camera(CameraFrame),
+}
+
+/// The flight loop's [`Link`] over Zenoh. Dropping it stops the publisher after it drains.
+pub struct ZenohLink {
+    tx: tokio_mpsc::UnboundedSender<Out>,
+    commands: mpsc::Receiver<OperatorCommand>,
+    camera_every: Option<Duration>,
+    last_camera: Option<Instant>,
+    _subscriber: Subscriber<()>,
+    publisher: tokio::task::JoinHandle<()>,
+}
+
+impl ZenohLink {
+    pub async fn open(session: &Session, uav: &UavKey, cfg: LinkConfig) -> Result<Self, EdgeError> {
+        let (tx, rx) = tokio_mpsc::unbounded_channel();
+        let (cmd_tx, commands) = mpsc::channel();
+        let command_key = uav.key(Topic::Command);
+        let subscriber = session
+            .declare_subscriber(&command_key)
+            .callback(move |sample| match decode::<OperatorCommand>(&sample.payload().to_bytes()) {
+                Ok(c) => drop(cmd_tx.send(c)),
+                Err(e) => tracing::warn!(key = %sample.key_expr(), "dropped a malformed command: {e}"),
+            })
+            .await
+            .map_err(|e| EdgeError::Zenoh(e.to_string()))?;
+        let heartbeat = (cfg.telemetry_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / cfg.telemetry_hz));
+        let publisher = tokio::spawn(publish(session.clone(), uav.clone(), rx, heartbeat));
+        Ok(ZenohLink {
+            tx,
+            commands,
+            camera_every: (cfg.camera_hz > 0.0).then(|| Duration::from_secs_f64(1.0 / cfg.camera_hz)),
+            last_camera: None,
+            _subscriber: subscriber,
+            publisher,
+        })
+    }
+
+    /// Closes the outgoing channel and waits until everything queued is published.
+    pub async fn close(self) {
+        let ZenohLink { tx, publisher, .. } = self;
+        drop(tx);
+        let _ = publisher.await;
+    }
+}
+
+impl Link for ZenohLink {
+    fn telemetry(&mut self, t: Telemetry) {
+        let _ = self.tx.send(Out::Telemetry(t));
+    }
+
+    fn camera(&mut self, frame: CameraFrame) {
+        let Some(every) = self.camera_every else { return };
+        if self.last_camera.is_none_or(|t| t.elapsed() >= every) {
+            self.last_camera = Some(Instant::now());
+            let _ = self.tx.send(Out::Camera(frame));
+        }
+    }
+
+    fn command(&mut self) -> Option<OperatorCommand> {
+        self.commands.try_recv().ok()
+    }
+}
+
+/// Publishes what the loop sends, numbering telemetry, and re-sends the latest telemetry
+/// (without its ack) whenever `heartbeat` passes without one.
+async fn publish(
+    session: Session,
+    uav: UavKey,
+    mut rx: tokio_mpsc::UnboundedReceiver<Out>,
+    heartbeat: Option<Duration>,
+) {
+    let (tkey, ckey) = (uav.key(Topic::Telemetry), uav.key(Topic::Camera));
+    let mut last: Option<Telemetry> = None;
+    let mut seq = 0u64;
+    let beat = heartbeat.unwrap_or(Duration::from_secs(3600));
+    loop {
+        let out = tokio::select! {
+            m = rx.recv() => match m {
+                Some(m) => m,
+                None => break,
+            },
+            _ = tokio::time::sleep(beat), if heartbeat.is_some() && last.is_some() => {
+                let Some(mut t) = last.clone() else { continue };
+                t.ack = None;
+                t.time_us = now_us();
+                Out::Telemetry(t)
+            }
+        };
+        let (key, bytes) = match out {
+            Out::Telemetry(mut t) => {
+                seq += 1;
+                t.seq = seq;
+                last = Some(t.clone());
+                (&tkey, encode(&t))
+            }
+            Out::Camera(f) => (&ckey, encode(&f)),
+        };
+        match bytes {
+            Ok(b) => {
+                if let Err(e) = session.put(key, b).await {
+                    tracing::debug!(%key, "not published: {e}");
+                }
+            }
+            Err(e) => tracing::error!(%key, "cannot encode: {e}"),
+        }
+    }
 }
 
 /// Flies `mission` with plans from whichever cloud answers on `fleet`.
@@ -26,27 +165,96 @@ pub async fn fly_over_zenoh<V: Vehicle>(
     vehicle: &mut V,
     mission: &Mission,
     cfg: &FlightConfig,
+    link_cfg: LinkConfig,
 ) -> Result<FlightReport, EdgeError> {
-    let key = UavKey::new(fleet, &mission.uav)?.key(Topic::Telemetry);
+    let uav = UavKey::new(fleet, &mission.uav)?;
+    let mut link = ZenohLink::open(session, &uav, link_cfg).await?;
     let planner = ZenohPlanner { session: session.clone(), fleet: fleet.to_string() };
-    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Telemetry>();
-    let publisher = {
-        let session = session.clone();
-        tokio::spawn(async move {
-            while let Some(t) = rx.recv().await {
-                if let Ok(bytes) = dreamfly_proto::encode(&t) {
-                    if let Err(e) = session.put(&key, bytes).await {
-                        tracing::debug!("telemetry not published: {e}");
-                    }
-                }
-            }
-        })
-    };
-    let mut publish = move |t| {
-        let _ = tx.send(t);
-    };
-    let report = fly(&planner, vehicle, mission, cfg, &mut publish).await;
-    drop(publish); // closes the channel, so the publisher drains and ends
-    let _ = publisher.await;
+    let report = fly(&planner, vehicle, mission, cfg, &mut link).await;
+    link.close().await;
     Ok(report?)
+}
+
+/// Flies `first`, then keeps the UAV available to operators: each `start_mission` command
+/// flies a new episode from where the UAV is; `land` and `hover` are obeyed while idle.
+/// Runs until the task is dropped; `on_report` sees every finished flight.
+pub async fn serve_missions<V: Vehicle>(
+    session: &Session,
+    fleet: &str,
+    vehicle: &mut V,
+    first: Mission,
+    cfg: &FlightConfig,
+    link_cfg: LinkConfig,
+    on_report: &mut (dyn FnMut(&Mission, FlightReport) + Send),
+) -> Result<(), EdgeError> {
+    let uav = UavKey::new(fleet, &first.uav)?;
+    let mut link = ZenohLink::open(session, &uav, link_cfg).await?;
+    let planner = ZenohPlanner { session: session.clone(), fleet: fleet.to_string() };
+    let mut mission = first;
+    loop {
+        let report = fly(&planner, vehicle, &mission, cfg, &mut link).await?;
+        on_report(&mission, report);
+        mission = next_mission(vehicle, &mut link, &mission).await?;
+    }
+}
+
+/// Waits, idle, for an operator's `start_mission`; acknowledges every command in telemetry.
+async fn next_mission<V: Vehicle>(vehicle: &mut V, link: &mut ZenohLink, last: &Mission) -> Result<Mission, EdgeError> {
+    loop {
+        let Some(cmd) = link.command() else {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            continue;
+        };
+        let landed = vehicle.pose().z <= 0.0;
+        let mut status = if landed { FlightStatus::Landed } else { FlightStatus::Stopped };
+        let (accepted, message, next) = match &cmd.command {
+            CommandKind::StartMission { instruction } => {
+                let next = Mission {
+                    uav: last.uav.clone(),
+                    episode: format!("{}-{}", last.uav, now_us()),
+                    instruction: instruction.clone(),
+                    goal: None,
+                };
+                (true, format!("starting {}", next.episode), Some(next))
+            }
+            CommandKind::Land => {
+                vehicle.land().await.map_err(FlightError::from)?;
+                status = FlightStatus::Landed;
+                (true, "landed".to_string(), None)
+            }
+            CommandKind::Hover => {
+                vehicle.hover().await.map_err(FlightError::from)?;
+                status = FlightStatus::Holding;
+                (true, "holding position".to_string(), None)
+            }
+            CommandKind::Resume => (false, "no mission to resume: start one".to_string(), None),
+        };
+        tracing::info!(uav = %last.uav, operator = %cmd.operator, accepted, "command {:?}: {message}", cmd.command);
+        let ack = CommandAck { command_id: cmd.id.clone(), accepted, message };
+        link.telemetry(idle_telemetry(vehicle, last, status, ack));
+        if let Some(next) = next {
+            return Ok(next);
+        }
+    }
+}
+
+fn idle_telemetry<V: Vehicle>(vehicle: &V, last: &Mission, status: FlightStatus, ack: CommandAck) -> Telemetry {
+    Telemetry {
+        version: dreamfly_proto::PROTOCOL_VERSION,
+        uav: last.uav.clone(),
+        time_us: now_us(),
+        seq: 0,
+        status,
+        reason: None,
+        pose: vehicle.pose(),
+        mode: vehicle.mode(),
+        episode: Some(last.episode.clone()),
+        step: 0,
+        instruction: Some(last.instruction.clone()),
+        last_latency_ms: None,
+        consecutive_misses: 0,
+        collisions: 0,
+        ack: Some(ack),
+        goal: last.goal,
+    }
 }

@@ -1,11 +1,14 @@
 //! The edge loop against in-process planners in the simulator: normal flight, late plans,
 //! failsafes and replies that answer the wrong request. Timings are asserted, not hoped for.
 
-use dreamfly_edge::flight::{Failsafe, FlightConfig, Mission, fly};
+use dreamfly_edge::flight::{Failsafe, FlightConfig, Link, Mission, fly};
 use dreamfly_edge::replay::ReplayPlanner;
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::vehicle::Vehicle;
-use dreamfly_proto::{FlightStatus, PlanError, PlanReply, PlanRequest, Planner, Telemetry};
+use dreamfly_proto::{
+    CameraFrame, CommandKind, FlightStatus, OperatorCommand, PROTOCOL_VERSION, PlanError, PlanReply, PlanRequest,
+    Planner, Telemetry,
+};
 use dreamfly_sim::city::{City, CitySpec, Style};
 use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::metrics::EndReason;
@@ -25,7 +28,7 @@ fn route() -> (Arc<City>, Episode) {
 }
 
 fn mission(e: &Episode) -> Mission {
-    Mission { uav: "uav0".into(), episode: "ep0".into(), instruction: e.instruction.clone() }
+    Mission { uav: "uav0".into(), episode: "ep0".into(), instruction: e.instruction.clone(), goal: Some(e.goal()) }
 }
 
 fn vehicle(city: &Arc<City>, e: &Episode) -> SimVehicle {
@@ -104,7 +107,7 @@ async fn dead_planner_triggers_the_failsafe() {
         max_requests: 8,
         ..FlightConfig::default()
     };
-    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |_| {}).await.unwrap();
+    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |_: Telemetry| {}).await.unwrap();
     assert_eq!((r.end, r.fallbacks.len()), (EndReason::Failsafe, 8));
     assert_eq!(v.pose(), e.start(), "never moved without a plan");
 }
@@ -126,8 +129,67 @@ async fn replies_to_another_request_are_misses() {
     let planner = WrongStep(ReplayPlanner::new(e.actions.clone()));
     let mut v = vehicle(&city, &e);
     let cfg = FlightConfig { max_misses: 2, failsafe: Failsafe::ReturnToStart, ..FlightConfig::default() };
-    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |_| {}).await.unwrap();
+    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |_: Telemetry| {}).await.unwrap();
     assert_eq!(r.end, EndReason::Failsafe);
     assert!(r.fallbacks.iter().all(|f| f.reason.contains("does not answer")), "{:?}", r.fallbacks);
     assert!(r.poses.is_empty());
+}
+
+/// Telemetry and camera frames recorded; operator commands handed out once the loop has
+/// sent `after` telemetry messages, one per poll.
+struct ScriptedLink {
+    script: Vec<(usize, OperatorCommand)>,
+    telemetry: Vec<Telemetry>,
+    frames: usize,
+}
+
+impl Link for ScriptedLink {
+    fn telemetry(&mut self, t: Telemetry) {
+        self.telemetry.push(t);
+    }
+    fn camera(&mut self, _: CameraFrame) {
+        self.frames += 1;
+    }
+    fn command(&mut self) -> Option<OperatorCommand> {
+        let ready = self.script.first().is_some_and(|(after, _)| self.telemetry.len() >= *after);
+        ready.then(|| self.script.remove(0).1)
+    }
+}
+
+fn order(id: &str, command: CommandKind) -> OperatorCommand {
+    OperatorCommand { version: PROTOCOL_VERSION, id: id.into(), operator: "alice".into(), time_us: 0, command }
+}
+
+#[tokio::test]
+async fn operator_hover_holds_until_resume_and_land_ends_the_episode() {
+    let (city, e) = route();
+    let planner = ReplayPlanner::new(e.actions.clone());
+    let mut v = vehicle(&city, &e);
+    let mut link = ScriptedLink {
+        script: vec![
+            (2, order("c1", CommandKind::Hover)),
+            (3, order("c2", CommandKind::StartMission { instruction: "elsewhere".into() })),
+            (4, order("c3", CommandKind::Resume)),
+            (6, order("c4", CommandKind::Resume)),
+            (8, order("c5", CommandKind::Land)),
+        ],
+        telemetry: Vec::new(),
+        frames: 0,
+    };
+    let r = fly(&planner, &mut v, &mission(&e), &FlightConfig::default(), &mut link).await.unwrap();
+    assert_eq!(r.end, EndReason::Operator);
+    assert_eq!(v.pose().z, 0.0, "landed");
+    let acks: Vec<(String, bool)> =
+        link.telemetry.iter().filter_map(|t| t.ack.clone()).map(|a| (a.command_id, a.accepted)).collect();
+    let expected = [("c1", true), ("c2", false), ("c3", true), ("c4", false), ("c5", true)];
+    assert_eq!(acks, expected.map(|(id, ok)| (id.to_string(), ok)));
+    let statuses: Vec<FlightStatus> = link.telemetry.iter().map(|t| t.status).collect();
+    // Two decisions flown, held (while a start_mission was refused), resumed, flown, landed.
+    assert_eq!(&statuses[2..4], &[FlightStatus::Holding, FlightStatus::Holding]);
+    assert_eq!(statuses.last(), Some(&FlightStatus::Landed));
+    let held_at = link.telemetry[2].pose;
+    assert_eq!(link.telemetry[3].pose, held_at, "nothing moved while holding");
+    assert!(v.hovers >= 1 && r.poses.len() >= 4);
+    assert_eq!(link.frames as u32, r.requests, "one camera frame per observation");
+    assert!(link.telemetry.iter().all(|t| t.goal == Some(e.goal())));
 }

@@ -206,6 +206,10 @@ pub struct Telemetry {
     pub collisions: u32,
     #[serde(default)]
     pub ack: Option<CommandAck>,
+    /// The mission's goal position when the edge knows it (benchmark routes), for the
+    /// console's map. Never a policy input.
+    #[serde(default)]
+    pub goal: Option<[f64; 3]>,
 }
 
 /// Cloud → console, on `dreamfly/<fleet>/<uav>/event`, one per decision.
@@ -354,6 +358,9 @@ impl Validate for Telemetry {
         check_text("mode", &self.mode, MAX_TEXT_BYTES)?;
         check_text("reason", self.reason.as_deref().unwrap_or(""), MAX_TEXT_BYTES)?;
         check_text("instruction", self.instruction.as_deref().unwrap_or(""), MAX_INSTRUCTION_BYTES)?;
+        if self.goal.is_some_and(|g| g.iter().any(|v| !v.is_finite())) {
+            return Err(invalid("goal", "not finite"));
+        }
         if let Some(ack) = &self.ack {
             check_text("ack.message", &ack.message, MAX_TEXT_BYTES)?;
             check_text("ack.command_id", &ack.command_id, MAX_TEXT_BYTES)?;

@@ -157,12 +157,14 @@ fn telemetry() -> impl Strategy<Value = Telemetry> {
             any::<u32>(),
         ),
         prop::option::of((".{1,20}", any::<bool>(), ".{0,20}")),
+        prop::option::of(prop::array::uniform3(-1e4..1e4f64)),
     )
         .prop_map(
             |(
                 (uav, time_us, seq, status, reason, pose, mode),
                 (episode, step, instruction, last_latency_ms, consecutive_misses, collisions),
                 ack,
+                goal,
             )| {
                 Telemetry {
                     version: PROTOCOL_VERSION,
@@ -180,6 +182,7 @@ fn telemetry() -> impl Strategy<Value = Telemetry> {
                     consecutive_misses,
                     collisions,
                     ack: ack.map(|(command_id, accepted, message)| CommandAck { command_id, accepted, message }),
+                    goal,
                 }
             },
         )

@@ -21,6 +21,8 @@ pub enum EndReason {
     StepLimit,
     /// The edge gave up after too many plan misses (land or return to start).
     Failsafe,
+    /// An operator landed the vehicle.
+    Operator,
 }
 
 /// What happened in one episode: enough to compute every metric.

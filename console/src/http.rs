@@ -1,0 +1,212 @@
+//! The axum routes (docs/console.md lists them): the embedded UI, login, the fleet and UAV
+//! views, images, operator commands onto Zenoh, and the WebSocket push.
+
+use crate::auth::{AuthError, COOKIE, Operator, session_cookie};
+use crate::hub::bump;
+use crate::ingest::lock;
+use crate::state::{Frame, content_type};
+use crate::{App, hub::Stats};
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{DefaultBodyLimit, FromRequestParts, Path, State};
+use axum::http::request::Parts;
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use dreamfly_proto::keys::{Topic, UavKey};
+use dreamfly_proto::{CommandKind, ImagePayload, OperatorCommand, PROTOCOL_VERSION, Validate, encode, now_us};
+use serde::Deserialize;
+use serde_json::json;
+use std::net::SocketAddr;
+use tokio::sync::broadcast::error::RecvError;
+
+/// Largest command body accepted (an instruction is at most 16 KiB of the protocol's limit,
+/// so this leaves no room for anything else that big).
+pub const MAX_COMMAND_BODY: usize = 16 * 1024;
+
+pub fn router(app: App) -> Router {
+    Router::new()
+        .route("/", get(|| async { Html(include_str!("../assets/index.html")) }))
+        .route("/assets/app.js", get(|| async { asset("text/javascript", include_str!("../assets/app.js")) }))
+        .route("/assets/style.css", get(|| async { asset("text/css", include_str!("../assets/style.css")) }))
+        .route("/api/login", post(login))
+        .route("/api/logout", post(logout))
+        .route("/api/me", get(|Authed(op): Authed| async move { Json(json!({ "operator": op.name })) }))
+        .route("/api/fleet", get(fleet))
+        .route("/api/stats", get(stats))
+        .route("/api/uav/{uav}", get(uav))
+        .route("/api/uav/{uav}/camera.jpg", get(camera))
+        .route("/api/uav/{uav}/slot/{file}", get(slot))
+        .route("/api/uav/{uav}/command", post(command).layer(DefaultBodyLimit::max(MAX_COMMAND_BODY)))
+        .route("/ws", get(ws))
+        .with_state(app)
+}
+
+fn asset(kind: &'static str, body: &'static str) -> Response {
+    ([(header::CONTENT_TYPE, kind)], body).into_response()
+}
+
+fn error(code: StatusCode, message: impl Into<String>) -> Response {
+    (code, Json(json!({ "error": message.into() }))).into_response()
+}
+
+/// An authenticated operator, from the session cookie or a bearer token; anything else is a
+/// logged, counted 401.
+pub struct Authed(pub Operator);
+
+impl FromRequestParts<App> for Authed {
+    type Rejection = Response;
+
+    async fn from_request_parts(parts: &mut Parts, app: &App) -> Result<Self, Self::Rejection> {
+        app.auth.from_headers(&parts.headers).map(Authed).map_err(|e| {
+            let peer = parts.extensions.get::<axum::extract::ConnectInfo<SocketAddr>>().map(|c| c.0);
+            tracing::warn!(path = %parts.uri.path(), ?peer, "refused: {e}");
+            bump(&app.hub.counters.unauthorized, 1);
+            error(StatusCode::UNAUTHORIZED, e.to_string())
+        })
+    }
+}
+
+#[derive(Deserialize)]
+struct Login {
+    token: String,
+}
+
+async fn login(State(app): State<App>, body: Json<Login>) -> Response {
+    match app.auth.login(&body.token) {
+        Ok((op, id)) => {
+            tracing::info!(operator = %op.name, "logged in");
+            let cookie = format!("{COOKIE}={id}; HttpOnly; SameSite=Strict; Path=/");
+            let mut r = Json(json!({ "operator": op.name })).into_response();
+            match HeaderValue::from_str(&cookie) {
+                Ok(v) => drop(r.headers_mut().insert(header::SET_COOKIE, v)),
+                Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+            }
+            r
+        }
+        Err(e @ AuthError::Random(_)) => error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+        Err(e) => {
+            tracing::warn!("login refused: {e}");
+            bump(&app.hub.counters.unauthorized, 1);
+            error(StatusCode::UNAUTHORIZED, "wrong token")
+        }
+    }
+}
+
+async fn logout(State(app): State<App>, Authed(_): Authed, headers: axum::http::HeaderMap) -> StatusCode {
+    if let Some(id) = session_cookie(&headers) {
+        app.auth.logout(&id);
+    }
+    StatusCode::NO_CONTENT
+}
+
+async fn fleet(State(app): State<App>, Authed(_): Authed) -> Response {
+    let uavs = lock(&app.state).summaries();
+    Json(json!({ "fleet": app.fleet, "uavs": uavs, "stats": app.hub.counters.snapshot() })).into_response()
+}
+
+async fn stats(State(app): State<App>, Authed(_): Authed) -> Json<Stats> {
+    Json(app.hub.counters.snapshot())
+}
+
+async fn uav(State(app): State<App>, Authed(_): Authed, Path(uav): Path<String>) -> Response {
+    match lock(&app.state).detail(&uav) {
+        Some(d) => Json(d).into_response(),
+        None => error(StatusCode::NOT_FOUND, format!("no UAV {uav:?} in fleet {}", app.fleet)),
+    }
+}
+
+fn image(img: Option<&ImagePayload>, what: &str) -> Response {
+    match img {
+        Some(i) => ([(header::CONTENT_TYPE, content_type(i)), (header::CACHE_CONTROL, "no-store")], i.data.clone())
+            .into_response(),
+        None => error(StatusCode::NOT_FOUND, format!("no {what} yet")),
+    }
+}
+
+async fn camera(State(app): State<App>, Authed(_): Authed, Path(uav): Path<String>) -> Response {
+    image(lock(&app.state).camera(&uav), "camera frame")
+}
+
+async fn slot(State(app): State<App>, Authed(_): Authed, Path((uav, file)): Path<(String, String)>) -> Response {
+    let Some(index) = file.strip_suffix(".png").and_then(|i| i.parse::<usize>().ok()) else {
+        return error(StatusCode::NOT_FOUND, format!("{file:?} is not <slot>.png"));
+    };
+    image(lock(&app.state).crop(&uav, index), "crop for this slot")
+}
+
+async fn command(
+    State(app): State<App>,
+    Authed(op): Authed,
+    Path(uav): Path<String>,
+    body: Result<Json<CommandKind>, axum::extract::rejection::JsonRejection>,
+) -> Response {
+    let kind = match body {
+        Ok(Json(k)) => k,
+        Err(e) => return error(e.status(), e.body_text()),
+    };
+    let key = match UavKey::new(&app.fleet, &uav) {
+        Ok(k) => k,
+        Err(e) => return error(StatusCode::BAD_REQUEST, format!("uav: {e}")),
+    };
+    if !lock(&app.state).contains(&uav) {
+        return error(StatusCode::NOT_FOUND, format!("no UAV {uav:?} in fleet {}", app.fleet));
+    }
+    let id = match crate::config::random_token() {
+        Ok(id) => id,
+        Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+    };
+    let cmd =
+        OperatorCommand { version: PROTOCOL_VERSION, id, operator: op.name.clone(), time_us: now_us(), command: kind };
+    if let Err(e) = cmd.validate() {
+        return error(StatusCode::UNPROCESSABLE_ENTITY, e);
+    }
+    let bytes = match encode(&cmd) {
+        Ok(b) => b,
+        Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+    };
+    if let Err(e) = app.session.put(key.key(Topic::Command), bytes).await {
+        return error(StatusCode::BAD_GATEWAY, format!("zenoh: {e}"));
+    }
+    bump(&app.hub.counters.commands_sent, 1);
+    tracing::info!(operator = %op.name, %uav, command = ?cmd.command, id = %cmd.id, "command sent");
+    (StatusCode::ACCEPTED, Json(json!({ "id": cmd.id }))).into_response()
+}
+
+async fn ws(State(app): State<App>, Authed(op): Authed, upgrade: WebSocketUpgrade) -> Response {
+    upgrade.on_upgrade(move |socket| push(app, op, socket))
+}
+
+/// One browser: a hello, every UAV's summary, then the live frames until either side closes.
+async fn push(app: App, op: Operator, mut socket: WebSocket) {
+    let counters = app.hub.counters.clone();
+    bump(&counters.ws_clients, 1);
+    let mut rx = app.hub.subscribe();
+    let mut first = vec![Frame::Hello { fleet: app.fleet.clone(), operator: op.name }];
+    first.extend(lock(&app.state).summaries().into_iter().map(|summary| Frame::Uav { summary }));
+    let mut ok = true;
+    for f in first {
+        ok &= send(&mut socket, &f).await;
+    }
+    while ok {
+        tokio::select! {
+            r = rx.recv() => match r {
+                Ok(text) => ok = socket.send(Message::Text(text.as_ref().into())).await.is_ok(),
+                Err(RecvError::Lagged(n)) => {
+                    bump(&counters.ws_dropped, n);
+                    ok = send(&mut socket, &Frame::Lagged { dropped: n }).await;
+                }
+                Err(RecvError::Closed) => ok = false,
+            },
+            m = socket.recv() => ok = matches!(m, Some(Ok(_))) && !matches!(m, Some(Ok(Message::Close(_)))),
+        }
+    }
+    counters.ws_clients.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+}
+
+async fn send(socket: &mut WebSocket, f: &Frame) -> bool {
+    match serde_json::to_string(f) {
+        Ok(t) => socket.send(Message::Text(t.into())).await.is_ok(),
+        Err(_) => false,
+    }
+}

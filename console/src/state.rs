@@ -1,0 +1,476 @@
+//! What the console knows about each UAV: the latest telemetry, decision and camera frame, and a
+//! bounded history, folded from the messages on Zenoh. Every change returns the [`Frame`]s that
+//! browsers must see, so the pushing side never has to diff.
+
+use dreamfly_proto::{
+    CameraFrame, CommandAck, DecisionEvent, FlightStatus, ImageEncoding, ImagePayload, Pose, Telemetry, Termination,
+    Timing,
+};
+use serde::Serialize;
+use std::collections::{BTreeMap, VecDeque};
+use std::time::{Duration, Instant};
+
+/// UAVs tracked at most: a publisher inventing names cannot grow the console without bound.
+pub const MAX_UAVS: usize = 4096;
+
+/// The fleet page's row for one UAV (and the head of its page).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UavSummary {
+    pub uav: String,
+    /// The edge's `FlightStatus`, or `OFFLINE`.
+    pub status: String,
+    pub reason: Option<String>,
+    pub online: bool,
+    pub mode: String,
+    pub instruction: Option<String>,
+    pub episode: Option<String>,
+    pub step: u32,
+    pub pose: Pose,
+    pub last_latency_ms: Option<f32>,
+    pub p_stop: Option<f32>,
+    pub threshold: Option<f32>,
+    pub termination: Option<Termination>,
+    pub goal: Option<[f64; 3]>,
+    pub ack: Option<CommandAck>,
+    /// Wall clock of the last message, ms since the Unix epoch.
+    pub last_seen_ms: u64,
+    pub camera_seq: u64,
+}
+
+/// One memory slot as the browser draws it; the crop is served separately.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SlotView {
+    pub index: u8,
+    pub valid: bool,
+    pub has_prototype: bool,
+    pub age: u32,
+    pub source_step: u32,
+    pub bbox: [f32; 4],
+    pub utility: f32,
+    pub has_crop: bool,
+}
+
+/// One decision of the cloud, as the browser draws it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EventView {
+    pub step: u32,
+    pub time_us: u64,
+    pub episode: String,
+    pub chunk: Vec<&'static str>,
+    pub action: &'static str,
+    pub p_stop: f32,
+    pub threshold: f32,
+    pub termination: Termination,
+    pub pose: Pose,
+    pub memory: Vec<SlotView>,
+    pub timing: Timing,
+    /// The edge's round trip minus the cloud's own time, once the edge has reported it.
+    pub network_ms: Option<f32>,
+}
+
+/// Server → browser, as JSON text.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum Frame {
+    Hello { fleet: String, operator: String },
+    Uav { summary: UavSummary },
+    Event { uav: String, event: EventView },
+    Camera { uav: String, seq: u64 },
+    Lagged { dropped: u64 },
+}
+
+/// The UAV page's whole state, for `GET /api/uav/{uav}`.
+#[derive(Debug, Clone, Serialize)]
+pub struct UavDetail {
+    pub summary: UavSummary,
+    pub events: Vec<EventView>,
+    pub path: Vec<[f64; 3]>,
+    pub goal: Option<[f64; 3]>,
+}
+
+struct UavState {
+    summary: UavSummary,
+    flight_status: Option<FlightStatus>,
+    events: VecDeque<EventView>,
+    path: VecDeque<[f64; 3]>,
+    /// The anchor crops of the latest decision's slots, by slot index.
+    crops: Vec<Option<ImagePayload>>,
+    camera: Option<ImagePayload>,
+    last_seen: Instant,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct Bounds {
+    pub history: usize,
+    pub path_points: usize,
+    pub offline_after: Duration,
+}
+
+pub struct FleetState {
+    bounds: Bounds,
+    uavs: BTreeMap<String, UavState>,
+}
+
+/// The wire name of a status (`HOVER_FALLBACK`...), from its serde form so there is one spelling.
+fn status_name(s: FlightStatus) -> String {
+    serde_json::to_value(s).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_else(|| format!("{s:?}"))
+}
+
+fn now_ms() -> u64 {
+    dreamfly_proto::now_us() / 1000
+}
+
+impl UavState {
+    fn new(uav: &str) -> Self {
+        UavState {
+            summary: UavSummary {
+                uav: uav.to_string(),
+                status: "IDLE".into(),
+                reason: None,
+                online: true,
+                mode: String::new(),
+                instruction: None,
+                episode: None,
+                step: 0,
+                pose: Pose::default(),
+                last_latency_ms: None,
+                p_stop: None,
+                threshold: None,
+                termination: None,
+                goal: None,
+                ack: None,
+                last_seen_ms: now_ms(),
+                camera_seq: 0,
+            },
+            flight_status: None,
+            events: VecDeque::new(),
+            path: VecDeque::new(),
+            crops: Vec::new(),
+            camera: None,
+            last_seen: Instant::now(),
+        }
+    }
+
+    fn seen(&mut self, now: Instant) {
+        self.last_seen = now;
+        self.summary.last_seen_ms = now_ms();
+        self.summary.online = true;
+        self.refresh_status();
+    }
+
+    fn refresh_status(&mut self) {
+        self.summary.status = match (self.summary.online, self.flight_status) {
+            (false, _) => "OFFLINE".into(),
+            (true, Some(s)) => status_name(s),
+            (true, None) => "IDLE".into(),
+        };
+    }
+
+    fn push_point(&mut self, p: [f64; 3], max: usize) {
+        if self.path.back() != Some(&p) {
+            self.path.push_back(p);
+            while self.path.len() > max {
+                self.path.pop_front();
+            }
+        }
+    }
+}
+
+fn event_view(e: &DecisionEvent) -> EventView {
+    EventView {
+        step: e.step,
+        time_us: e.time_us,
+        episode: e.episode.clone(),
+        chunk: e.chunk.iter().map(|a| a.name()).collect(),
+        action: e.action.name(),
+        p_stop: e.p_stop,
+        threshold: e.threshold,
+        termination: e.termination,
+        pose: e.pose,
+        memory: e
+            .memory
+            .iter()
+            .map(|s| SlotView {
+                index: s.index,
+                valid: s.valid,
+                has_prototype: s.has_prototype,
+                age: s.age,
+                source_step: s.source_step,
+                bbox: s.bbox,
+                utility: s.utility,
+                has_crop: s.crop.is_some(),
+            })
+            .collect(),
+        timing: e.timing,
+        network_ms: None,
+    }
+}
+
+impl FleetState {
+    pub fn new(bounds: Bounds) -> Self {
+        FleetState { bounds, uavs: BTreeMap::new() }
+    }
+
+    /// The UAV's state, created on its first message unless the fleet is full.
+    fn entry(&mut self, uav: &str) -> Option<&mut UavState> {
+        if !self.uavs.contains_key(uav) {
+            if self.uavs.len() >= MAX_UAVS {
+                return None;
+            }
+            self.uavs.insert(uav.to_string(), UavState::new(uav));
+        }
+        self.uavs.get_mut(uav)
+    }
+
+    pub fn apply_telemetry(&mut self, t: Telemetry, now: Instant) -> Vec<Frame> {
+        let max_path = self.bounds.path_points;
+        let Some(u) = self.entry(&t.uav) else { return Vec::new() };
+        u.flight_status = Some(t.status);
+        u.seen(now);
+        let other_episode = |e: Option<&String>| e.is_some_and(|e| Some(e) != t.episode.as_ref());
+        let stale = other_episode(u.summary.episode.as_ref()) || other_episode(u.events.back().map(|e| &e.episode));
+        let s = &mut u.summary;
+        s.reason = t.reason;
+        s.mode = t.mode;
+        s.instruction = t.instruction;
+        if stale {
+            // A new mission: the old one's decisions and path would only mislead.
+            u.events.clear();
+            u.path.clear();
+            s.p_stop = None;
+            s.threshold = None;
+            s.termination = None;
+        }
+        s.episode = t.episode;
+        s.step = t.step;
+        s.pose = t.pose;
+        s.last_latency_ms = t.last_latency_ms;
+        s.goal = t.goal;
+        if t.ack.is_some() {
+            s.ack = t.ack;
+        }
+        let summary = s.summary_frame();
+        u.push_point(t.pose.position(), max_path);
+        let mut frames = vec![summary];
+        // The round trip of decision `step - 1` (or of the stopping one) arrives with this telemetry.
+        if let (Some(rtt), Some(last)) = (t.last_latency_ms, u.events.back_mut()) {
+            let answered = last.step + 1 == t.step || (last.step == t.step && last.termination != Termination::None);
+            if answered && last.network_ms.is_none() {
+                last.network_ms = Some((rtt - last.timing.total_ms).max(0.0));
+                frames.push(Frame::Event { uav: t.uav.clone(), event: last.clone() });
+            }
+        }
+        frames
+    }
+
+    pub fn apply_event(&mut self, e: DecisionEvent, now: Instant) -> Vec<Frame> {
+        let history = self.bounds.history;
+        let Some(u) = self.entry(&e.uav) else { return Vec::new() };
+        u.seen(now);
+        let view = event_view(&e);
+        u.crops = e.memory.into_iter().map(|s| s.crop).collect();
+        let s = &mut u.summary;
+        s.p_stop = Some(view.p_stop);
+        s.threshold = Some(view.threshold);
+        s.termination = Some(view.termination);
+        u.events.push_back(view.clone());
+        while u.events.len() > history {
+            u.events.pop_front();
+        }
+        vec![u.summary.summary_frame(), Frame::Event { uav: e.uav, event: view }]
+    }
+
+    pub fn apply_camera(&mut self, c: CameraFrame, now: Instant) -> Vec<Frame> {
+        let Some(u) = self.entry(&c.uav) else { return Vec::new() };
+        u.seen(now);
+        u.camera = Some(c.image);
+        u.summary.camera_seq += 1;
+        vec![Frame::Camera { uav: c.uav, seq: u.summary.camera_seq }]
+    }
+
+    /// Marks UAVs silent for longer than `offline_after` as OFFLINE.
+    pub fn sweep(&mut self, now: Instant) -> Vec<Frame> {
+        let after = self.bounds.offline_after;
+        let mut frames = Vec::new();
+        for u in self.uavs.values_mut() {
+            if u.summary.online && now.duration_since(u.last_seen) > after {
+                u.summary.online = false;
+                u.refresh_status();
+                frames.push(u.summary.summary_frame());
+            }
+        }
+        frames
+    }
+
+    pub fn summaries(&self) -> Vec<UavSummary> {
+        self.uavs.values().map(|u| u.summary.clone()).collect()
+    }
+
+    pub fn detail(&self, uav: &str) -> Option<UavDetail> {
+        self.uavs.get(uav).map(|u| UavDetail {
+            summary: u.summary.clone(),
+            events: u.events.iter().cloned().collect(),
+            path: u.path.iter().copied().collect(),
+            goal: u.summary.goal,
+        })
+    }
+
+    pub fn camera(&self, uav: &str) -> Option<&ImagePayload> {
+        self.uavs.get(uav)?.camera.as_ref()
+    }
+
+    pub fn crop(&self, uav: &str, index: usize) -> Option<&ImagePayload> {
+        self.uavs.get(uav)?.crops.get(index)?.as_ref()
+    }
+
+    pub fn contains(&self, uav: &str) -> bool {
+        self.uavs.contains_key(uav)
+    }
+}
+
+impl UavSummary {
+    fn summary_frame(&self) -> Frame {
+        Frame::Uav { summary: self.clone() }
+    }
+}
+
+/// The HTTP content type of an image payload.
+pub fn content_type(img: &ImagePayload) -> &'static str {
+    match img.encoding {
+        ImageEncoding::Jpeg => "image/jpeg",
+        ImageEncoding::Png => "image/png",
+    }
+}
+
+/// Only for tests across the crate: a decision at `step` with `slots` memory slots.
+#[cfg(test)]
+pub(crate) fn test_event(uav: &str, step: u32, p_stop: f32) -> DecisionEvent {
+    use dreamfly_proto::{Action, PROTOCOL_VERSION, SlotSummary};
+    let crop = ImagePayload::encode(ImageEncoding::Png, 2, 2, &[200; 12]).ok();
+    DecisionEvent {
+        version: PROTOCOL_VERSION,
+        uav: uav.into(),
+        episode: "ep".into(),
+        step,
+        time_us: 1,
+        instruction: "fly to the red tower".into(),
+        pose: Pose::new(step as f64, 0.0, 30.0, 0.0),
+        chunk: vec![Action::Forward9, Action::TurnLeft, Action::Forward3, Action::Up],
+        action: Action::Forward9,
+        p_stop,
+        threshold: 0.8,
+        termination: Termination::None,
+        memory: (0..16)
+            .map(|i| SlotSummary {
+                index: i,
+                valid: i < 3,
+                has_prototype: i == 0,
+                age: i as u32,
+                source_step: step.saturating_sub(i as u32),
+                bbox: [0.1, 0.1, 0.5, 0.5],
+                utility: 0.5,
+                crop: if i < 3 { crop.clone() } else { None },
+            })
+            .collect(),
+        timing: Timing { total_ms: 30.0, sampler_ms: 20.0, batch_size: 1, ..Timing::default() },
+        model_id: "test".into(),
+    }
+}
+
+#[cfg(test)]
+pub(crate) fn test_telemetry(uav: &str, step: u32, status: FlightStatus) -> Telemetry {
+    Telemetry {
+        version: dreamfly_proto::PROTOCOL_VERSION,
+        uav: uav.into(),
+        time_us: 1,
+        seq: step as u64,
+        status,
+        reason: None,
+        pose: Pose::new(step as f64, 0.0, 30.0, 0.0),
+        mode: "sim".into(),
+        episode: Some("ep".into()),
+        step,
+        instruction: Some("fly to the red tower".into()),
+        last_latency_ms: Some(42.0),
+        consecutive_misses: 0,
+        collisions: 0,
+        ack: None,
+        goal: Some([100.0, 0.0, 30.0]),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fleet(history: usize) -> FleetState {
+        FleetState::new(Bounds { history, path_points: 4, offline_after: Duration::from_secs(5) })
+    }
+
+    #[test]
+    fn folds_events_and_telemetry_into_one_summary() {
+        let mut f = fleet(10);
+        let t0 = Instant::now();
+        let frames = f.apply_event(test_event("u1", 0, 0.25), t0);
+        assert!(
+            matches!(&frames[1], Frame::Event { event, .. } if event.chunk[0] == "forward_9m" && event.memory.len() == 16)
+        );
+        let frames = f.apply_telemetry(test_telemetry("u1", 1, FlightStatus::Flying), t0);
+        let s = &f.summaries()[0];
+        assert_eq!((s.status.as_str(), s.p_stop, s.step), ("FLYING", Some(0.25), 1));
+        // The edge's 42 ms round trip less the cloud's 30 ms is the network's share.
+        assert!(matches!(&frames[1], Frame::Event { event, .. } if event.network_ms == Some(12.0)));
+        assert!(f.crop("u1", 0).is_some() && f.crop("u1", 5).is_none() && f.crop("u1", 99).is_none());
+    }
+
+    #[test]
+    fn history_and_path_stay_bounded() {
+        let mut f = fleet(3);
+        let t0 = Instant::now();
+        for step in 0..10 {
+            f.apply_event(test_event("u", step, 0.1), t0);
+            f.apply_telemetry(test_telemetry("u", step + 1, FlightStatus::Flying), t0);
+        }
+        let d = f.detail("u").unwrap();
+        assert_eq!(d.events.iter().map(|e| e.step).collect::<Vec<_>>(), vec![7, 8, 9]);
+        assert_eq!(d.path.len(), 4);
+        assert_eq!(d.path.last(), Some(&[10.0, 0.0, 30.0]));
+    }
+
+    #[test]
+    fn a_new_episode_clears_the_old_one() {
+        let mut f = fleet(10);
+        let t0 = Instant::now();
+        f.apply_event(test_event("u", 0, 0.1), t0);
+        let mut t = test_telemetry("u", 0, FlightStatus::Flying);
+        t.episode = Some("next".into());
+        f.apply_telemetry(t, t0);
+        let d = f.detail("u").unwrap();
+        assert!(d.events.is_empty() && d.summary.p_stop.is_none());
+    }
+
+    #[test]
+    fn silent_uavs_go_offline_and_come_back() {
+        let mut f = fleet(10);
+        let t0 = Instant::now();
+        f.apply_telemetry(test_telemetry("u", 0, FlightStatus::HoverFallback), t0);
+        assert!(f.sweep(t0 + Duration::from_secs(1)).is_empty());
+        let frames = f.sweep(t0 + Duration::from_secs(6));
+        assert!(matches!(&frames[..], [Frame::Uav { summary }] if summary.status == "OFFLINE" && !summary.online));
+        assert!(f.sweep(t0 + Duration::from_secs(7)).is_empty(), "reported once");
+        f.apply_telemetry(test_telemetry("u", 1, FlightStatus::HoverFallback), t0 + Duration::from_secs(8));
+        assert_eq!(f.summaries()[0].status, "HOVER_FALLBACK");
+    }
+
+    #[test]
+    fn frames_serialise_as_the_documented_json() {
+        let mut f = fleet(10);
+        let frames = f.apply_event(test_event("u", 3, 0.5), Instant::now());
+        let v = serde_json::to_value(&frames[1]).unwrap();
+        assert_eq!(v["type"], "event");
+        assert_eq!(v["event"]["termination"], "none");
+        assert_eq!(v["event"]["memory"][0]["has_crop"], true);
+        let v = serde_json::to_value(&frames[0]).unwrap();
+        assert_eq!((v["type"].as_str(), v["summary"]["uav"].as_str()), (Some("uav"), Some("u")));
+    }
+}

@@ -1,0 +1,278 @@
+//! The console server end to end: auth on every route, commands onto Zenoh with the
+//! operator's name, the WebSocket stream built from recorded messages, back-pressure.
+
+use axum::body::Body;
+use axum::http::{Request, StatusCode, header};
+use dreamfly_console::config::{ConsoleConfig, OperatorConfig};
+use dreamfly_console::{App, http, ingest};
+use dreamfly_proto::keys::{Topic, UavKey};
+use dreamfly_proto::{
+    Action, DecisionEvent, FlightStatus, OperatorCommand, PROTOCOL_VERSION, Pose, SlotSummary, Telemetry, Termination,
+    Timing, decode, encode,
+};
+use futures_util::StreamExt;
+use http_body_util::BodyExt;
+use serde_json::Value;
+use std::time::Duration;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tower::ServiceExt;
+
+const TOKEN: &str = "alice-secret-token-0123456789";
+const FLEET: &str = "t";
+
+async fn app(client_queue: usize) -> App {
+    let mut z = zenoh::Config::default();
+    z.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    z.insert_json5("listen/endpoints", "[]").unwrap();
+    let session = zenoh::open(z).await.unwrap();
+    let mut cfg = ConsoleConfig::new(FLEET, OperatorConfig { name: "alice".into(), token: TOKEN.into() });
+    cfg.client_queue = client_queue;
+    App::new(&cfg, session).unwrap()
+}
+
+fn telemetry(uav: &str, step: u32, status: FlightStatus) -> Telemetry {
+    Telemetry {
+        version: PROTOCOL_VERSION,
+        uav: uav.into(),
+        time_us: 1,
+        seq: 1,
+        status,
+        reason: None,
+        pose: Pose::new(1.0, 2.0, 30.0, 0.0),
+        mode: "sim".into(),
+        episode: Some("ep".into()),
+        step,
+        instruction: Some("fly to the red tower".into()),
+        last_latency_ms: Some(40.0),
+        consecutive_misses: 0,
+        collisions: 0,
+        ack: None,
+        goal: None,
+    }
+}
+
+fn event(uav: &str, step: u32) -> DecisionEvent {
+    DecisionEvent {
+        version: PROTOCOL_VERSION,
+        uav: uav.into(),
+        episode: "ep".into(),
+        step,
+        time_us: 1,
+        instruction: "fly to the red tower".into(),
+        pose: Pose::new(step as f64, 0.0, 30.0, 0.0),
+        chunk: vec![Action::Forward9, Action::TurnLeft, Action::Up, Action::Stop],
+        action: Action::Forward9,
+        p_stop: 0.3,
+        threshold: 0.8,
+        termination: Termination::None,
+        memory: (0..16)
+            .map(|i| SlotSummary {
+                index: i,
+                valid: i < 2,
+                has_prototype: false,
+                age: 1,
+                source_step: step,
+                bbox: [0.0, 0.0, 1.0, 1.0],
+                utility: 0.5,
+                crop: None,
+            })
+            .collect(),
+        timing: Timing { total_ms: 30.0, batch_size: 1, ..Timing::default() },
+        model_id: "test".into(),
+    }
+}
+
+fn key(uav: &str, t: Topic) -> String {
+    UavKey::new(FLEET, uav).unwrap().key(t)
+}
+
+/// Feeds a message through the same path the Zenoh subscriber uses.
+fn feed<T: serde::Serialize>(app: &App, uav: &str, t: Topic, msg: &T) {
+    ingest::ingest(&key(uav, t), &encode(msg).unwrap(), &app.state, &app.hub);
+}
+
+async fn call(app: &App, req: Request<Body>) -> (StatusCode, axum::http::HeaderMap, Value) {
+    let r = http::router(app.clone()).oneshot(req).await.unwrap();
+    let (status, headers) = (r.status(), r.headers().clone());
+    let bytes = r.into_body().collect().await.unwrap().to_bytes();
+    (status, headers, serde_json::from_slice(&bytes).unwrap_or(Value::Null))
+}
+
+fn get(path: &str, auth: Option<(&str, &str)>) -> Request<Body> {
+    let mut b = Request::get(path);
+    if let Some((k, v)) = auth {
+        b = b.header(k, v);
+    }
+    b.body(Body::empty()).unwrap()
+}
+
+fn post_json(path: &str, auth: Option<(&str, &str)>, body: String) -> Request<Body> {
+    let mut b = Request::post(path).header(header::CONTENT_TYPE, "application/json");
+    if let Some((k, v)) = auth {
+        b = b.header(k, v);
+    }
+    b.body(Body::from(body)).unwrap()
+}
+
+fn bearer() -> Option<(&'static str, &'static str)> {
+    Some(("authorization", "Bearer alice-secret-token-0123456789"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_api_route_needs_an_operator_and_login_sets_a_session() {
+    let app = app(16).await;
+    feed(&app, "u1", Topic::Telemetry, &telemetry("u1", 0, FlightStatus::Flying));
+    for path in ["/api/fleet", "/api/uav/u1", "/api/uav/u1/camera.jpg", "/api/uav/u1/slot/0.png", "/api/stats", "/ws"] {
+        assert_eq!(call(&app, get(path, None)).await.0, StatusCode::UNAUTHORIZED, "{path}");
+        let wrong = Some(("authorization", "Bearer not-the-token-at-all-nope"));
+        assert_eq!(call(&app, get(path, wrong)).await.0, StatusCode::UNAUTHORIZED, "{path}");
+    }
+    let cmd = post_json("/api/uav/u1/command", None, r#"{"kind":"hover"}"#.into());
+    assert_eq!(call(&app, cmd).await.0, StatusCode::UNAUTHORIZED);
+    let (code, _, _) = call(&app, post_json("/api/login", None, r#"{"token":"guess"}"#.into())).await;
+    assert_eq!(code, StatusCode::UNAUTHORIZED);
+    let (code, headers, body) = call(&app, post_json("/api/login", None, format!(r#"{{"token":"{TOKEN}"}}"#))).await;
+    assert_eq!((code, body["operator"].as_str()), (StatusCode::OK, Some("alice")));
+    let cookie = headers[header::SET_COOKIE].to_str().unwrap();
+    assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"), "{cookie}");
+    let session = cookie.split(';').next().unwrap().to_string();
+    let (code, _, fleet) = call(&app, get("/api/fleet", Some(("cookie", &session)))).await;
+    assert_eq!(code, StatusCode::OK);
+    assert_eq!(fleet["uavs"][0]["status"], "FLYING");
+    assert_eq!(fleet["stats"]["unauthorized"], 14);
+    // The UI itself is public; it asks for a login.
+    let (code, _, _) = call(&app, get("/", None)).await;
+    assert_eq!(code, StatusCode::OK);
+    let r = http::router(app.clone()).oneshot(get("/assets/app.js", None)).await.unwrap();
+    assert_eq!(r.headers()[header::CONTENT_TYPE], "text/javascript");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn commands_reach_zenoh_with_the_operator_and_bad_bodies_are_refused() {
+    let app = app(16).await;
+    let sub = app.session.declare_subscriber(key("u1", Topic::Command)).await.unwrap();
+    feed(&app, "u1", Topic::Telemetry, &telemetry("u1", 0, FlightStatus::Flying));
+    let (code, _, body) = call(
+        &app,
+        post_json(
+            "/api/uav/u1/command",
+            bearer(),
+            r#"{"kind":"start_mission","instruction":"land on the roof"}"#.into(),
+        ),
+    )
+    .await;
+    assert_eq!(code, StatusCode::ACCEPTED);
+    let sample = tokio::time::timeout(Duration::from_secs(5), sub.recv_async()).await.unwrap().unwrap();
+    let cmd: OperatorCommand = decode(&sample.payload().to_bytes()).unwrap();
+    assert_eq!((cmd.operator.as_str(), cmd.id.as_str()), ("alice", body["id"].as_str().unwrap()));
+    assert!(
+        matches!(cmd.command, dreamfly_proto::CommandKind::StartMission { ref instruction } if instruction == "land on the roof")
+    );
+
+    let huge = format!(r#"{{"kind":"start_mission","instruction":"{}"}}"#, "a".repeat(20_000));
+    assert_eq!(call(&app, post_json("/api/uav/u1/command", bearer(), huge)).await.0, StatusCode::PAYLOAD_TOO_LARGE);
+    let (code, _, _) =
+        call(&app, post_json("/api/uav/u1/command", bearer(), r#"{"kind":"self_destruct"}"#.into())).await;
+    assert!(code.is_client_error(), "{code}");
+    let (code, _, _) = call(&app, post_json("/api/uav/u1/command", bearer(), "{not json".into())).await;
+    assert_eq!(code, StatusCode::BAD_REQUEST);
+    let blank = r#"{"kind":"start_mission","instruction":"  "}"#.to_string();
+    assert_eq!(call(&app, post_json("/api/uav/u1/command", bearer(), blank)).await.0, StatusCode::UNPROCESSABLE_ENTITY);
+    let hover = r#"{"kind":"hover"}"#.to_string();
+    assert_eq!(call(&app, post_json("/api/uav/nobody/command", bearer(), hover)).await.0, StatusCode::NOT_FOUND);
+    assert!(
+        tokio::time::timeout(Duration::from_millis(300), sub.recv_async()).await.is_err(),
+        "refused ones never sent"
+    );
+    assert_eq!(app.hub.counters.snapshot().commands_sent, 1);
+}
+
+async fn serve(app: &App) -> (String, tokio::sync::oneshot::Sender<()>) {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    tokio::spawn(dreamfly_console::serve(app.clone(), listener, async {
+        let _ = stopped.await;
+    }));
+    (format!("ws://{addr}/ws"), stop)
+}
+
+async fn connect(
+    url: &str,
+) -> tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>> {
+    let mut req = url.into_client_request().unwrap();
+    req.headers_mut().insert("authorization", format!("Bearer {TOKEN}").parse().unwrap());
+    tokio_tungstenite::connect_async(req).await.unwrap().0
+}
+
+async fn next_json<S>(ws: &mut S) -> Value
+where
+    S: futures_util::Stream<
+            Item = Result<tokio_tungstenite::tungstenite::Message, tokio_tungstenite::tungstenite::Error>,
+        > + Unpin,
+{
+    loop {
+        let m = tokio::time::timeout(Duration::from_secs(5), ws.next()).await.unwrap().unwrap().unwrap();
+        if let tokio_tungstenite::tungstenite::Message::Text(t) = m {
+            return serde_json::from_str(&t).unwrap();
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_websocket_streams_recorded_messages_and_never_garbage() {
+    let app = app(64).await;
+    feed(&app, "u1", Topic::Telemetry, &telemetry("u1", 0, FlightStatus::Flying));
+    let (url, _stop) = serve(&app).await;
+    let mut ws = connect(&url).await;
+    let hello = next_json(&mut ws).await;
+    assert_eq!((hello["type"].as_str(), hello["operator"].as_str()), (Some("hello"), Some("alice")));
+    let first = next_json(&mut ws).await;
+    assert_eq!((first["type"].as_str(), first["summary"]["uav"].as_str()), (Some("uav"), Some("u1")));
+
+    // Over real Zenoh this time: garbage first, then a decision.
+    app.session.put(key("u1", Topic::Event), b"\xc1not msgpack".to_vec()).await.unwrap();
+    app.session.put(key("u1", Topic::Event), encode(&event("u1", 0)).unwrap()).await.unwrap();
+    let summary = next_json(&mut ws).await;
+    assert_eq!((summary["type"].as_str(), summary["summary"]["p_stop"].as_f64()), (Some("uav"), Some(0.3)));
+    let ev = next_json(&mut ws).await;
+    assert_eq!(ev["type"], "event");
+    assert_eq!(ev["event"]["chunk"], serde_json::json!(["forward_9m", "turn_left", "up", "stop"]));
+    assert_eq!(ev["event"]["memory"].as_array().unwrap().len(), 16);
+    assert_eq!(app.hub.counters.snapshot().malformed.event, 1);
+
+    // The telemetry answering decision 0 completes its latency breakdown.
+    feed(&app, "u1", Topic::Telemetry, &telemetry("u1", 1, FlightStatus::HoverFallback));
+    let s = next_json(&mut ws).await;
+    assert_eq!(s["summary"]["status"], "HOVER_FALLBACK");
+    let ev = next_json(&mut ws).await;
+    assert_eq!((ev["event"]["step"].as_u64(), ev["event"]["network_ms"].as_f64()), (Some(0), Some(10.0)));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_browser_that_does_not_read_loses_old_frames_and_never_slows_ingestion() {
+    let app = app(8).await;
+    let (url, _stop) = serve(&app).await;
+    let mut stalled = connect(&url).await;
+    let _hello = next_json(&mut stalled).await;
+    let started = std::time::Instant::now();
+    // Far more than the socket buffers hold: the push task blocks on the socket, its queue
+    // overflows, and the ingesting side carries on regardless.
+    for step in 0..20_000 {
+        feed(&app, "u1", Topic::Event, &event("u1", step));
+    }
+    let took = started.elapsed();
+    assert!(took < Duration::from_secs(20), "ingestion took {took:?}");
+    assert_eq!(app.hub.counters.snapshot().events, 20_000);
+    let mut lagged = None;
+    for _ in 0..100_000 {
+        let f = next_json(&mut stalled).await;
+        if f["type"] == "lagged" {
+            lagged = f["dropped"].as_u64();
+            break;
+        }
+    }
+    let dropped = lagged.expect("a lagged frame");
+    assert!(dropped > 0);
+    assert!(app.hub.counters.snapshot().ws_dropped >= dropped);
+}
