@@ -345,7 +345,16 @@ function applySummary(summary) {
 function applyEvent(uav, event) {
   const detail = state.detail;
   if (!detail || detail.uav !== uav) return;
+  // The server re-sends a decision once the edge reports its round trip (network_ms):
+  // same episode and step means the same decision, updated in place.
+  const last = detail.events[detail.events.length - 1];
+  if (last && last.episode === event.episode && last.step === event.step) {
+    detail.events[detail.events.length - 1] = event;
+    markDirty('events');
+    return;
+  }
   detail.events.push(event);
+  detail.liveEvent = event;
   if (detail.events.length > HISTORY_MAX) detail.events.splice(0, detail.events.length - HISTORY_MAX);
   extendPath(detail, event.pose);
   markDirty('events');
@@ -536,6 +545,22 @@ function renderEventParts() {
   renderMemory(event);
   renderPstop();
   renderLatency(event);
+  measureEventToDom();
+}
+
+// The console's update-latency benchmark (console/tests/browser/latency.bench.mjs) reads
+// these: for each decision that arrived live, cloud reply time -> its chunk in the DOM, in ms.
+// Cloud, console and browser share one clock only on one machine; elsewhere this is skewed.
+window.dreamflyMetrics = { eventToDomMs: [] };
+
+function measureEventToDom() {
+  const detail = state.detail;
+  const live = detail && detail.liveEvent;
+  if (!live) return;
+  detail.liveEvent = null;
+  const samples = window.dreamflyMetrics.eventToDomMs;
+  samples.push(Date.now() - live.time_us / 1000);
+  if (samples.length > 100000) samples.shift();
 }
 
 // --- chunk

@@ -1,0 +1,86 @@
+// The operator console in headless Chromium against a real `dreamfly demo`: log in, see the
+// UAVs fly, open one, see its chunk, memory slots and stop probability update live, command a
+// hover, see the edge acknowledge it and the status change, resume. Screenshots go to
+// $ARTIFACTS (default out/console-test). Run from the repository root:
+//   DREAMFLY_BIN=target/debug/dreamfly node console/tests/browser/console.test.mjs
+import { chromium } from 'playwright-core';
+import { spawn } from 'node:child_process';
+import { mkdirSync } from 'node:fs';
+import { join } from 'node:path';
+import { startDemo, launch } from './demo.mjs';
+
+const artifacts = process.env.ARTIFACTS || 'out/console-test';
+mkdirSync(artifacts, { recursive: true });
+
+function check(cond, what) {
+  if (!cond) throw new Error(`check failed: ${what}`);
+  console.log(`ok - ${what}`);
+}
+
+const demo = await startDemo({ spawn, out: join(artifacts, 'demo') });
+let browser;
+try {
+  browser = await launch(chromium);
+  const page = await browser.newPage({ viewport: { width: 1400, height: 1000 } });
+  const errors = [];
+  page.on('pageerror', (e) => errors.push(e.message));
+
+  await page.goto(demo.url);
+  await page.fill('#login-token', 'wrong-token-wrong-token-wrong');
+  await page.click('#login-button');
+  await page.waitForFunction(() => document.querySelector('#login-error').textContent.trim() !== '');
+  check(await page.isVisible('#login-view'), 'a wrong token is refused and the login stays');
+
+  await page.fill('#login-token', demo.token);
+  await page.click('#login-button');
+  await page.waitForSelector('#fleet-table tbody tr[data-uav="uav2"]', { timeout: 20000 });
+  check((await page.textContent('#operator-name')).includes('operator'), 'logged in as the operator');
+  await page.waitForSelector('#fleet-table .status-FLYING', { timeout: 20000 });
+  check((await page.$$('#fleet-table tbody tr')).length === 3, 'the fleet page lists the 3 demo UAVs');
+  await page.waitForFunction(() => document.querySelector('#ws-state').textContent === 'live');
+  await page.screenshot({ path: join(artifacts, 'fleet.png'), fullPage: true });
+
+  await page.click('#fleet-table tbody tr[data-uav="uav0"]');
+  await page.waitForSelector('#chunk .action.executed', { timeout: 20000 });
+  const planned = await page.$$('#chunk .action.planned');
+  check(planned.length === 3, 'the chunk shows 1 executed + 3 planned actions (K = 4)');
+  check((await page.$$('#memory .slot')).length === 16, 'the 16 memory slots are drawn');
+  const step0 = Number(await page.textContent('#uav-step'));
+  const events0 = await page.evaluate(() => document.querySelectorAll('#pstop polyline').length);
+  check(events0 >= 1, 'the stop-probability timeline has a line');
+  await page.waitForFunction((s) => Number(document.querySelector('#uav-step').textContent) >= s + 3, step0, { timeout: 30000 });
+  check(true, 'the UAV page updates live (step advanced by 3)');
+  await page.waitForSelector('#memory .slot.valid img', { timeout: 30000 });
+  check(true, 'a valid memory slot shows its anchor crop');
+  await page.waitForFunction(() => { const i = document.querySelector('#camera'); return i.complete && i.naturalWidth > 0; }, null, { timeout: 20000 });
+  check(true, 'the camera frame is shown');
+  check(/^\d\.\d+$/.test((await page.textContent('#pstop-value')).trim()), 'p_stop is shown as a number');
+  await page.screenshot({ path: join(artifacts, 'uav.png'), fullPage: true });
+
+  await page.click('#btn-hover');
+  await page.waitForSelector('#confirm-dialog:not([hidden])');
+  await page.click('#confirm-yes');
+  await page.waitForFunction(() => document.querySelector('#command-feedback').textContent.includes('acknowledged'), null, { timeout: 20000 });
+  await page.waitForFunction(() => document.querySelector('#uav-status').textContent === 'HOLDING', null, { timeout: 20000 });
+  check(true, 'hover is acknowledged by the edge and the status turns HOLDING');
+  const held = Number(await page.textContent('#uav-step'));
+  await page.waitForTimeout(1500);
+  check(Number(await page.textContent('#uav-step')) === held, 'the step does not advance while holding');
+  await page.screenshot({ path: join(artifacts, 'uav-holding.png'), fullPage: true });
+
+  await page.click('#btn-resume');
+  await page.click('#confirm-yes');
+  await page.waitForFunction(() => document.querySelector('#uav-status').textContent !== 'HOLDING', null, { timeout: 20000 });
+  check(true, 'resume: the UAV leaves HOLDING');
+
+  await page.click('#btn-hover');
+  await page.click('#confirm-no');
+  await page.waitForTimeout(500);
+  check((await page.textContent('#uav-status')) !== 'HOLDING', 'a cancelled confirmation sends nothing');
+
+  check(errors.length === 0, `no page errors (${errors.join('; ')})`);
+  console.log(`screenshots in ${artifacts}`);
+} finally {
+  if (browser) await browser.close();
+  await demo.stop();
+}
