@@ -10,6 +10,7 @@ mod bench_zenoh;
 mod cloud_cmd;
 mod config;
 mod console_cmd;
+mod console_load;
 mod datagen;
 mod demo;
 mod edge_cmd;
@@ -41,6 +42,8 @@ enum Command {
     Cloud(cloud_cmd::CloudArgs),
     /// The operator console: the fleet live in the browser, operator commands.
     Console(console_cmd::ConsoleArgs),
+    /// A synthetic fleet of N UAVs publishing telemetry and decisions, to load-test the console.
+    ConsoleLoad(console_load::ConsoleLoadArgs),
     /// One simulated UAV flying a benchmark route against the cloud over Zenoh.
     Edge(edge_cmd::EdgeArgs),
     /// What Zenoh adds to a plan request on loopback, against the same planner in-process.
@@ -82,6 +85,7 @@ fn main() {
         Command::BenchFleet(a) => bench_fleet::run(a),
         Command::Edge(a) => edge_cmd::run(a),
         Command::Console(a) => console_cmd::run(a),
+        Command::ConsoleLoad(a) => console_load::run(a),
         Command::Sim(c) => sim_cmd::run(c),
         Command::Datagen(a) => datagen::run(a),
         Command::Check(a) => datagen::check(a),

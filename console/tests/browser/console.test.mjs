@@ -78,6 +78,35 @@ try {
   await page.waitForTimeout(500);
   check((await page.textContent('#uav-status')) !== 'HOLDING', 'a cancelled confirmation sends nothing');
 
+  // 64 UAVs: the 3 flying ones plus 61 synthetic ones at 4 decisions/s each.
+  const bin = process.env.DREAMFLY_BIN || 'target/debug/dreamfly';
+  const load = spawn(bin, ['console-load', '--connect', demo.zenoh, '--fleet', 'demo', '--uavs', '61', '--rate', '4',
+    '--seconds', '40'], { stdio: 'ignore' });
+  try {
+    await page.goto(`${demo.url}#/`);
+    await page.waitForFunction(() => document.querySelector('#fleet-page-info').textContent.includes('of 64'), null, { timeout: 30000 });
+    await page.evaluate(() => {
+      window.longTasks = [];
+      new PerformanceObserver((l) => { for (const e of l.getEntries()) window.longTasks.push(e.duration); })
+        .observe({ type: 'longtask', buffered: false });
+    });
+    const clicked = Date.now();
+    await page.click('#fleet-next');
+    await page.waitForFunction(() => document.querySelector('#fleet-page-info').textContent.startsWith('21'));
+    const reacted = Date.now() - clicked;
+    await page.fill('#fleet-filter', 'load-060');
+    await page.waitForFunction(() => document.querySelectorAll('#fleet-table tbody tr').length === 1);
+    await page.fill('#fleet-filter', '');
+    await page.waitForTimeout(5000);
+    const long = await page.evaluate(() => window.longTasks);
+    const worst = Math.max(0, ...long);
+    check(reacted < 1000 && worst < 200,
+      `64 UAVs updating: paging reacts in ${reacted} ms, ${long.length} long tasks in 5 s, worst ${worst.toFixed(0)} ms`);
+    await page.screenshot({ path: join(artifacts, 'fleet-64.png'), fullPage: true });
+  } finally {
+    load.kill('SIGINT');
+  }
+
   check(errors.length === 0, `no page errors (${errors.join('; ')})`);
   console.log(`screenshots in ${artifacts}`);
 } finally {

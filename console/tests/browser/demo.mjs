@@ -38,6 +38,7 @@ export async function startDemo({ spawn, out, paceMs = 400 }) {
   return {
     url,
     token,
+    zenoh: `tcp/127.0.0.1:${zenohPort}`,
     log: () => log,
     // Ctrl-C must stop everything cleanly: exit code 0 within 20 s.
     async stop() {

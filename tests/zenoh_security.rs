@@ -1,0 +1,118 @@
+//! The shipped security configuration (config/zenoh/hub-secure.json5 and the *-client.json5
+//! files) on real Zenoh sessions: a hub router with user/password auth and access control,
+//! sessions logging in as cloud, console and edge.
+//! - a session without credentials, or with a wrong password, cannot connect at all;
+//! - only the console's commands reach an edge (the cloud's are dropped at the hub);
+//! - only the cloud may answer plan queries (an edge's queryable is refused at the hub).
+
+use std::time::{Duration, Instant};
+use zenoh::Session;
+
+const ROOT: &str = env!("CARGO_MANIFEST_DIR");
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn config(file: &str, port: u16) -> zenoh::Config {
+    let mut c = zenoh::Config::from_file(format!("{ROOT}/config/zenoh/{file}")).unwrap();
+    let endpoint = format!(r#"["tcp/127.0.0.1:{port}"]"#);
+    if file == "hub-secure.json5" {
+        c.insert_json5("listen/endpoints", &endpoint).unwrap();
+        let users = format!(r#""{ROOT}/config/zenoh/users.txt""#);
+        c.insert_json5("transport/auth/usrpwd/dictionary_file", &users).unwrap();
+    } else {
+        c.insert_json5("connect/endpoints", &endpoint).unwrap();
+    }
+    c
+}
+
+async fn login(who: &str, port: u16) -> Session {
+    zenoh::open(config(&format!("{who}-client.json5"), port)).await.unwrap()
+}
+
+const COMMAND: &str = "dreamfly/f/u1/command";
+const PLAN: &str = "dreamfly/f/u1/plan";
+
+/// Collects what arrives on `sub` until `until` is among it or `within` passes.
+async fn gather(
+    sub: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    until: &str,
+    within: Duration,
+) -> Vec<String> {
+    let deadline = Instant::now() + within;
+    let mut got = Vec::new();
+    while Instant::now() < deadline && !got.iter().any(|g| g == until) {
+        if let Ok(Ok(s)) = tokio::time::timeout(Duration::from_millis(50), sub.recv_async()).await {
+            got.push(String::from_utf8_lossy(&s.payload().to_bytes()).into_owned());
+        }
+    }
+    got
+}
+
+async fn replies(session: &Session) -> Vec<String> {
+    let rx = session.get(PLAN).timeout(Duration::from_millis(800)).await.unwrap();
+    let mut out = Vec::new();
+    while let Ok(r) = rx.recv_async().await {
+        if let Ok(s) = r.result() {
+            out.push(String::from_utf8_lossy(&s.payload().to_bytes()).into_owned());
+        }
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn only_authenticated_sessions_connect_and_roles_are_enforced() {
+    let port = free_port();
+    let hub = zenoh::open(config("hub-secure.json5", port)).await.unwrap();
+
+    // No credentials, or a wrong password: no session (client mode needs its one connection).
+    let mut anonymous = config("edge-client.json5", port);
+    anonymous.insert_json5("transport/auth/usrpwd", "{}").unwrap();
+    assert!(zenoh::open(anonymous).await.is_err(), "an unauthenticated session connected");
+    let mut wrong = config("edge-client.json5", port);
+    wrong.insert_json5("transport/auth/usrpwd/password", r#""guess""#).unwrap();
+    assert!(zenoh::open(wrong).await.is_err(), "a wrong password connected");
+
+    let (edge, console, cloud) = (login("edge", port).await, login("console", port).await, login("cloud", port).await);
+    let sub = edge.declare_subscriber(COMMAND).await.unwrap();
+    // The console's command arrives (retried until the subscription has propagated); the
+    // cloud's, sent before each of them, never does.
+    let mut got = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !got.iter().any(|g: &String| g == "from-console") && Instant::now() < deadline {
+        cloud.put(COMMAND, "from-cloud").await.unwrap();
+        console.put(COMMAND, "from-console").await.unwrap();
+        got.extend(gather(&sub, "from-console", Duration::from_millis(300)).await);
+    }
+    got.extend(gather(&sub, "never", Duration::from_millis(300)).await);
+    assert!(got.iter().any(|g| g == "from-console"), "the console's command did not arrive: {got:?}");
+    assert!(!got.iter().any(|g| g == "from-cloud"), "a non-console command got through: {got:?}");
+
+    // An edge pretending to be the planner is refused; the cloud's queryable answers.
+    let _rogue = edge
+        .declare_queryable(PLAN)
+        .callback(|q| {
+            tokio::spawn(async move { drop(q.reply(PLAN, "from-edge").await) });
+        })
+        .await
+        .unwrap();
+    let _planner = cloud
+        .declare_queryable(PLAN)
+        .callback(|q| {
+            tokio::spawn(async move { drop(q.reply(PLAN, "from-cloud").await) });
+        })
+        .await
+        .unwrap();
+    let mut answers = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !answers.iter().any(|a: &String| a == "from-cloud") && Instant::now() < deadline {
+        answers.extend(replies(&console).await);
+    }
+    assert!(answers.iter().any(|a| a == "from-cloud"), "the cloud did not answer: {answers:?}");
+    assert!(!answers.iter().any(|a| a == "from-edge"), "an edge answered a plan query: {answers:?}");
+
+    for s in [edge, console, cloud, hub] {
+        s.close().await.unwrap();
+    }
+}
