@@ -7,6 +7,7 @@ use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
 use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::serve::baseline::SamplingBaseline;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use dreamfly_cloud::serve::metrics;
 use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_proto::transport::ZenohSettings;
@@ -31,7 +32,16 @@ struct CloudConfig {
     batch: BatchConfig,
     #[serde(default)]
     memory: MemoryConfig,
+    #[serde(default)]
+    metrics: MetricsConfig,
     zenoh: ZenohSettings,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MetricsConfig {
+    /// Address of the Prometheus endpoint (`GET /metrics`); absent: none.
+    http: Option<String>,
 }
 
 #[derive(Args)]
@@ -61,6 +71,16 @@ pub fn run(a: CloudArgs) -> Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     runtime.block_on(async {
         let session = zenoh::open(zcfg).await.map_err(|e| anyhow!("zenoh: {e}"))?;
+        let _exporter = match &cfg.metrics.http {
+            Some(addr) => {
+                let listener = tokio::net::TcpListener::bind(addr)
+                    .await
+                    .with_context(|| format!("metrics endpoint cannot listen on {addr}"))?;
+                println!("metrics on http://{addr}/metrics");
+                Some(AbortOnDrop(tokio::spawn(metrics::serve_http(listener, batcher.metrics()))))
+            }
+            None => None,
+        };
         println!("cloud serving dreamfly/{}/*/plan ({}), Ctrl-C to stop", cfg.fleet, service.policy.model_id());
         tokio::select! {
             r = zenoh_server::serve(session.clone(), cfg.fleet.clone(), batcher) => r.map_err(|e| anyhow!("{e}"))?,
@@ -68,6 +88,15 @@ pub fn run(a: CloudArgs) -> Result<()> {
         }
         session.close().await.map_err(|e| anyhow!("zenoh close: {e}"))
     })
+}
+
+/// Stops the exporter task when the cloud stops.
+struct AbortOnDrop<T>(tokio::task::JoinHandle<T>);
+
+impl<T> Drop for AbortOnDrop<T> {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
 }
 
 #[cfg(test)]

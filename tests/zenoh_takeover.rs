@@ -1,5 +1,7 @@
-//! Edge and cloud over real Zenoh sessions on loopback: a flight, a cloud killed mid-episode,
-//! a second cloud taking over with the memory intact, and a garbage payload on `plan`.
+//! Edges and clouds over real Zenoh sessions on loopback, all connected to one router session
+//! (as they would be to a zenohd): three UAVs flying at once, the cloud killed mid-episode —
+//! every edge hovers within deadline + 50 ms — a second cloud taking over with every UAV's
+//! memory intact, and a garbage payload on `plan`.
 
 use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
@@ -66,29 +68,38 @@ fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
-async fn open(listen: Vec<String>, connect: Vec<String>) -> zenoh::Session {
-    let s = ZenohSettings { listen, connect, ..ZenohSettings::default() };
+async fn open(mode: &str, listen: Vec<String>, connect: Vec<String>) -> zenoh::Session {
+    let s = ZenohSettings { mode: mode.into(), listen, connect, ..ZenohSettings::default() };
     zenoh::open(s.to_config().unwrap()).await.unwrap()
+}
+
+const UAVS: [&str; 3] = ["uav7", "uav8", "uav9"];
+
+fn mission(uav: &str, e: &Episode) -> Mission {
+    Mission { uav: uav.into(), episode: format!("ep-{uav}"), instruction: e.instruction.clone(), goal: None }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
     let (city, e) = route();
     assert!(e.actions.len() > 12, "a route long enough to cut");
-    let mission =
-        Mission { uav: "uav7".into(), episode: "ep-takeover".into(), instruction: e.instruction.clone(), goal: None };
     let cfg = FlightConfig { deadline_ms: 400, max_misses: 1000, ..FlightConfig::default() };
 
     // Reference: the same service in-process, uninterrupted.
     let local = LocalPlanner(service(&e));
     let mut v = SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), 128);
-    let reference = fly(&local, &mut v, &mission, &cfg, &mut |_: Telemetry| {}).await.unwrap();
+    let reference = fly(&local, &mut v, &mission(UAVS[0], &e), &cfg, &mut |_: Telemetry| {}).await.unwrap();
     assert_eq!(reference.end, EndReason::ActionStop);
 
-    // The edge listens; clouds connect to it, so a replacement needs no new address.
+    // Everyone connects to the router, so a replacement cloud needs no new address.
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let edge = open(vec![endpoint.clone()], vec![]).await;
-    let cloud_a = open(vec![], vec![endpoint.clone()]).await;
+    let hub = open("router", vec![endpoint.clone()], vec![]).await;
+    let mut edges = Vec::new();
+    for _ in UAVS {
+        edges.push(open("client", vec![], vec![endpoint.clone()]).await);
+    }
+    let edge = edges[0].clone();
+    let cloud_a = open("client", vec![], vec![endpoint.clone()]).await;
     let serving_a = tokio::spawn(zenoh_server::serve(
         cloud_a.clone(),
         "f".into(),
@@ -121,7 +132,7 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
     let err: ErrorReply = decode(&err.payload().to_bytes()).unwrap();
     assert_eq!(err.code, dreamfly_proto::ErrorCode::BadRequest);
 
-    // Kill cloud A after step 8; cloud B connects a little later.
+    // Kill cloud A once the first UAV is past step 8; cloud B connects a little later.
     let steps = Arc::new(AtomicU32::new(0));
     let watcher = {
         let steps = steps.clone();
@@ -134,30 +145,43 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
             cloud_a.close().await.unwrap();
             let _ = serving_a.await;
             tokio::time::sleep(Duration::from_millis(600)).await;
-            let cloud_b = open(vec![], vec![endpoint]).await;
+            let cloud_b = open("client", vec![], vec![endpoint]).await;
             zenoh_server::serve(cloud_b, "f".into(), Batcher::spawn(svc, BatchConfig::default())).await
         })
     };
-    let planner = ZenohPlanner { session: edge.clone(), fleet: "f".into() };
-    let mut v = SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), 128);
-    let mut tel: Vec<Telemetry> = Vec::new();
-    let report = fly(&planner, &mut v, &mission, &cfg, &mut |t: Telemetry| {
-        steps.store(t.step, Ordering::SeqCst);
-        tel.push(t);
-    })
-    .await
-    .unwrap();
+    let flights = UAVS.iter().zip(&edges).enumerate().map(|(i, (uav, session))| {
+        let planner = ZenohPlanner { session: session.clone(), fleet: "f".into() };
+        let (city, e, cfg, steps) = (city.clone(), e.clone(), cfg.clone(), steps.clone());
+        async move {
+            let mut v = SimVehicle::new(city, e.start(), e.pitch_deg(), 128);
+            let mut tel: Vec<Telemetry> = Vec::new();
+            let report = fly(&planner, &mut v, &mission(uav, &e), &cfg, &mut |t: Telemetry| {
+                if i == 0 {
+                    steps.store(t.step, Ordering::SeqCst);
+                }
+                tel.push(t);
+            })
+            .await
+            .unwrap();
+            (report, tel)
+        }
+    });
+    let flown = futures_util::future::join_all(flights).await;
     watcher.abort();
 
-    assert!(!report.fallbacks.is_empty(), "the edge hovered while no cloud was up");
-    for f in &report.fallbacks {
-        assert!(f.hover_issued_after <= Duration::from_millis(400 + 50), "hover after {:?}", f.hover_issued_after);
+    for (uav, (report, tel)) in UAVS.iter().zip(flown) {
+        assert!(!report.fallbacks.is_empty(), "{uav} hovered while no cloud was up");
+        for f in &report.fallbacks {
+            let bound = Duration::from_millis(400 + 50);
+            assert!(f.hover_issued_after <= bound, "{uav}: hover after {:?}", f.hover_issued_after);
+        }
+        assert_eq!(report.end, EndReason::ActionStop);
+        assert_eq!(report.poses, reference.poses, "{uav}: same flight");
+        let (a, b) = (report.last_reply.unwrap(), reference.last_reply.clone().unwrap());
+        assert_eq!(a.memory, b.memory, "{uav}: memory slots after takeover equal the uninterrupted run's");
+        assert_eq!(a.memory_snapshot, b.memory_snapshot);
+        assert!(a.memory.iter().any(|s| s.valid), "the memory did hold something");
+        assert!(tel.iter().any(|t| t.status == dreamfly_proto::FlightStatus::HoverFallback));
     }
-    assert_eq!(report.end, EndReason::ActionStop);
-    assert_eq!(report.poses, reference.poses, "same flight");
-    let (a, b) = (report.last_reply.unwrap(), reference.last_reply.unwrap());
-    assert_eq!(a.memory, b.memory, "memory slots after takeover equal the uninterrupted run's");
-    assert_eq!(a.memory_snapshot, b.memory_snapshot);
-    assert!(a.memory.iter().any(|s| s.valid), "the memory did hold something");
-    assert!(tel.iter().any(|t| t.status == dreamfly_proto::FlightStatus::HoverFallback));
+    let _ = hub.close().await;
 }

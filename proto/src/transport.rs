@@ -8,7 +8,8 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ZenohSettings {
-    /// "peer" or "client".
+    /// "peer", "client", or "router" (a process that others connect to and that routes for
+    /// them, as zenohd does).
     #[serde(default = "peer")]
     pub mode: String,
     /// Endpoints to listen on, e.g. "tcp/127.0.0.1:7447".
@@ -50,8 +51,8 @@ pub struct SettingsError {
 impl ZenohSettings {
     pub fn to_config(&self) -> Result<zenoh::Config, SettingsError> {
         let err = |what: &str, e: &dyn std::fmt::Display| SettingsError { what: what.into(), reason: e.to_string() };
-        if self.mode != "peer" && self.mode != "client" {
-            return Err(err("mode", &format!("{:?} is neither \"peer\" nor \"client\"", self.mode)));
+        if !["peer", "client", "router"].contains(&self.mode.as_str()) {
+            return Err(err("mode", &format!("{:?} is not \"peer\", \"client\" or \"router\"", self.mode)));
         }
         let mut c = match &self.config_file {
             Some(f) => zenoh::Config::from_file(f).map_err(|e| err(f, &e))?,

@@ -11,6 +11,7 @@
 //! before planning: the edge is already hovering and will retry with a fresh observation,
 //! so planning the stale one would only delay everyone else's.
 
+use super::metrics::ServeMetrics;
 use super::service::{Answer, PlanService};
 use dreamfly_proto::{ErrorCode, ErrorReply, PROTOCOL_VERSION, PlanError, PlanReply, PlanRequest, Planner};
 use std::sync::Arc;
@@ -44,6 +45,7 @@ struct Job {
 #[derive(Clone)]
 pub struct Batcher {
     tx: Sender<Job>,
+    metrics: Arc<ServeMetrics>,
 }
 
 impl Batcher {
@@ -54,7 +56,12 @@ impl Batcher {
             .spawn(move || work(&service, cfg, &rx))
             .map(|_| ())
             .unwrap_or_else(|e| tracing::error!("cannot start the batcher thread: {e}"));
-        Batcher { tx }
+        Batcher { tx, metrics: Arc::new(ServeMetrics::default()) }
+    }
+
+    /// The answers' counters and latency histograms (every answer passes through `submit`).
+    pub fn metrics(&self) -> Arc<ServeMetrics> {
+        self.metrics.clone()
     }
 
     /// Answers one request (waiting for its batch).
@@ -62,10 +69,12 @@ impl Batcher {
         let (answer, rx) = oneshot::channel();
         let gone =
             || ErrorReply { version: PROTOCOL_VERSION, code: ErrorCode::Internal, message: "batcher stopped".into() };
-        if self.tx.send(Job { req, arrived: Instant::now(), answer }).is_err() {
-            return Err(gone());
-        }
-        rx.await.unwrap_or_else(|_| Err(gone()))
+        let answer = match self.tx.send(Job { req, arrived: Instant::now(), answer }) {
+            Ok(()) => rx.await.unwrap_or_else(|_| Err(gone())),
+            Err(_) => Err(gone()),
+        };
+        self.metrics.record(&answer);
+        answer
     }
 }
 

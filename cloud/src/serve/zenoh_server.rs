@@ -40,7 +40,10 @@ async fn answer(session: Session, batcher: Batcher, query: Query) {
     let key = query.key_expr().as_str().to_string();
     let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
     let target = UavKey::parse(&key).ok();
-    let refuse = |message: String| ErrorReply { version: PROTOCOL_VERSION, code: ErrorCode::BadRequest, message };
+    let refuse = |message: String| {
+        batcher.metrics().refused(ErrorCode::BadRequest);
+        ErrorReply { version: PROTOCOL_VERSION, code: ErrorCode::BadRequest, message }
+    };
     let outcome = match decode::<PlanRequest>(&payload) {
         Err(e) => Err(refuse(e.to_string())),
         Ok(req) if target.as_ref().is_none_or(|(k, _)| k.uav != req.uav) => {
