@@ -3,8 +3,10 @@
 use crate::config;
 use anyhow::{Context, Result, anyhow};
 use clap::Args;
-use dreamfly_edge::flight::{FlightConfig, Mission};
+use dreamfly_edge::flight::{FlightConfig, FlightReport, Mission};
+use dreamfly_edge::mavlink::autopilot::{AutopilotConfig, MavlinkVehicle};
 use dreamfly_edge::sim_vehicle::SimVehicle;
+use dreamfly_edge::vehicle::Vehicle;
 use dreamfly_edge::zenoh_edge::{LinkConfig, fly_over_zenoh};
 use dreamfly_proto::keys::UavKey;
 use dreamfly_proto::transport::ZenohSettings;
@@ -27,6 +29,10 @@ struct EdgeConfig {
     #[serde(default)]
     link: LinkConfig,
     route: RouteChoice,
+    /// Fly a MAVLink autopilot (SITL or `dreamfly sim-vehicle`) instead of the simulator;
+    /// its home is put at the route's start on the ground (docs/sitl.md).
+    #[serde(default)]
+    mavlink: Option<AutopilotConfig>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -67,7 +73,6 @@ pub fn run(a: EdgeArgs) -> Result<()> {
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     runtime.block_on(async {
         let session = zenoh::open(zcfg).await.map_err(|e| anyhow!("zenoh: {e}"))?;
-        let mut vehicle = SimVehicle::new(city, episode.start(), episode.pitch_deg(), POLICY_RESOLUTION);
         let mission = Mission {
             uav: cfg.uav.clone(),
             episode: format!("{}-{}", cfg.uav, episode.image_path.replace('/', "_")),
@@ -75,8 +80,29 @@ pub fn run(a: EdgeArgs) -> Result<()> {
             goal: Some(episode.goal()),
         };
         println!("{} flying {}: {}", cfg.uav, episode.image_path, episode.instruction);
+        let flight = async {
+            match cfg.mavlink.clone() {
+                Some(mut ap) => {
+                    let start = episode.start();
+                    ap.city_origin = [start.x, start.y, 0.0];
+                    ap.takeoff_alt_m = start.z;
+                    let url = ap.url.clone();
+                    let mut v = MavlinkVehicle::connect(ap, city, episode.pitch_deg(), POLICY_RESOLUTION)
+                        .await
+                        .map_err(|e| anyhow!("MAVLink vehicle at {url}: {e}"))?;
+                    v.take_off().await.map_err(|e| anyhow!("take-off: {e}"))?;
+                    v.face(start.yaw).await.map_err(|e| anyhow!("turning to the route's heading: {e}"))?;
+                    println!("{} airborne over MAVLink ({url}), mode {}", cfg.uav, v.mode());
+                    fly(&session, &cfg, &mut v, &mission).await
+                }
+                None => {
+                    let mut v = SimVehicle::new(city, episode.start(), episode.pitch_deg(), POLICY_RESOLUTION);
+                    fly(&session, &cfg, &mut v, &mission).await
+                }
+            }
+        };
         let report = tokio::select! {
-            r = fly_over_zenoh(&session, &cfg.fleet, &mut vehicle, &mission, &cfg.flight, cfg.link) => r?,
+            r = flight => r?,
             _ = tokio::signal::ctrl_c() => {
                 println!("interrupted");
                 return session.close().await.map_err(|e| anyhow!("zenoh close: {e}"));
@@ -89,6 +115,10 @@ pub fn run(a: EdgeArgs) -> Result<()> {
         );
         session.close().await.map_err(|e| anyhow!("zenoh close: {e}"))
     })
+}
+
+async fn fly<V: Vehicle>(session: &zenoh::Session, cfg: &EdgeConfig, v: &mut V, m: &Mission) -> Result<FlightReport> {
+    Ok(fly_over_zenoh(session, &cfg.fleet, v, m, &cfg.flight, cfg.link).await?)
 }
 
 #[cfg(test)]

@@ -21,6 +21,7 @@ mod plots;
 mod policy_data;
 mod progress;
 mod sim_cmd;
+mod sim_vehicle_cmd;
 mod stats;
 mod train;
 
@@ -52,6 +53,8 @@ enum Command {
     BenchPolicy(bench_policy::BenchPolicyArgs),
     /// Many simulated UAVs against one cloud over Zenoh: decisions/s and latency, batching on/off.
     BenchFleet(bench_fleet::BenchFleetArgs),
+    /// A MAVLink multicopter with ArduCopter GUIDED semantics, for the MAVLink edge backend.
+    SimVehicle(sim_vehicle_cmd::SimVehicleArgs),
     /// The built-in simulator: render, map, fly the expert, benchmark.
     #[command(subcommand)]
     Sim(sim_cmd::SimCommand),
@@ -87,6 +90,7 @@ fn main() {
         Command::Console(a) => console_cmd::run(a),
         Command::ConsoleLoad(a) => console_load::run(a),
         Command::Sim(c) => sim_cmd::run(c),
+        Command::SimVehicle(a) => sim_vehicle_cmd::run(a),
         Command::Datagen(a) => datagen::run(a),
         Command::Check(a) => datagen::check(a),
         Command::Train(c) => train::run(c),

@@ -3,10 +3,12 @@
 //! [`flight`] is the control loop (observe → plan with a deadline → execute, or hover),
 //! written once against `dreamfly_proto::Planner` and [`vehicle::Vehicle`], so the same loop
 //! flies in evaluation (in-process planner, simulator) and in deployment (Zenoh planner, a
-//! real or SITL vehicle). [`sim_vehicle`] is the simulator backend; [`replay`] a planner that
+//! real or SITL vehicle). [`sim_vehicle`] is the simulator backend, [`mavlink`] the MAVLink
+//! autopilot backend (and a MAVLink test vehicle); [`replay`] a planner that
 //! replays recorded actions (the expert's), for checking the loop end to end.
 
 pub mod flight;
+pub mod mavlink;
 pub mod replay;
 pub mod sim_vehicle;
 pub mod vehicle;

@@ -1,0 +1,317 @@
+//! `dreamfly sim-vehicle`: a MAVLink multicopter of our own with ArduCopter GUIDED semantics,
+//! so the MAVLink path is tested end to end with no autopilot installed.
+//!
+//! Modes GUIDED / LOITER / RTL / LAND / BRAKE / STABILIZE by DO_SET_MODE; arming only in an
+//! armable mode; NAV_TAKEOFF only armed, in GUIDED, on the ground; position targets
+//! (BODY_OFFSET_NED, LOCAL_OFFSET_NED, LOCAL_NED; position-only masks) and CONDITION_YAW only in
+//! GUIDED and airborne; every COMMAND_LONG answered by a COMMAND_ACK. Motion is rate-limited
+//! (horizontal speed, climb rate, yaw rate); HEARTBEAT at 1 Hz, LOCAL_POSITION_NED and ATTITUDE
+//! at 10 Hz. It talks to whoever last sent it something.
+
+use super::autopilot::{BODY_OFFSET_NED, POSITION_ONLY};
+use super::frame::body_to_ned;
+use super::mode;
+use ::mavlink::dialects::ardupilotmega::{
+    ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MavAutopilot, MavCmd,
+    MavFrame, MavMessage, MavModeFlag, MavResult, MavState, MavType, SET_POSITION_TARGET_LOCAL_NED_DATA,
+};
+use ::mavlink::{AsyncMavConnection, MavHeader};
+use serde::{Deserialize, Serialize};
+use std::f64::consts::{PI, TAU};
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CopterSimConfig {
+    /// Where to listen, e.g. `udpin:0.0.0.0:14550` or `tcpin:0.0.0.0:5760`.
+    pub url: String,
+    pub speed_m_s: f64,
+    pub climb_m_s: f64,
+    pub yaw_rate_deg_s: f64,
+    pub system_id: u8,
+}
+
+impl Default for CopterSimConfig {
+    fn default() -> Self {
+        CopterSimConfig {
+            url: "udpin:0.0.0.0:14550".into(),
+            speed_m_s: 5.0,
+            climb_m_s: 2.5,
+            yaw_rate_deg_s: 60.0,
+            system_id: 1,
+        }
+    }
+}
+
+/// The vehicle's state, in LOCAL_NED (home at the origin, on the ground).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Copter {
+    pub mode: u32,
+    pub armed: bool,
+    pub pos: [f64; 3],
+    pub yaw: f64,
+    target: [f64; 3],
+    target_yaw: f64,
+}
+
+const TICK: Duration = Duration::from_millis(20);
+
+fn wrap(a: f64) -> f64 {
+    (a + PI).rem_euclid(TAU) - PI
+}
+
+impl Default for Copter {
+    fn default() -> Self {
+        Copter { mode: mode::STABILIZE, armed: false, pos: [0.0; 3], yaw: 0.0, target: [0.0; 3], target_yaw: 0.0 }
+    }
+}
+
+impl Copter {
+    fn airborne(&self) -> bool {
+        self.pos[2] < -0.2
+    }
+
+    fn hold(&mut self) {
+        self.target = self.pos;
+        self.target_yaw = self.yaw;
+    }
+
+    /// Carries out one COMMAND_LONG; the result goes into the COMMAND_ACK.
+    pub fn command(&mut self, c: &COMMAND_LONG_DATA) -> MavResult {
+        use MavResult::*;
+        let guided_air = self.mode == mode::GUIDED && self.armed && self.airborne();
+        match c.command {
+            MavCmd::MAV_CMD_DO_SET_MODE => {
+                let m = c.param2 as u32;
+                match m {
+                    mode::GUIDED | mode::LOITER | mode::STABILIZE | mode::BRAKE => self.hold(),
+                    mode::LAND => self.target = [self.pos[0], self.pos[1], 0.0],
+                    mode::RTL => self.target = [0.0, 0.0, self.pos[2]],
+                    _ => return MAV_RESULT_FAILED,
+                }
+                self.mode = m;
+                MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM if c.param1 == 1.0 => {
+                let armable = [mode::GUIDED, mode::LOITER, mode::STABILIZE].contains(&self.mode);
+                if !armable {
+                    return MAV_RESULT_FAILED;
+                }
+                self.armed = true;
+                MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM => {
+                if self.airborne() {
+                    return MAV_RESULT_FAILED;
+                }
+                self.armed = false;
+                MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_NAV_TAKEOFF => {
+                if !(self.armed && self.mode == mode::GUIDED && !self.airborne()) || !(c.param7 > 0.0) {
+                    return MAV_RESULT_FAILED;
+                }
+                self.target = [self.pos[0], self.pos[1], -(c.param7 as f64)];
+                MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_CONDITION_YAW => {
+                if !guided_air {
+                    return MAV_RESULT_FAILED;
+                }
+                let angle = (c.param1 as f64).to_radians();
+                let dir = if c.param3 < 0.0 { -1.0 } else { 1.0 };
+                self.target_yaw = wrap(if c.param4 == 1.0 { self.target_yaw + dir * angle } else { angle });
+                MAV_RESULT_ACCEPTED
+            }
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => MAV_RESULT_ACCEPTED,
+            _ => MAV_RESULT_UNSUPPORTED,
+        }
+    }
+
+    /// A position target; ignored (as ArduPilot does) outside GUIDED flight or when it asks
+    /// for more than a position. Returns whether it was taken.
+    pub fn position_target(&mut self, t: &SET_POSITION_TARGET_LOCAL_NED_DATA) -> bool {
+        let position_only = t.type_mask.bits() == POSITION_ONLY;
+        if !(self.mode == mode::GUIDED && self.armed && self.airborne() && position_only) {
+            return false;
+        }
+        let v = [t.x as f64, t.y as f64, t.z as f64];
+        // Offsets are from where the vehicle is now, as ArduPilot takes them.
+        let base = self.pos;
+        self.target = match t.coordinate_frame {
+            f if f == BODY_OFFSET_NED => {
+                let d = body_to_ned(v, self.yaw);
+                [base[0] + d[0], base[1] + d[1], base[2] + d[2]]
+            }
+            MavFrame::MAV_FRAME_LOCAL_OFFSET_NED => [base[0] + v[0], base[1] + v[1], base[2] + v[2]],
+            MavFrame::MAV_FRAME_LOCAL_NED => v,
+            _ => return false,
+        };
+        true
+    }
+
+    /// Moves toward the target for `dt` at the configured rates.
+    pub fn step(&mut self, cfg: &CopterSimConfig, dt: f64) {
+        if !self.armed {
+            return;
+        }
+        let (dn, de) = (self.target[0] - self.pos[0], self.target[1] - self.pos[1]);
+        let horizontal = (dn * dn + de * de).sqrt();
+        let reach = cfg.speed_m_s * dt;
+        if horizontal > 0.0 {
+            let k = (reach / horizontal).min(1.0);
+            self.pos[0] += dn * k;
+            self.pos[1] += de * k;
+        }
+        let dd = self.target[2] - self.pos[2];
+        self.pos[2] += dd.clamp(-cfg.climb_m_s * dt, cfg.climb_m_s * dt);
+        let dy = wrap(self.target_yaw - self.yaw);
+        let turn = cfg.yaw_rate_deg_s.to_radians() * dt;
+        self.yaw = wrap(self.yaw + dy.clamp(-turn, turn));
+        if self.mode == mode::LAND && self.pos[2] >= 0.0 {
+            self.pos[2] = 0.0;
+            self.armed = false;
+        }
+    }
+
+    fn heartbeat(&self) -> MavMessage {
+        let mut flags = MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+        if self.armed {
+            flags |= MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+        }
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: self.mode,
+            mavtype: MavType::MAV_TYPE_QUADROTOR,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            base_mode: flags,
+            system_status: if self.armed { MavState::MAV_STATE_ACTIVE } else { MavState::MAV_STATE_STANDBY },
+            mavlink_version: 3,
+        })
+    }
+}
+
+/// Runs the vehicle on `cfg.url` until the task is dropped.
+pub async fn run(cfg: CopterSimConfig) -> std::io::Result<()> {
+    let link = Arc::new(::mavlink::connect_async::<MavMessage>(&cfg.url).await?);
+    let header = MavHeader { system_id: cfg.system_id.into(), component_id: 1, sequence: 0 };
+    // Reading in its own task: a `recv` cancelled by `select!` could lose half a frame.
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+    let reader = {
+        let link = link.clone();
+        tokio::spawn(async move {
+            loop {
+                match link.recv().await {
+                    Ok((_, msg)) => {
+                        if tx.send(msg).is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        tracing::debug!("sim-vehicle read: {e}");
+                        tokio::time::sleep(Duration::from_millis(10)).await;
+                    }
+                }
+            }
+        })
+    };
+    let mut copter = Copter::default();
+    let mut tick = tokio::time::interval(TICK);
+    let mut n = 0u64;
+    let started = std::time::Instant::now();
+    let result = loop {
+        let out: Vec<MavMessage> = tokio::select! {
+            m = rx.recv() => match m {
+                Some(MavMessage::COMMAND_LONG(c)) => {
+                    let result = copter.command(&c);
+                    tracing::info!(command = ?c.command, ?result, "sim-vehicle command");
+                    vec![MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result })]
+                }
+                Some(MavMessage::SET_POSITION_TARGET_LOCAL_NED(t)) => {
+                    let taken = copter.position_target(&t);
+                    tracing::info!(frame = ?t.coordinate_frame, taken, "sim-vehicle position target");
+                    Vec::new()
+                }
+                Some(_) => Vec::new(),
+                None => break Ok(()),
+            },
+            _ = tick.tick() => {
+                copter.step(&cfg, TICK.as_secs_f64());
+                n += 1;
+                let mut out = Vec::new();
+                if n % 5 == 0 {
+                    let time_boot_ms = started.elapsed().as_millis() as u32;
+                    let [x, y, z] = copter.pos.map(|v| v as f32);
+                    out.push(MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA { time_boot_ms, x, y, z, vx: 0.0, vy: 0.0, vz: 0.0 }));
+                    out.push(MavMessage::ATTITUDE(ATTITUDE_DATA { time_boot_ms, yaw: copter.yaw as f32, ..Default::default() }));
+                }
+                if n % 50 == 1 {
+                    out.push(copter.heartbeat());
+                }
+                out
+            }
+        };
+        for m in out {
+            // On udpin nothing goes out until a peer has spoken: that is not an error.
+            if let Err(e) = link.send(&header, &m).await {
+                tracing::debug!("sim-vehicle send: {e}");
+            }
+        }
+    };
+    reader.abort();
+    result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ::mavlink::dialects::ardupilotmega::PositionTargetTypemask;
+
+    fn cmd(command: MavCmd, p1: f32, p2: f32, p3: f32, p4: f32, p7: f32) -> COMMAND_LONG_DATA {
+        COMMAND_LONG_DATA { command, param1: p1, param2: p2, param3: p3, param4: p4, param7: p7, ..Default::default() }
+    }
+
+    fn fly_until_still(c: &mut Copter) {
+        let cfg = CopterSimConfig { speed_m_s: 50.0, climb_m_s: 50.0, yaw_rate_deg_s: 900.0, ..Default::default() };
+        for _ in 0..500 {
+            c.step(&cfg, 0.02);
+        }
+    }
+
+    #[test]
+    fn guided_semantics() {
+        use MavResult::*;
+        let mut c = Copter::default();
+        let takeoff = cmd(MavCmd::MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 0.0, 0.0, 10.0);
+        assert_eq!(c.command(&takeoff), MAV_RESULT_FAILED, "not armed");
+        assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 99.0, 0.0, 0.0, 0.0)), MAV_RESULT_FAILED);
+        assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 4.0, 0.0, 0.0, 0.0)), MAV_RESULT_ACCEPTED);
+        assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0, 0.0, 0.0, 0.0)), MAV_RESULT_ACCEPTED);
+        let yaw = cmd(MavCmd::MAV_CMD_CONDITION_YAW, 30.0, 30.0, 1.0, 1.0, 0.0);
+        assert_eq!(c.command(&yaw), MAV_RESULT_FAILED, "not airborne");
+        assert_eq!(c.command(&takeoff), MAV_RESULT_ACCEPTED);
+        fly_until_still(&mut c);
+        assert!((c.pos[2] + 10.0).abs() < 1e-6);
+        assert_eq!(c.command(&yaw), MAV_RESULT_ACCEPTED);
+        fly_until_still(&mut c);
+        assert!((c.yaw - 30f64.to_radians()).abs() < 1e-6, "clockwise is positive NED yaw");
+        let ahead = SET_POSITION_TARGET_LOCAL_NED_DATA {
+            x: 3.0,
+            type_mask: PositionTargetTypemask::from_bits_truncate(super::POSITION_ONLY),
+            coordinate_frame: BODY_OFFSET_NED,
+            ..Default::default()
+        };
+        assert!(c.position_target(&ahead));
+        fly_until_still(&mut c);
+        let want = [3.0 * 30f64.to_radians().cos(), 3.0 * 30f64.to_radians().sin()];
+        assert!((c.pos[0] - want[0]).abs() < 1e-6 && (c.pos[1] - want[1]).abs() < 1e-6, "{:?}", c.pos);
+        let velocity = SET_POSITION_TARGET_LOCAL_NED_DATA { type_mask: PositionTargetTypemask::empty(), ..ahead };
+        assert!(!c.position_target(&velocity), "only position-only targets");
+        assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 0.0, 0.0, 0.0, 0.0)), MAV_RESULT_FAILED);
+        assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 9.0, 0.0, 0.0, 0.0)), MAV_RESULT_ACCEPTED);
+        assert!(!c.position_target(&ahead), "targets are ignored outside GUIDED");
+        fly_until_still(&mut c);
+        assert!(c.pos[2] == 0.0 && !c.armed, "landed and disarmed");
+        assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_DO_REPOSITION, 0.0, 0.0, 0.0, 0.0, 0.0)), MAV_RESULT_UNSUPPORTED);
+    }
+}
