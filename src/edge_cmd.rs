@@ -133,5 +133,7 @@ mod tests {
         let bad = EDGE_DEFAULT.replace("failsafe = \"hover\"", "failsafe = \"panic\"");
         let e = config::parse::<EdgeConfig>(&bad, "edge.toml").unwrap_err().to_string();
         assert!(e.contains("edge.toml") && e.contains("panic"), "{e}");
+        let m: EdgeConfig = config::parse(include_str!("../config/edge-mavlink.toml"), "edge-mavlink.toml").unwrap();
+        assert_eq!(m.mavlink.map(|a| a.url), Some("udpout:127.0.0.1:14550".to_string()));
     }
 }

@@ -156,15 +156,14 @@ fn eval(a: MemoryArgs) -> Result<()> {
         let mut judged = false;
         for f in &fs {
             let vis = goal.map_or(0.0, |g| visible_share(f, g));
-            if let (Some(g), true, false) = (goal, seen, judged) {
-                if vis < 0.002 {
-                    // The goal has left the view: does M_<t hold it?
-                    judged = true;
-                    eligible += 1;
-                    let held =
-                        mem.view().slots().any(|(_, s)| box_share(&fs[s.source_step as usize], &s.bbox, g) >= 0.25);
-                    kept += held as usize;
-                }
+            if let (Some(g), true, false) = (goal, seen, judged)
+                && vis < 0.002
+            {
+                // The goal has left the view: does M_<t hold it?
+                judged = true;
+                eligible += 1;
+                let held = mem.view().slots().any(|(_, s)| box_share(&fs[s.source_step as usize], &s.bbox, g) >= 0.25);
+                kept += held as usize;
             }
             seen |= vis >= 0.01;
             mem = write(mem, &router, &instr, f)?;

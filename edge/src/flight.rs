@@ -159,11 +159,11 @@ pub async fn fly<P: Planner, V: Vehicle>(
     let mut out = Emitter { link, mission, seq: 0, ack: None };
     let mut snapshot = None;
     loop {
-        if let Some(cmd) = out.link.command() {
-            if let Some(end) = obey(cmd, vehicle, &mut out, step, &report).await? {
-                report.end = end;
-                break;
-            }
+        if let Some(cmd) = out.link.command()
+            && let Some(end) = obey(cmd, vehicle, &mut out, step, &report).await?
+        {
+            report.end = end;
+            break;
         }
         if step >= cfg.max_steps {
             report.end = EndReason::StepLimit;

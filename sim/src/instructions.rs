@@ -71,11 +71,12 @@ fn manoeuvres(city: &City, route: &Route, vis: &[BTreeMap<u32, f64>]) -> Vec<Man
             Action::Forward3 | Action::Forward6 | Action::Forward9 => {
                 let mut seen = Vec::new();
                 for (&id, &share) in &vis[i] {
-                    if share >= SEEN_SHARE && !mentioned.contains(&id) {
-                        if let Some(l) = city.landmark_by_instance(id) {
-                            seen.push((id, side_of(pose, l.center)));
-                            mentioned.push(id);
-                        }
+                    if share >= SEEN_SHARE
+                        && !mentioned.contains(&id)
+                        && let Some(l) = city.landmark_by_instance(id)
+                    {
+                        seen.push((id, side_of(pose, l.center)));
+                        mentioned.push(id);
                     }
                 }
                 match out.last_mut() {

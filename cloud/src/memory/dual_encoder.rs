@@ -40,7 +40,7 @@ impl Config {
     /// Checks the sizes fit together, so a bad config fails here and not inside a forward.
     pub fn validate(&self) -> std::result::Result<(), String> {
         let patches = self.image_size / self.patch.max(1);
-        if self.patch == 0 || self.image_size % self.patch != 0 {
+        if self.patch == 0 || !self.image_size.is_multiple_of(self.patch) {
             return Err(format!("image_size {} is not a multiple of patch {}", self.image_size, self.patch));
         }
         if self.grid == 0 || patches != 2 * self.grid {

@@ -85,13 +85,13 @@ impl Config {
         if self.k == 0 {
             return Err("k (the action-chunk length) must be at least 1".into());
         }
-        if self.patch == 0 || self.image_size % self.patch != 0 {
+        if self.patch == 0 || !self.image_size.is_multiple_of(self.patch) {
             return Err(format!("image_size {} is not a multiple of patch {}", self.image_size, self.patch));
         }
-        if self.heads == 0 || self.hidden % self.heads != 0 {
+        if self.heads == 0 || !self.hidden.is_multiple_of(self.heads) {
             return Err(format!("hidden {} is not divisible by heads {}", self.hidden, self.heads));
         }
-        if self.memory_heads == 0 || self.hidden % self.memory_heads != 0 {
+        if self.memory_heads == 0 || !self.hidden.is_multiple_of(self.memory_heads) {
             return Err(format!("hidden {} is not divisible by memory_heads {}", self.hidden, self.memory_heads));
         }
         if self.layers == 0 || self.ffn == 0 || self.max_text == 0 || self.slots == 0 || self.router_dim == 0 {
@@ -332,7 +332,7 @@ pub fn downsample_rgb(rgb: &[u8], width: u32, height: u32, side: usize) -> std::
 /// `side`×`side` RGB8 frames, concatenated → (b, 3, side, side) in [−0.5, 0.5].
 pub fn pixel_tensor(frames: &[u8], side: usize, device: &Device) -> Result<Tensor> {
     let per = side * side * 3;
-    if per == 0 || frames.len() % per != 0 {
+    if per == 0 || !frames.len().is_multiple_of(per) {
         candle_core::bail!("{} bytes are not a whole number of {side}×{side} RGB frames", frames.len());
     }
     let b = frames.len() / per;

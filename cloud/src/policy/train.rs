@@ -195,11 +195,11 @@ pub fn train_policy(
         let sps = tc.batch as f64 / t_window.elapsed().as_secs_f64().max(1e-9);
         t_window = Instant::now();
         progress(Progress { step: meta.step, steps: tc.steps, loss: l, samples_per_s: sps });
-        if meta.step % 25 == 0 || meta.step == tc.steps {
+        if meta.step.is_multiple_of(25) || meta.step == tc.steps {
             meta.losses.push((meta.step, (window.0 / window.1.max(1) as f64) as f32));
             window = (0.0, 0);
         }
-        if meta.step % tc.checkpoint_every.max(1) == 0 || meta.step == tc.steps {
+        if meta.step.is_multiple_of(tc.checkpoint_every.max(1)) || meta.step == tc.steps {
             save(&mut meta, &varmap)?;
         }
     }

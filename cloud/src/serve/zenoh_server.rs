@@ -60,18 +60,18 @@ async fn answer(session: Session, batcher: Batcher, query: Query) {
             if let Err(e) = query.reply(query.key_expr().clone(), reply_bytes).await {
                 tracing::warn!(%key, "reply failed: {e}");
             }
-            if let Some((uav, _)) = target {
-                if let Err(e) = session.put(uav.key(Topic::Event), event_bytes).await {
-                    tracing::warn!(%key, "event publish failed: {e}");
-                }
+            if let Some((uav, _)) = target
+                && let Err(e) = session.put(uav.key(Topic::Event), event_bytes).await
+            {
+                tracing::warn!(%key, "event publish failed: {e}");
             }
         }
         Err(err) => {
             tracing::warn!(%key, code = ?err.code, "refused: {}", err.message);
-            if let Ok(bytes) = encode(&err) {
-                if let Err(e) = query.reply_err(bytes).await {
-                    tracing::warn!(%key, "error reply failed: {e}");
-                }
+            if let Ok(bytes) = encode(&err)
+                && let Err(e) = query.reply_err(bytes).await
+            {
+                tracing::warn!(%key, "error reply failed: {e}");
             }
         }
     }

@@ -109,7 +109,9 @@ impl Copter {
                 MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_NAV_TAKEOFF => {
-                if !(self.armed && self.mode == mode::GUIDED && !self.airborne()) || !(c.param7 > 0.0) {
+                let ready = self.armed && self.mode == mode::GUIDED && !self.airborne();
+                // A NaN or non-positive altitude is no take-off.
+                if !ready || c.param7.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
                     return MAV_RESULT_FAILED;
                 }
                 self.target = [self.pos[0], self.pos[1], -(c.param7 as f64)];
@@ -239,7 +241,7 @@ pub async fn run(cfg: CopterSimConfig) -> std::io::Result<()> {
                 copter.step(&cfg, TICK.as_secs_f64());
                 n += 1;
                 let mut out = Vec::new();
-                if n % 5 == 0 {
+                if n.is_multiple_of(5) {
                     let time_boot_ms = started.elapsed().as_millis() as u32;
                     let [x, y, z] = copter.pos.map(|v| v as f32);
                     out.push(MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA { time_boot_ms, x, y, z, vx: 0.0, vy: 0.0, vz: 0.0 }));
