@@ -16,6 +16,7 @@ mod demo;
 mod edge_cmd;
 mod eval;
 mod loopback;
+mod mavlink_cmd;
 mod memory_cmd;
 mod plots;
 mod policy_data;
@@ -55,6 +56,8 @@ enum Command {
     BenchFleet(bench_fleet::BenchFleetArgs),
     /// A MAVLink multicopter with ArduCopter GUIDED semantics, for the MAVLink edge backend.
     SimVehicle(sim_vehicle_cmd::SimVehicleArgs),
+    /// Check a MAVLink autopilot: connect, GUIDED, arm, take off, move, turn, climb, hover, land.
+    MavlinkPreflight(mavlink_cmd::PreflightArgs),
     /// The built-in simulator: render, map, fly the expert, benchmark.
     #[command(subcommand)]
     Sim(sim_cmd::SimCommand),
@@ -91,6 +94,7 @@ fn main() {
         Command::ConsoleLoad(a) => console_load::run(a),
         Command::Sim(c) => sim_cmd::run(c),
         Command::SimVehicle(a) => sim_vehicle_cmd::run(a),
+        Command::MavlinkPreflight(a) => mavlink_cmd::run(a),
         Command::Datagen(a) => datagen::run(a),
         Command::Check(a) => datagen::check(a),
         Command::Train(c) => train::run(c),
