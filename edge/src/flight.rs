@@ -41,11 +41,26 @@ pub struct FlightConfig {
     pub max_steps: u32,
     /// Plan requests per episode, retries included: bounds a flight with a dead cloud.
     pub max_requests: u32,
+    /// How long the vehicle's own link (MAVLink) may stay lost before the flight gives up;
+    /// meanwhile the edge reports LINK_LOST and sends the vehicle nothing.
+    #[serde(default = "default_link_grace_s")]
+    pub link_grace_s: f64,
+}
+
+fn default_link_grace_s() -> f64 {
+    30.0
 }
 
 impl Default for FlightConfig {
     fn default() -> Self {
-        FlightConfig { deadline_ms: 500, max_misses: 5, failsafe: Failsafe::Hover, max_steps: 100, max_requests: 300 }
+        FlightConfig {
+            deadline_ms: 500,
+            max_misses: 5,
+            failsafe: Failsafe::Hover,
+            max_steps: 100,
+            max_requests: 300,
+            link_grace_s: default_link_grace_s(),
+        }
     }
 }
 
@@ -121,7 +136,12 @@ impl FlightReport {
 pub enum FlightError {
     #[error(transparent)]
     Vehicle(#[from] VehicleError),
+    #[error("vehicle link lost for {seconds:.1} s (grace {grace_s} s): {why}")]
+    LinkLost { seconds: f64, grace_s: f64, why: String },
 }
+
+/// How often a lost vehicle link is retried.
+const LINK_RETRY: Duration = Duration::from_millis(250);
 
 /// Asks the planner for one decision within the deadline and checks the reply answers it.
 async fn ask<P: Planner>(planner: &P, req: &PlanRequest, deadline: Duration) -> Result<PlanReply, PlanError> {
@@ -158,6 +178,7 @@ pub async fn fly<P: Planner, V: Vehicle>(
     let (mut step, mut misses) = (0u32, 0u32);
     let mut out = Emitter { link, mission, seq: 0, ack: None };
     let mut snapshot = None;
+    let mut lost: Option<Instant> = None;
     loop {
         if let Some(cmd) = out.link.command()
             && let Some(end) = obey(cmd, vehicle, &mut out, step, &report).await?
@@ -173,7 +194,15 @@ pub async fn fly<P: Planner, V: Vehicle>(
             report.end = EndReason::Failsafe;
             break;
         }
-        let image = vehicle.observe().await?;
+        let image = match vehicle.observe().await {
+            Ok(image) => image,
+            Err(VehicleError::Link(why)) => {
+                out.link_lost(vehicle, step, why, &mut lost, cfg, &report).await?;
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        lost = None;
         out.link.camera(CameraFrame {
             version: PROTOCOL_VERSION,
             uav: mission.uav.clone(),
@@ -200,7 +229,7 @@ pub async fn fly<P: Planner, V: Vehicle>(
             Ok(reply) => {
                 misses = 0;
                 report.latencies.push(sent.elapsed());
-                snapshot = reply.memory_snapshot.clone();
+                let before = std::mem::replace(&mut snapshot, reply.memory_snapshot.clone());
                 let end = match reply.termination {
                     Termination::LiteStop => Some(EndReason::LiteStop),
                     Termination::ActionStop => Some(EndReason::ActionStop),
@@ -216,7 +245,16 @@ pub async fn fly<P: Planner, V: Vehicle>(
                     out.emit(vehicle, step, FlightStatus::Stopped, None, misses, &report);
                     break;
                 }
-                let ex = vehicle.execute(action).await?;
+                let ex = match vehicle.execute(action).await {
+                    Ok(ex) => ex,
+                    Err(VehicleError::Link(why)) => {
+                        // Not known to be executed: plan this step again, from the memory before it.
+                        snapshot = before;
+                        out.link_lost(vehicle, step, why, &mut lost, cfg, &report).await?;
+                        continue;
+                    }
+                    Err(e) => return Err(e.into()),
+                };
                 report.collisions += ex.collided as u32;
                 report.path_length += ex.travelled;
                 report.poses.push(ex.pose);
@@ -293,6 +331,26 @@ impl Emitter<'_> {
             ack: self.ack.take(),
             goal: m.goal,
         });
+    }
+
+    /// Reports LINK_LOST and waits a little before the caller retries; gives up after the grace.
+    async fn link_lost<V: Vehicle>(
+        &mut self,
+        vehicle: &V,
+        step: u32,
+        why: String,
+        lost: &mut Option<Instant>,
+        cfg: &FlightConfig,
+        report: &FlightReport,
+    ) -> Result<(), FlightError> {
+        let seconds = lost.get_or_insert_with(Instant::now).elapsed().as_secs_f64();
+        tracing::warn!(uav = %self.mission.uav, step, "vehicle link lost for {seconds:.1} s: {why}");
+        self.emit(vehicle, step, FlightStatus::LinkLost, Some(why.clone()), 0, report);
+        if seconds > cfg.link_grace_s {
+            return Err(FlightError::LinkLost { seconds, grace_s: cfg.link_grace_s, why });
+        }
+        tokio::time::sleep(LINK_RETRY).await;
+        Ok(())
     }
 
     fn acknowledge(&mut self, cmd: &OperatorCommand, accepted: bool, message: impl Into<String>) {

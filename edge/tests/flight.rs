@@ -193,3 +193,64 @@ async fn operator_hover_holds_until_resume_and_land_ends_the_episode() {
     assert_eq!(link.frames as u32, r.requests, "one camera frame per observation");
     assert!(link.telemetry.iter().all(|t| t.goal == Some(e.goal())));
 }
+
+/// A simulated vehicle whose link drops for observations number `drop_from..drop_to`.
+struct Flaky {
+    inner: SimVehicle,
+    calls: u32,
+    drop_from: u32,
+    drop_to: u32,
+}
+
+impl Vehicle for Flaky {
+    fn mode(&self) -> String {
+        self.inner.mode()
+    }
+    fn pose(&self) -> dreamfly_proto::Pose {
+        self.inner.pose()
+    }
+    async fn observe(&mut self) -> Result<dreamfly_proto::ImagePayload, dreamfly_edge::vehicle::VehicleError> {
+        self.calls += 1;
+        if (self.drop_from..self.drop_to).contains(&self.calls) {
+            return Err(dreamfly_edge::vehicle::VehicleError::Link("no heartbeat".into()));
+        }
+        self.inner.observe().await
+    }
+    async fn execute(
+        &mut self,
+        a: dreamfly_proto::Action,
+    ) -> Result<dreamfly_edge::vehicle::Executed, dreamfly_edge::vehicle::VehicleError> {
+        self.inner.execute(a).await
+    }
+    async fn hover(&mut self) -> Result<(), dreamfly_edge::vehicle::VehicleError> {
+        self.inner.hover().await
+    }
+    async fn land(&mut self) -> Result<(), dreamfly_edge::vehicle::VehicleError> {
+        self.inner.land().await
+    }
+    async fn return_to_start(&mut self) -> Result<(), dreamfly_edge::vehicle::VehicleError> {
+        self.inner.return_to_start().await
+    }
+}
+
+#[tokio::test]
+async fn a_lost_vehicle_link_is_reported_and_waited_out_then_given_up() {
+    let (city, e) = route();
+    let planner = ReplayPlanner::new(e.actions.clone());
+    let mut v = Flaky { inner: vehicle(&city, &e), calls: 0, drop_from: 3, drop_to: 6 };
+    let mut tel = Vec::new();
+    let r =
+        fly(&planner, &mut v, &mission(&e), &FlightConfig::default(), &mut |t: Telemetry| tel.push(t)).await.unwrap();
+    let lost: Vec<&Telemetry> = tel.iter().filter(|t| t.status == FlightStatus::LinkLost).collect();
+    assert_eq!(lost.len(), 3, "one LINK_LOST per failed observation");
+    assert!(lost.iter().all(|t| t.reason.as_deref() == Some("no heartbeat") && t.step == 2));
+    assert_eq!(r.requests as usize, e.actions.len(), "no plan requested while the link was down");
+    assert!(r.trajectory(e.goal()).metrics().success, "resumed and reached the goal");
+
+    let mut v = Flaky { inner: vehicle(&city, &e), calls: 0, drop_from: 1, drop_to: u32::MAX };
+    let cfg = FlightConfig { link_grace_s: 0.4, ..FlightConfig::default() };
+    let started = std::time::Instant::now();
+    let err = fly(&planner, &mut v, &mission(&e), &cfg, &mut |_: Telemetry| {}).await.unwrap_err();
+    assert!(err.to_string().contains("link lost"), "{err}");
+    assert!(started.elapsed() < Duration::from_secs(2), "gave up after the grace");
+}
