@@ -21,6 +21,7 @@ mod memory_cmd;
 mod plots;
 mod policy_data;
 mod progress;
+mod router_cmd;
 mod sim_cmd;
 mod sim_vehicle_cmd;
 mod stats;
@@ -44,6 +45,8 @@ enum Command {
     Cloud(cloud_cmd::CloudArgs),
     /// The operator console: the fleet live in the browser, operator commands.
     Console(console_cmd::ConsoleArgs),
+    /// A Zenoh router from a zenohd-format config (auth, ACL), for sites without zenohd.
+    Router(router_cmd::RouterArgs),
     /// A synthetic fleet of N UAVs publishing telemetry and decisions, to load-test the console.
     ConsoleLoad(console_load::ConsoleLoadArgs),
     /// One simulated UAV flying a benchmark route against the cloud over Zenoh.
@@ -92,6 +95,7 @@ fn main() {
         Command::Edge(a) => edge_cmd::run(a),
         Command::Console(a) => console_cmd::run(a),
         Command::ConsoleLoad(a) => console_load::run(a),
+        Command::Router(a) => router_cmd::run(a),
         Command::Sim(c) => sim_cmd::run(c),
         Command::SimVehicle(a) => sim_vehicle_cmd::run(a),
         Command::MavlinkPreflight(a) => mavlink_cmd::run(a),

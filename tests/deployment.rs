@@ -1,0 +1,131 @@
+//! The secured deployment as separate processes: `dreamfly router` with
+//! config/zenoh/hub-secure.json5 (usrpwd + ACL), `dreamfly cloud` logging in as `cloud`, two
+//! `dreamfly edge` processes logging in as `edge`, each flying its route to the end; an edge
+//! without credentials cannot join; the cloud's Prometheus endpoint counts the answers.
+
+use std::io::{Read, Write};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn repo(path: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(path).display().to_string()
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// Kills the process when the test ends, however it ends.
+struct Process(Child);
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn(args: &[&str]) -> Process {
+    let child = Command::new(env!("CARGO_BIN_EXE_dreamfly"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start dreamfly");
+    Process(child)
+}
+
+fn output(mut p: Process, within: Duration) -> (bool, String) {
+    let started = Instant::now();
+    loop {
+        if let Some(status) = p.0.try_wait().unwrap() {
+            let mut text = String::new();
+            p.0.stdout.take().unwrap().read_to_string(&mut text).unwrap();
+            p.0.stderr.take().unwrap().read_to_string(&mut text).unwrap();
+            return (status.success(), text);
+        }
+        assert!(started.elapsed() < within, "process still running after {within:?}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn zenoh_table(port: u16, role: &str) -> String {
+    format!(
+        "[zenoh]\nmode = \"client\"\nconnect = [\"tcp/127.0.0.1:{port}\"]\nconfig_file = \"{}\"\n",
+        repo(&format!("config/zenoh/{role}-client.json5"))
+    )
+}
+
+fn edge_config(dir: &Path, uav: &str, index: usize, zenoh: &str) -> String {
+    let text = format!(
+        "fleet = \"fleet0\"\nuav = \"{uav}\"\n{zenoh}\n[flight]\ndeadline_ms = 2000\nmax_misses = 5\nfailsafe = \"hover\"\nmax_steps = 15\nmax_requests = 40\n\n[route]\nstyle = \"bigcity\"\nseed = 0\nroute_seed = 4\nindex = {index}\n"
+    );
+    let path = dir.join(format!("{uav}.toml"));
+    std::fs::write(&path, text).unwrap();
+    path.display().to_string()
+}
+
+fn scrape(port: u16) -> String {
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+    s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
+    let mut body = String::new();
+    s.read_to_string(&mut body).unwrap();
+    body
+}
+
+#[test]
+fn router_cloud_and_two_edges_as_processes_with_auth_and_acl() {
+    let dir = tempfile::tempdir().unwrap();
+    let (port, metrics) = (free_port(), free_port());
+    let _router = spawn(&[
+        "router",
+        "--config",
+        &repo("config/zenoh/hub-secure.json5"),
+        "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+    ]);
+    let cloud_cfg = dir.path().join("cloud.toml");
+    std::fs::write(
+        &cloud_cfg,
+        format!(
+            "fleet = \"fleet0\"\nrouter = \"{}\"\npolicy = \"dreamfly\"\ncheckpoint = \"{}\"\nchunk = 4\nmax_steps = 100\n\n[metrics]\nhttp = \"127.0.0.1:{metrics}\"\n\n{}",
+            repo("models/router"),
+            repo("models/policy"),
+            zenoh_table(port, "cloud")
+        ),
+    )
+    .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let _cloud = spawn(&["cloud", "--config", &cloud_cfg.display().to_string()]);
+    std::thread::sleep(Duration::from_secs(2));
+
+    let edges: Vec<(&str, Process)> = ["uav0", "uav1"]
+        .iter()
+        .enumerate()
+        .map(|(i, uav)| {
+            let cfg = edge_config(dir.path(), uav, i, &zenoh_table(port, "edge"));
+            (*uav, spawn(&["edge", "--config", &cfg]))
+        })
+        .collect();
+    // No credentials: the process cannot open its session and says why.
+    let anonymous = format!("[zenoh]\nmode = \"client\"\nconnect = [\"tcp/127.0.0.1:{port}\"]\n");
+    let rogue_cfg = edge_config(dir.path(), "rogue", 2, &anonymous);
+    let (ok, text) = output(spawn(&["edge", "--config", &rogue_cfg]), Duration::from_secs(60));
+    assert!(!ok && text.contains("zenoh"), "an unauthenticated edge joined:\n{text}");
+
+    for (uav, p) in edges {
+        let (ok, text) = output(p, Duration::from_secs(180));
+        assert!(ok, "{uav} failed:\n{text}");
+        assert!(text.contains(&format!("{uav}: ")) && text.contains("decisions"), "{uav}:\n{text}");
+    }
+    let m = scrape(metrics);
+    let answered: f64 = m
+        .lines()
+        .find(|l| l.starts_with("dreamfly_cloud_plan_answers_total{outcome=\"ok\"}"))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0);
+    assert!(answered >= 2.0, "the cloud answered the edges: {m}");
+}
