@@ -14,6 +14,9 @@ pub struct RouterArgs {
     /// Override the listen endpoints, e.g. `tcp/0.0.0.0:7447` (repeatable).
     #[arg(long)]
     listen: Vec<String>,
+    /// Override the endpoints to connect to (another site's router; repeatable).
+    #[arg(long)]
+    connect: Vec<String>,
 }
 
 pub fn run(a: RouterArgs) -> Result<()> {
@@ -22,6 +25,10 @@ pub fn run(a: RouterArgs) -> Result<()> {
     if !a.listen.is_empty() {
         let endpoints = serde_json::to_string(&a.listen).context("listen endpoints")?;
         cfg.insert_json5("listen/endpoints", &endpoints).map_err(|e| anyhow!("--listen: {e}"))?;
+    }
+    if !a.connect.is_empty() {
+        let endpoints = serde_json::to_string(&a.connect).context("connect endpoints")?;
+        cfg.insert_json5("connect/endpoints", &endpoints).map_err(|e| anyhow!("--connect: {e}"))?;
     }
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     runtime.block_on(async {

@@ -1,7 +1,9 @@
-//! The secured deployment as separate processes: `dreamfly router` with
-//! config/zenoh/hub-secure.json5 (usrpwd + ACL), `dreamfly cloud` logging in as `cloud`, two
-//! `dreamfly edge` processes logging in as `edge`, each flying its route to the end; an edge
-//! without credentials cannot join; the cloud's Prometheus endpoint counts the answers.
+//! The secured deployment as separate processes, over two bridged sites: `dreamfly router` with
+//! config/zenoh/hub-secure.json5 (usrpwd + ACL) at site A, a second with site-b.json5 connected
+//! to it as user `hub`; `dreamfly cloud` at site A logging in as `cloud`; one `dreamfly edge` at
+//! each site logging in as `edge`, each flying its route to the end (site B's plans cross the
+//! bridge); an edge without credentials cannot join; the cloud's Prometheus endpoint counts
+//! the answers.
 
 use std::io::{Read, Write};
 use std::path::Path;
@@ -76,14 +78,23 @@ fn scrape(port: u16) -> String {
 }
 
 #[test]
-fn router_cloud_and_two_edges_as_processes_with_auth_and_acl() {
+fn two_bridged_sites_cloud_and_edges_as_processes_with_auth_and_acl() {
     let dir = tempfile::tempdir().unwrap();
-    let (port, metrics) = (free_port(), free_port());
+    let (port, port_b, metrics) = (free_port(), free_port(), free_port());
     let _router = spawn(&[
         "router",
         "--config",
         &repo("config/zenoh/hub-secure.json5"),
         "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+    ]);
+    let _site_b = spawn(&[
+        "router",
+        "--config",
+        &repo("config/zenoh/site-b.json5"),
+        "--listen",
+        &format!("tcp/127.0.0.1:{port_b}"),
+        "--connect",
         &format!("tcp/127.0.0.1:{port}"),
     ]);
     let cloud_cfg = dir.path().join("cloud.toml");
@@ -101,16 +112,17 @@ fn router_cloud_and_two_edges_as_processes_with_auth_and_acl() {
     let _cloud = spawn(&["cloud", "--config", &cloud_cfg.display().to_string()]);
     std::thread::sleep(Duration::from_secs(2));
 
-    let edges: Vec<(&str, Process)> = ["uav0", "uav1"]
+    // uav0 at site A, uav1 at site B.
+    let edges: Vec<(&str, Process)> = [("uav0", port), ("uav1", port_b)]
         .iter()
         .enumerate()
-        .map(|(i, uav)| {
-            let cfg = edge_config(dir.path(), uav, i, &zenoh_table(port, "edge"));
+        .map(|(i, (uav, site))| {
+            let cfg = edge_config(dir.path(), uav, i, &zenoh_table(*site, "edge"));
             (*uav, spawn(&["edge", "--config", &cfg]))
         })
         .collect();
     // No credentials: the process cannot open its session and says why.
-    let anonymous = format!("[zenoh]\nmode = \"client\"\nconnect = [\"tcp/127.0.0.1:{port}\"]\n");
+    let anonymous = format!("[zenoh]\nmode = \"client\"\nconnect = [\"tcp/127.0.0.1:{port_b}\"]\n");
     let rogue_cfg = edge_config(dir.path(), "rogue", 2, &anonymous);
     let (ok, text) = output(spawn(&["edge", "--config", &rogue_cfg]), Duration::from_secs(60));
     assert!(!ok && text.contains("zenoh"), "an unauthenticated edge joined:\n{text}");
@@ -119,6 +131,8 @@ fn router_cloud_and_two_edges_as_processes_with_auth_and_acl() {
         let (ok, text) = output(p, Duration::from_secs(180));
         assert!(ok, "{uav} failed:\n{text}");
         assert!(text.contains(&format!("{uav}: ")) && text.contains("decisions"), "{uav}:\n{text}");
+        // Every plan arrived in time, across the bridge too.
+        assert!(text.contains(" 0 hover fallbacks"), "{uav} was not served:\n{text}");
     }
     let m = scrape(metrics);
     let answered: f64 = m
