@@ -41,7 +41,7 @@ fn start_vehicle(port: u16) -> tokio::task::JoinHandle<std::io::Result<()>> {
 }
 
 fn near(a: &Pose, b: &Pose, tol_m: f64) -> bool {
-    let yaw = ((a.yaw - b.yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI).abs();
+    let yaw = dreamfly_proto::pose::wrap_yaw(a.yaw - b.yaw).abs();
     ((a.x - b.x).powi(2) + (a.y - b.y).powi(2) + (a.z - b.z).powi(2)).sqrt() <= tol_m && yaw.to_degrees() <= 3.5
 }
 

@@ -230,9 +230,7 @@ impl MavlinkVehicle {
             self.check_link()?;
             let now = self.ned()?;
             let reached = if turning {
-                let d = (now.yaw - want.yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-                    - std::f64::consts::PI;
-                d.abs().to_degrees() <= self.cfg.yaw_tolerance_deg
+                dreamfly_proto::pose::wrap_yaw(now.yaw - want.yaw).abs().to_degrees() <= self.cfg.yaw_tolerance_deg
             } else {
                 let (dn, de, dd) = (now.n - want.n, now.e - want.e, now.d - want.d);
                 (dn * dn + de * de + dd * dd).sqrt() <= self.cfg.position_tolerance_m

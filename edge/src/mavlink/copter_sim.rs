@@ -16,8 +16,8 @@ use ::mavlink::dialects::ardupilotmega::{
     MavFrame, MavMessage, MavModeFlag, MavResult, MavState, MavType, SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
 use ::mavlink::{AsyncMavConnection, MavHeader};
+use dreamfly_proto::pose::wrap_yaw;
 use serde::{Deserialize, Serialize};
-use std::f64::consts::{PI, TAU};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -56,10 +56,6 @@ pub struct Copter {
 }
 
 const TICK: Duration = Duration::from_millis(20);
-
-fn wrap(a: f64) -> f64 {
-    (a + PI).rem_euclid(TAU) - PI
-}
 
 impl Default for Copter {
     fn default() -> Self {
@@ -123,7 +119,7 @@ impl Copter {
                 }
                 let angle = (c.param1 as f64).to_radians();
                 let dir = if c.param3 < 0.0 { -1.0 } else { 1.0 };
-                self.target_yaw = wrap(if c.param4 == 1.0 { self.target_yaw + dir * angle } else { angle });
+                self.target_yaw = wrap_yaw(if c.param4 == 1.0 { self.target_yaw + dir * angle } else { angle });
                 MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => MAV_RESULT_ACCEPTED,
@@ -168,9 +164,9 @@ impl Copter {
         }
         let dd = self.target[2] - self.pos[2];
         self.pos[2] += dd.clamp(-cfg.climb_m_s * dt, cfg.climb_m_s * dt);
-        let dy = wrap(self.target_yaw - self.yaw);
+        let dy = wrap_yaw(self.target_yaw - self.yaw);
         let turn = cfg.yaw_rate_deg_s.to_radians() * dt;
-        self.yaw = wrap(self.yaw + dy.clamp(-turn, turn));
+        self.yaw = wrap_yaw(self.yaw + dy.clamp(-turn, turn));
         if self.mode == mode::LAND && self.pos[2] >= 0.0 {
             self.pos[2] = 0.0;
             self.armed = false;

@@ -2,8 +2,9 @@
 //! simulator) ↔ MAVLink local NED (x north, y east, z down, yaw clockwise from north), and the
 //! OpenFly actions as ArduPilot body-frame offsets. Nothing else converts frames.
 
+use dreamfly_proto::pose::wrap_yaw;
 use dreamfly_proto::{Action, Pose};
-use std::f64::consts::{FRAC_PI_2, PI};
+use std::f64::consts::FRAC_PI_2;
 
 /// A MAVLink LOCAL_NED position and heading (radians, clockwise from north).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -14,13 +15,9 @@ pub struct Ned {
     pub yaw: f64,
 }
 
-fn wrap(a: f64) -> f64 {
-    (a + PI).rem_euclid(2.0 * PI) - PI
-}
-
 /// `origin` is the world position of the autopilot's local origin (its home).
 pub fn to_ned(p: &Pose, origin: [f64; 3]) -> Ned {
-    Ned { n: p.y - origin[1], e: p.x - origin[0], d: -(p.z - origin[2]), yaw: wrap(FRAC_PI_2 - p.yaw) }
+    Ned { n: p.y - origin[1], e: p.x - origin[0], d: -(p.z - origin[2]), yaw: wrap_yaw(FRAC_PI_2 - p.yaw) }
 }
 
 pub fn from_ned(n: &Ned, origin: [f64; 3]) -> Pose {
@@ -62,7 +59,7 @@ mod tests {
         (a.x - b.x).abs() < 1e-9
             && (a.y - b.y).abs() < 1e-9
             && (a.z - b.z).abs() < 1e-9
-            && wrap(a.yaw - b.yaw).abs() < 1e-9
+            && wrap_yaw(a.yaw - b.yaw).abs() < 1e-9
     }
 
     #[test]
