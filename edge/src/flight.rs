@@ -74,6 +74,30 @@ pub struct Mission {
     pub goal: Option<[f64; 3]>,
 }
 
+impl Mission {
+    /// Telemetry about this mission's vehicle now: step 0, nothing measured, no ack yet.
+    pub fn telemetry<V: Vehicle>(&self, vehicle: &V, status: FlightStatus) -> Telemetry {
+        Telemetry {
+            version: PROTOCOL_VERSION,
+            uav: self.uav.clone(),
+            time_us: now_us(),
+            seq: 0,
+            status,
+            reason: None,
+            pose: vehicle.pose(),
+            mode: vehicle.mode(),
+            episode: Some(self.episode.clone()),
+            step: 0,
+            instruction: Some(self.instruction.clone()),
+            last_latency_ms: None,
+            consecutive_misses: 0,
+            collisions: 0,
+            ack: None,
+            goal: self.goal,
+        }
+    }
+}
+
 /// What the loop tells the world and hears from it: telemetry out, camera frames out,
 /// operator commands in. A closure over `Telemetry` is a link that ignores the rest.
 pub trait Link: Send {
@@ -312,24 +336,15 @@ impl Emitter<'_> {
         report: &FlightReport,
     ) {
         self.seq += 1;
-        let m = self.mission;
         self.link.telemetry(Telemetry {
-            version: PROTOCOL_VERSION,
-            uav: m.uav.clone(),
-            time_us: now_us(),
             seq: self.seq,
-            status,
             reason,
-            pose: vehicle.pose(),
-            mode: vehicle.mode(),
-            episode: Some(m.episode.clone()),
             step,
-            instruction: Some(m.instruction.clone()),
             last_latency_ms: report.latencies.last().map(|d| d.as_secs_f32() * 1e3),
             consecutive_misses: misses,
             collisions: report.collisions,
             ack: self.ack.take(),
-            goal: m.goal,
+            ..self.mission.telemetry(vehicle, status)
         });
     }
 

@@ -231,30 +231,9 @@ async fn next_mission<V: Vehicle>(vehicle: &mut V, link: &mut ZenohLink, last: &
         };
         tracing::info!(uav = %last.uav, operator = %cmd.operator, accepted, "command {:?}: {message}", cmd.command);
         let ack = CommandAck { command_id: cmd.id.clone(), accepted, message };
-        link.telemetry(idle_telemetry(vehicle, last, status, ack));
+        link.telemetry(Telemetry { ack: Some(ack), ..last.telemetry(vehicle, status) });
         if let Some(next) = next {
             return Ok(next);
         }
-    }
-}
-
-fn idle_telemetry<V: Vehicle>(vehicle: &V, last: &Mission, status: FlightStatus, ack: CommandAck) -> Telemetry {
-    Telemetry {
-        version: dreamfly_proto::PROTOCOL_VERSION,
-        uav: last.uav.clone(),
-        time_us: now_us(),
-        seq: 0,
-        status,
-        reason: None,
-        pose: vehicle.pose(),
-        mode: vehicle.mode(),
-        episode: Some(last.episode.clone()),
-        step: 0,
-        instruction: Some(last.instruction.clone()),
-        last_latency_ms: None,
-        consecutive_misses: 0,
-        collisions: 0,
-        ack: Some(ack),
-        goal: last.goal,
     }
 }
