@@ -11,6 +11,7 @@ use dreamfly_edge::zenoh_edge::{LinkConfig, fly_over_zenoh};
 use dreamfly_proto::keys::UavKey;
 use dreamfly_proto::transport::ZenohSettings;
 use dreamfly_sim::city::{City, CitySpec, Style};
+use dreamfly_sim::metrics::EndReason;
 use dreamfly_sim::render::POLICY_RESOLUTION;
 use dreamfly_sim::splits::{self, EnvGroup, SplitSpec};
 use serde::Deserialize;
@@ -92,8 +93,14 @@ pub fn run(a: EdgeArgs) -> Result<()> {
                         .map_err(|e| anyhow!("MAVLink vehicle at {url}: {e}"))?;
                     v.take_off().await.map_err(|e| anyhow!("take-off: {e}"))?;
                     v.face(start.yaw).await.map_err(|e| anyhow!("turning to the route's heading: {e}"))?;
-                    println!("{} airborne over MAVLink ({url}), mode {}", cfg.uav, v.mode());
-                    fly(&session, &cfg, &mut v, &mission).await
+                    println!("{} airborne over MAVLink ({url}, {:?}), mode {}", cfg.uav, v.firmware(), v.mode());
+                    let report = fly(&session, &cfg, &mut v, &mission).await?;
+                    // The episode's Stop: the autopilot lands (the simulator just stays put).
+                    if matches!(report.end, EndReason::ActionStop | EndReason::LiteStop) {
+                        v.land_and_wait().await.map_err(|e| anyhow!("landing after {:?}: {e}", report.end))?;
+                        println!("{} landed ({:?})", cfg.uav, v.landed_state());
+                    }
+                    Ok(report)
                 }
                 None => {
                     let mut v = SimVehicle::new(city, episode.start(), episode.pitch_deg(), POLICY_RESOLUTION);

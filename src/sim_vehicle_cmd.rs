@@ -1,8 +1,9 @@
-//! `dreamfly sim-vehicle`: the project's MAVLink multicopter (ArduCopter GUIDED semantics) on a
-//! UDP or TCP endpoint, until Ctrl-C — a stand-in for ArduPilot SITL (docs/sitl.md).
+//! `dreamfly sim-vehicle`: the project's MAVLink multicopter (ArduCopter GUIDED or PX4 OFFBOARD
+//! semantics) on a UDP or TCP endpoint, until Ctrl-C — a stand-in for ArduPilot SITL (docs/sitl.md).
 
 use anyhow::{Context, Result};
 use clap::Args;
+use dreamfly_edge::mavlink::Firmware;
 use dreamfly_edge::mavlink::copter_sim::{self, CopterSimConfig};
 
 #[derive(Args)]
@@ -19,11 +20,15 @@ pub struct SimVehicleArgs {
     /// Yaw rate, degrees/s.
     #[arg(long, default_value_t = 60.0)]
     yaw_rate: f64,
+    /// Whose semantics to follow: `ardupilot` (GUIDED) or `px4` (OFFBOARD).
+    #[arg(long, default_value = "ardupilot", value_parser = crate::mavlink_cmd::parse_firmware)]
+    firmware: Firmware,
 }
 
 pub fn run(a: SimVehicleArgs) -> Result<()> {
     let cfg = CopterSimConfig {
         url: a.url,
+        firmware: a.firmware,
         speed_m_s: a.speed,
         climb_m_s: a.climb,
         yaw_rate_deg_s: a.yaw_rate,
@@ -31,7 +36,7 @@ pub fn run(a: SimVehicleArgs) -> Result<()> {
     };
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     runtime.block_on(async {
-        println!("sim-vehicle (ArduCopter GUIDED semantics) on {}, Ctrl-C to stop", cfg.url);
+        println!("sim-vehicle ({:?} semantics) on {}, Ctrl-C to stop", cfg.firmware, cfg.url);
         let url = cfg.url.clone();
         tokio::select! {
             r = copter_sim::run(cfg) => r.with_context(|| format!("sim-vehicle on {url}")),

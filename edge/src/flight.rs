@@ -264,7 +264,12 @@ pub async fn fly<P: Planner, V: Vehicle>(
                 let action = reply.action;
                 report.last_reply = Some(reply);
                 if let Some(end) = end {
-                    vehicle.hover().await?;
+                    match vehicle.hover().await {
+                        Ok(()) => {}
+                        // Nothing can reach the vehicle; it holds its last target by itself.
+                        Err(VehicleError::Link(why)) => tracing::warn!(uav = %mission.uav, "ended, link lost: {why}"),
+                        Err(e) => return Err(e.into()),
+                    }
                     report.end = end;
                     out.emit(vehicle, step, FlightStatus::Stopped, None, misses, &report);
                     break;
@@ -286,7 +291,14 @@ pub async fn fly<P: Planner, V: Vehicle>(
                 (FlightStatus::Flying, None)
             }
             Err(e) => {
-                vehicle.hover().await?;
+                match vehicle.hover().await {
+                    Ok(()) => {}
+                    Err(VehicleError::Link(why)) => {
+                        out.link_lost(vehicle, step, why, &mut lost, cfg, &report).await?;
+                        continue;
+                    }
+                    Err(e) => return Err(e.into()),
+                }
                 let issued = sent.elapsed();
                 misses += 1;
                 let reason = format!("{e} (miss {misses} of {})", cfg.max_misses);

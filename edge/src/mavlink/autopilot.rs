@@ -1,18 +1,22 @@
-//! A [`Vehicle`] over MAVLink: an ArduCopter (or compatible) autopilot in GUIDED mode.
+//! A [`Vehicle`] over MAVLink: an ArduCopter autopilot in GUIDED or a PX4 one in OFFBOARD.
 //!
-//! A reader task keeps the latest HEARTBEAT (mode, armed), LOCAL_POSITION_NED and ATTITUDE
-//! and forwards COMMAND_ACKs; a heartbeat task announces us as a GCS at 1 Hz. Moves are
-//! SET_POSITION_TARGET_LOCAL_NED body offsets (frame 9, position only), turns
-//! MAV_CMD_CONDITION_YAW (relative); each waits until the pose is within tolerance, and a move
-//! that does not get there in time brakes and fails. Hover = BRAKE, land = LAND, return = RTL.
-//! With no heartbeat for `link_timeout_s` nothing is sent: every call fails with a link error.
+//! A reader task keeps the latest HEARTBEAT (firmware, mode, armed), LOCAL_POSITION_NED,
+//! ATTITUDE and EXTENDED_SYS_STATE (landed state) and forwards COMMAND_ACKs; a heartbeat task
+//! announces us as a GCS at 1 Hz. ArduPilot: moves are SET_POSITION_TARGET_LOCAL_NED body
+//! offsets (frame 9, position only), turns MAV_CMD_CONDITION_YAW (relative), hover = BRAKE.
+//! PX4: a setpoint task streams an absolute LOCAL_NED position + yaw at `setpoint_hz` (OFFBOARD
+//! is entered only after the stream runs, and PX4 leaves it when the stream stops); moves and
+//! turns are new setpoints computed from the current pose, hover holds the current pose. Each
+//! move waits until the pose is within tolerance; one that does not get there in time hovers
+//! and fails. With no heartbeat for `link_timeout_s` nothing is sent, setpoints included: every
+//! call fails with a link error until the heartbeat returns.
 
-use super::frame::{Ned, body_offset, body_to_ned, from_ned, yaw_command};
-use super::mode;
+use super::Firmware;
+use super::frame::{Ned, body_offset, body_to_ned, from_ned, to_ned, yaw_command};
 use crate::vehicle::{Executed, Vehicle, VehicleError};
 use ::mavlink::dialects::ardupilotmega::{
-    COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavResult, MavState,
-    MavType, PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA,
+    COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag,
+    MavResult, MavState, MavType, PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
 use ::mavlink::{AsyncMavConnection, MavHeader};
 use dreamfly_proto::{Action, ImageEncoding, ImagePayload, Pose};
@@ -28,24 +32,42 @@ use tokio::sync::broadcast;
 pub struct AutopilotConfig {
     /// `udpin:host:port`, `udpout:host:port` or `tcpout:host:port` (the mavlink crate's URLs).
     pub url: String,
+    /// `ardupilot` or `px4`; left out, the vehicle's HEARTBEAT decides. Set, it must agree.
+    #[serde(default)]
+    pub firmware: Option<Firmware>,
     /// Take-off altitude above home, metres.
     pub takeoff_alt_m: f64,
     /// World position (city frame) of the autopilot's home / LOCAL_NED origin.
     pub city_origin: [f64; 3],
     pub position_tolerance_m: f64,
     pub yaw_tolerance_deg: f64,
-    /// A move or turn not completed in this time brakes and fails.
+    /// A move or turn not completed in this time hovers and fails.
     pub move_timeout_s: f64,
     /// No vehicle heartbeat for this long: the link is lost, nothing is sent.
     pub link_timeout_s: f64,
     /// How long to wait for a COMMAND_ACK.
     pub ack_timeout_s: f64,
+    /// PX4 OFFBOARD setpoint rate; PX4 drops out of OFFBOARD when it falls under 2 Hz.
+    #[serde(default = "default_setpoint_hz")]
+    pub setpoint_hz: f64,
+    /// How long a landing may take before [`MavlinkVehicle::land_and_wait`] gives up.
+    #[serde(default = "default_land_timeout_s")]
+    pub land_timeout_s: f64,
+}
+
+fn default_setpoint_hz() -> f64 {
+    10.0
+}
+
+fn default_land_timeout_s() -> f64 {
+    120.0
 }
 
 impl Default for AutopilotConfig {
     fn default() -> Self {
         AutopilotConfig {
             url: "udpin:0.0.0.0:14550".into(),
+            firmware: None,
             takeoff_alt_m: 10.0,
             city_origin: [0.0, 0.0, 0.0],
             position_tolerance_m: 0.5,
@@ -53,6 +75,8 @@ impl Default for AutopilotConfig {
             move_timeout_s: 30.0,
             link_timeout_s: 3.0,
             ack_timeout_s: 3.0,
+            setpoint_hz: default_setpoint_hz(),
+            land_timeout_s: default_land_timeout_s(),
         }
     }
 }
@@ -62,8 +86,21 @@ struct Seen {
     ned: Option<Ned>,
     custom_mode: u32,
     armed: bool,
+    autopilot: Option<MavAutopilot>,
+    landed: Option<MavLandedState>,
     heartbeat: Option<Instant>,
     target: Option<(u8, u8)>,
+    /// PX4: what the setpoint task streams; `None` streams nothing.
+    setpoint: Option<Ned>,
+    setpoints_sent: u64,
+}
+
+impl Seen {
+    /// The vehicle's ids while its heartbeat is fresh.
+    fn live_target(&self, link_timeout_s: f64) -> Option<(u8, u8)> {
+        let fresh = self.heartbeat.is_some_and(|t| t.elapsed().as_secs_f64() < link_timeout_s);
+        self.target.filter(|_| fresh)
+    }
 }
 
 type Link = ::mavlink::AsyncConnection<MavMessage>;
@@ -71,11 +108,15 @@ type Link = ::mavlink::AsyncConnection<MavMessage>;
 /// Our identity on the link: a ground station.
 const OUR_HEADER: MavHeader = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
 
+/// PX4 wants setpoints already flowing when OFFBOARD is requested; this many go out first.
+const SETPOINTS_BEFORE_OFFBOARD: u64 = 5;
+
 pub struct MavlinkVehicle {
     link: Arc<Link>,
     seen: Arc<Mutex<Seen>>,
     acks: broadcast::Sender<(MavCmd, MavResult)>,
     cfg: AutopilotConfig,
+    firmware: Firmware,
     city: Arc<City>,
     pitch_deg: f64,
     resolution: u32,
@@ -99,8 +140,9 @@ fn lock(s: &Mutex<Seen>) -> std::sync::MutexGuard<'_, Seen> {
 }
 
 impl MavlinkVehicle {
-    /// Connects, waits for the vehicle's first heartbeat and asks for position and attitude
-    /// at 10 Hz. Fails with a clear error on a bad URL or a silent vehicle.
+    /// Connects, waits for the vehicle's first heartbeat (which names its firmware) and asks
+    /// for position and attitude at 10 Hz and the landed state at 1 Hz. Fails with a clear
+    /// error on a bad URL, a silent vehicle or a firmware other than the configured one.
     pub async fn connect(
         cfg: AutopilotConfig,
         city: Arc<City>,
@@ -115,12 +157,60 @@ impl MavlinkVehicle {
         let (acks, _) = broadcast::channel(64);
         let reader = tokio::spawn(read(link.clone(), seen.clone(), acks.clone()));
         let heartbeat = tokio::spawn(announce(link.clone()));
-        let v = MavlinkVehicle { link, seen, acks, cfg, city, pitch_deg, resolution, tasks: vec![reader, heartbeat] };
+        let mut v = MavlinkVehicle {
+            link,
+            seen,
+            acks,
+            firmware: cfg.firmware.unwrap_or_default(),
+            cfg,
+            city,
+            pitch_deg,
+            resolution,
+            tasks: vec![reader, heartbeat],
+        };
         let wait = Duration::from_secs_f64(v.cfg.link_timeout_s);
         v.wait_until(wait, "HEARTBEAT", |s| s.target.is_some()).await?;
+        v.firmware = v.identify()?;
+        if v.firmware == Firmware::Px4 {
+            if !(v.cfg.setpoint_hz > 2.0 && v.cfg.setpoint_hz <= 100.0) {
+                return Err(VehicleError::Refused {
+                    what: "setpoint_hz".into(),
+                    why: format!(
+                        "{} Hz: PX4 OFFBOARD needs a setpoint stream above 2 Hz (at most 100)",
+                        v.cfg.setpoint_hz
+                    ),
+                });
+            }
+            let period = Duration::from_secs_f64(1.0 / v.cfg.setpoint_hz);
+            v.tasks.push(tokio::spawn(stream_setpoints(v.link.clone(), v.seen.clone(), period, v.cfg.link_timeout_s)));
+        }
         v.request_streams().await?;
         v.wait_until(wait, "LOCAL_POSITION_NED", |s| s.ned.is_some()).await?;
         Ok(v)
+    }
+
+    /// The firmware to fly, from the heartbeat and the config.
+    fn identify(&self) -> Result<Firmware, VehicleError> {
+        let said = lock(&self.seen).autopilot;
+        let detected = said.and_then(Firmware::from_autopilot);
+        let refuse = |why: String| VehicleError::Refused { what: format!("the vehicle on {}", self.cfg.url), why };
+        match (self.cfg.firmware, detected) {
+            (Some(want), Some(got)) if want != got => {
+                Err(refuse(format!("its HEARTBEAT says {got:?} but the config says firmware = {want:?}")))
+            }
+            (Some(want), _) => Ok(want),
+            (None, Some(got)) => Ok(got),
+            (None, None) => Err(refuse(format!("autopilot {said:?} is neither ArduPilot nor PX4; set `firmware`"))),
+        }
+    }
+
+    pub fn firmware(&self) -> Firmware {
+        self.firmware
+    }
+
+    /// The vehicle's EXTENDED_SYS_STATE landed state, if it sends one.
+    pub fn landed_state(&self) -> Option<MavLandedState> {
+        lock(&self.seen).landed
     }
 
     async fn wait_until(&self, wait: Duration, what: &str, ok: impl Fn(&Seen) -> bool) -> Result<(), VehicleError> {
@@ -135,20 +225,22 @@ impl MavlinkVehicle {
     }
 
     async fn request_streams(&self) -> Result<(), VehicleError> {
+        // LOCAL_POSITION_NED (32) and ATTITUDE (30) every 100 ms: without them nothing flies.
         for id in [32.0, 30.0] {
-            // LOCAL_POSITION_NED (32) and ATTITUDE (30) every 100 ms.
             self.command(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, [id, 100_000.0, 0.0, 0.0, 0.0, 0.0, 0.0]).await?;
+        }
+        // EXTENDED_SYS_STATE (245) once a second: helpful, not needed.
+        if let Err(e) = self.command(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, [245.0, 1e6, 0.0, 0.0, 0.0, 0.0, 0.0]).await
+        {
+            tracing::warn!("no EXTENDED_SYS_STATE stream ({e}); the landed state comes from arming and altitude");
         }
         Ok(())
     }
 
     fn check_link(&self) -> Result<(u8, u8), VehicleError> {
-        let s = lock(&self.seen);
-        let fresh = s.heartbeat.is_some_and(|t| t.elapsed().as_secs_f64() < self.cfg.link_timeout_s);
-        match (fresh, s.target) {
-            (true, Some(t)) => Ok(t),
-            _ => Err(link_err(format!("LINK_LOST: no heartbeat for {} s; nothing sent", self.cfg.link_timeout_s))),
-        }
+        lock(&self.seen)
+            .live_target(self.cfg.link_timeout_s)
+            .ok_or_else(|| link_err(format!("LINK_LOST: no heartbeat for {} s; nothing sent", self.cfg.link_timeout_s)))
     }
 
     async fn send(&self, msg: &MavMessage) -> Result<(), VehicleError> {
@@ -191,31 +283,111 @@ impl MavlinkVehicle {
         }
     }
 
+    /// DO_SET_MODE to a custom mode of the vehicle's firmware (see [`super::mode`], [`super::px4`]).
     pub async fn set_mode(&self, custom_mode: u32) -> Result<(), VehicleError> {
-        // param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = the autopilot's custom mode.
-        self.command(MavCmd::MAV_CMD_DO_SET_MODE, [1.0, custom_mode as f32, 0.0, 0.0, 0.0, 0.0, 0.0]).await?;
+        self.command(MavCmd::MAV_CMD_DO_SET_MODE, self.firmware.set_mode_params(custom_mode)).await?;
         // Accepted: the vehicle is in that mode now, whatever its last heartbeat (≤ 1 s old) said.
         lock(&self.seen).custom_mode = custom_mode;
         Ok(())
     }
 
-    /// GUIDED, arm, take off to `takeoff_alt_m`, and wait until there.
+    /// Into the mode the edge steers in (GUIDED / OFFBOARD), if not there. PX4 refuses
+    /// OFFBOARD unless setpoints are already flowing, so a hold setpoint streams first.
+    async fn enter_flight_mode(&self) -> Result<(), VehicleError> {
+        let want = self.firmware.flight_mode();
+        if lock(&self.seen).custom_mode == want {
+            return Ok(());
+        }
+        if self.firmware == Firmware::Px4 {
+            self.hold_here()?;
+            let sent = lock(&self.seen).setpoints_sent;
+            let wait = Duration::from_secs_f64(self.cfg.link_timeout_s);
+            self.wait_until(wait, "setpoint stream", |s| s.setpoints_sent >= sent + SETPOINTS_BEFORE_OFFBOARD).await?;
+        }
+        self.set_mode(want).await
+    }
+
+    /// PX4: stream the current pose as the setpoint.
+    fn hold_here(&self) -> Result<Ned, VehicleError> {
+        let here = self.ned()?;
+        lock(&self.seen).setpoint = Some(here);
+        Ok(here)
+    }
+
+    /// Stops where it is: BRAKE (ArduPilot) or a hold setpoint (PX4).
+    async fn hover_now(&self) -> Result<(), VehicleError> {
+        self.check_link()?;
+        match self.firmware {
+            Firmware::ArduPilot => self.set_mode(self.firmware.hold_mode()).await,
+            Firmware::Px4 => self.hold_here().map(|_| ()),
+        }
+    }
+
+    /// Into the flight mode, armed and at `takeoff_alt_m`. A vehicle already flying (say, the
+    /// edge restarted mid-flight) is taken over where it is instead.
     pub async fn take_off(&mut self) -> Result<(), VehicleError> {
-        self.set_mode(mode::GUIDED).await?;
-        self.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).await?;
-        let alt = self.cfg.takeoff_alt_m as f32;
-        self.command(MavCmd::MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, alt]).await?;
+        let (armed, landed) = {
+            let s = lock(&self.seen);
+            (s.armed, s.landed)
+        };
+        let flying = match landed {
+            Some(MavLandedState::MAV_LANDED_STATE_IN_AIR) => true,
+            Some(_) => false,
+            None => self.ned()?.d < -1.0,
+        };
+        if armed && flying {
+            tracing::info!("vehicle already airborne ({landed:?}): taking it over without a take-off");
+            return self.enter_flight_mode().await;
+        }
         let mut want = self.ned()?;
         want.d = -self.cfg.takeoff_alt_m;
+        let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        match self.firmware {
+            Firmware::ArduPilot => {
+                self.set_mode(self.firmware.flight_mode()).await?;
+                self.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm).await?;
+                let alt = self.cfg.takeoff_alt_m as f32;
+                self.command(MavCmd::MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, alt]).await?;
+            }
+            Firmware::Px4 => {
+                // PX4's offboard take-off: stream a hold on the ground, OFFBOARD, arm, climb.
+                self.enter_flight_mode().await?;
+                self.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm).await?;
+                lock(&self.seen).setpoint = Some(want);
+            }
+        }
         self.wait_for(want, false).await
     }
 
-    /// Turns to a world heading (ENU yaw, radians) with an absolute CONDITION_YAW and waits.
+    /// Turns to a world heading (ENU yaw, radians) and waits.
     pub async fn face(&self, enu_yaw: f64) -> Result<(), VehicleError> {
-        let want = Ned { yaw: super::frame::to_ned(&Pose::new(0.0, 0.0, 0.0, enu_yaw), [0.0; 3]).yaw, ..self.ned()? };
-        let deg = want.yaw.to_degrees().rem_euclid(360.0) as f32;
-        self.command(MavCmd::MAV_CMD_CONDITION_YAW, [deg, 30.0, 1.0, 0.0, 0.0, 0.0, 0.0]).await?;
+        self.check_link()?;
+        let want = Ned { yaw: to_ned(&Pose::new(0.0, 0.0, 0.0, enu_yaw), [0.0; 3]).yaw, ..self.ned()? };
+        match self.firmware {
+            Firmware::ArduPilot => {
+                let deg = want.yaw.to_degrees().rem_euclid(360.0) as f32;
+                self.command(MavCmd::MAV_CMD_CONDITION_YAW, [deg, 30.0, 1.0, 0.0, 0.0, 0.0, 0.0]).await?;
+            }
+            Firmware::Px4 => {
+                self.enter_flight_mode().await?;
+                lock(&self.seen).setpoint = Some(want);
+            }
+        }
         self.wait_for(want, true).await
+    }
+
+    /// LAND, then waits until the vehicle says it is on the ground (EXTENDED_SYS_STATE) or,
+    /// if it sends no landed state, until it disarms.
+    pub async fn land_and_wait(&mut self) -> Result<(), VehicleError> {
+        self.land().await?;
+        let wait = Duration::from_secs_f64(self.cfg.land_timeout_s);
+        self.wait_until(wait, "landing (ON_GROUND or disarmed)", |s| match s.landed {
+            Some(l) if l != MavLandedState::MAV_LANDED_STATE_UNDEFINED => {
+                l == MavLandedState::MAV_LANDED_STATE_ON_GROUND
+            }
+            _ => !s.armed,
+        })
+        .await
     }
 
     fn ned(&self) -> Result<Ned, VehicleError> {
@@ -239,24 +411,24 @@ impl MavlinkVehicle {
                 return Ok(());
             }
             if started.elapsed() > limit {
-                let _ = self.set_mode(mode::BRAKE).await;
-                return Err(link_err(format!("target not reached in {limit:?}; braked")));
+                let _ = self.hover_now().await;
+                return Err(link_err(format!("target not reached in {limit:?}; hovering")));
             }
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
 
-    async fn ensure_guided(&self) -> Result<(), VehicleError> {
-        if lock(&self.seen).custom_mode != mode::GUIDED {
-            self.set_mode(mode::GUIDED).await?;
-        }
+    /// Leaves the steered mode for one the autopilot flies by itself; PX4's stream stops.
+    async fn hand_over(&self, custom_mode: u32) -> Result<(), VehicleError> {
+        self.set_mode(custom_mode).await?;
+        lock(&self.seen).setpoint = None;
         Ok(())
     }
 }
 
 impl Vehicle for MavlinkVehicle {
     fn mode(&self) -> String {
-        mode::name(lock(&self.seen).custom_mode)
+        self.firmware.mode_name(lock(&self.seen).custom_mode)
     }
 
     fn pose(&self) -> Pose {
@@ -272,31 +444,42 @@ impl Vehicle for MavlinkVehicle {
 
     async fn execute(&mut self, action: Action) -> Result<Executed, VehicleError> {
         let (sys, comp) = self.check_link()?;
-        self.ensure_guided().await?;
+        self.enter_flight_mode().await?;
         let before = self.pose();
         let start = self.ned()?;
-        if let Some(offset) = body_offset(action) {
-            let d = body_to_ned(offset, start.yaw);
-            let want = Ned { n: start.n + d[0], e: start.e + d[1], d: start.d + d[2], yaw: start.yaw };
-            self.send(&MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
-                time_boot_ms: 0,
-                x: offset[0] as f32,
-                y: offset[1] as f32,
-                z: offset[2] as f32,
-                type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_ONLY),
-                target_system: sys,
-                target_component: comp,
-                coordinate_frame: BODY_OFFSET_NED,
-                ..Default::default()
-            }))
-            .await?;
-            self.wait_for(want, false).await?;
-        } else if let Some((deg, dir)) = yaw_command(action) {
+        let offset = body_offset(action);
+        let turn = yaw_command(action);
+        let want = match (offset, turn) {
+            (Some(o), _) => {
+                let d = body_to_ned(o, start.yaw);
+                Ned { n: start.n + d[0], e: start.e + d[1], d: start.d + d[2], yaw: start.yaw }
+            }
             // NED yaw grows clockwise: direction 1 (clockwise) adds, −1 subtracts.
-            let want = Ned { yaw: start.yaw + dir as f64 * deg.to_radians(), ..start };
-            self.command(MavCmd::MAV_CMD_CONDITION_YAW, [deg as f32, 30.0, dir, 1.0, 0.0, 0.0, 0.0]).await?;
-            self.wait_for(want, true).await?;
+            (None, Some((deg, dir))) => Ned { yaw: start.yaw + dir as f64 * deg.to_radians(), ..start },
+            (None, None) => start,
+        };
+        match (self.firmware, offset, turn) {
+            (Firmware::Px4, ..) => lock(&self.seen).setpoint = Some(want),
+            (Firmware::ArduPilot, Some(o), _) => {
+                self.send(&MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
+                    time_boot_ms: 0,
+                    x: o[0] as f32,
+                    y: o[1] as f32,
+                    z: o[2] as f32,
+                    type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_ONLY),
+                    target_system: sys,
+                    target_component: comp,
+                    coordinate_frame: BODY_OFFSET_NED,
+                    ..Default::default()
+                }))
+                .await?
+            }
+            (Firmware::ArduPilot, None, Some((deg, dir))) => {
+                self.command(MavCmd::MAV_CMD_CONDITION_YAW, [deg as f32, 30.0, dir, 1.0, 0.0, 0.0, 0.0]).await?
+            }
+            (Firmware::ArduPilot, None, None) => {}
         }
+        self.wait_for(want, turn.is_some()).await?;
         let after = self.pose();
         let travelled =
             ((after.x - before.x).powi(2) + (after.y - before.y).powi(2) + (after.z - before.z).powi(2)).sqrt();
@@ -305,15 +488,15 @@ impl Vehicle for MavlinkVehicle {
     }
 
     async fn hover(&mut self) -> Result<(), VehicleError> {
-        self.set_mode(mode::BRAKE).await
+        self.hover_now().await
     }
 
     async fn land(&mut self) -> Result<(), VehicleError> {
-        self.set_mode(mode::LAND).await
+        self.hand_over(self.firmware.land_mode()).await
     }
 
     async fn return_to_start(&mut self) -> Result<(), VehicleError> {
-        self.set_mode(mode::RTL).await
+        self.hand_over(self.firmware.return_mode()).await
     }
 }
 
@@ -324,6 +507,39 @@ pub const BODY_OFFSET_NED: MavFrame = MavFrame::MAV_FRAME_BODY_OFFSET_NED;
 
 /// ArduPilot's "position only" type mask (ignore velocity, acceleration, yaw and yaw rate).
 pub const POSITION_ONLY: u16 = 3576;
+
+/// PX4's offboard position + yaw mask (ignore velocity, acceleration and yaw rate).
+pub const POSITION_AND_YAW: u16 = 2552;
+
+/// PX4: sends the current setpoint every `period` while there is one and the link is alive.
+async fn stream_setpoints(link: Arc<Link>, seen: Arc<Mutex<Seen>>, period: Duration, link_timeout_s: f64) {
+    let started = Instant::now();
+    let mut tick = tokio::time::interval(period);
+    loop {
+        tick.tick().await;
+        let (setpoint, target) = {
+            let s = lock(&seen);
+            (s.setpoint, s.live_target(link_timeout_s))
+        };
+        let (Some(sp), Some((sys, comp))) = (setpoint, target) else { continue };
+        let msg = MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
+            time_boot_ms: started.elapsed().as_millis() as u32,
+            x: sp.n as f32,
+            y: sp.e as f32,
+            z: sp.d as f32,
+            yaw: sp.yaw as f32,
+            type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_AND_YAW),
+            target_system: sys,
+            target_component: comp,
+            coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+            ..Default::default()
+        });
+        match link.send(&OUR_HEADER, &msg).await {
+            Ok(_) => lock(&seen).setpoints_sent += 1,
+            Err(e) => tracing::debug!("setpoint not sent: {e}"),
+        }
+    }
+}
 
 async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcast::Sender<(MavCmd, MavResult)>) {
     loop {
@@ -342,6 +558,7 @@ async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcast::Sender<(
                 // System ids are one byte on the wire; the crate widens them.
                 s.target = Some((u8::try_from(header.system_id).unwrap_or(u8::MAX), header.component_id));
                 s.custom_mode = h.custom_mode;
+                s.autopilot = Some(h.autopilot);
                 s.armed = h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
             }
             MavMessage::LOCAL_POSITION_NED(p) => {
@@ -353,6 +570,7 @@ async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcast::Sender<(
                     n.yaw = a.yaw as f64;
                 }
             }
+            MavMessage::EXTENDED_SYS_STATE(x) => s.landed = Some(x.landed_state),
             MavMessage::COMMAND_ACK(a) => {
                 drop(s);
                 let _ = acks.send((a.command, a.result));

@@ -1,31 +1,41 @@
-//! `dreamfly sim-vehicle`: a MAVLink multicopter of our own with ArduCopter GUIDED semantics,
-//! so the MAVLink path is tested end to end with no autopilot installed.
+//! `dreamfly sim-vehicle`: a MAVLink multicopter of our own with ArduCopter GUIDED semantics
+//! (or, with `firmware = px4`, PX4 OFFBOARD semantics), so the MAVLink path is tested end to end
+//! with no autopilot installed.
 //!
-//! Modes GUIDED / LOITER / RTL / LAND / BRAKE / STABILIZE by DO_SET_MODE; arming only in an
-//! armable mode; NAV_TAKEOFF only armed, in GUIDED, on the ground; position targets
+//! ArduPilot: modes GUIDED / LOITER / RTL / LAND / BRAKE / STABILIZE by DO_SET_MODE; arming only
+//! in an armable mode; NAV_TAKEOFF only armed, in GUIDED, on the ground; position targets
 //! (BODY_OFFSET_NED, LOCAL_OFFSET_NED, LOCAL_NED; position-only masks) and CONDITION_YAW only in
-//! GUIDED and airborne; every COMMAND_LONG answered by a COMMAND_ACK. Motion is rate-limited
-//! (horizontal speed, climb rate, yaw rate); HEARTBEAT at 1 Hz, LOCAL_POSITION_NED and ATTITUDE
-//! at 10 Hz. It talks to whoever last sent it something.
+//! GUIDED and airborne. PX4: modes OFFBOARD / POSCTL / AUTO.LOITER / AUTO.RTL / AUTO.LAND;
+//! OFFBOARD only while LOCAL_NED setpoints (position, or position + yaw) are streaming, and
+//! left for AUTO.LOITER when they stop for [`OFFBOARD_LOSS_S`]; arming in OFFBOARD climbs to
+//! the setpoint; no NAV_TAKEOFF or CONDITION_YAW (PX4 ignores them in OFFBOARD). Both: every
+//! COMMAND_LONG answered by a COMMAND_ACK; motion rate-limited (horizontal speed, climb rate, yaw
+//! rate); HEARTBEAT at 1 Hz, EXTENDED_SYS_STATE at 2 Hz, LOCAL_POSITION_NED and ATTITUDE at
+//! 10 Hz. It talks to whoever last sent it something.
 
-use super::autopilot::{BODY_OFFSET_NED, POSITION_ONLY};
+use super::Firmware;
+use super::autopilot::{BODY_OFFSET_NED, POSITION_AND_YAW, POSITION_ONLY};
 use super::frame::body_to_ned;
-use super::mode;
+use super::{mode, px4};
 use ::mavlink::dialects::ardupilotmega::{
-    ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, LOCAL_POSITION_NED_DATA, MavAutopilot, MavCmd,
-    MavFrame, MavMessage, MavModeFlag, MavResult, MavState, MavType, SET_POSITION_TARGET_LOCAL_NED_DATA,
+    ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA,
+    LOCAL_POSITION_NED_DATA, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavState, MavType,
+    MavVtolState, SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
 use ::mavlink::{AsyncMavConnection, MavHeader};
 use dreamfly_proto::pose::wrap_yaw;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Duration;
+use tokio::sync::watch;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CopterSimConfig {
     /// Where to listen, e.g. `udpin:0.0.0.0:14550` or `tcpin:0.0.0.0:5760`.
     pub url: String,
+    #[serde(default)]
+    pub firmware: Firmware,
     pub speed_m_s: f64,
     pub climb_m_s: f64,
     pub yaw_rate_deg_s: f64,
@@ -36,6 +46,7 @@ impl Default for CopterSimConfig {
     fn default() -> Self {
         CopterSimConfig {
             url: "udpin:0.0.0.0:14550".into(),
+            firmware: Firmware::ArduPilot,
             speed_m_s: 5.0,
             climb_m_s: 2.5,
             yaw_rate_deg_s: 60.0,
@@ -44,26 +55,48 @@ impl Default for CopterSimConfig {
     }
 }
 
+/// PX4's COM_OF_LOSS_T default: OFFBOARD is left this long after the last setpoint.
+pub const OFFBOARD_LOSS_S: f64 = 1.0;
+
+/// OFFBOARD is granted only if a setpoint arrived this recently.
+const OFFBOARD_READY_S: f64 = 0.5;
+
 /// The vehicle's state, in LOCAL_NED (home at the origin, on the ground).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Copter {
+    pub firmware: Firmware,
     pub mode: u32,
     pub armed: bool,
     pub pos: [f64; 3],
     pub yaw: f64,
-    target: [f64; 3],
-    target_yaw: f64,
+    pub target: [f64; 3],
+    pub target_yaw: f64,
+    /// Simulated seconds since start, and when the last setpoint came (PX4's OFFBOARD needs them).
+    clock: f64,
+    setpoint_at: Option<f64>,
 }
 
 const TICK: Duration = Duration::from_millis(20);
 
-impl Default for Copter {
-    fn default() -> Self {
-        Copter { mode: mode::STABILIZE, armed: false, pos: [0.0; 3], yaw: 0.0, target: [0.0; 3], target_yaw: 0.0 }
-    }
-}
-
 impl Copter {
+    pub fn new(firmware: Firmware) -> Copter {
+        let mode = match firmware {
+            Firmware::ArduPilot => mode::STABILIZE,
+            Firmware::Px4 => px4::POSCTL,
+        };
+        Copter {
+            firmware,
+            mode,
+            armed: false,
+            pos: [0.0; 3],
+            yaw: 0.0,
+            target: [0.0; 3],
+            target_yaw: 0.0,
+            clock: 0.0,
+            setpoint_at: None,
+        }
+    }
+
     fn airborne(&self) -> bool {
         self.pos[2] < -0.2
     }
@@ -73,24 +106,64 @@ impl Copter {
         self.target_yaw = self.yaw;
     }
 
+    fn streaming(&self, within_s: f64) -> bool {
+        self.setpoint_at.is_some_and(|t| self.clock - t <= within_s)
+    }
+
+    pub fn landed_state(&self) -> MavLandedState {
+        use MavLandedState::*;
+        match (self.airborne(), self.mode == self.firmware.land_mode()) {
+            (false, _) if self.armed && self.target[2] < self.pos[2] => MAV_LANDED_STATE_TAKEOFF,
+            (false, _) => MAV_LANDED_STATE_ON_GROUND,
+            (true, true) => MAV_LANDED_STATE_LANDING,
+            (true, false) => MAV_LANDED_STATE_IN_AIR,
+        }
+    }
+
+    /// A mode change; `false` if this firmware has no such mode or refuses it now.
+    fn enter(&mut self, m: u32) -> bool {
+        let fw = self.firmware;
+        let holds = match fw {
+            Firmware::ArduPilot => [mode::GUIDED, mode::LOITER, mode::STABILIZE, mode::BRAKE].contains(&m),
+            Firmware::Px4 => [px4::POSCTL, px4::AUTO_LOITER, px4::MANUAL].contains(&m),
+        };
+        if holds {
+            self.hold();
+        } else if m == fw.flight_mode() {
+            // PX4: OFFBOARD needs the setpoint stream first (and then steers to it).
+            if !self.streaming(OFFBOARD_READY_S) {
+                return false;
+            }
+        } else if m == fw.land_mode() {
+            self.target = [self.pos[0], self.pos[1], 0.0];
+        } else if m == fw.return_mode() {
+            self.target = [0.0, 0.0, self.pos[2]];
+        } else {
+            return false;
+        }
+        self.mode = m;
+        true
+    }
+
     /// Carries out one COMMAND_LONG; the result goes into the COMMAND_ACK.
     pub fn command(&mut self, c: &COMMAND_LONG_DATA) -> MavResult {
         use MavResult::*;
-        let guided_air = self.mode == mode::GUIDED && self.armed && self.airborne();
+        let ardupilot = self.firmware == Firmware::ArduPilot;
+        let guided_air = ardupilot && self.mode == mode::GUIDED && self.armed && self.airborne();
         match c.command {
             MavCmd::MAV_CMD_DO_SET_MODE => {
-                let m = c.param2 as u32;
-                match m {
-                    mode::GUIDED | mode::LOITER | mode::STABILIZE | mode::BRAKE => self.hold(),
-                    mode::LAND => self.target = [self.pos[0], self.pos[1], 0.0],
-                    mode::RTL => self.target = [0.0, 0.0, self.pos[2]],
-                    _ => return MAV_RESULT_FAILED,
+                let m = self.firmware.mode_from_params(c.param2, c.param3);
+                match (self.enter(m), self.firmware) {
+                    (true, _) => MAV_RESULT_ACCEPTED,
+                    (false, Firmware::Px4) if m == px4::OFFBOARD => MAV_RESULT_TEMPORARILY_REJECTED,
+                    (false, _) => MAV_RESULT_FAILED,
                 }
-                self.mode = m;
-                MAV_RESULT_ACCEPTED
             }
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM if c.param1 == 1.0 => {
-                let armable = [mode::GUIDED, mode::LOITER, mode::STABILIZE].contains(&self.mode);
+                let armable = match self.firmware {
+                    Firmware::ArduPilot => [mode::GUIDED, mode::LOITER, mode::STABILIZE].contains(&self.mode),
+                    Firmware::Px4 => [px4::OFFBOARD, px4::POSCTL, px4::AUTO_LOITER].contains(&self.mode),
+                };
                 if !armable {
                     return MAV_RESULT_FAILED;
                 }
@@ -104,7 +177,7 @@ impl Copter {
                 self.armed = false;
                 MAV_RESULT_ACCEPTED
             }
-            MavCmd::MAV_CMD_NAV_TAKEOFF => {
+            MavCmd::MAV_CMD_NAV_TAKEOFF if ardupilot => {
                 let ready = self.armed && self.mode == mode::GUIDED && !self.airborne();
                 // A NaN or non-positive altitude is no take-off.
                 if !ready || c.param7.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
@@ -113,7 +186,7 @@ impl Copter {
                 self.target = [self.pos[0], self.pos[1], -(c.param7 as f64)];
                 MAV_RESULT_ACCEPTED
             }
-            MavCmd::MAV_CMD_CONDITION_YAW => {
+            MavCmd::MAV_CMD_CONDITION_YAW if ardupilot => {
                 if !guided_air {
                     return MAV_RESULT_FAILED;
                 }
@@ -127,14 +200,31 @@ impl Copter {
         }
     }
 
-    /// A position target; ignored (as ArduPilot does) outside GUIDED flight or when it asks
-    /// for more than a position. Returns whether it was taken.
+    /// A position target; ignored (as the autopilots do) when the mode or the mask does not
+    /// allow it. Returns whether it was taken.
     pub fn position_target(&mut self, t: &SET_POSITION_TARGET_LOCAL_NED_DATA) -> bool {
-        let position_only = t.type_mask.bits() == POSITION_ONLY;
-        if !(self.mode == mode::GUIDED && self.armed && self.airborne() && position_only) {
+        let mask = t.type_mask.bits();
+        let v = [t.x as f64, t.y as f64, t.z as f64];
+        if self.firmware == Firmware::Px4 {
+            if t.coordinate_frame != MavFrame::MAV_FRAME_LOCAL_NED
+                || !(mask == POSITION_ONLY || mask == POSITION_AND_YAW)
+            {
+                return false;
+            }
+            // Any setpoint keeps OFFBOARD alive; only OFFBOARD flies to it.
+            self.setpoint_at = Some(self.clock);
+            if self.mode != px4::OFFBOARD {
+                return false;
+            }
+            self.target = v;
+            if mask == POSITION_AND_YAW {
+                self.target_yaw = wrap_yaw(t.yaw as f64);
+            }
+            return true;
+        }
+        if !(self.mode == mode::GUIDED && self.armed && self.airborne() && mask == POSITION_ONLY) {
             return false;
         }
-        let v = [t.x as f64, t.y as f64, t.z as f64];
         // Offsets are from where the vehicle is now, as ArduPilot takes them.
         let base = self.pos;
         self.target = match t.coordinate_frame {
@@ -151,6 +241,11 @@ impl Copter {
 
     /// Moves toward the target for `dt` at the configured rates.
     pub fn step(&mut self, cfg: &CopterSimConfig, dt: f64) {
+        self.clock += dt;
+        if self.mode == px4::OFFBOARD && self.firmware == Firmware::Px4 && !self.streaming(OFFBOARD_LOSS_S) {
+            tracing::warn!("sim-vehicle: offboard setpoints lost; AUTO.LOITER");
+            self.enter(px4::AUTO_LOITER);
+        }
         if !self.armed {
             return;
         }
@@ -167,7 +262,7 @@ impl Copter {
         let dy = wrap_yaw(self.target_yaw - self.yaw);
         let turn = cfg.yaw_rate_deg_s.to_radians() * dt;
         self.yaw = wrap_yaw(self.yaw + dy.clamp(-turn, turn));
-        if self.mode == mode::LAND && self.pos[2] >= 0.0 {
+        if self.mode == self.firmware.land_mode() && self.pos[2] >= 0.0 {
             self.pos[2] = 0.0;
             self.armed = false;
         }
@@ -181,16 +276,30 @@ impl Copter {
         MavMessage::HEARTBEAT(HEARTBEAT_DATA {
             custom_mode: self.mode,
             mavtype: MavType::MAV_TYPE_QUADROTOR,
-            autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            autopilot: self.firmware.autopilot(),
             base_mode: flags,
             system_status: if self.armed { MavState::MAV_STATE_ACTIVE } else { MavState::MAV_STATE_STANDBY },
             mavlink_version: 3,
+        })
+    }
+
+    fn extended_state(&self) -> MavMessage {
+        MavMessage::EXTENDED_SYS_STATE(EXTENDED_SYS_STATE_DATA {
+            vtol_state: MavVtolState::MAV_VTOL_STATE_MC,
+            landed_state: self.landed_state(),
         })
     }
 }
 
 /// Runs the vehicle on `cfg.url` until the task is dropped.
 pub async fn run(cfg: CopterSimConfig) -> std::io::Result<()> {
+    let initial = Copter::new(cfg.firmware);
+    serve(cfg, watch::channel(initial).0).await
+}
+
+/// Runs the vehicle on `cfg.url` until the task is dropped, publishing its state on `state`
+/// after every tick (for observers: tests, a console).
+pub async fn serve(cfg: CopterSimConfig, state: watch::Sender<Copter>) -> std::io::Result<()> {
     let link = Arc::new(::mavlink::connect_async::<MavMessage>(&cfg.url).await?);
     let header = MavHeader { system_id: cfg.system_id.into(), component_id: 1, sequence: 0 };
     // Reading in its own task: a `recv` cancelled by `select!` could lose half a frame.
@@ -213,7 +322,7 @@ pub async fn run(cfg: CopterSimConfig) -> std::io::Result<()> {
             }
         })
     };
-    let mut copter = Copter::default();
+    let mut copter = Copter::new(cfg.firmware);
     let mut tick = tokio::time::interval(TICK);
     let mut n = 0u64;
     let started = std::time::Instant::now();
@@ -235,6 +344,7 @@ pub async fn run(cfg: CopterSimConfig) -> std::io::Result<()> {
             },
             _ = tick.tick() => {
                 copter.step(&cfg, TICK.as_secs_f64());
+                state.send_replace(copter.clone());
                 n += 1;
                 let mut out = Vec::new();
                 if n.is_multiple_of(5) {
@@ -245,6 +355,9 @@ pub async fn run(cfg: CopterSimConfig) -> std::io::Result<()> {
                 }
                 if n % 50 == 1 {
                     out.push(copter.heartbeat());
+                }
+                if n % 25 == 2 {
+                    out.push(copter.extended_state());
                 }
                 out
             }
@@ -279,7 +392,7 @@ mod tests {
     #[test]
     fn guided_semantics() {
         use MavResult::*;
-        let mut c = Copter::default();
+        let mut c = Copter::new(Firmware::ArduPilot);
         let takeoff = cmd(MavCmd::MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 0.0, 0.0, 10.0);
         assert_eq!(c.command(&takeoff), MAV_RESULT_FAILED, "not armed");
         assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 99.0, 0.0, 0.0, 0.0)), MAV_RESULT_FAILED);
@@ -311,5 +424,54 @@ mod tests {
         fly_until_still(&mut c);
         assert!(c.pos[2] == 0.0 && !c.armed, "landed and disarmed");
         assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_DO_REPOSITION, 0.0, 0.0, 0.0, 0.0, 0.0)), MAV_RESULT_UNSUPPORTED);
+    }
+
+    #[test]
+    fn px4_offboard_semantics() {
+        use MavResult::*;
+        let cfg = CopterSimConfig { speed_m_s: 50.0, climb_m_s: 50.0, yaw_rate_deg_s: 900.0, ..Default::default() };
+        let mut c = Copter::new(Firmware::Px4);
+        let offboard = Firmware::Px4.set_mode_params(px4::OFFBOARD);
+        let set_offboard = cmd(MavCmd::MAV_CMD_DO_SET_MODE, offboard[0], offboard[1], offboard[2], 0.0, 0.0);
+        assert_eq!(c.command(&set_offboard), MAV_RESULT_TEMPORARILY_REJECTED, "no setpoint stream yet");
+        let climb = SET_POSITION_TARGET_LOCAL_NED_DATA {
+            x: 4.0,
+            y: -2.0,
+            z: -15.0,
+            yaw: 1.0,
+            type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_AND_YAW),
+            coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+            ..Default::default()
+        };
+        assert!(!c.position_target(&climb), "setpoints before OFFBOARD only count as a stream");
+        assert_eq!(c.command(&set_offboard), MAV_RESULT_ACCEPTED);
+        let takeoff = cmd(MavCmd::MAV_CMD_NAV_TAKEOFF, 0.0, 0.0, 0.0, 0.0, 10.0);
+        assert_eq!(c.command(&takeoff), MAV_RESULT_UNSUPPORTED, "PX4 takes off through OFFBOARD here");
+        assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0, 0.0, 0.0, 0.0)), MAV_RESULT_ACCEPTED);
+        assert_eq!(c.landed_state(), MavLandedState::MAV_LANDED_STATE_ON_GROUND);
+        let body = SET_POSITION_TARGET_LOCAL_NED_DATA { coordinate_frame: BODY_OFFSET_NED, ..climb };
+        assert!(!c.position_target(&body), "PX4 offboard takes LOCAL_NED here");
+        // Streamed at 10 Hz: it flies to the setpoint, heading included.
+        for i in 0..100 {
+            if i % 5 == 0 {
+                assert!(c.position_target(&climb));
+            }
+            c.step(&cfg, 0.02);
+        }
+        assert!((c.pos[0] - 4.0).abs() < 1e-6 && (c.pos[2] + 15.0).abs() < 1e-6 && (c.yaw - 1.0).abs() < 1e-6);
+        assert_eq!(c.landed_state(), MavLandedState::MAV_LANDED_STATE_IN_AIR);
+        assert_eq!(c.mode, px4::OFFBOARD);
+        // The stream stops: after COM_OF_LOSS_T it holds in AUTO.LOITER where it is.
+        for _ in 0..((OFFBOARD_LOSS_S / 0.02) as usize + 2) {
+            c.step(&cfg, 0.02);
+        }
+        assert_eq!(c.mode, px4::AUTO_LOITER);
+        assert_eq!(c.target, c.pos);
+        let land = Firmware::Px4.set_mode_params(px4::AUTO_LAND);
+        assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, land[1], land[2], 0.0, 0.0)), MAV_RESULT_ACCEPTED);
+        assert_eq!(c.landed_state(), MavLandedState::MAV_LANDED_STATE_LANDING);
+        fly_until_still(&mut c);
+        assert!(c.pos[2] == 0.0 && !c.armed, "landed and disarmed");
+        assert_eq!(c.landed_state(), MavLandedState::MAV_LANDED_STATE_ON_GROUND);
     }
 }
