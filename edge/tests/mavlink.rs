@@ -179,13 +179,15 @@ async fn the_edge_loop_flies_mavlink_and_hovers_as_brake() {
     sim.abort();
 }
 
+type CutLog = (Option<Instant>, Vec<(Instant, Vec<u8>)>);
+
 /// A UDP relay between the edge and the vehicle that can be cut; while cut it drops both ways
 /// and keeps what the edge tried to send.
 struct Relay {
     port: u16,
     cut: Arc<AtomicBool>,
     /// When the cut began, and what the edge sent while it lasted (with when).
-    sent_while_cut: Arc<Mutex<(Option<Instant>, Vec<(Instant, Vec<u8>)>)>>,
+    sent_while_cut: Arc<Mutex<CutLog>>,
     task: tokio::task::JoinHandle<()>,
 }
 
