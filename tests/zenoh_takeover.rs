@@ -3,75 +3,21 @@
 //! every edge hovers within deadline + 50 ms — a second cloud taking over with every UAV's
 //! memory intact, and a garbage payload on `plan`.
 
-use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
+mod common;
+
+use common::{free_port, open, route, service};
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
-use dreamfly_cloud::serve::service::{Decision, DecisionPolicy, LocalPlanner, PlanService, PolicyInput};
+use dreamfly_cloud::serve::service::LocalPlanner;
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
-use dreamfly_edge::replay::replay_chunk;
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
-use dreamfly_proto::transport::ZenohSettings;
-use dreamfly_proto::{Action, ErrorReply, Telemetry, Termination, decode};
-use dreamfly_sim::city::{City, CitySpec, Style};
+use dreamfly_proto::{ErrorReply, Telemetry, decode};
 use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::metrics::EndReason;
-use dreamfly_sim::splits::{self, EnvGroup, SplitSpec};
-use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
-
-/// Test double for the policy: replays the expert, so the flight is long and deterministic.
-struct Expert(Vec<Action>);
-
-impl DecisionPolicy for Expert {
-    fn model_id(&self) -> String {
-        "test-expert".into()
-    }
-    fn decide_batch(&self, inputs: &[PolicyInput<'_>]) -> Result<Vec<Decision>, String> {
-        Ok(inputs
-            .iter()
-            .map(|i| {
-                let chunk = replay_chunk(&self.0, i.request.step, 4);
-                let termination = if chunk[0] == Action::Stop { Termination::ActionStop } else { Termination::None };
-                Decision { chunk, p_stop: 0.0, threshold: 0.5, termination, litestop_ms: 0.0 }
-            })
-            .collect())
-    }
-}
-
-fn route() -> (Arc<City>, Episode) {
-    let spec = SplitSpec {
-        name: "z".into(),
-        routes_per_env: 2,
-        route_seed: 9,
-        envs: vec![EnvGroup { style: Style::BigCity, seeds: vec![4] }],
-    };
-    let ep = splits::generate(&spec, &|| {}).episodes.into_iter().max_by_key(|e| e.actions.len()).unwrap();
-    (Arc::new(City::generate(CitySpec::new(4, Style::BigCity))), ep)
-}
-
-fn service(e: &Episode) -> Arc<PlanService> {
-    let router = DualEncoderRouter::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/router")).unwrap();
-    let dim = router.model().cfg.dim;
-    Arc::new(PlanService {
-        router: Arc::new(router),
-        memory: MemoryConfig::default(),
-        policy: Arc::new(Expert(e.actions.clone())),
-        dim,
-        max_steps: 100,
-    })
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-async fn open(mode: &str, listen: Vec<String>, connect: Vec<String>) -> zenoh::Session {
-    let s = ZenohSettings { mode: mode.into(), listen, connect, ..ZenohSettings::default() };
-    zenoh::open(s.to_config().unwrap()).await.unwrap()
-}
 
 const UAVS: [&str; 3] = ["uav7", "uav8", "uav9"];
 

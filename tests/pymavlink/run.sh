@@ -3,4 +3,5 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 python3 gcs_vs_sim_vehicle.py
-python3 vehicle_checks_edge.py
+python3 vehicle_checks_edge.py ardupilot
+python3 vehicle_checks_edge.py px4

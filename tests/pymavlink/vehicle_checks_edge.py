@@ -1,12 +1,21 @@
 """pymavlink as the vehicle, checking what our MAVLink backend sends (`dreamfly mavlink-preflight`,
-the code path the edge flies with): GCS heartbeats at 1 Hz, stream requests, GUIDED, arm,
-take-off altitude, body-offset targets in frame 9 with the position-only mask, relative
-CONDITION_YAW, BRAKE for hover, LAND."""
+the code path the edge flies with). Both firmwares: GCS heartbeats at 1 Hz, stream requests,
+arm once, DO_SET_MODE with the custom-mode flag. `ardupilot` (default): GUIDED, take-off
+altitude, body-offset targets in frame 9 with the position-only mask, relative CONDITION_YAW,
+BRAKE for hover, LAND. `px4`: setpoints in LOCAL_NED (frame 1) with the position + yaw mask,
+streamed above 2 Hz before OFFBOARD (main mode 6) is asked for and all along after it, turns
+as the setpoint's yaw, no CONDITION_YAW, hover as a hold setpoint, AUTO.LAND (main 4, sub 6)."""
 import math
+import sys
 import threading
 import time
 
 from common import check, free_udp_port, ml, mavutil, start
+
+FIRMWARE = sys.argv[1] if len(sys.argv) > 1 else "ardupilot"
+PX4 = FIRMWARE == "px4"
+AUTOPILOT = ml.MAV_AUTOPILOT_PX4 if PX4 else ml.MAV_AUTOPILOT_ARDUPILOTMEGA
+LAND = (4 << 16) | (6 << 24) if PX4 else 9
 
 port = free_udp_port()
 veh = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1,
@@ -24,8 +33,7 @@ def stream():
         try:
             if now - last_hb > 1.0:
                 base = ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (ml.MAV_MODE_FLAG_SAFETY_ARMED if state["armed"] else 0)
-                veh.mav.heartbeat_send(ml.MAV_TYPE_QUADROTOR, ml.MAV_AUTOPILOT_ARDUPILOTMEGA, base,
-                                       state["mode"], ml.MAV_STATE_ACTIVE)
+                veh.mav.heartbeat_send(ml.MAV_TYPE_QUADROTOR, AUTOPILOT, base, state["mode"], ml.MAV_STATE_ACTIVE)
                 last_hb = now
             t = int(now * 1000) & 0xFFFFFFFF
             veh.mav.local_position_ned_send(t, state["n"], state["e"], state["d"], 0, 0, 0)
@@ -45,9 +53,9 @@ def serve():
         if kind == "COMMAND_LONG":
             c = m.command
             if c == ml.MAV_CMD_DO_SET_MODE:
-                state["mode"] = int(m.param2)
-                if state["mode"] == 9:
-                    state["d"] = 0.0
+                state["mode"] = (int(m.param2) << 16) | (int(m.param3) << 24) if PX4 else int(m.param2)
+                if state["mode"] == LAND:
+                    state["d"], state["armed"] = 0.0, False  # lands at once, and disarms
             elif c == ml.MAV_CMD_COMPONENT_ARM_DISARM:
                 state["armed"] = m.param1 == 1
             elif c == ml.MAV_CMD_NAV_TAKEOFF:
@@ -61,6 +69,8 @@ def serve():
             state["n"] += m.x * math.cos(y) - m.y * math.sin(y)
             state["e"] += m.x * math.sin(y) + m.y * math.cos(y)
             state["d"] += m.z
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and PX4 and state["mode"] == 6 << 16 and state["armed"]:
+            state.update(n=m.x, e=m.y, d=m.z, yaw=m.yaw)
 
 
 threads = [threading.Thread(target=f, daemon=True) for f in (stream, serve)]
@@ -72,30 +82,55 @@ try:
 finally:
     stop.set()
 print(out)
-check(edge.returncode == 0 and "preflight passed" in out, "the preflight passed against the Python vehicle")
+check(edge.returncode == 0 and "preflight passed" in out, f"the preflight passed against the Python {FIRMWARE} vehicle")
+check(("Px4" if PX4 else "ArduPilot") in out, "firmware learnt from the heartbeat")
 
 msgs = [m for _, m in seen]
 cmds = [m for m in msgs if m.get_type() == "COMMAND_LONG"]
 def commands(c):
     return [m for m in cmds if m.command == c]
-beats = [t for t, m in seen if m.get_type() == "HEARTBEAT"]
+def when(pred):
+    return [t for t, m in seen if pred(m)]
+beats = when(lambda m: m.get_type() == "HEARTBEAT")
 check(all(m.type == ml.MAV_TYPE_GCS for m in msgs if m.get_type() == "HEARTBEAT"), "our heartbeats say GCS")
 gaps = [b - a for a, b in zip(beats, beats[1:])]
 check(len(beats) >= 2 and all(0.8 < g < 1.3 for g in gaps), f"heartbeat at 1 Hz (gaps {[round(g, 2) for g in gaps]})")
-intervals = sorted(int(m.param1) for m in commands(ml.MAV_CMD_SET_MESSAGE_INTERVAL))
-check(intervals == [30, 32] and all(m.param2 == 100000 for m in commands(ml.MAV_CMD_SET_MESSAGE_INTERVAL)),
-      "asks for ATTITUDE and LOCAL_POSITION_NED at 10 Hz")
-modes = [int(m.param2) for m in commands(ml.MAV_CMD_DO_SET_MODE)]
-check(modes[0] == 4 and modes[-2:] == [17, 9], f"GUIDED first, BRAKE for hover, LAND last (modes {modes})")
+intervals = sorted((int(m.param1), m.param2) for m in commands(ml.MAV_CMD_SET_MESSAGE_INTERVAL))
+check(intervals == [(30, 100000), (32, 100000), (245, 1000000)],
+      "asks for ATTITUDE and LOCAL_POSITION_NED at 10 Hz, EXTENDED_SYS_STATE at 1 Hz")
 check(all(m.param1 == 1 for m in commands(ml.MAV_CMD_DO_SET_MODE)), "DO_SET_MODE with the custom-mode flag")
 check([m.param1 for m in commands(ml.MAV_CMD_COMPONENT_ARM_DISARM)] == [1], "arms once")
-check([m.param7 for m in commands(ml.MAV_CMD_NAV_TAKEOFF)] == [12], "takes off to 12 m")
-targets = [m for m in msgs if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
-check(len(targets) == 2 and all(t.coordinate_frame == 9 and t.type_mask == 3576 for t in targets),
-      "moves are frame 9 (BODY_OFFSET_NED) with type mask 3576")
-check((round(targets[0].x, 3), targets[0].y, targets[0].z) == (3.0, 0.0, 0.0), "forward 3 m is x = 3 in the body frame")
-check(targets[1].x == 0 and targets[1].z < 0, "up is a negative body z")
-yaws = commands(ml.MAV_CMD_CONDITION_YAW)
-check(len(yaws) == 1 and (yaws[0].param1, yaws[0].param3, yaws[0].param4) == (30, -1, 1),
-      "turn left is CONDITION_YAW 30°, counter-clockwise, relative")
 check(all(m.target_system == 1 for m in cmds), "commands address the vehicle's system id")
+targets = [m for m in msgs if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+
+if not PX4:
+    modes = [int(m.param2) for m in commands(ml.MAV_CMD_DO_SET_MODE)]
+    check(modes[0] == 4 and modes[-2:] == [17, 9], f"GUIDED first, BRAKE for hover, LAND last (modes {modes})")
+    check([m.param7 for m in commands(ml.MAV_CMD_NAV_TAKEOFF)] == [12], "takes off to 12 m")
+    check(len(targets) == 2 and all(t.coordinate_frame == 9 and t.type_mask == 3576 for t in targets),
+          "moves are frame 9 (BODY_OFFSET_NED) with type mask 3576")
+    check((round(targets[0].x, 3), targets[0].y, targets[0].z) == (3.0, 0.0, 0.0), "forward 3 m is x = 3 in the body frame")
+    check(targets[1].x == 0 and targets[1].z < 0, "up is a negative body z")
+    yaws = commands(ml.MAV_CMD_CONDITION_YAW)
+    check(len(yaws) == 1 and (yaws[0].param1, yaws[0].param3, yaws[0].param4) == (30, -1, 1),
+          "turn left is CONDITION_YAW 30°, counter-clockwise, relative")
+else:
+    modes = [(int(m.param2), int(m.param3)) for m in commands(ml.MAV_CMD_DO_SET_MODE)]
+    check(modes == [(6, 0), (4, 6)], f"OFFBOARD once, then AUTO.LAND (main, sub: {modes})")
+    check(not commands(ml.MAV_CMD_NAV_TAKEOFF) and not commands(ml.MAV_CMD_CONDITION_YAW),
+          "no NAV_TAKEOFF or CONDITION_YAW: PX4 flies on the setpoint")
+    check(all(t.coordinate_frame == 1 and t.type_mask == 2552 for t in targets),
+          "setpoints are frame 1 (LOCAL_NED) with type mask 2552 (position + yaw)")
+    offboard_at = when(lambda m: m.get_type() == "COMMAND_LONG" and m.command == ml.MAV_CMD_DO_SET_MODE)[0]
+    land_at = when(lambda m: m.get_type() == "COMMAND_LONG" and m.command == ml.MAV_CMD_DO_SET_MODE)[1]
+    sp = when(lambda m: m.get_type() == "SET_POSITION_TARGET_LOCAL_NED")
+    before = [t for t in sp if t < offboard_at]
+    check(len(before) >= 5 and offboard_at - before[-1] < 0.5, f"{len(before)} setpoints streamed before OFFBOARD")
+    during = [t for t in sp if offboard_at < t < land_at]
+    gaps = [b - a for a, b in zip(during, during[1:])]
+    check(len(during) >= 3 and max(gaps) < 0.5, f"{len(during)} setpoints in OFFBOARD, above 2 Hz all along (longest gap {max(gaps):.2f} s)")
+    check(not [t for t in sp if t > land_at + 0.3], "the stream stops once AUTO.LAND has it")
+    alts = sorted({round(t.z, 1) for t in targets})
+    check(alts == [-15.0, -12.0, 0.0], f"holds on the ground, climbs to 12 m, then Up 3 m (altitudes {alts})")
+    yaws = sorted({round(math.degrees(t.yaw)) for t in targets})
+    check(yaws == [-30, 0], f"turn left is a setpoint yaw 30° counter-clockwise (yaws {yaws})")

@@ -1,0 +1,66 @@
+//! What the end-to-end tests share: an expert-replaying policy behind the real plan service,
+//! a long benchmark route, and Zenoh sessions on loopback.
+
+use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
+use dreamfly_cloud::serve::service::{Decision, DecisionPolicy, PlanService, PolicyInput};
+use dreamfly_edge::replay::replay_chunk;
+use dreamfly_proto::transport::ZenohSettings;
+use dreamfly_proto::{Action, Termination};
+use dreamfly_sim::city::{City, CitySpec, Style};
+use dreamfly_sim::dataset::Episode;
+use dreamfly_sim::splits::{self, EnvGroup, SplitSpec};
+use std::path::Path;
+use std::sync::Arc;
+
+/// Test double for the policy: replays the expert, so the flight is long and deterministic.
+pub struct Expert(pub Vec<Action>);
+
+impl DecisionPolicy for Expert {
+    fn model_id(&self) -> String {
+        "test-expert".into()
+    }
+    fn decide_batch(&self, inputs: &[PolicyInput<'_>]) -> Result<Vec<Decision>, String> {
+        Ok(inputs
+            .iter()
+            .map(|i| {
+                let chunk = replay_chunk(&self.0, i.request.step, 4);
+                let termination = if chunk[0] == Action::Stop { Termination::ActionStop } else { Termination::None };
+                Decision { chunk, p_stop: 0.0, threshold: 0.5, termination, litestop_ms: 0.0 }
+            })
+            .collect())
+    }
+}
+
+/// The longest of a few BigCity routes, and its city.
+pub fn route() -> (Arc<City>, Episode) {
+    let spec = SplitSpec {
+        name: "z".into(),
+        routes_per_env: 2,
+        route_seed: 9,
+        envs: vec![EnvGroup { style: Style::BigCity, seeds: vec![4] }],
+    };
+    let ep = splits::generate(&spec, &|| {}).episodes.into_iter().max_by_key(|e| e.actions.len()).unwrap();
+    (Arc::new(City::generate(CitySpec::new(4, Style::BigCity))), ep)
+}
+
+/// The real plan service (router, memory) with the expert as its policy.
+pub fn service(e: &Episode) -> Arc<PlanService> {
+    let router = DualEncoderRouter::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/router")).unwrap();
+    let dim = router.model().cfg.dim;
+    Arc::new(PlanService {
+        router: Arc::new(router),
+        memory: MemoryConfig::default(),
+        policy: Arc::new(Expert(e.actions.clone())),
+        dim,
+        max_steps: 100,
+    })
+}
+
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+pub async fn open(mode: &str, listen: Vec<String>, connect: Vec<String>) -> zenoh::Session {
+    let s = ZenohSettings { mode: mode.into(), listen, connect, ..ZenohSettings::default() };
+    zenoh::open(s.to_config().unwrap()).await.unwrap()
+}
