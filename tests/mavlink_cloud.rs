@@ -1,5 +1,5 @@
-//! The whole loop on a MAVLink vehicle: cloud (plan service over Zenoh) + edge (MAVLink backend)
-//! + the project's ArduCopter-style vehicle fly a benchmark route. The cloud is killed mid-flight:
+//! The whole loop on a MAVLink vehicle: the cloud (plan service over Zenoh), the edge (MAVLink
+//! backend) and the project's ArduCopter-style vehicle fly a benchmark route. The cloud is killed mid-flight:
 //! the edge's hover fallback shows up on the vehicle as BRAKE within deadline + 50 ms, and when a
 //! second cloud comes up the flight goes on, back in GUIDED, to the route's end.
 
