@@ -3,7 +3,9 @@
 //! sessions logging in as cloud, console and edge.
 //! - a session without credentials, or with a wrong password, cannot connect at all;
 //! - only the console's commands reach an edge (the cloud's are dropped at the hub);
-//! - only the cloud may answer plan queries (an edge's queryable is refused at the hub).
+//! - only the cloud may answer plan queries (an edge's queryable is refused at the hub);
+//! - over TLS (certificates made here by the recipe's steps, with rcgen): the roles work, a
+//!   client that does not trust the hub's CA, or speaks plain TCP to it, gets no session.
 
 use std::time::{Duration, Instant};
 use zenoh::Session;
@@ -112,6 +114,73 @@ async fn only_authenticated_sessions_connect_and_roles_are_enforced() {
     assert!(answers.iter().any(|a| a == "from-cloud"), "the cloud did not answer: {answers:?}");
     assert!(!answers.iter().any(|a| a == "from-edge"), "an edge answered a plan query: {answers:?}");
 
+    for s in [edge, console, cloud, hub] {
+        s.close().await.unwrap();
+    }
+}
+
+/// A CA and a hub certificate for localhost / 127.0.0.1 signed by it, as PEM files in `dir`;
+/// returns (ca.pem, hub.pem, hub.key).
+fn make_pki(dir: &std::path::Path, name: &str) -> (String, String, String) {
+    use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, DnType, IsCa, KeyPair};
+    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca_params.distinguished_name.push(DnType::CommonName, format!("{name}-ca"));
+    let ca = CertifiedIssuer::self_signed(ca_params, KeyPair::generate().unwrap()).unwrap();
+    let hub_key = KeyPair::generate().unwrap();
+    let hub = CertificateParams::new(vec!["localhost".to_string(), "127.0.0.1".to_string()])
+        .unwrap()
+        .signed_by(&hub_key, &ca)
+        .unwrap();
+    let write = |file: &str, pem: String| {
+        let path = dir.join(format!("{name}-{file}"));
+        std::fs::write(&path, pem).unwrap();
+        format!("{:?}", path.to_str().unwrap())
+    };
+    (write("ca.pem", ca.pem()), write("hub.pem", hub.pem()), write("hub.key", hub_key.serialize_pem()))
+}
+
+/// A role's client config pointed at the TLS hub, trusting `ca`.
+fn tls_client(who: &str, endpoint: &str, ca: &str) -> zenoh::Config {
+    let mut c = zenoh::Config::from_file(format!("{ROOT}/config/zenoh/{who}-client.json5")).unwrap();
+    c.insert_json5("connect/endpoints", &format!(r#"["{endpoint}"]"#)).unwrap();
+    c.insert_json5("transport/link/tls/root_ca_certificate", ca).unwrap();
+    c
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_secured_hub_over_tls() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ca, cert, key) = make_pki(dir.path(), "fleet");
+    let (other_ca, _, _) = make_pki(dir.path(), "stranger");
+    let port = free_port();
+    let mut hub_cfg = config("hub-secure.json5", port);
+    hub_cfg.insert_json5("listen/endpoints", &format!(r#"["tls/127.0.0.1:{port}"]"#)).unwrap();
+    hub_cfg.insert_json5("transport/link/tls/listen_certificate", &cert).unwrap();
+    hub_cfg.insert_json5("transport/link/tls/listen_private_key", &key).unwrap();
+    let hub = zenoh::open(hub_cfg).await.unwrap();
+    let endpoint = format!("tls/localhost:{port}");
+
+    // Not trusting the hub's CA, or plain TCP to the TLS port: no session.
+    assert!(zenoh::open(tls_client("edge", &endpoint, &other_ca)).await.is_err(), "an untrusted CA connected");
+    let mut plain = tls_client("edge", &format!("tcp/127.0.0.1:{port}"), &ca);
+    plain.insert_json5("transport/link/tls", "{}").unwrap();
+    assert!(zenoh::open(plain).await.is_err(), "plain TCP connected to the TLS hub");
+
+    // Trusting it: authentication and the ACL work as over TCP.
+    let edge = zenoh::open(tls_client("edge", &endpoint, &ca)).await.unwrap();
+    let console = zenoh::open(tls_client("console", &endpoint, &ca)).await.unwrap();
+    let cloud = zenoh::open(tls_client("cloud", &endpoint, &ca)).await.unwrap();
+    let sub = edge.declare_subscriber(COMMAND).await.unwrap();
+    let mut got = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !got.iter().any(|g: &String| g == "tls-console") && Instant::now() < deadline {
+        cloud.put(COMMAND, "tls-cloud").await.unwrap();
+        console.put(COMMAND, "tls-console").await.unwrap();
+        got.extend(gather(&sub, "tls-console", Duration::from_millis(300)).await);
+    }
+    assert!(got.iter().any(|g| g == "tls-console"), "the console's command did not arrive over TLS: {got:?}");
+    assert!(!got.iter().any(|g| g == "tls-cloud"), "a non-console command got through: {got:?}");
     for s in [edge, console, cloud, hub] {
         s.close().await.unwrap();
     }
