@@ -11,7 +11,7 @@ use crate::stats::quantile;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::memory::{CausalMemory, Observation, Router};
-use dreamfly_cloud::policy::features::{OwnedRows, inputs, tokens};
+use dreamfly_cloud::policy::features::{OwnedRows, context_tokens, inputs, slot_ids, tokens};
 use dreamfly_cloud::policy::{DreamFlyPlanner, SamplerConfig};
 use dreamfly_cloud::serve::service::PlanService;
 use dreamfly_proto::{ImageEncoding, ImagePayload, PROTOCOL_VERSION, PlanRequest, Pose};
@@ -35,6 +35,9 @@ pub struct BenchPolicyArgs {
     /// Run all S forwards instead of reusing unchanged logits.
     #[arg(long)]
     every_step: bool,
+    /// Prefix-cached attention: the context's keys/values once, then only the slots per step.
+    #[arg(long)]
+    cached_context: bool,
 }
 
 /// Each step of the episodes as the request a UAV would send (snapshots filled in later).
@@ -69,7 +72,11 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     }
     let router = Arc::new(policy_data::router(&a.router)?);
     let mut planner = DreamFlyPlanner::load(&a.model, router.vocab().clone()).map_err(|e| anyhow!("{e}"))?;
-    planner.sampler = SamplerConfig { reuse_unchanged: !a.every_step, ..planner.sampler };
+    planner.sampler = SamplerConfig {
+        reuse_unchanged: !a.every_step,
+        cached_context: a.cached_context || planner.sampler.cached_context,
+        ..planner.sampler
+    };
     if planner.litestop.is_none() {
         eprintln!("note: {} has no LiteStop head; timing the policy alone", a.model.display());
     }
@@ -117,6 +124,26 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     }
     fwd.sort_by(f64::total_cmp);
     times.sort_by(f64::total_cmp);
+    let cached = planner.sampler.cached_context || !cfg.context_attends_slots;
+    if cached {
+        let (mut context_ms, mut slot_ms) = (Vec::new(), Vec::new());
+        for _ in 0..50 {
+            let t = Instant::now();
+            let ctx = planner.model.encode_context(&inputs(cfg, &[rows.as_rows()], &dev)?)?;
+            let cache = planner.model.encode_prefix(&ctx, &context_tokens(cfg, &[&words], &[0], &dev)?)?;
+            context_ms.push(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            planner.model.forward_slots(&cache, &slot_ids(cfg, &[vec![None; cfg.k]], &dev)?)?;
+            slot_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        context_ms.sort_by(f64::total_cmp);
+        slot_ms.sort_by(f64::total_cmp);
+        println!(
+            "prefix-cached attention: context pass {:.2} ms, slot pass {:.2} ms (medians, batch 1); a \"forward\" below is a slot pass",
+            quantile(&context_ms, 0.5),
+            quantile(&slot_ms, 0.5)
+        );
+    }
     let median = quantile(&times, 0.5);
     println!(
         "one decision at batch 1 (router + memory + {}-step origin sampler + LiteStop), {} decisions:\n  median {:.2} ms  p99 {:.2} ms\n  forwards per decision {:.2} (of {} steps); one full forward {:.2} ms median; decision / forward = {:.2}",

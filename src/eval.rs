@@ -28,10 +28,12 @@ use std::sync::Arc;
 pub enum MethodSpec {
     Random,
     ActionSampling,
-    /// A checkpoint directory; `litestop = false` ignores its LiteStop head.
+    /// A checkpoint directory; `litestop = false` ignores its LiteStop head,
+    /// `cached_context` samples with the prefix-cached attention variant.
     Policy {
         dir: PathBuf,
         litestop: bool,
+        cached_context: bool,
     },
 }
 
@@ -42,12 +44,20 @@ impl std::str::FromStr for MethodSpec {
             "random" => Ok(MethodSpec::Random),
             "action-sampling" => Ok(MethodSpec::ActionSampling),
             _ => {
-                let (dir, flag) = s.split_once(':').map_or((s, None), |(d, f)| (d, Some(f)));
-                match flag {
-                    None => Ok(MethodSpec::Policy { dir: dir.into(), litestop: true }),
-                    Some("no-litestop") => Ok(MethodSpec::Policy { dir: dir.into(), litestop: false }),
-                    Some(f) => Err(format!("unknown method flag {f:?} in {s:?} (expected DIR or DIR:no-litestop)")),
+                let (dir, flags) = s.split_once(':').unwrap_or((s, ""));
+                let (mut litestop, mut cached_context) = (true, false);
+                for f in flags.split(',').filter(|f| !f.is_empty()) {
+                    match f {
+                        "no-litestop" => litestop = false,
+                        "cached-context" => cached_context = true,
+                        _ => {
+                            return Err(format!(
+                                "unknown method flag {f:?} in {s:?} (expected DIR[:no-litestop][,cached-context])"
+                            ));
+                        }
+                    }
                 }
+                Ok(MethodSpec::Policy { dir: dir.into(), litestop, cached_context })
             }
         }
     }
@@ -55,8 +65,8 @@ impl std::str::FromStr for MethodSpec {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// NAME=SPEC, repeatable; SPEC is `random`, `action-sampling`, a checkpoint DIR or
-    /// DIR:no-litestop.
+    /// NAME=SPEC, repeatable; SPEC is `random`, `action-sampling`, a checkpoint DIR, or DIR
+    /// with flags: DIR:no-litestop, DIR:cached-context, DIR:no-litestop,cached-context.
     #[arg(long = "method", required = true)]
     methods: Vec<String>,
     #[arg(long, default_value = "data")]
@@ -93,12 +103,13 @@ fn build_policy(spec: &MethodSpec, router: &DualEncoderRouter, train: &[Episode]
         MethodSpec::ActionSampling => {
             Arc::new(SamplingBaseline::action_sampling(1, 0, train.iter().flat_map(|e| e.actions.iter())))
         }
-        MethodSpec::Policy { dir, litestop } => {
+        MethodSpec::Policy { dir, litestop, cached_context } => {
             let mut p = DreamFlyPlanner::load(dir, router.vocab().clone())
                 .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?;
             if !litestop {
                 p.litestop = None;
             }
+            p.sampler.cached_context |= *cached_context;
             Arc::new(p)
         }
     })

@@ -9,6 +9,13 @@
 //! so the adapter starts as the identity. Backbone: a bidirectional pre-LN transformer over
 //! [Z̃; BOS words ASSIST action slots], then full-vocabulary logits read at the shifted
 //! positions q_h.
+//!
+//! The prefix-cached variant ([`DreamFlyPolicy::encode_prefix`], [`DreamFlyPolicy::forward_slots`]):
+//! when the context (image tokens, instruction, [ASSIST]) does not attend to the action slots,
+//! its keys and values in every layer are the same for all denoising steps of a decision, so
+//! they are computed once and each step runs only the K slots through the layers. That is
+//! exact for a model trained with `context_attends_slots = false`, and an approximation of the
+//! paper's fully bidirectional model otherwise.
 
 use super::tokens::PolicyVocab;
 use candle_core::{D, DType, Device, Module, Result, Tensor};
@@ -42,6 +49,14 @@ pub struct Config {
     /// has one.
     #[serde(default)]
     pub step_buckets: usize,
+    /// true (the paper): every position attends to every other. false: the context never
+    /// attends to the action slots (trained so, the prefix cache is exact for this model).
+    #[serde(default = "yes")]
+    pub context_attends_slots: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 impl Config {
@@ -61,6 +76,7 @@ impl Config {
             k: 4,
             memory: true,
             step_buckets: 101,
+            context_attends_slots: true,
         }
     }
 
@@ -117,13 +133,53 @@ pub struct Inputs {
 
 /// The sequence part after the image tokens, padded: ids (b, L), key mask (b, P + L),
 /// the flat indices b·T + q_h of the K query positions (b·K), and each sample's decision
-/// step (b) with a one-hot of its [ASSIST] position (b, L, 1).
+/// step (b) with a one-hot of its [ASSIST] position (b, L, 1). With `context_attends_slots =
+/// false`, `context_blind` is the additive bias (b, 1, T, T) that keeps context queries off
+/// the slot keys.
 pub struct Tokens {
     pub ids: Tensor,
     pub key_mask: Tensor,
     pub queries: Tensor,
     pub steps: Tensor,
     pub assist: Tensor,
+    pub context_blind: Option<Tensor>,
+}
+
+/// The context part alone, for the prefix cache: ids (b, Lc) of [BOS] words [ASSIST], key
+/// mask (b, P + Lc), decision steps (b), the [ASSIST] one-hot (b, Lc, 1), the flat index
+/// b·Tc + [ASSIST] (b), and each sample's slot positions (b, K).
+pub struct ContextTokens {
+    pub ids: Tensor,
+    pub key_mask: Tensor,
+    pub steps: Tensor,
+    pub assist: Tensor,
+    pub assist_index: Tensor,
+    pub slot_positions: Tensor,
+}
+
+/// What a decision keeps from its context pass: per layer the context's keys and values
+/// (b, Tc, d), the context key bias (b, 1, 1, Tc), [ASSIST]'s last hidden state (b, 1, d)
+/// (it predicts slot 0) and the slots' positions (b, K).
+pub struct PrefixCache {
+    keys: Vec<Tensor>,
+    values: Vec<Tensor>,
+    bias: Tensor,
+    assist: Tensor,
+    slot_positions: Tensor,
+}
+
+impl PrefixCache {
+    /// The cache of the batch rows `idx` (u32), in that order.
+    pub fn select(&self, idx: &Tensor) -> Result<PrefixCache> {
+        let pick = |ts: &[Tensor]| ts.iter().map(|t| t.index_select(idx, 0)).collect::<Result<Vec<_>>>();
+        Ok(PrefixCache {
+            keys: pick(&self.keys)?,
+            values: pick(&self.values)?,
+            bias: self.bias.index_select(idx, 0)?,
+            assist: self.assist.index_select(idx, 0)?,
+            slot_positions: self.slot_positions.index_select(idx, 0)?,
+        })
+    }
 }
 
 fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, heads: usize) -> Result<Tensor> {
@@ -167,14 +223,31 @@ impl Block {
         })
     }
 
-    fn forward(&self, x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    fn qkv(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let d = x.dim(D::Minus1)?;
         let qkv = self.qkv.forward(&self.ln1.forward(x)?)?;
-        let (q, k, v) = (qkv.narrow(2, 0, d)?, qkv.narrow(2, d, d)?, qkv.narrow(2, 2 * d, d)?);
-        let x = (x + self.out.forward(&attention(&q, &k, &v, bias, self.heads)?)?)?;
+        Ok((qkv.narrow(2, 0, d)?, qkv.narrow(2, d, d)?, qkv.narrow(2, 2 * d, d)?))
+    }
+
+    /// The block's output for queries `q` of `x` over keys/values `k`, `v`.
+    fn attend(&self, x: &Tensor, q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let x = (x + self.out.forward(&attention(q, k, v, bias, self.heads)?)?)?;
         // SiLU, not GELU: on this CPU GELU costs more than the block's matmuls.
         let h = self.down.forward(&self.up.forward(&self.ln2.forward(&x)?)?.silu()?)?;
         x + h
+    }
+
+    /// x: (b, T, d) → (output, its keys, its values).
+    fn forward(&self, x: &Tensor, bias: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let (q, k, v) = self.qkv(x)?;
+        Ok((self.attend(x, &q, &k, &v, bias)?, k, v))
+    }
+
+    /// The slots x: (b, K, d) over the cached context keys/values and their own.
+    fn forward_cached(&self, x: &Tensor, k_ctx: &Tensor, v_ctx: &Tensor, bias: &Tensor) -> Result<Tensor> {
+        let (q, k, v) = self.qkv(x)?;
+        let (k, v) = (Tensor::cat(&[k_ctx, &k], 1)?, Tensor::cat(&[v_ctx, &v], 1)?);
+        self.attend(x, &q, &k, &v, bias)
     }
 }
 
@@ -276,29 +349,75 @@ impl DreamFlyPolicy {
         }
     }
 
-    /// Full-vocabulary logits at the K query positions: (b, K, |V|).
-    pub fn forward(&self, context: &Tensor, t: &Tokens) -> Result<Tensor> {
-        let (b, p, d) = context.dims3()?;
-        let l = t.ids.dim(1)?;
-        let total = p + l;
+    /// Token embeddings (b, L, d), with the decision step's embedding added at [ASSIST].
+    fn embed_words(&self, ids: &Tensor, steps: &Tensor, assist: &Tensor) -> Result<Tensor> {
+        let words = self.tokens.forward(ids)?;
+        match &self.steps {
+            Some(table) => words + assist.broadcast_mul(&table.forward(steps)?.unsqueeze(1)?)?,
+            None => Ok(words),
+        }
+    }
+
+    /// Context and tokens concatenated, with position embeddings: (b, T, d).
+    fn sequence(&self, context: &Tensor, words: &Tensor) -> Result<Tensor> {
+        let total = context.dim(1)? + words.dim(1)?;
         if total > self.cfg.max_len() {
             candle_core::bail!("sequence of {total} positions exceeds max_len {}", self.cfg.max_len());
         }
-        let mut words = self.tokens.forward(&t.ids)?; // (b, L, d)
-        if let Some(steps) = &self.steps {
-            let s = steps.forward(&t.steps)?.unsqueeze(1)?; // (b, 1, d)
-            words = (words + t.assist.broadcast_mul(&s)?)?;
-        }
-        let x = Tensor::cat(&[context, &words], 1)?; // (b, T, d)
         let pos = self.positions.forward(&Tensor::arange(0u32, total as u32, context.device())?)?; // (T, d)
-        let mut x = x.broadcast_add(&pos)?;
-        let bias = key_bias(&t.key_mask)?;
+        Tensor::cat(&[context, words], 1)?.broadcast_add(&pos)
+    }
+
+    /// Full-vocabulary logits at the K query positions: (b, K, |V|).
+    pub fn forward(&self, context: &Tensor, t: &Tokens) -> Result<Tensor> {
+        let (b, _, d) = context.dims3()?;
+        let words = self.embed_words(&t.ids, &t.steps, &t.assist)?; // (b, L, d)
+        let mut x = self.sequence(context, &words)?;
+        let total = x.dim(1)?;
+        let bias = match &t.context_blind {
+            Some(blind) => key_bias(&t.key_mask)?.broadcast_add(blind)?,
+            None => key_bias(&t.key_mask)?,
+        };
         for blk in &self.blocks {
-            x = blk.forward(&x, &bias)?;
+            x = blk.forward(&x, &bias)?.0;
         }
         let picked = x.reshape((b * total, d))?.index_select(&t.queries, 0)?; // (b·K, d)
         let logits = self.lm_head.forward(&self.ln_f.forward(&picked)?)?;
         logits.reshape((b, self.cfg.k, self.cfg.vocab().len()))
+    }
+
+    /// The context pass of the prefix-cached variant: once per decision.
+    pub fn encode_prefix(&self, context: &Tensor, t: &ContextTokens) -> Result<PrefixCache> {
+        let (b, _, d) = context.dims3()?;
+        let words = self.embed_words(&t.ids, &t.steps, &t.assist)?; // (b, Lc, d)
+        let mut x = self.sequence(context, &words)?; // (b, Tc, d)
+        let total = x.dim(1)?;
+        let bias = key_bias(&t.key_mask)?;
+        let (mut keys, mut values) = (Vec::new(), Vec::new());
+        for blk in &self.blocks {
+            let (out, k, v) = blk.forward(&x, &bias)?;
+            keys.push(k.contiguous()?);
+            values.push(v.contiguous()?);
+            x = out;
+        }
+        let assist = x.reshape((b * total, d))?.index_select(&t.assist_index, 0)?.unsqueeze(1)?; // (b, 1, d)
+        Ok(PrefixCache { keys, values, bias, assist, slot_positions: t.slot_positions.clone() })
+    }
+
+    /// One denoising step of the prefix-cached variant: slot ids (b, K) → logits (b, K, |V|).
+    pub fn forward_slots(&self, cache: &PrefixCache, slot_ids: &Tensor) -> Result<Tensor> {
+        let (b, k) = slot_ids.dims2()?;
+        let mut x = (self.tokens.forward(slot_ids)? + self.positions.forward(&cache.slot_positions)?)?; // (b, K, d)
+        // Slots see every valid context key and each other.
+        let open = Tensor::zeros((b, 1, 1, k), cache.bias.dtype(), cache.bias.device())?;
+        let bias = Tensor::cat(&[&cache.bias, &open], 3)?;
+        for (blk, (kc, vc)) in self.blocks.iter().zip(cache.keys.iter().zip(&cache.values)) {
+            x = blk.forward_cached(&x, kc, vc, &bias)?;
+        }
+        // Shifted: [ASSIST] predicts slot 0, slot h − 1 predicts slot h.
+        let picked =
+            if k == 1 { cache.assist.clone() } else { Tensor::cat(&[&cache.assist, &x.narrow(1, 0, k - 1)?], 1)? }; // (b, K, d)
+        self.lm_head.forward(&self.ln_f.forward(&picked)?)
     }
 }
 
@@ -380,6 +499,57 @@ mod tests {
         let without = no_mem.encode_context(&x).unwrap();
         let diff = (with - without).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert_eq!(diff, 0.0);
+    }
+
+    #[test]
+    fn the_prefix_cache_equals_the_full_pass_of_a_context_blind_model() {
+        use crate::policy::features::{context_tokens, slot_ids, tokens};
+        let cfg = Config { context_attends_slots: false, k: 3, layers: 2, ..tiny() };
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let model = DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &cfg).unwrap();
+        // The zero-initialised adapter would hide memory bugs; give it weights.
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.starts_with("memory.w") {
+                var.set(&Tensor::rand(-0.3f32, 0.3, var.shape(), &dev).unwrap()).unwrap();
+            }
+        }
+        let x = Inputs {
+            pixels: Tensor::rand(-0.5f32, 0.5, (2, 3, 8, 8), &dev).unwrap(),
+            cells: Tensor::rand(0f32, 1.0, (2, 4, 5), &dev).unwrap(),
+            slots: Tensor::rand(0f32, 1.0, (2, 3, 10), &dev).unwrap(),
+            slot_valid: Tensor::new(&[[1f32, 0., 1.], [0., 1., 0.]], &dev).unwrap(),
+        };
+        let ctx = model.encode_context(&x).unwrap();
+        // Different instruction lengths (padding) and a partly resolved chunk.
+        let words: [&[u32]; 2] = [&[4, 5, 6, 7, 8], &[9, 4]];
+        let steps = [3, 0];
+        let state = vec![
+            vec![None, Some(dreamfly_proto::Action::TurnLeft), None],
+            vec![Some(dreamfly_proto::Action::Up), None, None],
+        ];
+        let full = model.forward(&ctx, &tokens(&cfg, &words, &steps, &state, &dev).unwrap()).unwrap();
+        let cache = model.encode_prefix(&ctx, &context_tokens(&cfg, &words, &steps, &dev).unwrap()).unwrap();
+        let cached = model.forward_slots(&cache, &slot_ids(&cfg, &state, &dev).unwrap()).unwrap();
+        let diff = (&full - &cached).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-4, "prefix cache vs full pass: {diff}");
+        // Row selection (the sampler re-runs only changed rows) picks the same logits.
+        let one = cache.select(&Tensor::new(&[1u32], &dev).unwrap()).unwrap();
+        let row = model.forward_slots(&one, &slot_ids(&cfg, &state[1..], &dev).unwrap()).unwrap();
+        let diff = (row - cached.narrow(0, 1, 1).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(diff < 1e-5, "{diff}");
+        // The paper's bidirectional model is a different function of the same weights.
+        let paper = DreamFlyPolicy { cfg: Config { context_attends_slots: true, ..cfg.clone() }, ..model };
+        let bidirectional = paper.forward(&ctx, &tokens(&paper.cfg, &words, &steps, &state, &dev).unwrap()).unwrap();
+        let diff = (bidirectional - &full).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff > 1e-4, "the blind mask changed nothing");
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! shared forwards, LiteStop on H^(0), termination = LiteStop ∨ â⁰ = Stop.
 
 use super::checkpoint::{CheckpointError, load_litestop, load_policy};
-use super::features::{OwnedRows, Rows, inputs, tokens};
+use super::features::{OwnedRows, Rows, context_tokens, inputs, slot_ids, tokens};
 use super::litestop::{LiteStop, sigmoid};
 use super::model::DreamFlyPolicy;
 use super::sampler::{ActionLogits, SamplerConfig, sample};
@@ -94,19 +94,11 @@ impl DreamFlyPlanner {
         let ctx = self.model.encode_context(&inputs(cfg, rows, &dev)?)?;
         let range = cfg.vocab().action_range();
         let all = rows.len();
-        let sampled = sample(&self.sampler, cfg.k, rngs, |which, states| -> candle_core::Result<ActionLogits> {
-            let (ctx, w, st): (Tensor, Vec<&[u32]>, Vec<usize>) = if which.len() == all {
-                (ctx.clone(), words.to_vec(), steps.to_vec())
-            } else {
-                let idx = Tensor::from_vec(which.iter().map(|&i| i as u32).collect::<Vec<u32>>(), which.len(), &dev)?;
-                (
-                    ctx.index_select(&idx, 0)?,
-                    which.iter().map(|&i| words[i]).collect(),
-                    which.iter().map(|&i| steps[i]).collect(),
-                )
-            };
-            let logits = self.model.forward(&ctx, &tokens(cfg, &w, &st, states, &dev)?)?; // (rows, K, |V|)
-            // Suppressing every logit outside χ(A) before sampling = sampling from this slice.
+        let subset = |which: &[usize]| {
+            Tensor::from_vec(which.iter().map(|&i| i as u32).collect::<Vec<u32>>(), which.len(), &dev)
+        };
+        // Suppressing every logit outside χ(A) before sampling = sampling from this slice.
+        let action_slice = |logits: Tensor| -> candle_core::Result<ActionLogits> {
             let acts = logits.narrow(2, range.start, Action::COUNT)?.to_vec3::<f32>()?;
             Ok(acts
                 .into_iter()
@@ -114,7 +106,32 @@ impl DreamFlyPlanner {
                     slots.into_iter().map(|v| std::array::from_fn(|a| v.get(a).copied().unwrap_or(f32::MIN))).collect()
                 })
                 .collect())
-        })?;
+        };
+        let sampled = if self.sampler.cached_context || !cfg.context_attends_slots {
+            let cache = self.model.encode_prefix(&ctx, &context_tokens(cfg, words, steps, &dev)?)?;
+            sample(&self.sampler, cfg.k, rngs, |which, states| -> candle_core::Result<ActionLogits> {
+                let ids = slot_ids(cfg, states, &dev)?;
+                let logits = if which.len() == all {
+                    self.model.forward_slots(&cache, &ids)?
+                } else {
+                    self.model.forward_slots(&cache.select(&subset(which)?)?, &ids)?
+                };
+                action_slice(logits)
+            })?
+        } else {
+            sample(&self.sampler, cfg.k, rngs, |which, states| -> candle_core::Result<ActionLogits> {
+                let (ctx, w, st): (Tensor, Vec<&[u32]>, Vec<usize>) = if which.len() == all {
+                    (ctx.clone(), words.to_vec(), steps.to_vec())
+                } else {
+                    (
+                        ctx.index_select(&subset(which)?, 0)?,
+                        which.iter().map(|&i| words[i]).collect(),
+                        which.iter().map(|&i| steps[i]).collect(),
+                    )
+                };
+                action_slice(self.model.forward(&ctx, &tokens(cfg, &w, &st, states, &dev)?)?) // (rows, K, |V|)
+            })?
+        };
         self.forwards.fetch_add(sampled.forwards as u64, Ordering::Relaxed);
         self.decisions.fetch_add(rows.len() as u64, Ordering::Relaxed);
         self.calls.fetch_add(1, Ordering::Relaxed);
