@@ -41,6 +41,12 @@ pub struct BenchFleetArgs {
     router: PathBuf,
     #[arg(long, default_value_t = 7470)]
     port: u16,
+    /// Sample with prefix-cached attention.
+    #[arg(long)]
+    cached_context: bool,
+    /// Only this batching mode (`on` or `off`); both when absent.
+    #[arg(long)]
+    batching: Option<String>,
 }
 
 #[derive(Default)]
@@ -54,10 +60,16 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
         bail!("--uavs needs positive fleet sizes and --seconds a positive window");
     }
     let router = Arc::new(policy_data::router(&a.router)?);
-    let planner = Arc::new(
-        DreamFlyPlanner::load(&a.model, router.vocab().clone())
-            .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?,
-    );
+    let mut planner = DreamFlyPlanner::load(&a.model, router.vocab().clone())
+        .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?;
+    planner.sampler.cached_context |= a.cached_context;
+    let planner = Arc::new(planner);
+    let modes: Vec<bool> = match a.batching.as_deref() {
+        None => vec![false, true],
+        Some("on") => vec![true],
+        Some("off") => vec![false],
+        Some(other) => bail!("--batching {other:?}: expected on or off"),
+    };
     let dim = router.model().cfg.dim;
     let spec = SplitSpec {
         name: "fleet".into(),
@@ -73,7 +85,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
     );
     println!("|---:|---|---:|---:|---:|---:|---:|---:|");
     for &n in &a.uavs {
-        for batching in [false, true] {
+        for &batching in &modes {
             let service = Arc::new(PlanService {
                 router: router.clone(),
                 memory: policy_data::memory_config()?,

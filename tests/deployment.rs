@@ -1,9 +1,11 @@
-//! The secured deployment as separate processes, over two bridged sites: `dreamfly router` with
+//! The secured deployment as separate processes, over two bridged sites: a router with
 //! config/zenoh/hub-secure.json5 (usrpwd + ACL) at site A, a second with site-b.json5 connected
 //! to it as user `hub`; `dreamfly cloud` at site A logging in as `cloud`; one `dreamfly edge` at
 //! each site logging in as `edge`, each flying its route to the end (site B's plans cross the
 //! bridge); an edge without credentials cannot join; the cloud's Prometheus endpoint counts
-//! the answers.
+//! the answers. The routers are `dreamfly router` processes, and in the second test real
+//! `zenohd` processes (Eclipse Zenoh's router binary, `cargo install zenohd --version 1.10.2
+//! --locked`; `.ci/run` installs it) given by `DREAMFLY_ZENOHD`.
 
 use std::io::{Read, Write};
 use std::path::Path;
@@ -29,13 +31,17 @@ impl Drop for Process {
 }
 
 fn spawn(args: &[&str]) -> Process {
-    let child = Command::new(env!("CARGO_BIN_EXE_dreamfly"))
+    spawn_program(env!("CARGO_BIN_EXE_dreamfly"), args)
+}
+
+fn spawn_program(program: &str, args: &[&str]) -> Process {
+    let child = Command::new(program)
         .args(args)
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
-        .expect("start dreamfly");
+        .unwrap_or_else(|e| panic!("start {program}: {e}"));
     Process(child)
 }
 
@@ -77,26 +83,50 @@ fn scrape(port: u16) -> String {
     body
 }
 
+/// Which program routes: `dreamfly router` or a zenohd binary (same config files).
+enum Router<'a> {
+    Dreamfly,
+    Zenohd(&'a str),
+}
+
+impl Router<'_> {
+    fn start(&self, config: &str, listen: &str, connect: Option<&str>) -> Process {
+        let config = repo(config);
+        match self {
+            Router::Dreamfly => {
+                let mut args = vec!["router", "--config", &config, "--listen", listen];
+                args.extend(connect.iter().flat_map(|c| ["--connect", c]));
+                spawn(&args)
+            }
+            Router::Zenohd(bin) => {
+                let mut args = vec!["-c", &config, "-l", listen];
+                args.extend(connect.iter().flat_map(|c| ["-e", c]));
+                spawn_program(bin, &args)
+            }
+        }
+    }
+}
+
 #[test]
 fn two_bridged_sites_cloud_and_edges_as_processes_with_auth_and_acl() {
+    bridged_sites(Router::Dreamfly);
+}
+
+#[test]
+#[ignore = "needs a zenohd binary: DREAMFLY_ZENOHD=/path/to/zenohd cargo test --test deployment -- --ignored"]
+fn the_same_deployment_on_real_zenohd_routers() {
+    let bin = std::env::var("DREAMFLY_ZENOHD").expect("DREAMFLY_ZENOHD names the zenohd binary");
+    let (ok, version) = output(spawn_program(&bin, &["--version"]), Duration::from_secs(10));
+    assert!(ok && version.contains("1.10"), "zenohd 1.10 (the zenoh this project links): {version}");
+    bridged_sites(Router::Zenohd(&bin));
+}
+
+fn bridged_sites(router: Router) {
     let dir = tempfile::tempdir().unwrap();
     let (port, port_b, metrics) = (free_port(), free_port(), free_port());
-    let _router = spawn(&[
-        "router",
-        "--config",
-        &repo("config/zenoh/hub-secure.json5"),
-        "--listen",
-        &format!("tcp/127.0.0.1:{port}"),
-    ]);
-    let _site_b = spawn(&[
-        "router",
-        "--config",
-        &repo("config/zenoh/site-b.json5"),
-        "--listen",
-        &format!("tcp/127.0.0.1:{port_b}"),
-        "--connect",
-        &format!("tcp/127.0.0.1:{port}"),
-    ]);
+    let (hub, site_b) = (format!("tcp/127.0.0.1:{port}"), format!("tcp/127.0.0.1:{port_b}"));
+    let _router = router.start("config/zenoh/hub-secure.json5", &hub, None);
+    let _site_b = router.start("config/zenoh/site-b.json5", &site_b, Some(&hub));
     let cloud_cfg = dir.path().join("cloud.toml");
     std::fs::write(
         &cloud_cfg,
