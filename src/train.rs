@@ -57,6 +57,10 @@ pub struct PolicyArgs {
     /// Train without the memory adapter (the "w/o memory" ablation).
     #[arg(long)]
     no_memory: bool,
+    /// The context never attends to the action slots, so the prefix cache is exact for the
+    /// model (the fast variant; the paper's model is fully bidirectional).
+    #[arg(long)]
+    context_blind: bool,
     /// Continue from the checkpoint in --out.
     #[arg(long)]
     resume: bool,
@@ -79,6 +83,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
     };
     model.k = a.k;
     model.memory = !a.no_memory;
+    model.context_attends_slots = !a.context_blind;
     if let Some(s) = a.steps {
         tc.steps = s;
     }

@@ -169,6 +169,34 @@ pub struct PrefixCache {
 }
 
 impl PrefixCache {
+    /// One batch cache from caches of any context lengths: shorter ones are padded with
+    /// masked keys, so each row can be encoded at its own length (no padding compute).
+    pub fn stack(caches: &[PrefixCache]) -> Result<PrefixCache> {
+        let longest = caches.iter().map(|c| c.bias.dim(3)).collect::<Result<Vec<_>>>()?.into_iter().max().unwrap_or(0);
+        let pad = |t: &Tensor, dim: usize, value: f64| -> Result<Tensor> {
+            let missing = longest - t.dim(dim)?;
+            if missing == 0 {
+                return Ok(t.clone());
+            }
+            let mut shape = t.dims().to_vec();
+            shape[dim] = missing;
+            let fill = (Tensor::ones(shape, t.dtype(), t.device())? * value)?;
+            Tensor::cat(&[t, &fill], dim)
+        };
+        let layers = caches.first().map_or(0, |c| c.keys.len());
+        let per_layer = |pick: fn(&PrefixCache) -> &Vec<Tensor>, l: usize| -> Result<Tensor> {
+            Tensor::cat(&caches.iter().map(|c| pad(&pick(c)[l], 1, 0.0)).collect::<Result<Vec<_>>>()?, 0)
+        };
+        let cat = |pick: fn(&PrefixCache) -> &Tensor| Tensor::cat(&caches.iter().map(pick).collect::<Vec<_>>(), 0);
+        Ok(PrefixCache {
+            keys: (0..layers).map(|l| per_layer(|c| &c.keys, l)).collect::<Result<_>>()?,
+            values: (0..layers).map(|l| per_layer(|c| &c.values, l)).collect::<Result<_>>()?,
+            bias: Tensor::cat(&caches.iter().map(|c| pad(&c.bias, 3, -1e9)).collect::<Result<Vec<_>>>()?, 0)?,
+            assist: cat(|c| &c.assist)?,
+            slot_positions: cat(|c| &c.slot_positions)?,
+        })
+    }
+
     /// The cache of the batch rows `idx` (u32), in that order.
     pub fn select(&self, idx: &Tensor) -> Result<PrefixCache> {
         let pick = |ts: &[Tensor]| ts.iter().map(|t| t.index_select(idx, 0)).collect::<Result<Vec<_>>>();

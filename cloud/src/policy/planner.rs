@@ -4,12 +4,13 @@
 use super::checkpoint::{CheckpointError, load_litestop, load_policy};
 use super::features::{OwnedRows, Rows, context_tokens, inputs, slot_ids, tokens};
 use super::litestop::{LiteStop, sigmoid};
-use super::model::DreamFlyPolicy;
+use super::model::{DreamFlyPolicy, PrefixCache};
 use super::sampler::{ActionLogits, SamplerConfig, sample};
 use crate::rng::decision_rng;
 use crate::serve::service::{Decision, DecisionPolicy, PolicyInput};
 use crate::text::Vocab;
 use candle_core::{Device, Tensor};
+use rayon::prelude::*;
 use dreamfly_proto::{Action, Termination};
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -108,7 +109,16 @@ impl DreamFlyPlanner {
                 .collect())
         };
         let sampled = if self.sampler.cached_context || !cfg.context_attends_slots {
-            let cache = self.model.encode_prefix(&ctx, &context_tokens(cfg, words, steps, &dev)?)?;
+            // Row by row, at each instruction's own length (padding every row to the longest
+            // would cost more than the batch saves), the rows spread over the cores.
+            let caches = (0..all)
+                .into_par_iter()
+                .map(|i| {
+                    let t = context_tokens(cfg, &words[i..i + 1], &steps[i..i + 1], &dev)?;
+                    self.model.encode_prefix(&ctx.narrow(0, i, 1)?, &t)
+                })
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let cache = PrefixCache::stack(&caches)?;
             sample(&self.sampler, cfg.k, rngs, |which, states| -> candle_core::Result<ActionLogits> {
                 let ids = slot_ids(cfg, states, &dev)?;
                 let logits = if which.len() == all {

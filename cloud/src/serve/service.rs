@@ -266,7 +266,7 @@ impl dreamfly_proto::Planner for LocalPlanner {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::memory::test_router::PixelRouter;
     use crate::serve::baseline::SamplingBaseline;
@@ -291,11 +291,11 @@ mod tests {
         }
     }
 
-    fn service(policy: Arc<dyn DecisionPolicy>) -> PlanService {
+    pub(crate) fn service(policy: Arc<dyn DecisionPolicy>) -> PlanService {
         PlanService { router: Arc::new(PixelRouter), memory: MemoryConfig::default(), policy, dim: 2, max_steps: 3 }
     }
 
-    fn request(step: u32, snapshot: Option<ByteBuf>) -> PlanRequest {
+    pub(crate) fn request(step: u32, snapshot: Option<ByteBuf>) -> PlanRequest {
         let mut px = vec![10u8; 4 * 4 * 3];
         px[5 * 3] = 250;
         PlanRequest {
