@@ -194,12 +194,14 @@ async fn operator_hover_holds_until_resume_and_land_ends_the_episode() {
     assert!(link.telemetry.iter().all(|t| t.goal == Some(e.goal())));
 }
 
-/// A simulated vehicle whose link drops for observations number `drop_from..drop_to`.
+/// A simulated vehicle whose link drops for observations number `drop_from..drop_to`, and for
+/// its first `hover_drops` hovers.
 struct Flaky {
     inner: SimVehicle,
     calls: u32,
     drop_from: u32,
     drop_to: u32,
+    hover_drops: u32,
 }
 
 impl Vehicle for Flaky {
@@ -223,6 +225,10 @@ impl Vehicle for Flaky {
         self.inner.execute(a).await
     }
     async fn hover(&mut self) -> Result<(), dreamfly_edge::vehicle::VehicleError> {
+        if self.hover_drops > 0 {
+            self.hover_drops -= 1;
+            return Err(dreamfly_edge::vehicle::VehicleError::Link("no heartbeat".into()));
+        }
         self.inner.hover().await
     }
     async fn land(&mut self) -> Result<(), dreamfly_edge::vehicle::VehicleError> {
@@ -237,7 +243,7 @@ impl Vehicle for Flaky {
 async fn a_lost_vehicle_link_is_reported_and_waited_out_then_given_up() {
     let (city, e) = route();
     let planner = ReplayPlanner::new(e.actions.clone());
-    let mut v = Flaky { inner: vehicle(&city, &e), calls: 0, drop_from: 3, drop_to: 6 };
+    let mut v = Flaky { inner: vehicle(&city, &e), calls: 0, drop_from: 3, drop_to: 6, hover_drops: 0 };
     let mut tel = Vec::new();
     let r =
         fly(&planner, &mut v, &mission(&e), &FlightConfig::default(), &mut |t: Telemetry| tel.push(t)).await.unwrap();
@@ -247,10 +253,27 @@ async fn a_lost_vehicle_link_is_reported_and_waited_out_then_given_up() {
     assert_eq!(r.requests as usize, e.actions.len(), "no plan requested while the link was down");
     assert!(r.trajectory(e.goal()).metrics().success, "resumed and reached the goal");
 
-    let mut v = Flaky { inner: vehicle(&city, &e), calls: 0, drop_from: 1, drop_to: u32::MAX };
+    let mut v = Flaky { inner: vehicle(&city, &e), calls: 0, drop_from: 1, drop_to: u32::MAX, hover_drops: 0 };
     let cfg = FlightConfig { link_grace_s: 0.4, ..FlightConfig::default() };
     let started = std::time::Instant::now();
     let err = fly(&planner, &mut v, &mission(&e), &cfg, &mut |_: Telemetry| {}).await.unwrap_err();
     assert!(err.to_string().contains("link lost"), "{err}");
     assert!(started.elapsed() < Duration::from_secs(2), "gave up after the grace");
+}
+
+/// The plan is late and the vehicle's link is gone when the edge tries to hover: that is a
+/// lost link (reported, waited out), not the end of the flight.
+#[tokio::test]
+async fn a_hover_that_meets_a_lost_link_is_link_lost_not_a_crash() {
+    let (city, e) = route();
+    let late = Duration::from_millis(300);
+    let planner = ReplayPlanner::new(e.actions.clone()).with_delays(vec![Duration::ZERO, late, Duration::ZERO]);
+    let mut v = Flaky { inner: vehicle(&city, &e), calls: 0, drop_from: 0, drop_to: 0, hover_drops: 1 };
+    let cfg = FlightConfig { deadline_ms: 100, ..FlightConfig::default() };
+    let mut tel = Vec::new();
+    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |t: Telemetry| tel.push(t)).await.unwrap();
+    let lost: Vec<&Telemetry> = tel.iter().filter(|t| t.status == FlightStatus::LinkLost).collect();
+    assert_eq!(lost.len(), 1, "{:?}", tel.iter().map(|t| t.status).collect::<Vec<_>>());
+    assert_eq!(lost[0].step, 1);
+    assert!(r.trajectory(e.goal()).metrics().success, "flew on and reached the goal");
 }
