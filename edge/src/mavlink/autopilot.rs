@@ -13,12 +13,13 @@
 
 use super::Firmware;
 use super::frame::{Ned, body_offset, body_to_ned, from_ned, to_ned, yaw_command};
+use super::streams::{Link, OUR_HEADER, Seen, announce, lock, read, stream_setpoints};
 use crate::vehicle::{Executed, Vehicle, VehicleError};
+use ::mavlink::AsyncMavConnection;
 use ::mavlink::dialects::ardupilotmega::{
-    COMMAND_LONG_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag,
-    MavResult, MavState, MavType, PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA,
+    COMMAND_LONG_DATA, MavCmd, MavFrame, MavLandedState, MavMessage, MavResult, PositionTargetTypemask,
+    SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
-use ::mavlink::{AsyncMavConnection, MavHeader};
 use dreamfly_proto::{Action, ImageEncoding, ImagePayload, Pose};
 use dreamfly_sim::city::City;
 use dreamfly_sim::render::{Camera, render};
@@ -81,33 +82,6 @@ impl Default for AutopilotConfig {
     }
 }
 
-#[derive(Debug, Default)]
-struct Seen {
-    ned: Option<Ned>,
-    custom_mode: u32,
-    armed: bool,
-    autopilot: Option<MavAutopilot>,
-    landed: Option<MavLandedState>,
-    heartbeat: Option<Instant>,
-    target: Option<(u8, u8)>,
-    /// PX4: what the setpoint task streams; `None` streams nothing.
-    setpoint: Option<Ned>,
-    setpoints_sent: u64,
-}
-
-impl Seen {
-    /// The vehicle's ids while its heartbeat is fresh.
-    fn live_target(&self, link_timeout_s: f64) -> Option<(u8, u8)> {
-        let fresh = self.heartbeat.is_some_and(|t| t.elapsed().as_secs_f64() < link_timeout_s);
-        self.target.filter(|_| fresh)
-    }
-}
-
-type Link = ::mavlink::AsyncConnection<MavMessage>;
-
-/// Our identity on the link: a ground station.
-const OUR_HEADER: MavHeader = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
-
 /// PX4 wants setpoints already flowing when OFFBOARD is requested; this many go out first.
 const SETPOINTS_BEFORE_OFFBOARD: u64 = 5;
 
@@ -133,10 +107,6 @@ impl Drop for MavlinkVehicle {
 
 fn link_err(what: impl Into<String>) -> VehicleError {
     VehicleError::Link(what.into())
-}
-
-fn lock(s: &Mutex<Seen>) -> std::sync::MutexGuard<'_, Seen> {
-    s.lock().unwrap_or_else(|p| p.into_inner())
 }
 
 impl MavlinkVehicle {
@@ -510,90 +480,3 @@ pub const POSITION_ONLY: u16 = 3576;
 
 /// PX4's offboard position + yaw mask (ignore velocity, acceleration and yaw rate).
 pub const POSITION_AND_YAW: u16 = 2552;
-
-/// PX4: sends the current setpoint every `period` while there is one and the link is alive.
-async fn stream_setpoints(link: Arc<Link>, seen: Arc<Mutex<Seen>>, period: Duration, link_timeout_s: f64) {
-    let started = Instant::now();
-    let mut tick = tokio::time::interval(period);
-    loop {
-        tick.tick().await;
-        let (setpoint, target) = {
-            let s = lock(&seen);
-            (s.setpoint, s.live_target(link_timeout_s))
-        };
-        let (Some(sp), Some((sys, comp))) = (setpoint, target) else { continue };
-        let msg = MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
-            time_boot_ms: started.elapsed().as_millis() as u32,
-            x: sp.n as f32,
-            y: sp.e as f32,
-            z: sp.d as f32,
-            yaw: sp.yaw as f32,
-            type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_AND_YAW),
-            target_system: sys,
-            target_component: comp,
-            coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
-            ..Default::default()
-        });
-        match link.send(&OUR_HEADER, &msg).await {
-            Ok(_) => lock(&seen).setpoints_sent += 1,
-            Err(e) => tracing::debug!("setpoint not sent: {e}"),
-        }
-    }
-}
-
-async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcast::Sender<(MavCmd, MavResult)>) {
-    loop {
-        let (header, msg) = match link.recv().await {
-            Ok(m) => m,
-            Err(e) => {
-                tracing::debug!("mavlink read: {e}");
-                tokio::time::sleep(Duration::from_millis(10)).await;
-                continue;
-            }
-        };
-        let mut s = lock(&seen);
-        match msg {
-            MavMessage::HEARTBEAT(h) if h.mavtype != MavType::MAV_TYPE_GCS => {
-                s.heartbeat = Some(Instant::now());
-                // System ids are one byte on the wire; the crate widens them.
-                s.target = Some((u8::try_from(header.system_id).unwrap_or(u8::MAX), header.component_id));
-                s.custom_mode = h.custom_mode;
-                s.autopilot = Some(h.autopilot);
-                s.armed = h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-            }
-            MavMessage::LOCAL_POSITION_NED(p) => {
-                let yaw = s.ned.map_or(0.0, |n| n.yaw);
-                s.ned = Some(Ned { n: p.x as f64, e: p.y as f64, d: p.z as f64, yaw });
-            }
-            MavMessage::ATTITUDE(a) => {
-                if let Some(n) = s.ned.as_mut() {
-                    n.yaw = a.yaw as f64;
-                }
-            }
-            MavMessage::EXTENDED_SYS_STATE(x) => s.landed = Some(x.landed_state),
-            MavMessage::COMMAND_ACK(a) => {
-                drop(s);
-                let _ = acks.send((a.command, a.result));
-            }
-            _ => {}
-        }
-    }
-}
-
-async fn announce(link: Arc<Link>) {
-    let beat = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
-        custom_mode: 0,
-        mavtype: MavType::MAV_TYPE_GCS,
-        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
-        base_mode: MavModeFlag::empty(),
-        system_status: MavState::MAV_STATE_ACTIVE,
-        mavlink_version: 3,
-    });
-    let mut tick = tokio::time::interval(Duration::from_secs(1));
-    loop {
-        tick.tick().await;
-        if let Err(e) = link.send(&OUR_HEADER, &beat).await {
-            tracing::debug!("heartbeat not sent: {e}");
-        }
-    }
-}

@@ -2,13 +2,14 @@
 //! a SITL instance or the project's own [`copter_sim`] — with the built-in renderer as its camera.
 //!
 //! [`frame`] is the one place where the world's ENU meets MAVLink's NED; [`autopilot`] is the
-//! `Vehicle` over a MAVLink link; [`copter_sim`] is a MAVLink vehicle with ArduCopter GUIDED
+//! `Vehicle` over a MAVLink link, `streams` its background tasks (reader, heartbeat, setpoints); [`copter_sim`] is a MAVLink vehicle with ArduCopter GUIDED
 //! (or PX4 OFFBOARD) semantics for tests and for `dreamfly sim-vehicle`. The two firmwares
 //! differ in how modes are numbered and how the vehicle is steered; [`Firmware`] says which.
 
 pub mod autopilot;
 pub mod copter_sim;
 pub mod frame;
+mod streams;
 
 use ::mavlink::dialects::ardupilotmega::MavAutopilot;
 use serde::{Deserialize, Serialize};

@@ -1,0 +1,132 @@
+//! The MAVLink backend's background tasks and what they share: a reader keeping the latest
+//! vehicle state ([`Seen`]) and forwarding COMMAND_ACKs, our 1 Hz GCS heartbeat, and PX4's
+//! setpoint stream (which, like every command, stops while the vehicle's heartbeat is stale).
+
+use super::autopilot::POSITION_AND_YAW;
+use super::frame::Ned;
+use ::mavlink::dialects::ardupilotmega::{
+    HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavState,
+    MavType, PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA,
+};
+use ::mavlink::{AsyncMavConnection, MavHeader};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use tokio::sync::broadcast;
+
+#[derive(Debug, Default)]
+pub(super) struct Seen {
+    pub(super) ned: Option<Ned>,
+    pub(super) custom_mode: u32,
+    pub(super) armed: bool,
+    pub(super) autopilot: Option<MavAutopilot>,
+    pub(super) landed: Option<MavLandedState>,
+    pub(super) heartbeat: Option<Instant>,
+    pub(super) target: Option<(u8, u8)>,
+    /// PX4: what the setpoint task streams; `None` streams nothing.
+    pub(super) setpoint: Option<Ned>,
+    pub(super) setpoints_sent: u64,
+}
+
+impl Seen {
+    /// The vehicle's ids while its heartbeat is fresh.
+    pub(super) fn live_target(&self, link_timeout_s: f64) -> Option<(u8, u8)> {
+        let fresh = self.heartbeat.is_some_and(|t| t.elapsed().as_secs_f64() < link_timeout_s);
+        self.target.filter(|_| fresh)
+    }
+}
+
+pub(super) type Link = ::mavlink::AsyncConnection<MavMessage>;
+
+/// Our identity on the link: a ground station.
+pub(super) const OUR_HEADER: MavHeader = MavHeader { system_id: 255, component_id: 190, sequence: 0 };
+
+pub(super) fn lock(s: &Mutex<Seen>) -> std::sync::MutexGuard<'_, Seen> {
+    s.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// PX4: sends the current setpoint every `period` while there is one and the link is alive.
+pub(super) async fn stream_setpoints(link: Arc<Link>, seen: Arc<Mutex<Seen>>, period: Duration, link_timeout_s: f64) {
+    let started = Instant::now();
+    let mut tick = tokio::time::interval(period);
+    loop {
+        tick.tick().await;
+        let (setpoint, target) = {
+            let s = lock(&seen);
+            (s.setpoint, s.live_target(link_timeout_s))
+        };
+        let (Some(sp), Some((sys, comp))) = (setpoint, target) else { continue };
+        let msg = MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
+            time_boot_ms: started.elapsed().as_millis() as u32,
+            x: sp.n as f32,
+            y: sp.e as f32,
+            z: sp.d as f32,
+            yaw: sp.yaw as f32,
+            type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_AND_YAW),
+            target_system: sys,
+            target_component: comp,
+            coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+            ..Default::default()
+        });
+        match link.send(&OUR_HEADER, &msg).await {
+            Ok(_) => lock(&seen).setpoints_sent += 1,
+            Err(e) => tracing::debug!("setpoint not sent: {e}"),
+        }
+    }
+}
+
+pub(super) async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcast::Sender<(MavCmd, MavResult)>) {
+    loop {
+        let (header, msg) = match link.recv().await {
+            Ok(m) => m,
+            Err(e) => {
+                tracing::debug!("mavlink read: {e}");
+                tokio::time::sleep(Duration::from_millis(10)).await;
+                continue;
+            }
+        };
+        let mut s = lock(&seen);
+        match msg {
+            MavMessage::HEARTBEAT(h) if h.mavtype != MavType::MAV_TYPE_GCS => {
+                s.heartbeat = Some(Instant::now());
+                // System ids are one byte on the wire; the crate widens them.
+                s.target = Some((u8::try_from(header.system_id).unwrap_or(u8::MAX), header.component_id));
+                s.custom_mode = h.custom_mode;
+                s.autopilot = Some(h.autopilot);
+                s.armed = h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+            }
+            MavMessage::LOCAL_POSITION_NED(p) => {
+                let yaw = s.ned.map_or(0.0, |n| n.yaw);
+                s.ned = Some(Ned { n: p.x as f64, e: p.y as f64, d: p.z as f64, yaw });
+            }
+            MavMessage::ATTITUDE(a) => {
+                if let Some(n) = s.ned.as_mut() {
+                    n.yaw = a.yaw as f64;
+                }
+            }
+            MavMessage::EXTENDED_SYS_STATE(x) => s.landed = Some(x.landed_state),
+            MavMessage::COMMAND_ACK(a) => {
+                drop(s);
+                let _ = acks.send((a.command, a.result));
+            }
+            _ => {}
+        }
+    }
+}
+
+pub(super) async fn announce(link: Arc<Link>) {
+    let beat = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_GCS,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: MavModeFlag::empty(),
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    });
+    let mut tick = tokio::time::interval(Duration::from_secs(1));
+    loop {
+        tick.tick().await;
+        if let Err(e) = link.send(&OUR_HEADER, &beat).await {
+            tracing::debug!("heartbeat not sent: {e}");
+        }
+    }
+}
