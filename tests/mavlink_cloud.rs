@@ -5,9 +5,7 @@
 
 mod common;
 
-use common::{free_port, open, route, service};
-use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
-use dreamfly_cloud::serve::zenoh_server;
+use common::{free_port, open, replace_cloud_at, route, start_cloud};
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
 use dreamfly_edge::mavlink::autopilot::{AutopilotConfig, MavlinkVehicle};
 use dreamfly_edge::mavlink::copter_sim::{self, Copter, CopterSimConfig};
@@ -68,32 +66,11 @@ async fn cloud_killed_mid_flight_brakes_the_vehicle_and_a_new_cloud_flies_on() {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let hub = open("router", vec![endpoint.clone()], vec![]).await;
     let edge = open("client", vec![], vec![endpoint.clone()]).await;
-    let cloud_a = open("client", vec![], vec![endpoint.clone()]).await;
-    let serving_a = tokio::spawn(zenoh_server::serve(
-        cloud_a.clone(),
-        "f".into(),
-        Batcher::spawn(service(&e), BatchConfig::default()),
-    ));
+    let cloud_a = start_cloud(&endpoint, &e).await;
     tokio::time::sleep(Duration::from_millis(500)).await;
-
     let step = Arc::new(AtomicU32::new(0));
-    let outage = {
-        let (step, endpoint, svc) = (step.clone(), endpoint.clone(), service(&e));
-        tokio::spawn(async move {
-            while step.load(Ordering::SeqCst) < cut_at {
-                tokio::time::sleep(Duration::from_millis(5)).await;
-            }
-            let killed = Instant::now();
-            cloud_a.close().await.unwrap();
-            let _ = serving_a.await;
-            tokio::time::sleep(Duration::from_millis(1500)).await;
-            let cloud_b = open("client", vec![], vec![endpoint]).await;
-            let back = Instant::now();
-            let serving_b =
-                tokio::spawn(zenoh_server::serve(cloud_b, "f".into(), Batcher::spawn(svc, BatchConfig::default())));
-            (killed, back, serving_b)
-        })
-    };
+    let outage =
+        replace_cloud_at(step.clone(), cut_at, cloud_a, Duration::from_millis(1500), endpoint.clone(), e.clone());
 
     let cfg = FlightConfig { deadline_ms: 400, max_misses: 1000, ..FlightConfig::default() };
     let planner = ZenohPlanner { session: edge.clone(), fleet: "f".into() };

@@ -52,6 +52,22 @@ async fn gather(
     got
 }
 
+/// The console's command reaches the edge (retried until the subscription has propagated); the
+/// cloud's, sent before each of them, never does.
+async fn only_the_console_commands(edge: &Session, console: &Session, cloud: &Session) {
+    let sub = edge.declare_subscriber(COMMAND).await.unwrap();
+    let mut got = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !got.iter().any(|g: &String| g == "from-console") && Instant::now() < deadline {
+        cloud.put(COMMAND, "from-cloud").await.unwrap();
+        console.put(COMMAND, "from-console").await.unwrap();
+        got.extend(gather(&sub, "from-console", Duration::from_millis(300)).await);
+    }
+    got.extend(gather(&sub, "never", Duration::from_millis(300)).await);
+    assert!(got.iter().any(|g| g == "from-console"), "the console's command did not arrive: {got:?}");
+    assert!(!got.iter().any(|g| g == "from-cloud"), "a non-console command got through: {got:?}");
+}
+
 async fn replies(session: &Session) -> Vec<String> {
     let rx = session.get(PLAN).timeout(Duration::from_millis(800)).await.unwrap();
     let mut out = Vec::new();
@@ -77,19 +93,7 @@ async fn only_authenticated_sessions_connect_and_roles_are_enforced() {
     assert!(zenoh::open(wrong).await.is_err(), "a wrong password connected");
 
     let (edge, console, cloud) = (login("edge", port).await, login("console", port).await, login("cloud", port).await);
-    let sub = edge.declare_subscriber(COMMAND).await.unwrap();
-    // The console's command arrives (retried until the subscription has propagated); the
-    // cloud's, sent before each of them, never does.
-    let mut got = Vec::new();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while !got.iter().any(|g: &String| g == "from-console") && Instant::now() < deadline {
-        cloud.put(COMMAND, "from-cloud").await.unwrap();
-        console.put(COMMAND, "from-console").await.unwrap();
-        got.extend(gather(&sub, "from-console", Duration::from_millis(300)).await);
-    }
-    got.extend(gather(&sub, "never", Duration::from_millis(300)).await);
-    assert!(got.iter().any(|g| g == "from-console"), "the console's command did not arrive: {got:?}");
-    assert!(!got.iter().any(|g| g == "from-cloud"), "a non-console command got through: {got:?}");
+    only_the_console_commands(&edge, &console, &cloud).await;
 
     // An edge pretending to be the planner is refused; the cloud's queryable answers.
     let _rogue = edge
@@ -171,16 +175,7 @@ async fn the_secured_hub_over_tls() {
     let edge = zenoh::open(tls_client("edge", &endpoint, &ca)).await.unwrap();
     let console = zenoh::open(tls_client("console", &endpoint, &ca)).await.unwrap();
     let cloud = zenoh::open(tls_client("cloud", &endpoint, &ca)).await.unwrap();
-    let sub = edge.declare_subscriber(COMMAND).await.unwrap();
-    let mut got = Vec::new();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while !got.iter().any(|g: &String| g == "tls-console") && Instant::now() < deadline {
-        cloud.put(COMMAND, "tls-cloud").await.unwrap();
-        console.put(COMMAND, "tls-console").await.unwrap();
-        got.extend(gather(&sub, "tls-console", Duration::from_millis(300)).await);
-    }
-    assert!(got.iter().any(|g| g == "tls-console"), "the console's command did not arrive over TLS: {got:?}");
-    assert!(!got.iter().any(|g| g == "tls-cloud"), "a non-console command got through: {got:?}");
+    only_the_console_commands(&edge, &console, &cloud).await;
     for s in [edge, console, cloud, hub] {
         s.close().await.unwrap();
     }

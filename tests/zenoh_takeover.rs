@@ -5,10 +5,8 @@
 
 mod common;
 
-use common::{free_port, open, route, service};
-use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use common::{free_port, open, replace_cloud_at, route, service, start_cloud};
 use dreamfly_cloud::serve::service::LocalPlanner;
-use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
@@ -45,12 +43,7 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
         edges.push(open("client", vec![], vec![endpoint.clone()]).await);
     }
     let edge = edges[0].clone();
-    let cloud_a = open("client", vec![], vec![endpoint.clone()]).await;
-    let serving_a = tokio::spawn(zenoh_server::serve(
-        cloud_a.clone(),
-        "f".into(),
-        Batcher::spawn(service(&e), BatchConfig::default()),
-    ));
+    let cloud_a = start_cloud(&endpoint, &e).await;
     tokio::time::sleep(Duration::from_millis(500)).await;
 
     // The instance is visible by its liveliness token.
@@ -80,21 +73,7 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
 
     // Kill cloud A once the first UAV is past step 8; cloud B connects a little later.
     let steps = Arc::new(AtomicU32::new(0));
-    let watcher = {
-        let steps = steps.clone();
-        let endpoint = endpoint.clone();
-        let svc = service(&e);
-        tokio::spawn(async move {
-            while steps.load(Ordering::SeqCst) < 8 {
-                tokio::time::sleep(Duration::from_millis(5)).await;
-            }
-            cloud_a.close().await.unwrap();
-            let _ = serving_a.await;
-            tokio::time::sleep(Duration::from_millis(600)).await;
-            let cloud_b = open("client", vec![], vec![endpoint]).await;
-            zenoh_server::serve(cloud_b, "f".into(), Batcher::spawn(svc, BatchConfig::default())).await
-        })
-    };
+    let watcher = replace_cloud_at(steps.clone(), 8, cloud_a, Duration::from_millis(600), endpoint.clone(), e.clone());
     let flights = UAVS.iter().zip(&edges).enumerate().map(|(i, (uav, session))| {
         let planner = ZenohPlanner { session: session.clone(), fleet: "f".into() };
         let (city, e, cfg, steps) = (city.clone(), e.clone(), cfg.clone(), steps.clone());
@@ -113,7 +92,8 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
         }
     });
     let flown = futures_util::future::join_all(flights).await;
-    watcher.abort();
+    let (_, _, serving_b) = watcher.await.unwrap();
+    serving_b.abort();
 
     for (uav, (report, tel)) in UAVS.iter().zip(flown) {
         assert!(!report.fallbacks.is_empty(), "{uav} hovered while no cloud was up");

@@ -2,7 +2,9 @@
 //! a long benchmark route, and Zenoh sessions on loopback.
 
 use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
+use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::service::{Decision, DecisionPolicy, PlanService, PolicyInput};
+use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::replay::replay_chunk;
 use dreamfly_proto::transport::ZenohSettings;
 use dreamfly_proto::{Action, Termination};
@@ -11,6 +13,8 @@ use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::splits::{self, EnvGroup, SplitSpec};
 use std::path::Path;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
 
 /// Test double for the policy: replays the expert, so the flight is long and deterministic.
 pub struct Expert(pub Vec<Action>);
@@ -63,4 +67,38 @@ pub fn free_port() -> u16 {
 pub async fn open(mode: &str, listen: Vec<String>, connect: Vec<String>) -> zenoh::Session {
     let s = ZenohSettings { mode: mode.into(), listen, connect, ..ZenohSettings::default() };
     zenoh::open(s.to_config().unwrap()).await.unwrap()
+}
+
+pub type Serving = tokio::task::JoinHandle<Result<(), zenoh_server::ServeError>>;
+
+/// A cloud: a client session on `endpoint` serving `e`'s expert on fleet "f", until aborted.
+pub async fn start_cloud(endpoint: &str, e: &Episode) -> (zenoh::Session, Serving) {
+    let session = open("client", vec![], vec![endpoint.to_string()]).await;
+    let batcher = Batcher::spawn(service(e), BatchConfig::default());
+    let serving = tokio::spawn(zenoh_server::serve(session.clone(), "f".into(), batcher));
+    (session, serving)
+}
+
+/// Once `step` reaches `at`, closes `cloud` (session and serving task), waits `gap` and starts
+/// a replacement on `endpoint`. Yields when the first was closed, when the second came up, and
+/// the second's serving task.
+pub fn replace_cloud_at(
+    step: Arc<AtomicU32>,
+    at: u32,
+    cloud: (zenoh::Session, Serving),
+    gap: Duration,
+    endpoint: String,
+    e: Episode,
+) -> tokio::task::JoinHandle<(Instant, Instant, Serving)> {
+    tokio::spawn(async move {
+        while step.load(Ordering::SeqCst) < at {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        let killed = Instant::now();
+        cloud.0.close().await.unwrap();
+        let _ = cloud.1.await;
+        tokio::time::sleep(gap).await;
+        let (_, serving) = start_cloud(&endpoint, &e).await;
+        (killed, Instant::now(), serving)
+    })
 }
