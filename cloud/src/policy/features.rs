@@ -192,9 +192,7 @@ pub fn context_tokens(cfg: &Config, words: &[&[u32]], steps: &[usize], device: &
 /// The slots' current tokens (b, K): an action's token, or [MASK].
 pub fn slot_ids(cfg: &Config, slots: &[Vec<Option<Action>>], device: &Device) -> Result<Tensor> {
     let vocab = &cfg.vocab();
-    let ids: Vec<u32> = slots
-        .iter()
-        .flat_map(|s| (0..cfg.k).map(move |h| s.get(h).copied().flatten().map_or(vocab.mask(), |a| vocab.action(a))))
-        .collect();
+    let ids: Vec<u32> =
+        slots.iter().flat_map(|s| (0..cfg.k).map(move |h| vocab.slot(s.get(h).copied().flatten()))).collect();
     Tensor::from_vec(ids, (slots.len(), cfg.k), device)
 }

@@ -492,6 +492,11 @@ mod tests {
     use super::*;
     use candle_nn::VarMap;
 
+    /// The largest absolute difference between two tensors of one shape.
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
+    }
+
     fn tiny() -> Config {
         Config {
             max_text: 16,
@@ -525,7 +530,7 @@ mod tests {
         let with = model.encode_context(&x).unwrap();
         let no_mem = DreamFlyPolicy { adapter: None, ..model };
         let without = no_mem.encode_context(&x).unwrap();
-        let diff = (with - without).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let diff = max_diff(&with, &without);
         assert_eq!(diff, 0.0);
     }
 
@@ -559,24 +564,28 @@ mod tests {
         let full = model.forward(&ctx, &tokens(&cfg, &words, &steps, &state, &dev).unwrap()).unwrap();
         let cache = model.encode_prefix(&ctx, &context_tokens(&cfg, &words, &steps, &dev).unwrap()).unwrap();
         let cached = model.forward_slots(&cache, &slot_ids(&cfg, &state, &dev).unwrap()).unwrap();
-        let diff = (&full - &cached).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let diff = max_diff(&full, &cached);
         assert!(diff < 1e-4, "prefix cache vs full pass: {diff}");
         // Row selection (the sampler re-runs only changed rows) picks the same logits.
         let one = cache.select(&Tensor::new(&[1u32], &dev).unwrap()).unwrap();
         let row = model.forward_slots(&one, &slot_ids(&cfg, &state[1..], &dev).unwrap()).unwrap();
-        let diff = (row - cached.narrow(0, 1, 1).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let diff = max_diff(&row, &cached.narrow(0, 1, 1).unwrap());
         assert!(diff < 1e-5, "{diff}");
+        // Each row encoded alone at its own length, then stacked: the same logits.
+        let alone: Vec<PrefixCache> = (0..2)
+            .map(|i| {
+                let t = context_tokens(&cfg, &words[i..i + 1], &steps[i..i + 1], &dev).unwrap();
+                model.encode_prefix(&ctx.narrow(0, i, 1).unwrap(), &t).unwrap()
+            })
+            .collect();
+        let stacked = PrefixCache::stack(&alone).unwrap();
+        let per_row = model.forward_slots(&stacked, &slot_ids(&cfg, &state, &dev).unwrap()).unwrap();
+        let diff = max_diff(&per_row, &cached);
+        assert!(diff < 1e-4, "stacked per-row caches: {diff}");
         // The paper's bidirectional model is a different function of the same weights.
         let paper = DreamFlyPolicy { cfg: Config { context_attends_slots: true, ..cfg.clone() }, ..model };
         let bidirectional = paper.forward(&ctx, &tokens(&paper.cfg, &words, &steps, &state, &dev).unwrap()).unwrap();
-        let diff = (bidirectional - &full).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let diff = max_diff(&bidirectional, &full);
         assert!(diff > 1e-4, "the blind mask changed nothing");
     }
 

@@ -11,7 +11,6 @@ use crate::serve::service::{Decision, DecisionPolicy, PolicyInput};
 use crate::text::Vocab;
 use candle_core::{Device, Tensor};
 use dreamfly_proto::{Action, Termination};
-use rayon::prelude::*;
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
@@ -109,10 +108,9 @@ impl DreamFlyPlanner {
                 .collect())
         };
         let sampled = if self.sampler.cached_context || !cfg.context_attends_slots {
-            // Row by row, at each instruction's own length (padding every row to the longest
-            // would cost more than the batch saves), the rows spread over the cores.
+            // Row by row, at each instruction's own length: padding every row to the longest
+            // would cost more than the batch saves.
             let caches = (0..all)
-                .into_par_iter()
                 .map(|i| {
                     let t = context_tokens(cfg, &words[i..i + 1], &steps[i..i + 1], &dev)?;
                     self.model.encode_prefix(&ctx.narrow(0, i, 1)?, &t)

@@ -50,6 +50,11 @@ impl PolicyVocab {
             .and_then(|i| Action::from_id(i as i64).ok())
     }
 
+    /// An action slot's token: the action's, or [MASK] while unresolved.
+    pub fn slot(&self, a: Option<Action>) -> u32 {
+        a.map_or(self.mask(), |a| self.action(a))
+    }
+
     pub fn mask(&self) -> u32 {
         (self.words + Action::COUNT) as u32
     }
@@ -106,7 +111,7 @@ impl Layout {
         t.push(vocab.bos());
         t.extend_from_slice(words);
         t.push(vocab.assist());
-        t.extend(slots.iter().map(|s| s.map_or(vocab.mask(), |a| vocab.action(a))));
+        t.extend(slots.iter().map(|&s| vocab.slot(s)));
         t
     }
 }
