@@ -9,6 +9,7 @@ use dreamfly_cloud::memory::DualEncoderRouter;
 use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::policy::checkpoint::{load_policy, write_json};
 use dreamfly_cloud::policy::train::{LiteStopTrainConfig, train_litestop};
+use dreamfly_cloud::seq2seq::Seq2SeqPlanner;
 use dreamfly_cloud::serve::baseline::SamplingBaseline;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
@@ -28,8 +29,9 @@ use std::sync::Arc;
 pub enum MethodSpec {
     Random,
     ActionSampling,
-    /// A checkpoint directory; `litestop = false` ignores its LiteStop head,
-    /// `cached_context` samples with the prefix-cached attention variant.
+    /// A checkpoint directory (DreamFly, or Seq2Seq if it holds `seq2seq.json`);
+    /// `litestop = false` ignores a DreamFly LiteStop head, `cached_context` samples with
+    /// the prefix-cached attention variant.
     Policy {
         dir: PathBuf,
         litestop: bool,
@@ -65,7 +67,8 @@ impl std::str::FromStr for MethodSpec {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// NAME=SPEC, repeatable; SPEC is `random`, `action-sampling`, a checkpoint DIR, or DIR
+    /// NAME=SPEC, repeatable; SPEC is `random`, `action-sampling`, a checkpoint DIR (DreamFly
+    /// or Seq2Seq), or a DreamFly DIR
     /// with flags: DIR:no-litestop, DIR:cached-context, DIR:no-litestop,cached-context.
     #[arg(long = "method", required = true)]
     methods: Vec<String>,
@@ -103,6 +106,10 @@ fn build_policy(spec: &MethodSpec, router: &DualEncoderRouter, train: &[Episode]
         MethodSpec::ActionSampling => {
             Arc::new(SamplingBaseline::action_sampling(1, 0, train.iter().flat_map(|e| e.actions.iter())))
         }
+        MethodSpec::Policy { dir, .. } if Seq2SeqPlanner::is_checkpoint(dir) => Arc::new(
+            Seq2SeqPlanner::load(dir, router.vocab().clone())
+                .map_err(|e| anyhow!("{e} (train it with `dreamfly train seq2seq`)"))?,
+        ),
         MethodSpec::Policy { dir, litestop, cached_context } => {
             let mut p = DreamFlyPlanner::load(dir, router.vocab().clone())
                 .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?;

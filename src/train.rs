@@ -6,6 +6,8 @@ use clap::{Args, Subcommand, ValueEnum};
 use dreamfly_cloud::memory::router_train::{self, TrainConfig};
 use dreamfly_cloud::policy::Config;
 use dreamfly_cloud::policy::train::{PolicyTrainConfig, tiny_model, train_policy};
+use dreamfly_cloud::seq2seq::Seq2SeqConfig;
+use dreamfly_cloud::seq2seq::train::{Seq2SeqTrainConfig, train_seq2seq};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -17,6 +19,22 @@ pub enum TrainCommand {
     Policy(PolicyArgs),
     /// LiteStop on the frozen policy, then η on the calibration split.
     Litestop(crate::eval::LiteStopArgs),
+    /// The Seq2Seq baseline (GRUs over the instruction and the executed actions).
+    Seq2seq(Seq2SeqArgs),
+}
+
+#[derive(Args)]
+pub struct Seq2SeqArgs {
+    #[arg(long, value_enum, default_value_t = Preset::Default)]
+    preset: Preset,
+    #[arg(long)]
+    steps: Option<usize>,
+    #[arg(long, default_value = "data")]
+    data: PathBuf,
+    #[arg(long, default_value = "models/router")]
+    router: PathBuf,
+    #[arg(long, default_value = "models/seq2seq")]
+    out: PathBuf,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -61,6 +79,12 @@ pub struct PolicyArgs {
     /// model (the fast variant; the paper's model is fully bidirectional).
     #[arg(long)]
     context_blind: bool,
+    /// Executed actions read after the instruction (0 = none, as in the paper).
+    #[arg(long, default_value_t = 48)]
+    history: usize,
+    /// Read the history only through the block, without the last action's embedding at [ASSIST].
+    #[arg(long)]
+    no_last_action: bool,
     /// Continue from the checkpoint in --out.
     #[arg(long)]
     resume: bool,
@@ -71,7 +95,45 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
         TrainCommand::Router(a) => router(a),
         TrainCommand::Policy(a) => policy(a),
         TrainCommand::Litestop(a) => crate::eval::litestop(a),
+        TrainCommand::Seq2seq(a) => seq2seq(a),
     }
+}
+
+fn seq2seq(a: Seq2SeqArgs) -> Result<()> {
+    let router = crate::policy_data::router(&a.router)?;
+    let words = router.vocab().len();
+    let (cfg, mut tc) = match a.preset {
+        Preset::Default => (Seq2SeqConfig::default_for_vocab(words), Seq2SeqTrainConfig::default_preset()),
+        Preset::Tiny => (Seq2SeqConfig::tiny(words), Seq2SeqTrainConfig::tiny_preset()),
+    };
+    if let Some(s) = a.steps {
+        tc.steps = s;
+    }
+    // The same decision steps as the policy's (frames, router cells, memory rows cached once).
+    let sizes = match a.preset {
+        Preset::Default => Config::default_for_vocab(words),
+        Preset::Tiny => tiny_model(words),
+    };
+    let cache = crate::policy_data::step_cache(&a.data, "train", &a.router, &sizes)?;
+    let bar = progress::bar(tc.steps as u64, "seq2seq");
+    let mut ema = None::<f32>;
+    let meta = train_seq2seq(&cache, &cfg, &tc, router.vocab().fingerprint(), &a.out, &mut |p| {
+        let e = ema.map_or(p.loss, |e| 0.98 * e + 0.02 * p.loss);
+        ema = Some(e);
+        bar.set_position(p.step as u64);
+        bar.set_message(format!("CE {e:.3} {:.0}/s", p.samples_per_s));
+    })
+    .map_err(|e| anyhow!("training seq2seq: {e}"))?;
+    bar.finish();
+    crate::plots::loss_curve(&meta.losses, "cross-entropy", &a.out.join("seq2seq_loss.png"))?;
+    println!(
+        "seq2seq trained to step {} in {:.0} s -> {}\nfinal cross-entropy {:.4}",
+        meta.step,
+        meta.seconds,
+        a.out.display(),
+        meta.losses.last().map_or(f32::NAN, |l| l.1)
+    );
+    Ok(())
 }
 
 fn policy(a: PolicyArgs) -> Result<()> {
@@ -84,6 +146,8 @@ fn policy(a: PolicyArgs) -> Result<()> {
     model.k = a.k;
     model.memory = !a.no_memory;
     model.context_attends_slots = !a.context_blind;
+    model.history = a.history;
+    model.last_action_at_assist = a.history > 0 && !a.no_last_action;
     if let Some(s) = a.steps {
         tc.steps = s;
     }

@@ -166,6 +166,12 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     );
     let t = text(&o);
     assert!(o.status.success() && t.contains("η 0.50") && t.contains("η 0.80") && t.contains("chose η"), "{t}");
+    let o = dreamfly(&["train", "seq2seq", "--preset", "tiny", "--router", &router, "--out", "s"], dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("seq2seq trained to step 10"), "{t}");
+    for f in ["seq2seq.safetensors", "seq2seq.json", "seq2seq_loss.png"] {
+        assert!(dir.path().join("s").join(f).exists(), "{f}");
+    }
     let o = dreamfly(
         &[
             "eval",
@@ -179,6 +185,8 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
             "tiny=p",
             "--method",
             "tiny-nols=p:no-litestop",
+            "--method",
+            "seq2seq=s",
             "--figures",
             "fig",
         ],
@@ -187,6 +195,7 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(t.contains("| random | calibration | 6 |") && t.contains("| tiny-nols | calibration |"), "{t}");
+    assert!(t.contains("| seq2seq | calibration | 6 |"), "{t}");
     assert!(dir.path().join("fig/sr_by_distance_calibration.png").exists());
     assert!(dir.path().join("fig/baselines_by_start_calibration.png").exists());
     // A bad method spec is a clear error.

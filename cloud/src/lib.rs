@@ -1,11 +1,12 @@
 //! DreamFly cloud: the planner side of the system.
 //!
 //! [`memory`] is the causally aligned memory, [`policy`] the diffusion policy with its
-//! sampler and LiteStop, [`serve`] answers plan requests, [`text`] is the shared tokenizer
+//! sampler and LiteStop, [`seq2seq`] the recurrent baseline, [`serve`] answers plan requests, [`text`] is the shared tokenizer
 //! and [`rng`] the per-decision seeding.
 
 pub mod memory;
 pub mod policy;
 pub mod rng;
+pub mod seq2seq;
 pub mod serve;
 pub mod text;

@@ -1,7 +1,8 @@
 //! Causality and bookkeeping invariants of the memory operator, over random observation
 //! sequences (synthetic router outputs, so no checkpoint is needed).
 
-use dreamfly_cloud::memory::causal::{CausalMemory, MemoryConfig, Observation, SlotTensor};
+use dreamfly_cloud::memory::causal::{CausalMemory, EXECUTED_KEPT, MemoryConfig, Observation, SlotTensor};
+use dreamfly_proto::Action;
 use dreamfly_cloud::memory::router::{RouterOutput, propose_regions};
 use proptest::prelude::*;
 
@@ -38,14 +39,30 @@ fn obs(r: &RouterOutput) -> Observation<'_> {
     Observation { routed: r, rgb: &RGB, width: 8, height: 8 }
 }
 
+/// The action "executed" after decision t in these runs.
+fn action_at(t: usize) -> Action {
+    Action::ALL[(t * 7 + 3) % Action::COUNT]
+}
+
+/// Decision t, then its action recorded, as the plan service does.
+fn step(mem: CausalMemory, t: usize, r: &RouterOutput) -> (SlotTensor, CausalMemory) {
+    let before = mem.view().tensor();
+    let (seen, mut next) = mem.decide(&obs(r), |view| {
+        let executed: Vec<Action> = (t.saturating_sub(EXECUTED_KEPT)..t).map(action_at).collect();
+        assert_eq!(view.executed(), &executed[..], "decision {t} reads the actions before it, and only those");
+        view.tensor()
+    });
+    assert_eq!(seen, before, "the decision reads M_<t exactly as it was before O_t");
+    next.record_executed(action_at(t));
+    (seen, next)
+}
+
 /// Runs a sequence; returns the tensor each decision read and the final memory.
 fn run(seq: &[RouterOutput]) -> (Vec<SlotTensor>, CausalMemory) {
     let mut mem = CausalMemory::new(MemoryConfig::default(), DIM);
     let mut read = Vec::new();
-    for r in seq {
-        let before = mem.view().tensor();
-        let (seen, next) = mem.decide(&obs(r), |view| view.tensor());
-        assert_eq!(seen, before, "the decision reads M_<t exactly as it was before O_t");
+    for (t, r) in seq.iter().enumerate() {
+        let (seen, next) = step(mem, t, r);
         read.push(seen);
         mem = next;
     }
@@ -108,8 +125,8 @@ proptest! {
         let (_, whole) = run(&seq);
         let (_, first) = run(&seq[..cut]);
         let mut second = CausalMemory::restore(&first.snapshot(), &MemoryConfig::default(), DIM).unwrap();
-        for r in &seq[cut..] {
-            second = second.decide(&obs(r), |_| ()).1;
+        for (t, r) in seq.iter().enumerate().skip(cut) {
+            second = step(second, t, r).1;
         }
         prop_assert_eq!(second.snapshot(), whole.snapshot());
     }
@@ -125,4 +142,23 @@ fn bad_snapshots_are_errors() {
     let mut other = MemoryConfig::default();
     other.slots.capacity = 8;
     assert!(CausalMemory::restore(&snap, &other, DIM).is_err());
+    // A step whose action was never recorded, or recorded twice, does not restore.
+    let r = routed(&(vec![0; GRID * GRID], vec![0.0; GRID * GRID * DIM], vec![0.5; GRID * GRID]));
+    let mut m = m.decide(&obs(&r), |_| ()).1;
+    let err = CausalMemory::restore(&m.snapshot(), &MemoryConfig::default(), DIM).unwrap_err();
+    assert_eq!(err.to_string(), "memory snapshot at step 1 records 0 executed actions, expected 1");
+    m.record_executed(Action::Up);
+    m.record_executed(Action::Up);
+    assert!(CausalMemory::restore(&m.snapshot(), &MemoryConfig::default(), DIM).is_err());
+}
+
+/// The record keeps the latest EXECUTED_KEPT actions, and a long episode still restores.
+#[test]
+fn the_record_is_bounded() {
+    let r = routed(&(vec![1; GRID * GRID], vec![0.1; GRID * GRID * DIM], vec![0.2; GRID * GRID]));
+    let seq = vec![r; EXECUTED_KEPT + 9];
+    let (_, m) = run(&seq);
+    let back = CausalMemory::restore(&m.snapshot(), &MemoryConfig::default(), DIM).unwrap();
+    let want: Vec<Action> = (9..EXECUTED_KEPT + 9).map(action_at).collect();
+    assert_eq!(back.view().executed(), &want[..]);
 }

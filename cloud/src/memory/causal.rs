@@ -21,7 +21,7 @@ use super::candidates::{self, Candidate, CandidateConfig};
 use super::router::RouterOutput;
 use super::slots::{CROP, Slot, SlotBank, SlotConfig, Write, WriteOutcome};
 use super::tracks::{TrackConfig, Tracker};
-use dreamfly_proto::SlotSummary;
+use dreamfly_proto::{Action, SlotSummary};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -78,7 +78,13 @@ pub struct MemoryState {
     pub tracker: Tracker,
     /// Writes made by each observation so far (for the write-limit invariant and the console).
     pub writes_last_step: usize,
+    /// The actions executed at steps max(0, t − EXECUTED_KEPT) … t − 1, oldest first: as causal
+    /// as the slots (the action of step t is recorded only after O_t is written).
+    pub executed: Vec<Action>,
 }
+
+/// How many of the latest executed actions a memory keeps (a policy reads at most this many).
+pub const EXECUTED_KEPT: usize = 64;
 
 /// The policy-facing memory M_<t: per slot r = [e_anc; e_pro; ρ; log(1+δ)] and validity μ.
 #[derive(Debug, Clone, PartialEq)]
@@ -102,6 +108,11 @@ pub struct MemoryView<'a> {
 impl<'a> MemoryView<'a> {
     pub fn step(&self) -> u32 {
         self.state.step
+    }
+
+    /// The executed actions before t, oldest first (at most [`EXECUTED_KEPT`]).
+    pub fn executed(&self) -> &'a [Action] {
+        &self.state.executed
     }
 
     pub fn slots(&self) -> impl Iterator<Item = (usize, &'a Slot)> {
@@ -181,9 +192,12 @@ pub enum SnapshotError {
     Format { got: u32 },
     #[error("memory snapshot was made with a different memory config or feature size")]
     ConfigMismatch,
+    #[error("memory snapshot at step {step} records {got} executed actions, expected {expected}")]
+    Executed { step: u32, got: usize, expected: usize },
 }
 
-pub const SNAPSHOT_FORMAT: u32 = 1;
+/// 2: the executed actions joined the state.
+pub const SNAPSHOT_FORMAT: u32 = 2;
 
 #[derive(Serialize, Deserialize)]
 struct Snapshot {
@@ -191,6 +205,11 @@ struct Snapshot {
     config: MemoryConfig,
     dim: usize,
     state: MemoryState,
+}
+
+/// At step t the record holds the actions of steps before t, up to [`EXECUTED_KEPT`].
+fn expected_executed(step: u32) -> usize {
+    (step as usize).min(EXECUTED_KEPT)
 }
 
 /// A `CROP`×`CROP` nearest-neighbour crop of a normalised box.
@@ -220,6 +239,7 @@ impl CausalMemory {
             bank: SlotBank::new(cfg.slots.capacity),
             tracker: Tracker::default(),
             writes_last_step: 0,
+            executed: Vec::new(),
         };
         CausalMemory { state, cfg, dim }
     }
@@ -261,6 +281,18 @@ impl CausalMemory {
             decision(&views)
         };
         (d, memories.into_iter().zip(observations).map(|(m, o)| m.write(o)).collect())
+    }
+
+    /// Records the action decided at step t − 1, once O_{t−1} is written, so the snapshot the
+    /// edge returns with step t carries it. Once per decision: a snapshot whose record does
+    /// not match its step is refused on restore. (An edge that could not execute the action
+    /// returns the snapshot before this one, and the step is planned again.)
+    pub fn record_executed(&mut self, action: Action) {
+        let e = &mut self.state.executed;
+        e.push(action);
+        if e.len() > EXECUTED_KEPT {
+            e.remove(0);
+        }
     }
 
     fn write(mut self, obs: &Observation<'_>) -> CausalMemory {
@@ -348,6 +380,10 @@ impl CausalMemory {
                 .all(|slot| slot.anchor.len() == dim && slot.prototype.as_ref().is_none_or(|(p, _)| p.len() == dim));
         if &s.config != cfg || s.dim != dim || !shapes_ok {
             return Err(SnapshotError::ConfigMismatch);
+        }
+        let expected = expected_executed(s.state.step);
+        if s.state.executed.len() != expected {
+            return Err(SnapshotError::Executed { step: s.state.step, got: s.state.executed.len(), expected });
         }
         Ok(CausalMemory { state: s.state, cfg: s.config, dim })
     }

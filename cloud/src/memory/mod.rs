@@ -18,5 +18,5 @@ pub mod slots;
 pub(crate) mod test_router;
 pub mod tracks;
 
-pub use causal::{CausalMemory, MemoryConfig, MemoryView, Observation, SlotTensor};
+pub use causal::{CausalMemory, EXECUTED_KEPT, MemoryConfig, MemoryView, Observation, SlotTensor};
 pub use router::{DualEncoderRouter, EncodedInstruction, Router, RouterError, RouterOutput};

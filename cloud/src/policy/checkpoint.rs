@@ -52,7 +52,7 @@ pub enum CheckpointError {
     VocabMismatch { file: PathBuf, trained: u64, given: u64 },
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(file: &Path) -> Result<T, CheckpointError> {
+pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(file: &Path) -> Result<T, CheckpointError> {
     let text = std::fs::read_to_string(file)
         .map_err(|e| CheckpointError::File { file: file.to_path_buf(), reason: e.to_string() })?;
     serde_json::from_str(&text)
@@ -66,7 +66,7 @@ pub fn write_json<T: Serialize>(file: &Path, value: &T) -> Result<(), Checkpoint
 }
 
 /// Weights for `build` from a safetensors file, with a missing tensor or a wrong shape named.
-fn load_weights<T>(
+pub(crate) fn load_weights<T>(
     file: &Path,
     build: impl FnOnce(VarBuilder) -> candle_core::Result<T>,
 ) -> Result<T, CheckpointError> {

@@ -5,6 +5,7 @@
 
 use super::model::{Config, ContextTokens, Inputs, Tokens, downsample_rgb, pixel_tensor};
 use super::tokens::{Layout, pad_rows};
+use crate::text::PAD;
 use crate::memory::{RouterOutput, SlotTensor};
 use candle_core::{Device, Result, Tensor};
 use dreamfly_proto::Action;
@@ -57,14 +58,9 @@ impl OwnedRows {
                 cfg.slot_width()
             ));
         }
-        let mut cells = Vec::with_capacity(cfg.image_tokens() * (cfg.router_dim + 1));
-        for c in 0..routed.grid * routed.grid {
-            cells.extend_from_slice(routed.cell_feature(c));
-            cells.push(routed.relevance[c]);
-        }
         Ok(OwnedRows {
             pixels: downsample_rgb(rgb, width, height, cfg.image_size)?,
-            cells,
+            cells: cell_rows(routed),
             slots: memory.rows.clone(),
             valid: memory.valid.clone(),
         })
@@ -73,6 +69,16 @@ impl OwnedRows {
     pub fn as_rows(&self) -> Rows<'_> {
         Rows { pixels: &self.pixels, cells: &self.cells, slots: &self.slots, valid: &self.valid }
     }
+}
+
+/// The router's output as P rows of (cell feature, relevance).
+pub fn cell_rows(routed: &RouterOutput) -> Vec<f32> {
+    let mut cells = Vec::with_capacity(routed.grid * routed.grid * (routed.dim + 1));
+    for c in 0..routed.grid * routed.grid {
+        cells.extend_from_slice(routed.cell_feature(c));
+        cells.push(routed.relevance[c]);
+    }
+    cells
 }
 
 pub fn inputs(cfg: &Config, batch: &[Rows<'_>], device: &Device) -> Result<Inputs> {
@@ -90,20 +96,64 @@ pub fn inputs(cfg: &Config, batch: &[Rows<'_>], device: &Device) -> Result<Input
     })
 }
 
-/// Each sample's layout and token row (context and current slots).
+/// The text the policy reads at step t: the instruction's words, then a block of
+/// `cfg.history` tokens holding the latest actions executed before t as their χ tokens (oldest
+/// first, right-aligned so the last one is just before [ASSIST], [PAD] where there was none
+/// yet). With `slot_anchored_positions` the block's position ids never change.
+pub fn context_words(cfg: &Config, words: &[u32], executed: &[Action]) -> std::result::Result<Vec<u32>, String> {
+    if words.len() > cfg.max_text {
+        return Err(format!("instruction of {} tokens is longer than max_text {}", words.len(), cfg.max_text));
+    }
+    let vocab = cfg.vocab();
+    let recent = &executed[executed.len().saturating_sub(cfg.history)..];
+    let none = std::iter::repeat_n(PAD, cfg.history - recent.len());
+    Ok(words.iter().copied().chain(none).chain(recent.iter().map(|&a| vocab.action(a))).collect())
+}
+
+/// Each sample's layout and token row (context and current slots); `words` from [`context_words`].
 fn layouts(cfg: &Config, words: &[&[u32]], slots: &[Vec<Option<Action>>]) -> Result<(Vec<Layout>, Vec<Vec<u32>>)> {
     let vocab = cfg.vocab();
     let mut rows = Vec::with_capacity(words.len());
     let mut layouts = Vec::with_capacity(words.len());
     for (w, s) in words.iter().zip(slots) {
-        if w.len() > cfg.max_text {
-            candle_core::bail!("instruction of {} tokens is longer than max_text {}", w.len(), cfg.max_text);
+        if w.len() > cfg.max_text + cfg.history {
+            candle_core::bail!(
+                "context of {} tokens is longer than max_text {} + history {}",
+                w.len(),
+                cfg.max_text,
+                cfg.history
+            );
         }
         let l = Layout { image_tokens: cfg.image_tokens(), text_tokens: w.len(), k: cfg.k };
         rows.push(l.tokens(&vocab, w, s));
         layouts.push(l);
     }
     Ok((layouts, rows))
+}
+
+/// The position id of sequence index `i` of a sample laid out as `l`: the index itself, or
+/// with `slot_anchored_positions` the token part counted back from [ASSIST], which then always
+/// has id P + 1 + max_text + history.
+fn position_of(cfg: &Config, l: &Layout, i: usize) -> u32 {
+    if !cfg.slot_anchored_positions || i < l.image_tokens {
+        return i as u32;
+    }
+    (i + cfg.max_text + cfg.history - l.text_tokens) as u32
+}
+
+/// Position ids (b, P + width) of the padded rows; batch padding gets 0 (masked as a key,
+/// never read as a query).
+fn position_ids(cfg: &Config, layouts: &[Layout], rows: &[Vec<u32>], width: usize, device: &Device) -> Result<Tensor> {
+    let total = cfg.image_tokens() + width;
+    let ids: Vec<u32> = layouts
+        .iter()
+        .zip(rows)
+        .flat_map(|(l, r)| {
+            let valid = l.image_tokens + r.len();
+            (0..total).map(move |i| if i < valid { position_of(cfg, l, i) } else { 0 })
+        })
+        .collect();
+    Tensor::from_vec(ids, (layouts.len(), total), device)
 }
 
 /// Decision steps, capped to the last step bucket, and the [ASSIST] one-hot (b, width, 1).
@@ -164,6 +214,7 @@ pub fn tokens(
         steps,
         assist,
         context_blind,
+        positions: position_ids(cfg, &layouts, &rows, width, device)?,
     })
 }
 
@@ -178,7 +229,7 @@ pub fn context_tokens(cfg: &Config, words: &[&[u32]], steps: &[usize], device: &
     let (steps, assist) = steps_and_assist(cfg, &layouts, steps, width, device)?;
     let assist_index: Vec<u32> = layouts.iter().enumerate().map(|(i, l)| (i * total + l.assist()) as u32).collect();
     let slot_positions: Vec<u32> =
-        layouts.iter().flat_map(|l| (0..cfg.k).map(move |h| (l.assist() + 1 + h) as u32)).collect();
+        layouts.iter().flat_map(|l| (0..cfg.k).map(move |h| position_of(cfg, l, l.assist() + 1 + h))).collect();
     Ok(ContextTokens {
         ids: Tensor::from_vec(ids, (b, width), device)?,
         key_mask: Tensor::from_vec(mask, (b, total), device)?,
@@ -186,6 +237,7 @@ pub fn context_tokens(cfg: &Config, words: &[&[u32]], steps: &[usize], device: &
         assist,
         assist_index: Tensor::from_vec(assist_index, b, device)?,
         slot_positions: Tensor::from_vec(slot_positions, (b, cfg.k), device)?,
+        positions: position_ids(cfg, &layouts, &rows, width, device)?,
     })
 }
 
@@ -195,4 +247,52 @@ pub fn slot_ids(cfg: &Config, slots: &[Vec<Option<Action>>], device: &Device) ->
     let ids: Vec<u32> =
         slots.iter().flat_map(|s| (0..cfg.k).map(move |h| vocab.slot(s.get(h).copied().flatten()))).collect();
     Tensor::from_vec(ids, (slots.len(), cfg.k), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_context_is_the_words_then_the_latest_actions() {
+        let cfg = Config { history: 2, max_text: 3, ..Config::default_for_vocab(20) };
+        let v = cfg.vocab();
+        assert_eq!(context_words(&cfg, &[4, 5], &[]).unwrap(), vec![4, 5, PAD, PAD]);
+        assert_eq!(context_words(&cfg, &[4, 5], &[Action::Up]).unwrap(), vec![4, 5, PAD, v.action(Action::Up)]);
+        let acted = [Action::TurnLeft, Action::Forward9, Action::Up];
+        assert_eq!(
+            context_words(&cfg, &[4, 5], &acted).unwrap(),
+            vec![4, 5, v.action(Action::Forward9), v.action(Action::Up)]
+        );
+        let none = Config { history: 0, ..cfg.clone() };
+        assert_eq!(context_words(&none, &[4, 5], &acted).unwrap(), vec![4, 5]);
+        let err = context_words(&cfg, &[4, 5, 6, 7], &acted).unwrap_err();
+        assert_eq!(err, "instruction of 4 tokens is longer than max_text 3");
+        // The longest instruction plus a full history fits the positions.
+        let full = context_words(&cfg, &[4, 5, 6], &acted).unwrap();
+        let (_, rows) = layouts(&cfg, &[&full], &[vec![None; cfg.k]]).unwrap();
+        assert!(cfg.image_tokens() + rows[0].len() <= cfg.max_len());
+    }
+
+    #[test]
+    fn anchored_positions_keep_assist_slots_and_history_in_place() {
+        let cfg = Config { history: 2, max_text: 6, k: 2, slot_anchored_positions: true, ..Config::default_for_vocab(20) };
+        let p = cfg.image_tokens();
+        let short = context_words(&cfg, &[4, 5], &[Action::Up]).unwrap();
+        let long = context_words(&cfg, &[4, 5, 6, 7, 8], &[Action::Up]).unwrap();
+        let t = tokens(&cfg, &[&short, &long], &[1, 1], &[vec![None; 2], vec![None; 2]], &Device::Cpu).unwrap();
+        let ids = t.positions.to_vec2::<u32>().unwrap();
+        let assist = (p + 1 + cfg.max_text + cfg.history) as u32;
+        for (row, n) in ids.iter().zip([2usize, 5]) {
+            assert_eq!(&row[..p], &(0..p as u32).collect::<Vec<_>>()[..], "image tokens in order");
+            let a = p + 1 + n + cfg.history; // [ASSIST]'s index in this row
+            assert_eq!(row[a], assist);
+            assert_eq!((row[a - 1], row[a + 1], row[a + 2]), (assist - 1, assist + 1, assist + 2), "history, slots");
+            assert_eq!(row[p], assist - (1 + n + cfg.history) as u32, "[BOS]");
+        }
+        assert_eq!(ids[0][p + 1 + 2 + 2 + 1 + 2..], [0, 0, 0], "the short row's padding");
+        assert!(ids.iter().flatten().all(|&i| (i as usize) < cfg.max_len()));
+        let c = context_tokens(&cfg, &[&short, &long], &[1, 1], &Device::Cpu).unwrap();
+        assert_eq!(c.slot_positions.to_vec2::<u32>().unwrap(), vec![vec![assist + 1, assist + 2]; 2]);
+    }
 }

@@ -18,6 +18,7 @@
 //! paper's fully bidirectional model otherwise.
 
 use super::tokens::PolicyVocab;
+use crate::memory::EXECUTED_KEPT;
 use candle_core::{D, DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, LayerNorm, Linear, VarBuilder, embedding, layer_norm, linear, linear_no_bias};
 use serde::{Deserialize, Serialize};
@@ -53,6 +54,19 @@ pub struct Config {
     /// attends to the action slots (trained so, the prefix cache is exact for this model).
     #[serde(default = "yes")]
     pub context_attends_slots: bool,
+    /// How many of the latest executed actions follow the instruction as χ tokens (0 = none,
+    /// as in the paper; see docs/policy.md for why the shipped model reads them).
+    #[serde(default)]
+    pub history: usize,
+    /// Also add the last executed action's token embedding at [ASSIST], as the step is: a
+    /// direct path for what attention over the history block was slow to find (docs/policy.md).
+    #[serde(default)]
+    pub last_action_at_assist: bool,
+    /// Position ids counted back from [ASSIST] for the token part, so [ASSIST], the action
+    /// slots and the history block just before [ASSIST] always have the same ids whatever the
+    /// instruction's length (false: ids in sequence order, the paper's layout read literally).
+    #[serde(default)]
+    pub slot_anchored_positions: bool,
 }
 
 fn yes() -> bool {
@@ -77,6 +91,9 @@ impl Config {
             memory: true,
             step_buckets: 101,
             context_attends_slots: true,
+            history: 48,
+            last_action_at_assist: true,
+            slot_anchored_positions: true,
         }
     }
 
@@ -94,7 +111,7 @@ impl Config {
     }
 
     pub fn max_len(&self) -> usize {
-        self.image_tokens() + self.max_text + 2 + self.k
+        self.image_tokens() + self.max_text + self.history + 2 + self.k
     }
 
     pub fn validate(&self) -> std::result::Result<(), String> {
@@ -112,6 +129,12 @@ impl Config {
         }
         if self.layers == 0 || self.ffn == 0 || self.max_text == 0 || self.slots == 0 || self.router_dim == 0 {
             return Err("layers, ffn, max_text, slots and router_dim must be positive".into());
+        }
+        if self.last_action_at_assist && self.history == 0 {
+            return Err("last_action_at_assist needs a history (history ≥ 1)".into());
+        }
+        if self.history > EXECUTED_KEPT {
+            return Err(format!("history {} is longer than the {EXECUTED_KEPT} actions a memory keeps", self.history));
         }
         if self.word_vocab < 2 {
             return Err("word_vocab must hold at least [PAD] and [UNK]".into());
@@ -143,6 +166,8 @@ pub struct Tokens {
     pub steps: Tensor,
     pub assist: Tensor,
     pub context_blind: Option<Tensor>,
+    /// Position ids (b, P + L).
+    pub positions: Tensor,
 }
 
 /// The context part alone, for the prefix cache: ids (b, Lc) of [BOS] words [ASSIST], key
@@ -155,6 +180,8 @@ pub struct ContextTokens {
     pub assist: Tensor,
     pub assist_index: Tensor,
     pub slot_positions: Tensor,
+    /// Position ids (b, P + Lc).
+    pub positions: Tensor,
 }
 
 /// What a decision keeps from its context pass: per layer the context's keys and values
@@ -377,30 +404,38 @@ impl DreamFlyPolicy {
         }
     }
 
-    /// Token embeddings (b, L, d), with the decision step's embedding added at [ASSIST].
+    /// Token embeddings (b, L, d), with the decision step's embedding (and the last action's)
+    /// added at [ASSIST].
     fn embed_words(&self, ids: &Tensor, steps: &Tensor, assist: &Tensor) -> Result<Tensor> {
-        let words = self.tokens.forward(ids)?;
-        match &self.steps {
-            Some(table) => words + assist.broadcast_mul(&table.forward(steps)?.unsqueeze(1)?)?,
-            None => Ok(words),
+        let mut words = self.tokens.forward(ids)?;
+        if let Some(table) = &self.steps {
+            words = (words + assist.broadcast_mul(&table.forward(steps)?.unsqueeze(1)?)?)?;
         }
+        if self.cfg.last_action_at_assist {
+            // The history block ends right before [ASSIST]: shift the one-hot back by one.
+            let (b, l, _) = assist.dims3()?;
+            let zero = Tensor::zeros((b, 1, 1), assist.dtype(), assist.device())?;
+            let before = Tensor::cat(&[&assist.narrow(1, 1, l - 1)?, &zero], 1)?; // (b, L, 1)
+            let last = before.transpose(1, 2)?.matmul(&words)?; // (b, 1, d)
+            words = (words + assist.broadcast_mul(&last)?)?;
+        }
+        Ok(words)
     }
 
     /// Context and tokens concatenated, with position embeddings: (b, T, d).
-    fn sequence(&self, context: &Tensor, words: &Tensor) -> Result<Tensor> {
+    fn sequence(&self, context: &Tensor, words: &Tensor, positions: &Tensor) -> Result<Tensor> {
         let total = context.dim(1)? + words.dim(1)?;
         if total > self.cfg.max_len() {
             candle_core::bail!("sequence of {total} positions exceeds max_len {}", self.cfg.max_len());
         }
-        let pos = self.positions.forward(&Tensor::arange(0u32, total as u32, context.device())?)?; // (T, d)
-        Tensor::cat(&[context, words], 1)?.broadcast_add(&pos)
+        Tensor::cat(&[context, words], 1)? + self.positions.forward(positions)? // (b, T, d)
     }
 
     /// Full-vocabulary logits at the K query positions: (b, K, |V|).
     pub fn forward(&self, context: &Tensor, t: &Tokens) -> Result<Tensor> {
         let (b, _, d) = context.dims3()?;
         let words = self.embed_words(&t.ids, &t.steps, &t.assist)?; // (b, L, d)
-        let mut x = self.sequence(context, &words)?;
+        let mut x = self.sequence(context, &words, &t.positions)?;
         let total = x.dim(1)?;
         let bias = match &t.context_blind {
             Some(blind) => key_bias(&t.key_mask)?.broadcast_add(blind)?,
@@ -418,7 +453,7 @@ impl DreamFlyPolicy {
     pub fn encode_prefix(&self, context: &Tensor, t: &ContextTokens) -> Result<PrefixCache> {
         let (b, _, d) = context.dims3()?;
         let words = self.embed_words(&t.ids, &t.steps, &t.assist)?; // (b, Lc, d)
-        let mut x = self.sequence(context, &words)?; // (b, Tc, d)
+        let mut x = self.sequence(context, &words, &t.positions)?; // (b, Tc, d)
         let total = x.dim(1)?;
         let bias = key_bias(&t.key_mask)?;
         let (mut keys, mut values) = (Vec::new(), Vec::new());
@@ -536,8 +571,9 @@ mod tests {
 
     #[test]
     fn the_prefix_cache_equals_the_full_pass_of_a_context_blind_model() {
-        use crate::policy::features::{context_tokens, slot_ids, tokens};
-        let cfg = Config { context_attends_slots: false, k: 3, layers: 2, ..tiny() };
+        use crate::policy::features::{context_tokens, context_words, slot_ids, tokens};
+        use dreamfly_proto::Action;
+        let cfg = Config { context_attends_slots: false, k: 3, layers: 2, history: 2, ..tiny() };
         let dev = Device::Cpu;
         let varmap = VarMap::new();
         let model = DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &cfg).unwrap();
@@ -554,8 +590,11 @@ mod tests {
             slot_valid: Tensor::new(&[[1f32, 0., 1.], [0., 1., 0.]], &dev).unwrap(),
         };
         let ctx = model.encode_context(&x).unwrap();
-        // Different instruction lengths (padding) and a partly resolved chunk.
-        let words: [&[u32]; 2] = [&[4, 5, 6, 7, 8], &[9, 4]];
+        // Different instruction lengths (padding), histories and a partly resolved chunk.
+        let raw: [&[u32]; 2] = [&[4, 5, 6, 7, 8], &[9, 4]];
+        let acted: [&[Action]; 2] = [&[Action::Up, Action::TurnLeft, Action::Forward9], &[]];
+        let owned: Vec<Vec<u32>> = raw.iter().zip(acted).map(|(w, a)| context_words(&cfg, w, a).unwrap()).collect();
+        let words: Vec<&[u32]> = owned.iter().map(Vec::as_slice).collect();
         let steps = [3, 0];
         let state = vec![
             vec![None, Some(dreamfly_proto::Action::TurnLeft), None],

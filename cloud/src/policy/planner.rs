@@ -2,7 +2,7 @@
 //! shared forwards, LiteStop on H^(0), termination = LiteStop ∨ â⁰ = Stop.
 
 use super::checkpoint::{CheckpointError, load_litestop, load_policy};
-use super::features::{OwnedRows, Rows, context_tokens, inputs, slot_ids, tokens};
+use super::features::{OwnedRows, Rows, context_tokens, context_words, inputs, slot_ids, tokens};
 use super::litestop::{LiteStop, sigmoid};
 use super::model::{DreamFlyPolicy, PrefixCache};
 use super::sampler::{ActionLogits, SamplerConfig, sample};
@@ -179,10 +179,10 @@ impl DecisionPolicy for DreamFlyPlanner {
                 OwnedRows::build(cfg, &b.image.pixels, b.image.width, b.image.height, b.routed, &b.memory.tensor())
             })
             .collect::<Result<_, _>>()?;
-        let words: Vec<Vec<u32>> = batch.iter().map(|b| self.vocab.encode(&b.request.instruction)).collect();
-        if let Some(w) = words.iter().find(|w| w.len() > cfg.max_text) {
-            return Err(format!("instruction of {} words is longer than the policy's {}", w.len(), cfg.max_text));
-        }
+        let words: Vec<Vec<u32>> = batch
+            .iter()
+            .map(|b| context_words(cfg, &self.vocab.encode(&b.request.instruction), b.memory.executed()))
+            .collect::<Result<_, _>>()?;
         let rows: Vec<Rows> = owned.iter().map(OwnedRows::as_rows).collect();
         let word_refs: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
         let mut rngs: Vec<_> = batch.iter().map(|b| decision_rng(self.seed, b.request)).collect();
@@ -249,8 +249,8 @@ mod tests {
         let p = planner();
         let cfg = p.model.cfg.clone();
         let (a, b) = (observation(1, &cfg), observation(2, &cfg));
-        let words_a = vec![4u32, 5, 6];
-        let words_b = vec![4u32, 7, 8, 9, 2, 3];
+        let words_a = context_words(&cfg, &[4, 5, 6], &[Action::Up, Action::TurnRight]).unwrap();
+        let words_b = context_words(&cfg, &[4, 7, 8, 9, 2, 3], &[]).unwrap();
         let run = |rows: &[Rows], words: &[&[u32]], seeds: &[u64]| {
             let mut rngs: Vec<ChaCha8Rng> = seeds.iter().map(|&s| ChaCha8Rng::seed_from_u64(s)).collect();
             let steps: Vec<usize> = (0..rows.len()).map(|i| i + 1).rev().collect();

@@ -3,7 +3,7 @@
 
 use super::checkpoint::{CheckpointError, LiteStopMeta, POLICY_FORMAT, PolicyMeta, write_json};
 use super::data::StepCache;
-use super::features::{Rows, inputs, tokens};
+use super::features::{Rows, context_words, inputs, tokens};
 use super::litestop::{LiteStop, LiteStopConfig, stop_loss};
 use super::loss::{l_act, slot_weights};
 use super::model::{Config, DreamFlyPolicy};
@@ -98,23 +98,26 @@ fn batch_tensors(
 ) -> candle_core::Result<(super::model::Inputs, super::model::Tokens, Tensor, Tensor)> {
     let vocab = cfg.vocab();
     let mut rows: Vec<Rows> = Vec::with_capacity(idx.len());
-    let mut words: Vec<&[u32]> = Vec::with_capacity(idx.len());
+    let mut words: Vec<Vec<u32>> = Vec::with_capacity(idx.len());
     let mut steps = Vec::with_capacity(idx.len());
     let mut targets = Vec::with_capacity(idx.len() * cfg.k);
     let mut weights = Vec::with_capacity(idx.len() * cfg.k);
     for &i in idx {
         let (ep, t, r) = cache.step(i);
-        let layout = Layout { image_tokens: cfg.image_tokens(), text_tokens: ep.words.len(), k: cfg.k };
-        let (tg, w) = slot_weights(&layout, &vocab, &ep.actions, t, beta, gamma);
+        // The expert's own actions before t stand for the executed ones.
+        let w = context_words(cfg, &ep.words, &ep.actions[..t]).map_err(candle_core::Error::msg)?;
+        let layout = Layout { image_tokens: cfg.image_tokens(), text_tokens: w.len(), k: cfg.k };
+        let (tg, wt) = slot_weights(&layout, &vocab, &ep.actions, t, beta, gamma);
         targets.extend(tg);
-        weights.extend(w);
+        weights.extend(wt);
         rows.push(r);
-        words.push(&ep.words);
+        words.push(w);
         steps.push(t);
     }
     let masked = vec![vec![None; cfg.k]; idx.len()];
     let x = inputs(cfg, &rows, dev)?;
-    let tk = tokens(cfg, &words, &steps, &masked, dev)?;
+    let word_refs: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
+    let tk = tokens(cfg, &word_refs, &steps, &masked, dev)?;
     let n = targets.len();
     Ok((x, tk, Tensor::from_vec(targets, n, dev)?, Tensor::from_vec(weights, n, dev)?))
 }

@@ -174,7 +174,7 @@ impl PlanService {
         };
         let model_id = self.policy.model_id();
         let batch = rest.len() as u32;
-        for ((((i, (req, _, _, router_ms, arrived)), decision), summaries), next) in
+        for ((((i, (req, _, _, router_ms, arrived)), decision), summaries), mut next) in
             index.into_iter().zip(rest).zip(decisions).zip(summaries).zip(next)
         {
             let timing = Timing {
@@ -186,6 +186,9 @@ impl PlanService {
                 total_ms: arrived.elapsed().as_secs_f32() * 1e3 + queued_ms.get(i).copied().unwrap_or(0.0),
                 batch_size: batch,
             };
+            if let Some(&a) = decision.chunk.first() {
+                next.record_executed(a);
+            }
             answers[i] = Some(self.reply(req, decision, summaries, next.snapshot(), timing, &model_id));
         }
         settled(answers)
@@ -319,6 +322,10 @@ pub(crate) mod tests {
         assert_eq!((r0.chunk.len(), ev.step, r0.timing.batch_size), (4, 0, 1));
         let (r1, _) = svc.handle(&request(1, r0.memory_snapshot.clone())).unwrap();
         assert_eq!(r1.step, 1);
+        // The snapshot for step 2 records the two actions the edge was told to execute.
+        let snap = r1.memory_snapshot.as_deref().unwrap();
+        let m = CausalMemory::restore(snap, &svc.memory, svc.dim).unwrap();
+        assert_eq!(m.view().executed(), &[r0.action, r1.action]);
         // Replaying step 0's snapshot at step 2, or skipping the snapshot, is out of order.
         assert_eq!(svc.handle(&request(2, r0.memory_snapshot.clone())).unwrap_err().code, ErrorCode::OutOfOrder);
         assert_eq!(svc.handle(&request(1, None)).unwrap_err().code, ErrorCode::OutOfOrder);
