@@ -79,8 +79,9 @@ pub struct PolicyArgs {
     /// model (the fast variant; the paper's model is fully bidirectional).
     #[arg(long)]
     context_blind: bool,
-    /// Executed actions read after the instruction (0 = none, as in the paper).
-    #[arg(long, default_value_t = 48)]
+    /// Executed actions read after the instruction (0 = none, as in the paper and the shipped
+    /// model); a history also anchors the position ids at [ASSIST] (docs/policy.md).
+    #[arg(long, default_value_t = 0)]
     history: usize,
     /// Read the history only through the block, without the last action's embedding at [ASSIST].
     #[arg(long)]
@@ -147,6 +148,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
     model.memory = !a.no_memory;
     model.context_attends_slots = !a.context_blind;
     model.history = a.history;
+    model.slot_anchored_positions = a.history > 0;
     model.last_action_at_assist = a.history > 0 && !a.no_last_action;
     if let Some(s) = a.steps {
         tc.steps = s;

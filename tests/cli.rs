@@ -150,15 +150,21 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     let router = repo("models/router");
     let o = dreamfly(&["datagen", "--config", "tiny.toml", "--out", "data"], dir.path());
     assert!(o.status.success(), "{}", text(&o));
-    let o = dreamfly(&["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p"], dir.path());
+    // With an action history, so training, LiteStop and the planner all read the memory's record.
+    let o = dreamfly(
+        &["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p", "--history", "4"],
+        dir.path(),
+    );
     let t = text(&o);
     assert!(o.status.success() && t.contains("policy trained to step 20"), "{t}");
     for f in ["policy.safetensors", "policy.json", "policy_loss.png"] {
         assert!(dir.path().join("p").join(f).exists(), "{f}");
     }
     // Resuming a finished run trains nothing more and keeps the step.
-    let o =
-        dreamfly(&["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p", "--resume"], dir.path());
+    let o = dreamfly(
+        &["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p", "--history", "4", "--resume"],
+        dir.path(),
+    );
     assert!(o.status.success() && text(&o).contains("step 20"), "{}", text(&o));
     let o = dreamfly(
         &["train", "litestop", "--preset", "tiny", "--router", &router, "--model", "p", "--parallel", "4"],

@@ -2,8 +2,8 @@
 //! sequences (synthetic router outputs, so no checkpoint is needed).
 
 use dreamfly_cloud::memory::causal::{CausalMemory, EXECUTED_KEPT, MemoryConfig, Observation, SlotTensor};
-use dreamfly_proto::Action;
 use dreamfly_cloud::memory::router::{RouterOutput, propose_regions};
+use dreamfly_proto::Action;
 use proptest::prelude::*;
 
 const GRID: usize = 4;

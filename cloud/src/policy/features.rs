@@ -5,8 +5,8 @@
 
 use super::model::{Config, ContextTokens, Inputs, Tokens, downsample_rgb, pixel_tensor};
 use super::tokens::{Layout, pad_rows};
-use crate::text::PAD;
 use crate::memory::{RouterOutput, SlotTensor};
+use crate::text::PAD;
 use candle_core::{Device, Result, Tensor};
 use dreamfly_proto::Action;
 
@@ -276,7 +276,8 @@ mod tests {
 
     #[test]
     fn anchored_positions_keep_assist_slots_and_history_in_place() {
-        let cfg = Config { history: 2, max_text: 6, k: 2, slot_anchored_positions: true, ..Config::default_for_vocab(20) };
+        let cfg =
+            Config { history: 2, max_text: 6, k: 2, slot_anchored_positions: true, ..Config::default_for_vocab(20) };
         let p = cfg.image_tokens();
         let short = context_words(&cfg, &[4, 5], &[Action::Up]).unwrap();
         let long = context_words(&cfg, &[4, 5, 6, 7, 8], &[Action::Up]).unwrap();

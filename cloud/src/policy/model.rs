@@ -55,7 +55,7 @@ pub struct Config {
     #[serde(default = "yes")]
     pub context_attends_slots: bool,
     /// How many of the latest executed actions follow the instruction as χ tokens (0 = none,
-    /// as in the paper; see docs/policy.md for why the shipped model reads them).
+    /// as in the paper and the shipped model; docs/policy.md has what reading them did).
     #[serde(default)]
     pub history: usize,
     /// Also add the last executed action's token embedding at [ASSIST], as the step is: a
@@ -91,9 +91,9 @@ impl Config {
             memory: true,
             step_buckets: 101,
             context_attends_slots: true,
-            history: 48,
-            last_action_at_assist: true,
-            slot_anchored_positions: true,
+            history: 0,
+            last_action_at_assist: false,
+            slot_anchored_positions: false,
         }
     }
 
