@@ -5,9 +5,10 @@ use anyhow::{Result, anyhow};
 use clap::{Args, Subcommand, ValueEnum};
 use dreamfly_cloud::memory::router_train::{self, TrainConfig};
 use dreamfly_cloud::policy::Config;
-use dreamfly_cloud::policy::train::{PolicyTrainConfig, tiny_model, train_policy};
+use dreamfly_cloud::policy::train::{PolicyTrainConfig, Progress, tiny_model, train_policy};
 use dreamfly_cloud::seq2seq::Seq2SeqConfig;
 use dreamfly_cloud::seq2seq::train::{Seq2SeqTrainConfig, train_seq2seq};
+use indicatif::ProgressBar;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -117,14 +118,8 @@ fn seq2seq(a: Seq2SeqArgs) -> Result<()> {
     };
     let cache = crate::policy_data::step_cache(&a.data, "train", &a.router, &sizes)?;
     let bar = progress::bar(tc.steps as u64, "seq2seq");
-    let mut ema = None::<f32>;
-    let meta = train_seq2seq(&cache, &cfg, &tc, router.vocab().fingerprint(), &a.out, &mut |p| {
-        let e = ema.map_or(p.loss, |e| 0.98 * e + 0.02 * p.loss);
-        ema = Some(e);
-        bar.set_position(p.step as u64);
-        bar.set_message(format!("CE {e:.3} {:.0}/s", p.samples_per_s));
-    })
-    .map_err(|e| anyhow!("training seq2seq: {e}"))?;
+    let meta = train_seq2seq(&cache, &cfg, &tc, router.vocab().fingerprint(), &a.out, &mut smoothed_loss(&bar, "CE"))
+        .map_err(|e| anyhow!("training seq2seq: {e}"))?;
     bar.finish();
     crate::plots::loss_curve(&meta.losses, "cross-entropy", &a.out.join("seq2seq_loss.png"))?;
     println!(
@@ -157,13 +152,15 @@ fn policy(a: PolicyArgs) -> Result<()> {
     let cache = crate::policy_data::step_cache(&a.data, "train", &a.router, &model)?;
     let bar = progress::bar(tc.steps as u64, "policy");
     let t = Instant::now();
-    let mut ema = None::<f32>;
-    let meta = train_policy(&cache, &model, &tc, router.vocab().fingerprint(), &a.out, a.resume, &mut |p| {
-        let e = ema.map_or(p.loss, |e| 0.98 * e + 0.02 * p.loss);
-        ema = Some(e);
-        bar.set_position(p.step as u64);
-        bar.set_message(format!("L_act {e:.3} {:.0}/s", p.samples_per_s));
-    })
+    let meta = train_policy(
+        &cache,
+        &model,
+        &tc,
+        router.vocab().fingerprint(),
+        &a.out,
+        a.resume,
+        &mut smoothed_loss(&bar, "L_act"),
+    )
     .map_err(|e| anyhow!("training the policy: {e}"))?;
     bar.finish();
     crate::plots::loss_curve(&meta.losses, "L_act", &a.out.join("policy_loss.png"))?;
@@ -176,6 +173,18 @@ fn policy(a: PolicyArgs) -> Result<()> {
         meta.losses.last().map_or(f32::NAN, |l| l.1)
     );
     Ok(())
+}
+
+/// A training callback that shows the loss (smoothed, it is one noisy batch per step) and the
+/// throughput on `bar`.
+fn smoothed_loss<'a>(bar: &'a ProgressBar, name: &'a str) -> impl FnMut(Progress) + 'a {
+    let mut ema = None::<f32>;
+    move |p| {
+        let e = ema.map_or(p.loss, |e| 0.98 * e + 0.02 * p.loss);
+        ema = Some(e);
+        bar.set_position(p.step as u64);
+        bar.set_message(format!("{name} {e:.3} {:.0}/s", p.samples_per_s));
+    }
 }
 
 fn router(a: RouterArgs) -> Result<()> {
