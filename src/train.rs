@@ -24,16 +24,25 @@ pub enum TrainCommand {
     Seq2seq(Seq2SeqArgs),
 }
 
+/// What every training job on the train split's decision steps reads.
 #[derive(Args)]
-pub struct Seq2SeqArgs {
+pub struct StepArgs {
     #[arg(long, value_enum, default_value_t = Preset::Default)]
     preset: Preset,
+    /// Override the preset's optimisation steps.
     #[arg(long)]
     steps: Option<usize>,
+    /// Dataset folder (from `dreamfly datagen`).
     #[arg(long, default_value = "data")]
     data: PathBuf,
     #[arg(long, default_value = "models/router")]
     router: PathBuf,
+}
+
+#[derive(Args)]
+pub struct Seq2SeqArgs {
+    #[command(flatten)]
+    on: StepArgs,
     #[arg(long, default_value = "models/seq2seq")]
     out: PathBuf,
 }
@@ -59,15 +68,8 @@ pub struct RouterArgs {
 
 #[derive(Args)]
 pub struct PolicyArgs {
-    #[arg(long, value_enum, default_value_t = Preset::Default)]
-    preset: Preset,
-    #[arg(long)]
-    steps: Option<usize>,
-    /// Dataset folder (from `dreamfly datagen`).
-    #[arg(long, default_value = "data")]
-    data: PathBuf,
-    #[arg(long, default_value = "models/router")]
-    router: PathBuf,
+    #[command(flatten)]
+    on: StepArgs,
     #[arg(long, default_value = "models/policy")]
     out: PathBuf,
     /// Action-chunk length K (1 = the "w/o chunk" ablation).
@@ -102,21 +104,21 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
 }
 
 fn seq2seq(a: Seq2SeqArgs) -> Result<()> {
-    let router = crate::policy_data::router(&a.router)?;
+    let router = crate::policy_data::router(&a.on.router)?;
     let words = router.vocab().len();
-    let (cfg, mut tc) = match a.preset {
+    let (cfg, mut tc) = match a.on.preset {
         Preset::Default => (Seq2SeqConfig::default_for_vocab(words), Seq2SeqTrainConfig::default_preset()),
         Preset::Tiny => (Seq2SeqConfig::tiny(words), Seq2SeqTrainConfig::tiny_preset()),
     };
-    if let Some(s) = a.steps {
+    if let Some(s) = a.on.steps {
         tc.steps = s;
     }
     // The same decision steps as the policy's (frames, router cells, memory rows cached once).
-    let sizes = match a.preset {
+    let sizes = match a.on.preset {
         Preset::Default => Config::default_for_vocab(words),
         Preset::Tiny => tiny_model(words),
     };
-    let cache = crate::policy_data::step_cache(&a.data, "train", &a.router, &sizes)?;
+    let cache = crate::policy_data::step_cache(&a.on.data, "train", &a.on.router, &sizes)?;
     let bar = progress::bar(tc.steps as u64, "seq2seq");
     let meta = train_seq2seq(&cache, &cfg, &tc, router.vocab().fingerprint(), &a.out, &mut smoothed_loss(&bar, "CE"))
         .map_err(|e| anyhow!("training seq2seq: {e}"))?;
@@ -133,9 +135,9 @@ fn seq2seq(a: Seq2SeqArgs) -> Result<()> {
 }
 
 fn policy(a: PolicyArgs) -> Result<()> {
-    let router = crate::policy_data::router(&a.router)?;
+    let router = crate::policy_data::router(&a.on.router)?;
     let words = router.vocab().len();
-    let (mut model, mut tc) = match a.preset {
+    let (mut model, mut tc) = match a.on.preset {
         Preset::Default => (Config::default_for_vocab(words), PolicyTrainConfig::default_preset()),
         Preset::Tiny => (tiny_model(words), PolicyTrainConfig::tiny_preset()),
     };
@@ -145,11 +147,11 @@ fn policy(a: PolicyArgs) -> Result<()> {
     model.history = a.history;
     model.slot_anchored_positions = a.history > 0;
     model.last_action_at_assist = a.history > 0 && !a.no_last_action;
-    if let Some(s) = a.steps {
+    if let Some(s) = a.on.steps {
         tc.steps = s;
     }
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
-    let cache = crate::policy_data::step_cache(&a.data, "train", &a.router, &model)?;
+    let cache = crate::policy_data::step_cache(&a.on.data, "train", &a.on.router, &model)?;
     let bar = progress::bar(tc.steps as u64, "policy");
     let t = Instant::now();
     let meta = train_policy(
