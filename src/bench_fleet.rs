@@ -1,10 +1,11 @@
 //! `dreamfly bench-fleet`: many simulated UAVs against one cloud over Zenoh on loopback.
 //!
 //! For each fleet size, one cloud session (the shipped policy behind the batcher, batching on
-//! or off) and one Zenoh session per UAV; every UAV flies benchmark routes back to back in
-//! closed loop (observe → plan → execute) for the measuring window. Reported: decisions/s for
-//! the fleet and per UAV, the edge-measured round trip median and p99, hover fallbacks, and
-//! the mean batch the cloud formed.
+//! or off, `--workers` planning threads) and one Zenoh client session per UAV; every UAV flies
+//! benchmark routes back to back in closed loop (observe → plan → execute) for the measuring
+//! window, at `--rate-hz` decisions a second or as fast as it is answered. Reported:
+//! decisions/s for the fleet and per UAV, the edge-measured round trip median and p99, hover
+//! fallbacks, and the mean batch the cloud formed.
 
 use crate::policy_data;
 use crate::stats::quantile;
@@ -47,6 +48,15 @@ pub struct BenchFleetArgs {
     /// Only this batching mode (`on` or `off`); both when absent.
     #[arg(long)]
     batching: Option<String>,
+    /// Planning workers in the cloud (batches planned at once).
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Decisions per second each UAV asks for (its camera's frame rate): a plan request goes out
+    /// every 1 / rate s, or at once when the previous answer took longer. 0: as fast as the
+    /// answers come (the most demanding load: with every UAV always waiting, the round trip
+    /// is the fleet size over the cloud's throughput).
+    #[arg(long, default_value_t = 0.0)]
+    rate_hz: f64,
 }
 
 #[derive(Default)]
@@ -56,9 +66,10 @@ struct Record {
 }
 
 pub fn run(a: BenchFleetArgs) -> Result<()> {
-    if a.uavs.is_empty() || a.uavs.contains(&0) || a.seconds <= 0.0 {
-        bail!("--uavs needs positive fleet sizes and --seconds a positive window");
+    if a.uavs.is_empty() || a.uavs.contains(&0) || a.seconds <= 0.0 || a.workers == 0 || !(a.rate_hz >= 0.0) {
+        bail!("--uavs needs positive fleet sizes, --seconds a positive window, --workers at least 1 and --rate-hz ≥ 0");
     }
+    crate::compute::one_kernel_thread_per_worker(a.workers);
     let router = Arc::new(policy_data::router(&a.router)?);
     let mut planner = DreamFlyPlanner::load(&a.model, router.vocab().clone())
         .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?;
@@ -94,13 +105,14 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 max_steps: 100,
             });
             let before = planner.counters();
-            let cfg = BatchConfig { max_batch: if batching { a.max_batch } else { 1 }, max_wait_ms: 0.0 };
+            let cfg =
+                BatchConfig { max_batch: if batching { a.max_batch } else { 1 }, max_wait_ms: 0.0, workers: a.workers };
             let record = Arc::new(Mutex::new(Record::default()));
             let endpoint = format!("tcp/127.0.0.1:{}", a.port);
             let window = Duration::from_secs_f64(a.seconds);
+            let period = if a.rate_hz > 0.0 { Duration::from_secs_f64(1.0 / a.rate_hz) } else { Duration::ZERO };
             runtime.block_on(async {
-                let open = crate::loopback::session;
-                let cloud = open(vec![endpoint.clone()], vec![]).await?;
+                let cloud = crate::loopback::session(vec![endpoint.clone()], vec![]).await?;
                 let batcher = Batcher::spawn(service, cfg);
                 let serving = tokio::spawn(zenoh_server::serve(cloud.clone(), "fleet".into(), batcher));
                 tokio::time::sleep(Duration::from_millis(300)).await;
@@ -109,16 +121,19 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 let stop_at = measure_from + window;
                 let mut set = tokio::task::JoinSet::new();
                 for u in 0..n {
-                    let edge = open(vec![], vec![endpoint.clone()]).await?;
+                    let edge = crate::loopback::client(vec![endpoint.clone()]).await?;
                     let (city, episodes, record) = (city.clone(), episodes.clone(), record.clone());
                     set.spawn(async move {
                         let planner = ZenohPlanner { session: edge.clone(), fleet: "fleet".into() };
+                        // Independent UAVs are not in step: spread their frame phases over a period.
+                        tokio::time::sleep(period.mul_f64(u as f64 / n as f64)).await;
                         let mut k = u;
                         while Instant::now() < stop_at {
                             let e = &episodes[k % episodes.len()];
                             k += n;
                             let mut vehicle =
-                                SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), POLICY_RESOLUTION);
+                                SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), POLICY_RESOLUTION)
+                                    .with_frame_period(period);
                             let mission = Mission {
                                 uav: format!("u{u}"),
                                 episode: format!("u{u}-{k}"),

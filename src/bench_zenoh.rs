@@ -67,7 +67,7 @@ pub fn run(a: BenchZenohArgs) -> Result<()> {
         let edge = open(vec![endpoint.clone()], vec![]).await?;
         let cloud = open(vec![], vec![endpoint.clone()]).await?;
         // One UAV: no batching, so the comparison is the transport alone.
-        let batcher = Batcher::spawn(service.clone(), BatchConfig { max_batch: 1, max_wait_ms: 0.0 });
+        let batcher = Batcher::spawn(service.clone(), BatchConfig::default());
         tokio::spawn(zenoh_server::serve(cloud.clone(), "bench".into(), batcher));
         tokio::time::sleep(Duration::from_millis(500)).await;
         let local = LocalPlanner(service);

@@ -56,6 +56,10 @@ pub struct CloudArgs {
 
 pub fn run(a: CloudArgs) -> Result<()> {
     let cfg: CloudConfig = config::load(a.config.as_deref(), CLOUD_DEFAULT, "config/cloud.toml (embedded)")?;
+    if cfg.batch.max_batch == 0 || cfg.batch.workers == 0 {
+        bail!("config [batch]: max_batch and workers must be at least 1");
+    }
+    crate::compute::one_kernel_thread_per_worker(cfg.batch.workers);
     let router =
         DualEncoderRouter::load(&cfg.router).map_err(|e| anyhow!("{e} (train it with `dreamfly train router`)"))?;
     let dim = router.model().cfg.dim;
@@ -112,7 +116,7 @@ mod tests {
     fn embedded_config_parses_and_bad_keys_are_named() {
         let c: CloudConfig = config::parse(CLOUD_DEFAULT, "cloud.toml").unwrap();
         assert_eq!((c.fleet.as_str(), c.policy.as_str(), c.chunk), ("fleet0", "dreamfly", 4));
-        assert_eq!(c.batch.max_batch, 1);
+        assert_eq!((c.batch.max_batch, c.batch.workers), (1, 2));
         assert!(c.zenoh.to_config().is_ok());
         let bad = CLOUD_DEFAULT.replace("mode = \"peer\"", "mode = \"router-ish\"");
         let c: CloudConfig = config::parse(&bad, "cloud.toml").unwrap();

@@ -148,7 +148,7 @@ pub fn run_episodes(
         dim,
         max_steps: FlightConfig::default().max_steps,
     });
-    let batcher = Batcher::spawn(service, BatchConfig { max_batch: parallel.max(1), max_wait_ms: 1.0 });
+    let batcher = Batcher::spawn(service, BatchConfig { max_batch: parallel.max(1), max_wait_ms: 1.0, workers: 1 });
     // Evaluation measures navigation, not the deadline: a slow CPU must not turn into hovers,
     // and a planner error ends the episode at once (and the run, below) instead of retrying.
     let flight =

@@ -8,6 +8,7 @@ mod bench_fleet;
 mod bench_policy;
 mod bench_zenoh;
 mod cloud_cmd;
+mod compute;
 mod config;
 mod console_cmd;
 mod console_load;

@@ -19,6 +19,10 @@ pub struct SimVehicle {
     encoding: ImageEncoding,
     /// How long each executed action takes (zero: instantly, as evaluation wants).
     pace: Duration,
+    /// The camera's frame period: an observation waits until this long after the previous one
+    /// (zero: none), so a loop that decides per frame decides at most 1 / period times a second.
+    frame_period: Duration,
+    last_frame: Option<tokio::time::Instant>,
     /// Counts hover commands (tests check that fallbacks really commanded one).
     pub hovers: u32,
 }
@@ -34,6 +38,8 @@ impl SimVehicle {
             resolution,
             encoding: ImageEncoding::Jpeg,
             pace: Duration::ZERO,
+            frame_period: Duration::ZERO,
+            last_frame: None,
             hovers: 0,
         }
     }
@@ -48,6 +54,12 @@ impl SimVehicle {
         self.pace = pace;
         self
     }
+
+    /// A camera that gives a frame at most every `period` (the fleet benchmark's decision rate).
+    pub fn with_frame_period(mut self, period: Duration) -> Self {
+        self.frame_period = period;
+        self
+    }
 }
 
 impl Vehicle for SimVehicle {
@@ -60,6 +72,12 @@ impl Vehicle for SimVehicle {
     }
 
     async fn observe(&mut self) -> Result<ImagePayload, VehicleError> {
+        if !self.frame_period.is_zero() {
+            if let Some(last) = self.last_frame {
+                tokio::time::sleep_until(last + self.frame_period).await;
+            }
+            self.last_frame = Some(tokio::time::Instant::now());
+        }
         let f = render(&self.city, &Camera::new(self.pose, self.pitch_deg, self.resolution, self.resolution));
         ImagePayload::encode(self.encoding, f.width, f.height, &f.rgb).map_err(|e| VehicleError::Camera(e.to_string()))
     }

@@ -17,10 +17,11 @@
 //! exact for a model trained with `context_attends_slots = false`, and an approximation of the
 //! paper's fully bidirectional model otherwise.
 
+use super::norm::{LayerNorm, layer_norm};
 use super::tokens::PolicyVocab;
 use crate::memory::EXECUTED_KEPT;
 use candle_core::{D, DType, Device, Module, Result, Tensor};
-use candle_nn::{Embedding, LayerNorm, Linear, VarBuilder, embedding, layer_norm, linear, linear_no_bias};
+use candle_nn::{Embedding, Linear, VarBuilder, embedding, linear, linear_no_bias};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -245,7 +246,7 @@ fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, heads: usize) ->
     let split = |x: &Tensor, len: usize| x.reshape((b, len, heads, hd))?.transpose(1, 2)?.contiguous();
     let (q, k, v) = (split(q, n)?, split(k, m)?, split(v, m)?);
     let scores = (q.matmul(&k.t()?)? * (1.0 / (hd as f64).sqrt()))?.broadcast_add(bias)?;
-    let w = candle_nn::ops::softmax_last_dim(&scores)?;
+    let w = super::softmax::softmax_last_dim(&scores)?;
     w.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))
 }
 
@@ -626,6 +627,45 @@ mod tests {
         let bidirectional = paper.forward(&ctx, &tokens(&paper.cfg, &words, &steps, &state, &dev).unwrap()).unwrap();
         let diff = max_diff(&bidirectional, &full);
         assert!(diff > 1e-4, "the blind mask changed nothing");
+    }
+
+    #[test]
+    fn queries_and_keys_get_gradients() {
+        use crate::policy::features::{context_words, tokens};
+        let cfg = tiny();
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let model = DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &cfg).unwrap();
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.starts_with("memory.w") {
+                var.set(&Tensor::rand(-0.3f32, 0.3, var.shape(), &dev).unwrap()).unwrap();
+            }
+        }
+        let x = Inputs {
+            pixels: Tensor::rand(-0.5f32, 0.5, (1, 3, 8, 8), &dev).unwrap(),
+            cells: Tensor::rand(0f32, 1.0, (1, 4, 5), &dev).unwrap(),
+            slots: Tensor::rand(0f32, 1.0, (1, 3, 10), &dev).unwrap(),
+            slot_valid: Tensor::new(&[[1f32, 1., 0.]], &dev).unwrap(),
+        };
+        let words = context_words(&cfg, &[4, 5, 6], &[]).unwrap();
+        let t = tokens(&cfg, &[&words], &[1], &[vec![None; cfg.k]], &dev).unwrap();
+        let logits = model.forward(&model.encode_context(&x).unwrap(), &t).unwrap();
+        let grads = logits.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let data = varmap.data().lock().unwrap();
+        let norm = |name: &str, from: usize, len: usize| {
+            let g = grads.get(data[name].as_tensor()).unwrap_or_else(|| panic!("{name} has no gradient"));
+            g.narrow(0, from, len).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()
+        };
+        let d = cfg.hidden;
+        // The fused projection's rows: queries 0..d, keys d..2d (candle-nn's softmax gave both 0).
+        assert!(norm("blocks.0.qkv.weight", 0, d) > 0.0, "self-attention queries");
+        assert!(norm("blocks.0.qkv.weight", d, d) > 0.0, "self-attention keys");
+        assert!(norm("memory.wq.weight", 0, d) > 0.0, "memory queries");
+        assert!(norm("memory.wk.weight", 0, d) > 0.0, "memory keys");
+        // Below every layer norm (candle-nn's gave nothing under the final one a gradient).
+        assert!(norm("patch_embed.weight", 0, d) > 0.0, "patch stem");
+        assert!(norm("tokens.weight", 0, cfg.vocab().len()) > 0.0, "token embeddings");
+        assert!(norm("blocks.0.ln1.weight", 0, d) > 0.0, "a block's norm");
     }
 
     #[test]

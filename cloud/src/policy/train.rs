@@ -32,6 +32,10 @@ pub struct PolicyTrainConfig {
     pub beta_car: f64,
     pub gamma: f64,
     pub checkpoint_every: usize,
+    /// Each batch is drawn from a window of this many decision steps of similar instruction
+    /// length (0: uniformly from all), so it pads to little more than its own length.
+    #[serde(default)]
+    pub length_window: usize,
 }
 
 impl PolicyTrainConfig {
@@ -47,6 +51,7 @@ impl PolicyTrainConfig {
             beta_car: 0.1,
             gamma: 0.7,
             checkpoint_every: 250,
+            length_window: 4096,
         }
     }
 
@@ -122,6 +127,14 @@ fn batch_tensors(
     Ok((x, tk, Tensor::from_vec(targets, n, dev)?, Tensor::from_vec(weights, n, dev)?))
 }
 
+/// A batch of step indices: uniform over all steps, or from a random window of `window`
+/// consecutive steps of `by_length` (steps sorted by instruction length).
+fn batch_indices(by_length: &[usize], window: usize, batch: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
+    let n = by_length.len();
+    let (start, span) = if window == 0 || window >= n { (0, n) } else { (rng.random_range(0..=n - window), window) };
+    (0..batch).map(|_| by_length[start + rng.random_range(0..span)]).collect()
+}
+
 /// Trains (or resumes) the policy into `out`; checkpoints every `checkpoint_every` steps.
 pub fn train_policy(
     cache: &StepCache,
@@ -180,11 +193,13 @@ pub fn train_policy(
         write_json(&out.join("policy.json"), meta)?;
         Ok(())
     };
+    let mut by_length: Vec<usize> = (0..cache.len()).collect();
+    by_length.sort_by_key(|&i| (cache.step(i).0.words.len(), i));
     while meta.step < tc.steps {
         let step = meta.step;
         // The batch depends only on (seed, step): a resumed run sees the same data.
         let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
-        let idx: Vec<usize> = (0..tc.batch).map(|_| rng.random_range(0..cache.len())).collect();
+        let idx = batch_indices(&by_length, tc.length_window, tc.batch, &mut rng);
         let (x, tk, targets, w) = batch_tensors(model_cfg, cache, &idx, tc.beta_car, tc.gamma, &dev)?;
         let ctx = model.encode_context(&x)?;
         let logits = model.forward(&ctx, &tk)?;
@@ -303,4 +318,23 @@ pub fn train_litestop(
         calibration: serde_json::Value::Null,
     };
     Ok((varmap, head, meta))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_length_window_keeps_a_batch_among_neighbours() {
+        let by_length: Vec<usize> = (0..1000).rev().collect();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for _ in 0..50 {
+            let idx = batch_indices(&by_length, 64, 32, &mut rng);
+            let (lo, hi) = (idx.iter().min().unwrap(), idx.iter().max().unwrap());
+            assert!(hi - lo < 64, "{lo}..{hi}");
+        }
+        let all = batch_indices(&by_length, 0, 2000, &mut rng);
+        assert!(all.iter().max().unwrap() - all.iter().min().unwrap() > 900, "window 0 draws from everything");
+        assert_eq!(batch_indices(&by_length, 5000, 3, &mut rng).len(), 3, "a window past the end is all steps");
+    }
 }

@@ -1,11 +1,14 @@
-//! Batches plan requests from many UAVs into one policy call.
+//! Batches plan requests from many UAVs into policy calls, on one or more planning workers.
 //!
 //! Callers (the Zenoh queryable, or the evaluation harness in-process) hand a request to the
-//! batcher and await its answer. One worker thread takes the first waiting request, then
-//! everything already queued, waiting at most `max_wait` for more, up to `max_batch`, and
-//! answers them with one [`PlanService::handle_batch`]. Requests that arrive while a batch
-//! runs form the next one, so under load batches fill without any wait (`max_wait_ms = 0`,
-//! the default, adds no latency to a lone UAV). `max_batch = 1` turns batching off.
+//! batcher and await its answer. A dispatcher thread waits for an idle worker, then takes the
+//! first waiting request and everything already queued, waiting at most `max_wait` for more,
+//! up to `max_batch`, and gives the batch to that worker, which answers it with one
+//! [`PlanService::handle_batch`]. Requests that arrive while the workers are busy form the
+//! next batches, so under load batches fill without any wait (`max_wait_ms = 0`, the default,
+//! adds no latency to a lone UAV). `max_batch = 1` turns batching off; `workers` > 1 plans
+//! that many batches at once (one per core: a decision's small matrix products do not spread
+//! well over cores, separate decisions do).
 //!
 //! Waiting requests are taken oldest first, or newest first when the backlog cannot all be
 //! answered in time (adaptive LIFO), and one that cannot be answered within its
@@ -21,6 +24,7 @@ use super::service::{Answer, PlanService};
 use dreamfly_proto::{ErrorCode, ErrorReply, PROTOCOL_VERSION, PlanError, PlanReply, PlanRequest, Planner};
 use std::collections::VecDeque;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
 use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
@@ -30,13 +34,19 @@ use tokio::sync::oneshot;
 pub struct BatchConfig {
     pub max_batch: usize,
     pub max_wait_ms: f64,
+    /// Batches planned at once (threads calling the policy).
+    #[serde(default = "one")]
+    pub workers: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Default for BatchConfig {
-    /// Batching off: today's batched forward costs about as much per row as batch 1
-    /// (docs/benchmarks.md), so batching would mostly add queueing.
+    /// Batching off, one worker.
     fn default() -> Self {
-        BatchConfig { max_batch: 1, max_wait_ms: 0.0 }
+        BatchConfig { max_batch: 1, max_wait_ms: 0.0, workers: 1 }
     }
 }
 
@@ -46,7 +56,7 @@ struct Job {
     answer: oneshot::Sender<Answer>,
 }
 
-/// A handle to the batching worker; cloning shares the worker. The worker ends when the
+/// A handle to the dispatcher; cloning shares it. The dispatcher and its workers end when the
 /// last handle is dropped.
 #[derive(Clone)]
 pub struct Batcher {
@@ -59,7 +69,7 @@ impl Batcher {
         let (tx, rx) = channel();
         std::thread::Builder::new()
             .name("plan-batcher".into())
-            .spawn(move || work(&service, cfg, &rx))
+            .spawn(move || dispatch(service, cfg, &rx))
             .map(|_| ())
             .unwrap_or_else(|e| tracing::error!("cannot start the batcher thread: {e}"));
         Batcher { tx, metrics: Arc::new(ServeMetrics::default()) }
@@ -84,13 +94,95 @@ impl Batcher {
     }
 }
 
-fn work(service: &PlanService, cfg: BatchConfig, rx: &Receiver<Job>) {
+/// Running average of a batch's wall time per request, shared by the workers that measure it
+/// and the dispatcher that sheds by it; 0 until the first batch.
+#[derive(Default)]
+struct Cost(AtomicU64);
+
+impl Cost {
+    fn per_request_ms(&self) -> f64 {
+        f64::from_bits(self.0.load(Ordering::Relaxed))
+    }
+
+    fn record(&self, ms: f64) {
+        let old = self.per_request_ms();
+        let new = if old == 0.0 { ms } else { 0.8 * old + 0.2 * ms };
+        self.0.store(new.to_bits(), Ordering::Relaxed);
+    }
+}
+
+/// The planning threads: each takes a batch, answers it, and reports itself idle again.
+///
+/// With more than one worker, each plans inside a rayon pool of its own single thread, so the
+/// kernels' data-parallel loops (candle's softmax, for one) run inline on that worker instead
+/// of all workers queueing for the one process-wide pool.
+fn start_workers(service: Arc<PlanService>, n: usize, cost: &Arc<Cost>) -> Receiver<Sender<Vec<Job>>> {
+    let (idle_tx, idle_rx) = channel::<Sender<Vec<Job>>>();
+    for i in 0..n {
+        let (service, cost, idle) = (service.clone(), cost.clone(), idle_tx.clone());
+        let pool = if n > 1 {
+            match rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .thread_name(move |_| format!("plan-kernels-{i}"))
+                .build()
+            {
+                Ok(p) => Some(p),
+                Err(e) => {
+                    tracing::warn!("planning worker {i} shares the global thread pool: {e}");
+                    None
+                }
+            }
+        } else {
+            None
+        };
+        // A fresh channel per batch, so the worker holds no sender of its own and ends as soon
+        // as the dispatcher drops the one it was handed.
+        let spawned = std::thread::Builder::new().name(format!("plan-worker-{i}")).spawn(move || {
+            loop {
+                let (job_tx, job_rx) = channel::<Vec<Job>>();
+                if idle.send(job_tx).is_err() {
+                    return;
+                }
+                let Ok(jobs) = job_rx.recv() else { return };
+                match &pool {
+                    Some(p) => p.install(|| plan(&service, &cost, jobs)),
+                    None => plan(&service, &cost, jobs),
+                }
+            }
+        });
+        if let Err(e) = spawned {
+            tracing::error!("cannot start planning worker {i}: {e}");
+        }
+    }
+    idle_rx
+}
+
+fn plan(service: &PlanService, cost: &Cost, jobs: Vec<Job>) {
+    let queued: Vec<f32> = jobs.iter().map(|j| j.arrived.elapsed().as_secs_f32() * 1e3).collect();
+    let (reqs, answers): (Vec<PlanRequest>, Vec<oneshot::Sender<Answer>>) =
+        jobs.into_iter().map(|j| (j.req, j.answer)).unzip();
+    let started = Instant::now();
+    let answered = service.handle_batch(&reqs, &queued);
+    cost.record(started.elapsed().as_secs_f64() * 1e3 / reqs.len() as f64);
+    for (answer, out) in answered.into_iter().zip(answers) {
+        // A caller that gave up (deadline passed) has dropped its receiver: nothing to do.
+        let _ = out.send(answer);
+    }
+}
+
+fn dispatch(service: Arc<PlanService>, cfg: BatchConfig, rx: &Receiver<Job>) {
     let max_batch = cfg.max_batch.max(1);
     let max_wait = Duration::from_secs_f64(cfg.max_wait_ms.max(0.0) / 1e3);
-    // Running average of a batch's wall time per request; 0 until the first batch.
-    let mut per_request_ms = 0.0f64;
+    let cost = Arc::new(Cost::default());
+    let idle = start_workers(service, cfg.workers.max(1), &cost);
     let mut backlog: VecDeque<Job> = VecDeque::new();
+    // Idle workers handed back while there was nothing to give them.
+    let mut spare: Vec<Sender<Vec<Job>>> = Vec::new();
     loop {
+        let Some(worker) = spare.pop().or_else(|| idle.recv().ok()) else {
+            backlog.into_iter().for_each(|j| shed(j, "no planning worker is running".into()));
+            return;
+        };
         if backlog.is_empty() {
             let Ok(first) = rx.recv() else { return };
             backlog.push_back(first);
@@ -107,6 +199,7 @@ fn work(service: &PlanService, cfg: BatchConfig, rx: &Receiver<Job>) {
             }
         }
         backlog.extend(rx.try_iter());
+        let per_request_ms = cost.per_request_ms();
         // Oldest first while the whole backlog can be answered in time; newest first when it
         // cannot (overload): then the freshest requests still have their whole budget, while
         // the oldest could only be answered after their edges stopped waiting.
@@ -129,18 +222,11 @@ fn work(service: &PlanService, cfg: BatchConfig, rx: &Receiver<Job>) {
             shed(j, why);
         }
         if jobs.is_empty() {
+            spare.push(worker);
             continue;
         }
-        let queued: Vec<f32> = jobs.iter().map(|j| j.arrived.elapsed().as_secs_f32() * 1e3).collect();
-        let (reqs, answers): (Vec<PlanRequest>, Vec<oneshot::Sender<Answer>>) =
-            jobs.into_iter().map(|j| (j.req, j.answer)).unzip();
-        let started = Instant::now();
-        let answered = service.handle_batch(&reqs, &queued);
-        let cost = started.elapsed().as_secs_f64() * 1e3 / reqs.len() as f64;
-        per_request_ms = if per_request_ms == 0.0 { cost } else { 0.8 * per_request_ms + 0.2 * cost };
-        for (answer, out) in answered.into_iter().zip(answers) {
-            // A caller that gave up (deadline passed) has dropped its receiver: nothing to do.
-            let _ = out.send(answer);
+        if let Err(returned) = worker.send(jobs) {
+            returned.0.into_iter().for_each(|j| shed(j, "a planning worker stopped".into()));
         }
     }
 }
@@ -210,6 +296,19 @@ mod tests {
             out.push(r.expect("a request task panicked"));
         }
         out
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn two_workers_plan_two_batches_at_once() {
+        let per = Duration::from_millis(50);
+        let cfg = BatchConfig { workers: 2, ..BatchConfig::default() };
+        let batcher = Batcher::spawn(Arc::new(service(Arc::new(Slow(per)))), cfg);
+        let t = Instant::now();
+        let answers = burst(&batcher, 8, 2000).await;
+        let took = t.elapsed();
+        assert!(answers.iter().all(|(_, e)| e.is_none()), "{answers:?}");
+        // One by one on one worker: 8 × 50 = 400 ms; on two: 4 × 50 = 200 ms.
+        assert!(took >= Duration::from_millis(200) && took < Duration::from_millis(330), "8 answers took {took:?}");
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
