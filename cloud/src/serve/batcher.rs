@@ -298,8 +298,12 @@ mod tests {
         out
     }
 
+    /// The timing tests below assert wall-clock bounds: they run one at a time.
+    static TIMED: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn two_workers_plan_two_batches_at_once() {
+        let _one_at_a_time = TIMED.lock().await;
         let per = Duration::from_millis(50);
         let cfg = BatchConfig { workers: 2, ..BatchConfig::default() };
         let batcher = Batcher::spawn(Arc::new(service(Arc::new(Slow(per)))), cfg);
@@ -313,6 +317,7 @@ mod tests {
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn overload_answers_in_time_what_it_can_and_sheds_the_rest_early() {
+        let _one_at_a_time = TIMED.lock().await;
         let per = Duration::from_millis(40);
         let batcher = Batcher::spawn(Arc::new(service(Arc::new(Slow(per)))), BatchConfig::default());
         // Within capacity: everything answered, in time.
