@@ -66,7 +66,13 @@ struct Record {
 }
 
 pub fn run(a: BenchFleetArgs) -> Result<()> {
-    if a.uavs.is_empty() || a.uavs.contains(&0) || a.seconds <= 0.0 || a.workers == 0 || !(a.rate_hz >= 0.0) {
+    if a.uavs.is_empty()
+        || a.uavs.contains(&0)
+        || a.seconds <= 0.0
+        || a.workers == 0
+        || a.rate_hz.is_nan()
+        || a.rate_hz < 0.0
+    {
         bail!("--uavs needs positive fleet sizes, --seconds a positive window, --workers at least 1 and --rate-hz ≥ 0");
     }
     crate::compute::one_kernel_thread_per_worker(a.workers);
