@@ -570,26 +570,39 @@ mod tests {
         assert_eq!(diff, 0.0);
     }
 
+    /// A model of `cfg` whose memory adapter has random weights: the zero-initialised adapter
+    /// would hide memory bugs.
+    fn live_adapter_model(cfg: &Config) -> (VarMap, DreamFlyPolicy) {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let model = DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), cfg).unwrap();
+        for (name, var) in varmap.data().lock().unwrap().iter() {
+            if name.starts_with("memory.w") {
+                var.set(&Tensor::rand(-0.3f32, 0.3, var.shape(), &dev).unwrap()).unwrap();
+            }
+        }
+        (varmap, model)
+    }
+
+    /// Random inputs for `tiny()`-sized models, one row per slot-validity row.
+    fn random_inputs(valid: &[[f32; 3]]) -> Inputs {
+        let (dev, b) = (Device::Cpu, valid.len());
+        Inputs {
+            pixels: Tensor::rand(-0.5f32, 0.5, (b, 3, 8, 8), &dev).unwrap(),
+            cells: Tensor::rand(0f32, 1.0, (b, 4, 5), &dev).unwrap(),
+            slots: Tensor::rand(0f32, 1.0, (b, 3, 10), &dev).unwrap(),
+            slot_valid: Tensor::from_vec(valid.concat(), (b, 3), &dev).unwrap(),
+        }
+    }
+
     #[test]
     fn the_prefix_cache_equals_the_full_pass_of_a_context_blind_model() {
         use crate::policy::features::{context_tokens, context_words, slot_ids, tokens};
         use dreamfly_proto::Action;
         let cfg = Config { context_attends_slots: false, k: 3, layers: 2, history: 2, ..tiny() };
         let dev = Device::Cpu;
-        let varmap = VarMap::new();
-        let model = DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &cfg).unwrap();
-        // The zero-initialised adapter would hide memory bugs; give it weights.
-        for (name, var) in varmap.data().lock().unwrap().iter() {
-            if name.starts_with("memory.w") {
-                var.set(&Tensor::rand(-0.3f32, 0.3, var.shape(), &dev).unwrap()).unwrap();
-            }
-        }
-        let x = Inputs {
-            pixels: Tensor::rand(-0.5f32, 0.5, (2, 3, 8, 8), &dev).unwrap(),
-            cells: Tensor::rand(0f32, 1.0, (2, 4, 5), &dev).unwrap(),
-            slots: Tensor::rand(0f32, 1.0, (2, 3, 10), &dev).unwrap(),
-            slot_valid: Tensor::new(&[[1f32, 0., 1.], [0., 1., 0.]], &dev).unwrap(),
-        };
+        let (_varmap, model) = live_adapter_model(&cfg);
+        let x = random_inputs(&[[1., 0., 1.], [0., 1., 0.]]);
         let ctx = model.encode_context(&x).unwrap();
         // Different instruction lengths (padding), histories and a partly resolved chunk.
         let raw: [&[u32]; 2] = [&[4, 5, 6, 7, 8], &[9, 4]];
@@ -634,19 +647,8 @@ mod tests {
         use crate::policy::features::{context_words, tokens};
         let cfg = tiny();
         let dev = Device::Cpu;
-        let varmap = VarMap::new();
-        let model = DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &cfg).unwrap();
-        for (name, var) in varmap.data().lock().unwrap().iter() {
-            if name.starts_with("memory.w") {
-                var.set(&Tensor::rand(-0.3f32, 0.3, var.shape(), &dev).unwrap()).unwrap();
-            }
-        }
-        let x = Inputs {
-            pixels: Tensor::rand(-0.5f32, 0.5, (1, 3, 8, 8), &dev).unwrap(),
-            cells: Tensor::rand(0f32, 1.0, (1, 4, 5), &dev).unwrap(),
-            slots: Tensor::rand(0f32, 1.0, (1, 3, 10), &dev).unwrap(),
-            slot_valid: Tensor::new(&[[1f32, 1., 0.]], &dev).unwrap(),
-        };
+        let (varmap, model) = live_adapter_model(&cfg);
+        let x = random_inputs(&[[1., 1., 0.]]);
         let words = context_words(&cfg, &[4, 5, 6], &[]).unwrap();
         let t = tokens(&cfg, &[&words], &[1], &[vec![None; cfg.k]], &dev).unwrap();
         let logits = model.forward(&model.encode_context(&x).unwrap(), &t).unwrap();
