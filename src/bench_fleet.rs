@@ -75,7 +75,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
     {
         bail!("--uavs needs positive fleet sizes, --seconds a positive window, --workers at least 1 and --rate-hz ≥ 0");
     }
-    crate::compute::one_kernel_thread_per_worker(a.workers);
+    crate::compute::set_kernel_threads(a.workers);
     let router = Arc::new(policy_data::router(&a.router)?);
     let mut planner = DreamFlyPlanner::load(&a.model, router.vocab().clone())
         .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?;

@@ -59,7 +59,7 @@ pub fn run(a: CloudArgs) -> Result<()> {
     if cfg.batch.max_batch == 0 || cfg.batch.workers == 0 {
         bail!("config [batch]: max_batch and workers must be at least 1");
     }
-    crate::compute::one_kernel_thread_per_worker(cfg.batch.workers);
+    crate::compute::set_kernel_threads(cfg.batch.workers);
     let router =
         DualEncoderRouter::load(&cfg.router).map_err(|e| anyhow!("{e} (train it with `dreamfly train router`)"))?;
     let dim = router.model().cfg.dim;

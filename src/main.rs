@@ -87,6 +87,10 @@ fn main() {
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
+    // The two commands with planning workers set the kernel threads from their own config.
+    if !matches!(cli.command, Command::Cloud(_) | Command::BenchFleet(_)) {
+        compute::set_kernel_threads(1);
+    }
     let result: Result<()> = match cli.command {
         Command::Demo(a) => demo::run(a),
         Command::Cloud(a) => cloud_cmd::run(a),

@@ -1,6 +1,7 @@
 //! LiteStop (paper §3.5): ℓ = W₂ SiLU(W₁ LN(vec H^(0)) + b₁) + b₂ on the frozen policy's
 //! all-mask action logits, trained alone with a λ₊-weighted BCE.
 
+use super::silu::silu;
 use super::norm::{LayerNorm, layer_norm};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
@@ -36,7 +37,7 @@ impl LiteStop {
 
     /// (b, K·|A|) → stop logits (b).
     pub fn forward(&self, h0: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(&self.ln.forward(h0)?)?.silu()?)?.squeeze(1)
+        self.fc2.forward(&silu(&self.fc1.forward(&self.ln.forward(h0)?)?)?)?.squeeze(1)
     }
 }
 

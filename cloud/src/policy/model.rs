@@ -17,10 +17,12 @@
 //! exact for a model trained with `context_attends_slots = false`, and an approximation of the
 //! paper's fully bidirectional model otherwise.
 
+use super::silu::silu;
+use super::softmax::masked_softmax;
 use super::norm::{LayerNorm, layer_norm};
 use super::tokens::PolicyVocab;
 use crate::memory::EXECUTED_KEPT;
-use candle_core::{D, DType, Device, Module, Result, Tensor};
+use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder, embedding, linear, linear_no_bias};
 use serde::{Deserialize, Serialize};
 
@@ -186,7 +188,7 @@ pub struct ContextTokens {
 }
 
 /// What a decision keeps from its context pass: per layer the context's keys and values
-/// (b, Tc, d), the context key bias (b, 1, 1, Tc), [ASSIST]'s last hidden state (b, 1, d)
+/// (b, heads, Tc, hd), the context key bias (b, 1, 1, Tc), [ASSIST]'s last hidden state (b, 1, d)
 /// (it predicts slot 0) and the slots' positions (b, K).
 pub struct PrefixCache {
     keys: Vec<Tensor>,
@@ -213,7 +215,7 @@ impl PrefixCache {
         };
         let layers = caches.first().map_or(0, |c| c.keys.len());
         let per_layer = |pick: fn(&PrefixCache) -> &Vec<Tensor>, l: usize| -> Result<Tensor> {
-            Tensor::cat(&caches.iter().map(|c| pad(&pick(c)[l], 1, 0.0)).collect::<Result<Vec<_>>>()?, 0)
+            Tensor::cat(&caches.iter().map(|c| pad(&pick(c)[l], 2, 0.0)).collect::<Result<Vec<_>>>()?, 0)
         };
         let cat = |pick: fn(&PrefixCache) -> &Tensor| Tensor::cat(&caches.iter().map(pick).collect::<Vec<_>>(), 0);
         Ok(PrefixCache {
@@ -238,16 +240,26 @@ impl PrefixCache {
     }
 }
 
-fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor, heads: usize) -> Result<Tensor> {
-    // q: (b, n, d), k/v: (b, m, d), bias: broadcastable to (b, heads, n, m).
-    let (b, n, d) = q.dims3()?;
-    let m = k.dim(1)?;
-    let hd = d / heads;
-    let split = |x: &Tensor, len: usize| x.reshape((b, len, heads, hd))?.transpose(1, 2)?.contiguous();
-    let (q, k, v) = (split(q, n)?, split(k, m)?, split(v, m)?);
-    let scores = (q.matmul(&k.t()?)? * (1.0 / (hd as f64).sqrt()))?.broadcast_add(bias)?;
-    let w = super::softmax::softmax_last_dim(&scores)?;
-    w.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))
+/// (b, n, heads · hd) → (b, heads, n, hd).
+fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, n, d) = x.dims3()?;
+    x.reshape((b, n, heads, d / heads))?.transpose(1, 2)?.contiguous()
+}
+
+/// (b, heads, n, hd) → (b, n, heads · hd).
+fn merge_heads(x: &Tensor) -> Result<Tensor> {
+    let (b, heads, n, hd) = x.dims4()?;
+    x.transpose(1, 2)?.reshape((b, n, heads * hd))
+}
+
+/// The attention weights of queries q (b, h, n, hd) over key scores (b, h, n, m).
+fn weights(q: &Tensor, scores: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    masked_softmax(scores, bias, 1.0 / (q.dim(3)? as f32).sqrt())
+}
+
+/// q: (b, h, n, hd) over k/v: (b, h, m, hd), bias broadcastable to (b, h, n, m) → (b, h, n, hd).
+fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    weights(q, &q.matmul(&k.t()?)?, bias)?.matmul(v)
 }
 
 /// Additive attention bias from a (b, m) 0/1 mask: 0 where allowed, −1e9 elsewhere.
@@ -279,31 +291,38 @@ impl Block {
         })
     }
 
+    /// x: (b, n, d) → its queries, keys and values, each (b, heads, n, hd), in one copy.
     fn qkv(&self, x: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-        let d = x.dim(D::Minus1)?;
-        let qkv = self.qkv.forward(&self.ln1.forward(x)?)?;
-        Ok((qkv.narrow(2, 0, d)?, qkv.narrow(2, d, d)?, qkv.narrow(2, 2 * d, d)?))
+        let (b, n, d) = x.dims3()?;
+        let qkv = self.qkv.forward(&self.ln1.forward(x)?)?; // (b, n, 3d)
+        let qkv = qkv.reshape((b, n, 3, self.heads, d / self.heads))?.permute((2, 0, 3, 1, 4))?.contiguous()?;
+        Ok((qkv.get(0)?, qkv.get(1)?, qkv.get(2)?))
     }
 
-    /// The block's output for queries `q` of `x` over keys/values `k`, `v`.
-    fn attend(&self, x: &Tensor, q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor) -> Result<Tensor> {
-        let x = (x + self.out.forward(&attention(q, k, v, bias, self.heads)?)?)?;
+    /// The block's output for `x` given its attention output per head (b, heads, n, hd).
+    fn finish(&self, x: &Tensor, attended: &Tensor) -> Result<Tensor> {
+        let x = (x + self.out.forward(&merge_heads(attended)?)?)?;
         // SiLU, not GELU: on this CPU GELU costs more than the block's matmuls.
-        let h = self.down.forward(&self.up.forward(&self.ln2.forward(&x)?)?.silu()?)?;
+        let h = self.down.forward(&silu(&self.up.forward(&self.ln2.forward(&x)?)?)?)?;
         x + h
     }
 
-    /// x: (b, T, d) → (output, its keys, its values).
+    /// x: (b, T, d) → (output, its keys, its values (b, heads, T, hd)).
     fn forward(&self, x: &Tensor, bias: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         let (q, k, v) = self.qkv(x)?;
-        Ok((self.attend(x, &q, &k, &v, bias)?, k, v))
+        Ok((self.finish(x, &attention(&q, &k, &v, bias)?)?, k, v))
     }
 
-    /// The slots x: (b, K, d) over the cached context keys/values and their own.
+    /// The slots x: (b, K, d) over the cached context keys/values (b, heads, Tc, hd) and their
+    /// own. The scores against both sit side by side for one softmax, and the two value sums
+    /// are added: joining the keys instead copied the whole context cache on every step.
     fn forward_cached(&self, x: &Tensor, k_ctx: &Tensor, v_ctx: &Tensor, bias: &Tensor) -> Result<Tensor> {
         let (q, k, v) = self.qkv(x)?;
-        let (k, v) = (Tensor::cat(&[k_ctx, &k], 1)?, Tensor::cat(&[v_ctx, &v], 1)?);
-        self.attend(x, &q, &k, &v, bias)
+        let (tc, slots) = (k_ctx.dim(2)?, k.dim(2)?);
+        let scores = Tensor::cat(&[q.matmul(&k_ctx.t()?)?, q.matmul(&k.t()?)?], 3)?; // (b, h, K, Tc + K)
+        let w = weights(&q, &scores, bias)?;
+        let attended = (w.narrow(3, 0, tc)?.matmul(v_ctx)? + w.narrow(3, tc, slots)?.matmul(&v)?)?;
+        self.finish(x, &attended)
     }
 }
 
@@ -340,14 +359,10 @@ impl MemoryAdapter {
 
     /// z: (b, P, d), slots: (b, S, w), valid: (b, S) → Z̃ (b, P, d).
     fn forward(&self, z: &Tensor, slots: &Tensor, valid: &Tensor) -> Result<Tensor> {
-        let e = self.phi2.forward(&self.phi1.forward(slots)?.silu()?)?; // (b, S, d)
-        let c = attention(
-            &self.wq.forward(z)?,
-            &self.wk.forward(&e)?,
-            &self.wv.forward(&e)?,
-            &key_bias(valid)?,
-            self.heads,
-        )?;
+        let e = self.phi2.forward(&silu(&self.phi1.forward(slots)?)?)?; // (b, S, d)
+        let heads = |t: Tensor| split_heads(&t, self.heads);
+        let (q, k, v) = (heads(self.wq.forward(z)?)?, heads(self.wk.forward(&e)?)?, heads(self.wv.forward(&e)?)?);
+        let c = merge_heads(&attention(&q, &k, &v, &key_bias(valid)?)?)?;
         // A UAV with an empty memory retrieves nothing (not a uniform mix of empty slots).
         let any = valid.max_keepdim(1)?.unsqueeze(2)?; // (b, 1, 1)
         let c = c.broadcast_mul(&any)?;
@@ -397,7 +412,7 @@ impl DreamFlyPolicy {
         let (ph, pw) = (h / p, w / p);
         let patches =
             x.pixels.reshape((b, c, ph, p, pw, p))?.permute((0, 2, 4, 1, 3, 5))?.reshape((b, ph * pw, c * p * p))?; // (b, P, 3p²)
-        let stem = self.patch_embed.forward(&patches)?.silu()?; // (b, P, d)
+        let stem = silu(&self.patch_embed.forward(&patches)?)?; // (b, P, d)
         let z = self.project.forward(&Tensor::cat(&[&stem, &x.cells], 2)?)?; // (b, P, d)
         match &self.adapter {
             Some(a) => a.forward(&z, &x.slots, &x.slot_valid),
@@ -460,8 +475,8 @@ impl DreamFlyPolicy {
         let (mut keys, mut values) = (Vec::new(), Vec::new());
         for blk in &self.blocks {
             let (out, k, v) = blk.forward(&x, &bias)?;
-            keys.push(k.contiguous()?);
-            values.push(v.contiguous()?);
+            keys.push(k);
+            values.push(v);
             x = out;
         }
         let assist = x.reshape((b * total, d))?.index_select(&t.assist_index, 0)?.unsqueeze(1)?; // (b, 1, d)
