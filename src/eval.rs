@@ -31,11 +31,13 @@ pub enum MethodSpec {
     ActionSampling,
     /// A checkpoint directory (DreamFly, or Seq2Seq if it holds `seq2seq.json`);
     /// `litestop = false` ignores a DreamFly LiteStop head, `cached_context` samples with
-    /// the prefix-cached attention variant.
+    /// the prefix-cached attention variant, `temperature` replaces the checkpoint's sampler
+    /// temperature.
     Policy {
         dir: PathBuf,
         litestop: bool,
         cached_context: bool,
+        temperature: Option<f64>,
     },
 }
 
@@ -47,19 +49,24 @@ impl std::str::FromStr for MethodSpec {
             "action-sampling" => Ok(MethodSpec::ActionSampling),
             _ => {
                 let (dir, flags) = s.split_once(':').unwrap_or((s, ""));
-                let (mut litestop, mut cached_context) = (true, false);
+                let (mut litestop, mut cached_context, mut temperature) = (true, false, None);
                 for f in flags.split(',').filter(|f| !f.is_empty()) {
-                    match f {
-                        "no-litestop" => litestop = false,
-                        "cached-context" => cached_context = true,
+                    match f.split_once('=') {
+                        None if f == "no-litestop" => litestop = false,
+                        None if f == "cached-context" => cached_context = true,
+                        Some(("temperature", t)) => match t.parse::<f64>() {
+                            Ok(t) if t >= 0.0 => temperature = Some(t),
+                            _ => return Err(format!("temperature {t:?} in {s:?}: expected a number ≥ 0")),
+                        },
                         _ => {
                             return Err(format!(
-                                "unknown method flag {f:?} in {s:?} (expected DIR[:no-litestop][,cached-context])"
+                                "unknown method flag {f:?} in {s:?} (expected \
+                                 DIR[:no-litestop][,cached-context][,temperature=T])"
                             ));
                         }
                     }
                 }
-                Ok(MethodSpec::Policy { dir: dir.into(), litestop, cached_context })
+                Ok(MethodSpec::Policy { dir: dir.into(), litestop, cached_context, temperature })
             }
         }
     }
@@ -69,7 +76,8 @@ impl std::str::FromStr for MethodSpec {
 pub struct EvalArgs {
     /// NAME=SPEC, repeatable; SPEC is `random`, `action-sampling`, a checkpoint DIR (DreamFly
     /// or Seq2Seq), or a DreamFly DIR
-    /// with flags: DIR:no-litestop, DIR:cached-context, DIR:no-litestop,cached-context.
+    /// with comma-separated flags after a colon: no-litestop, cached-context, temperature=T
+    /// (0: the most likely action), e.g. DIR:no-litestop,temperature=0.
     #[arg(long = "method", required = true)]
     methods: Vec<String>,
     #[arg(long, default_value = "data")]
@@ -110,13 +118,16 @@ fn build_policy(spec: &MethodSpec, router: &DualEncoderRouter, train: &[Episode]
             Seq2SeqPlanner::load(dir, router.vocab().clone())
                 .map_err(|e| anyhow!("{e} (train it with `dreamfly train seq2seq`)"))?,
         ),
-        MethodSpec::Policy { dir, litestop, cached_context } => {
+        MethodSpec::Policy { dir, litestop, cached_context, temperature } => {
             let mut p = DreamFlyPlanner::load(dir, router.vocab().clone())
                 .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?;
             if !litestop {
                 p.litestop = None;
             }
             p.sampler.cached_context |= *cached_context;
+            if let Some(t) = temperature {
+                p.sampler.temperature = *t;
+            }
             Arc::new(p)
         }
     })
@@ -442,4 +453,29 @@ pub fn litestop(a: LiteStopArgs) -> Result<()> {
     write_json(&a.model.join("litestop.json"), &ls_meta).map_err(|e| anyhow!("{e}"))?;
     println!("chose η = {} -> {}", best.eta, a.model.join("litestop.json").display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::MethodSpec;
+
+    #[test]
+    fn method_flags_parse_and_bad_ones_are_named() {
+        let spec: MethodSpec = "models/policy:no-litestop,temperature=0.5".parse().unwrap();
+        assert_eq!(
+            spec,
+            MethodSpec::Policy {
+                dir: "models/policy".into(),
+                litestop: false,
+                cached_context: false,
+                temperature: Some(0.5)
+            }
+        );
+        let plain: MethodSpec = "models/policy".parse().unwrap();
+        assert!(matches!(plain, MethodSpec::Policy { litestop: true, temperature: None, .. }));
+        for bad in ["m:temperature=-1", "m:temperature=hot", "m:fast"] {
+            let err = bad.parse::<MethodSpec>().unwrap_err();
+            assert!(err.contains(bad), "{err}");
+        }
+    }
 }

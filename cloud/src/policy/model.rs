@@ -17,9 +17,9 @@
 //! exact for a model trained with `context_attends_slots = false`, and an approximation of the
 //! paper's fully bidirectional model otherwise.
 
+use super::norm::{LayerNorm, layer_norm};
 use super::silu::silu;
 use super::softmax::masked_softmax;
-use super::norm::{LayerNorm, layer_norm};
 use super::tokens::PolicyVocab;
 use crate::memory::EXECUTED_KEPT;
 use candle_core::{DType, Device, Module, Result, Tensor};
