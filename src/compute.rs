@@ -3,7 +3,8 @@
 //! Candle splits each matrix product and each large element-wise op over `RAYON_NUM_THREADS`
 //! threads, and reads that variable on every call; when it is unset it counts the physical
 //! cores instead, by parsing `/proc/cpuinfo` — on every matrix product (≈ 5 % of a batch-1
-//! decision in `perf`). So the count is written into the variable once, at start-up.
+//! decision in `perf`). So the count is written into the variable once, at start-up (rayon's
+//! global pool reads the same variable, so it too gets one thread per physical core).
 //!
 //! With several planning workers the kernels run on one thread each. A decision's products are
 //! small (≈ 165 × 128 by 128 × 128), so splitting them gains little, and two workers that each

@@ -253,13 +253,13 @@ fn merge_heads(x: &Tensor) -> Result<Tensor> {
 }
 
 /// The attention weights of queries q (b, h, n, hd) over key scores (b, h, n, m).
-fn weights(q: &Tensor, scores: &Tensor, bias: &Tensor) -> Result<Tensor> {
+fn attention_weights(q: &Tensor, scores: &Tensor, bias: &Tensor) -> Result<Tensor> {
     masked_softmax(scores, bias, 1.0 / (q.dim(3)? as f32).sqrt())
 }
 
 /// q: (b, h, n, hd) over k/v: (b, h, m, hd), bias broadcastable to (b, h, n, m) → (b, h, n, hd).
 fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: &Tensor) -> Result<Tensor> {
-    weights(q, &q.matmul(&k.t()?)?, bias)?.matmul(v)
+    attention_weights(q, &q.matmul(&k.t()?)?, bias)?.matmul(v)
 }
 
 /// Additive attention bias from a (b, m) 0/1 mask: 0 where allowed, −1e9 elsewhere.
@@ -320,7 +320,7 @@ impl Block {
         let (q, k, v) = self.qkv(x)?;
         let (tc, slots) = (k_ctx.dim(2)?, k.dim(2)?);
         let scores = Tensor::cat(&[q.matmul(&k_ctx.t()?)?, q.matmul(&k.t()?)?], 3)?; // (b, h, K, Tc + K)
-        let w = weights(&q, &scores, bias)?;
+        let w = attention_weights(&q, &scores, bias)?;
         let attended = (w.narrow(3, 0, tc)?.matmul(v_ctx)? + w.narrow(3, tc, slots)?.matmul(&v)?)?;
         self.finish(x, &attended)
     }
