@@ -6,6 +6,12 @@
 //! window, at `--rate-hz` decisions a second or as fast as it is answered. Reported:
 //! decisions/s for the fleet and per UAV, the edge-measured round trip median and p99, hover
 //! fallbacks, and the mean batch the cloud formed.
+//!
+//! The simulated edges (their flight loops, ray casting and JPEG encoding) run on a runtime of
+//! their own whose threads have a lower priority (`--edge-nice`): they stand in for the drones'
+//! own computers, so they take the cores the cloud leaves idle instead of splitting them with
+//! its planning workers, as separate machines would. They still have to keep up: a starved
+//! edge asks less often, which the per-UAV rate shows.
 
 use crate::policy_data;
 use crate::stats::quantile;
@@ -57,6 +63,9 @@ pub struct BenchFleetArgs {
     /// is the fleet size over the cloud's throughput).
     #[arg(long, default_value_t = 0.0)]
     rate_hz: f64,
+    /// Nice value of the simulated edges' threads (0: the cloud's priority; Linux only).
+    #[arg(long, default_value_t = 10)]
+    edge_nice: i32,
 }
 
 #[derive(Default)]
@@ -72,8 +81,12 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
         || a.workers == 0
         || a.rate_hz.is_nan()
         || a.rate_hz < 0.0
+        || !(0..=19).contains(&a.edge_nice)
     {
-        bail!("--uavs needs positive fleet sizes, --seconds a positive window, --workers at least 1 and --rate-hz ≥ 0");
+        bail!(
+            "--uavs needs positive fleet sizes, --seconds a positive window, --workers at least 1, --rate-hz ≥ 0 \
+             and --edge-nice 0 to 19"
+        );
     }
     crate::compute::set_kernel_threads(a.workers);
     let router = Arc::new(policy_data::router(&a.router)?);
@@ -97,6 +110,13 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
     let episodes = splits::generate(&spec, &|| {}).episodes;
     let city = Arc::new(City::generate(CitySpec::new(0, Style::BigCity)));
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
+    let nice = a.edge_nice;
+    let edges = tokio::runtime::Builder::new_multi_thread()
+        .thread_name("sim-edge")
+        .on_thread_start(move || lower_thread_priority(nice))
+        .enable_all()
+        .build()
+        .context("cannot start the simulated edges' runtime")?;
     println!(
         "| UAVs | batching | decisions/s | per UAV | round trip median (ms) | p99 (ms) | hover fallbacks | mean batch |"
     );
@@ -129,45 +149,48 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 for u in 0..n {
                     let edge = crate::loopback::client(vec![endpoint.clone()]).await?;
                     let (city, episodes, record) = (city.clone(), episodes.clone(), record.clone());
-                    set.spawn(async move {
-                        let planner = ZenohPlanner { session: edge.clone(), fleet: "fleet".into() };
-                        // Independent UAVs are not in step: spread their frame phases over a period.
-                        tokio::time::sleep(period.mul_f64(u as f64 / n as f64)).await;
-                        let mut k = u;
-                        while Instant::now() < stop_at {
-                            let e = &episodes[k % episodes.len()];
-                            k += n;
-                            let mut vehicle =
-                                SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), POLICY_RESOLUTION)
-                                    .with_frame_period(period);
-                            let mission = Mission {
-                                uav: format!("u{u}"),
-                                episode: format!("u{u}-{k}"),
-                                instruction: e.instruction.clone(),
-                                goal: None,
-                            };
-                            let mut on_telemetry = |t: Telemetry| {
-                                let now = Instant::now();
-                                if now < measure_from || now > stop_at {
-                                    return;
-                                }
-                                let mut r = record.lock().unwrap_or_else(|p| p.into_inner());
-                                match (t.status, t.last_latency_ms) {
-                                    (FlightStatus::HoverFallback, _) => r.fallbacks += 1,
-                                    (_, Some(ms)) => r.latencies_ms.push(ms as f64),
-                                    _ => {}
-                                }
-                            };
-                            let flight = FlightConfig::default();
-                            let left = stop_at.saturating_duration_since(Instant::now());
-                            let _ = tokio::time::timeout(
-                                left,
-                                fly(&planner, &mut vehicle, &mission, &flight, &mut on_telemetry),
-                            )
-                            .await;
-                        }
-                        let _ = edge.close().await;
-                    });
+                    set.spawn_on(
+                        async move {
+                            let planner = ZenohPlanner { session: edge.clone(), fleet: "fleet".into() };
+                            // Independent UAVs are not in step: spread their frame phases over a period.
+                            tokio::time::sleep(period.mul_f64(u as f64 / n as f64)).await;
+                            let mut k = u;
+                            while Instant::now() < stop_at {
+                                let e = &episodes[k % episodes.len()];
+                                k += n;
+                                let mut vehicle =
+                                    SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), POLICY_RESOLUTION)
+                                        .with_frame_period(period);
+                                let mission = Mission {
+                                    uav: format!("u{u}"),
+                                    episode: format!("u{u}-{k}"),
+                                    instruction: e.instruction.clone(),
+                                    goal: None,
+                                };
+                                let mut on_telemetry = |t: Telemetry| {
+                                    let now = Instant::now();
+                                    if now < measure_from || now > stop_at {
+                                        return;
+                                    }
+                                    let mut r = record.lock().unwrap_or_else(|p| p.into_inner());
+                                    match (t.status, t.last_latency_ms) {
+                                        (FlightStatus::HoverFallback, _) => r.fallbacks += 1,
+                                        (_, Some(ms)) => r.latencies_ms.push(ms as f64),
+                                        _ => {}
+                                    }
+                                };
+                                let flight = FlightConfig::default();
+                                let left = stop_at.saturating_duration_since(Instant::now());
+                                let _ = tokio::time::timeout(
+                                    left,
+                                    fly(&planner, &mut vehicle, &mission, &flight, &mut on_telemetry),
+                                )
+                                .await;
+                            }
+                            let _ = edge.close().await;
+                        },
+                        edges.handle(),
+                    );
                 }
                 while set.join_next().await.is_some() {}
                 serving.abort();
@@ -192,4 +215,50 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Gives the calling thread the nice value `nice` (Linux keeps one per thread).
+fn lower_thread_priority(nice: i32) {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: plain system calls on the calling thread's own id; no memory is passed.
+        let failed = unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::setpriority(libc::PRIO_PROCESS, tid, nice) != 0
+        };
+        if failed {
+            tracing::warn!(
+                "cannot set a simulated edge thread's nice value to {nice}: {}",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    if nice != 0 {
+        tracing::warn!("--edge-nice is Linux only: the simulated edges run at the cloud's priority");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn the_edge_threads_get_the_nice_value_and_others_keep_theirs() {
+        // SAFETY: reads the calling thread's own nice value.
+        let nice_here = || unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::getpriority(libc::PRIO_PROCESS, tid)
+        };
+        let before = nice_here();
+        let edge = std::thread::spawn(move || {
+            // The lowest priority: any thread may lower its own, whatever it started at.
+            lower_thread_priority(19);
+            nice_here()
+        })
+        .join()
+        .expect("thread");
+        assert_eq!((edge, nice_here()), (19, before));
+    }
 }

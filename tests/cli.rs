@@ -241,6 +241,18 @@ fn shipped_router_loads_and_the_memory_keeps_landmarks() {
 }
 
 #[test]
+fn bench_fleet_flies_a_small_fleet_and_refuses_bad_arguments() {
+    let dir = tempfile::tempdir().unwrap();
+    let (model, router, port) = (repo("models/policy"), repo("models/router"), free_port());
+    let base = ["bench-fleet", "--model", &model, "--router", &router, "--port", &port, "--seconds", "1"];
+    let o = dreamfly(&[&base[..], &["--uavs", "2", "--batching", "off", "--rate-hz", "2"]].concat(), dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("| 2 | off |"), "{t}");
+    let o = dreamfly(&[&base[..], &["--edge-nice", "25"]].concat(), dir.path());
+    assert!(!o.status.success() && text(&o).contains("--edge-nice 0 to 19"), "{}", text(&o));
+}
+
+#[test]
 fn bench_zenoh_reports_the_added_latency() {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string();
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/router");
