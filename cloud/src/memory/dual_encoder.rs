@@ -6,6 +6,7 @@
 //! window, and a cell's relevance to a window is σ(s · cos + b), trained SigLIP-style on
 //! simulator renders with instance ids and landmark phrases (`memory::router_train`).
 
+use crate::kernels::silu;
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Embedding, Linear, VarBuilder, conv2d, embedding, linear};
 use serde::{Deserialize, Serialize};
@@ -92,10 +93,10 @@ impl ImageEncoder {
         let p = self.patch;
         let patches =
             images.reshape((b, c, ph, p, pw, p))?.permute((0, 2, 4, 1, 3, 5))?.reshape((b, ph * pw, c * p * p))?; // (b, patches, 3·p²)
-        let x = self.patch_embed.forward(&patches)?.silu()?; // (b, patches, hidden)
+        let x = silu(&self.patch_embed.forward(&patches)?)?; // (b, patches, hidden)
         let x = x.reshape((b, ph, pw, self.hidden))?.permute((0, 3, 1, 2))?.contiguous()?; // (b, hidden, ph, pw)
-        let x = self.down.forward(&x)?.silu()?; // (b, hidden, grid, grid)
-        let x = (self.mix.forward(&x)?.silu()? + &x)?;
+        let x = silu(&self.down.forward(&x)?)?; // (b, hidden, grid, grid)
+        let x = (silu(&self.mix.forward(&x)?)? + &x)?;
         let (_, _, gh, gw) = x.dims4()?;
         let x = x.permute((0, 2, 3, 1))?.reshape((b, gh * gw, self.hidden))?; // (b, cells, hidden)
         l2_normalize(&self.out.forward(&x)?)
@@ -125,7 +126,7 @@ impl TextEncoder {
         let m = mask.unsqueeze(2)?; // (n, window, 1)
         let count = mask.sum_keepdim(1)?.clamp(1.0, f64::MAX)?; // (n, 1)
         let mean = e.broadcast_mul(&m)?.sum(1)?.broadcast_div(&count)?; // (n, dim)
-        let x = self.fc1.forward(&mean)?.silu()?;
+        let x = silu(&self.fc1.forward(&mean)?)?;
         l2_normalize(&(self.fc2.forward(&x)? + mean)?)
     }
 }

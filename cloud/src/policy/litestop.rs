@@ -1,8 +1,7 @@
 //! LiteStop (paper §3.5): ℓ = W₂ SiLU(W₁ LN(vec H^(0)) + b₁) + b₂ on the frozen policy's
 //! all-mask action logits, trained alone with a λ₊-weighted BCE.
 
-use super::norm::{LayerNorm, layer_norm};
-use super::silu::silu;
+use crate::kernels::{LayerNorm, layer_norm, silu};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 use serde::{Deserialize, Serialize};

@@ -1,8 +1,7 @@
 //! The DreamFly policy (paper §3.4–§3.5): model, objective, sampler, LiteStop, training.
 //!
-//! `tokens` owns the vocabulary and sequence layout; `model` the network (`softmax` and
-//! `norm` its two kernels that candle-nn offers without a backward pass, `silu` its activation
-//! and `exp` the vectorisable exp both loops use); `features` turns
+//! `tokens` owns the vocabulary and sequence layout; `model` the network (its fused kernels
+//! are in [`crate::kernels`]); `features` turns
 //! one decision's inputs into rows and batches into tensors; `loss` is L_act; `sampler` the
 //! origin sampler; `litestop` the termination head; `data` the cached prefix-memory training
 //! set; `train` both training stages; `checkpoint` their files; `planner` the decision the
@@ -10,16 +9,12 @@
 
 pub mod checkpoint;
 pub mod data;
-mod exp;
 pub mod features;
 pub mod litestop;
 pub mod loss;
 pub mod model;
-mod norm;
 pub mod planner;
 pub mod sampler;
-mod silu;
-mod softmax;
 #[cfg(test)]
 pub(crate) mod test_model;
 pub mod tokens;

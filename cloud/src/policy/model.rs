@@ -17,10 +17,8 @@
 //! exact for a model trained with `context_attends_slots = false`, and an approximation of the
 //! paper's fully bidirectional model otherwise.
 
-use super::norm::{LayerNorm, layer_norm};
-use super::silu::silu;
-use super::softmax::masked_softmax;
 use super::tokens::PolicyVocab;
+use crate::kernels::{LayerNorm, layer_norm, masked_softmax, silu};
 use crate::memory::EXECUTED_KEPT;
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder, embedding, linear, linear_no_bias};
@@ -543,10 +541,7 @@ mod tests {
     use super::*;
     use candle_nn::VarMap;
 
-    /// The largest absolute difference between two tensors of one shape.
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap()
-    }
+    use crate::kernels::max_diff;
 
     fn tiny() -> Config {
         Config {

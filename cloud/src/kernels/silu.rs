@@ -52,6 +52,7 @@ fn silu_body(src: &[f32], dst: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::max_diff;
     use candle_core::{Device, Var};
 
     #[test]
@@ -59,8 +60,6 @@ mod tests {
         let dev = Device::Cpu;
         let x = Var::from_tensor(&(Tensor::randn(0f32, 4.0, (3, 5, 7), &dev).unwrap())).unwrap();
         let w = Tensor::randn(0f32, 1.0, (3, 5, 7), &dev).unwrap();
-        let max_diff =
-            |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         let (ours, theirs) = (silu(x.as_tensor()).unwrap(), x.as_tensor().silu().unwrap());
         assert!(max_diff(&ours, &theirs) < 1e-5, "forward differs by {}", max_diff(&ours, &theirs));
         let grad = |y: &Tensor| (y * &w).unwrap().sum_all().unwrap().backward().unwrap().get(&x).unwrap().clone();

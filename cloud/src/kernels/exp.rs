@@ -1,4 +1,4 @@
-//! What the policy's fused CPU loops (softmax, SiLU) share: a branch-free f32 exp that the
+//! What the fused CPU loops (softmax, SiLU) share: a branch-free f32 exp that the
 //! compiler vectorises (libm's `expf` is a call per element and was a fifth of a decision's
 //! time), and `avx2_dispatch!`, which runs a loop compiled for 8-wide vectors where the CPU has
 //! them.
