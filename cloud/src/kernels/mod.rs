@@ -3,10 +3,10 @@
 //! vectorisable exp and AVX2 dispatch the fused loops use. The policy and the router's dual
 //! encoder both run on them, so serving, training and the memory see the same numbers.
 
-pub(crate) mod exp;
-pub mod norm;
-pub mod silu;
-pub mod softmax;
+mod exp;
+mod norm;
+mod silu;
+mod softmax;
 
 pub use norm::{LayerNorm, layer_norm};
 pub use silu::silu;
