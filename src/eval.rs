@@ -13,7 +13,7 @@ use dreamfly_cloud::seq2seq::Seq2SeqPlanner;
 use dreamfly_cloud::serve::baseline::SamplingBaseline;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
-use dreamfly_edge::flight::{Failsafe, FlightConfig, Mission, fly};
+use dreamfly_edge::flight::{Failsafe, FlightConfig, FlightReport, Mission, fly};
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_sim::city::City;
 use dreamfly_sim::dataset::{Episode, load_envs};
@@ -108,7 +108,11 @@ pub struct EpisodeResult {
     pub metrics: EpisodeMetrics,
 }
 
-fn build_policy(spec: &MethodSpec, router: &DualEncoderRouter, train: &[Episode]) -> Result<Arc<dyn DecisionPolicy>> {
+pub fn build_policy(
+    spec: &MethodSpec,
+    router: &DualEncoderRouter,
+    train: &[Episode],
+) -> Result<Arc<dyn DecisionPolicy>> {
     Ok(match spec {
         MethodSpec::Random => Arc::new(SamplingBaseline::random(1, 0)),
         MethodSpec::ActionSampling => {
@@ -134,7 +138,7 @@ fn build_policy(spec: &MethodSpec, router: &DualEncoderRouter, train: &[Episode]
 }
 
 /// Every `n`-th episode so that a subset still covers every city and class.
-fn subset(episodes: Vec<Episode>, n: usize) -> Vec<Episode> {
+pub fn subset(episodes: Vec<Episode>, n: usize) -> Vec<Episode> {
     if n == 0 || n >= episodes.len() {
         return episodes;
     }
@@ -142,15 +146,16 @@ fn subset(episodes: Vec<Episode>, n: usize) -> Vec<Episode> {
     (0..n).map(|i| episodes[(i as f64 * stride) as usize].clone()).collect()
 }
 
-/// Flies `episodes` closed-loop with `policy`, `parallel` at a time.
-pub fn run_episodes(
+/// Flies `episodes` closed-loop with `policy`, `parallel` at a time: each episode with its
+/// flight report, in the order given.
+pub fn fly_episodes(
     policy: Arc<dyn DecisionPolicy>,
     router: Arc<DualEncoderRouter>,
     cities: &BTreeMap<String, Arc<City>>,
     episodes: &[Episode],
     parallel: usize,
     label: &str,
-) -> Result<Vec<EpisodeResult>> {
+) -> Result<Vec<(Episode, FlightReport)>> {
     let dim = router.model().cfg.dim;
     let service = Arc::new(PlanService {
         router,
@@ -185,7 +190,7 @@ pub fn run_episodes(
                 };
                 let report =
                     fly(&batcher, &mut vehicle, &mission, &flight, &mut |_: dreamfly_proto::Telemetry| {}).await;
-                (e, report)
+                (i, e, report)
             });
             while set.len() >= parallel.max(1) {
                 if let Some(r) = set.join_next().await {
@@ -201,13 +206,31 @@ pub fn run_episodes(
         anyhow::Ok(out)
     })?;
     bar.finish_and_clear();
-    let mut rows = Vec::with_capacity(results.len());
+    let mut flown = Vec::with_capacity(results.len());
     for r in results {
-        let (e, report) = r.context("an episode task failed")?;
+        let (i, e, report) = r.context("an episode task failed")?;
         let report = report.with_context(|| e.image_path.clone())?;
         if let Some(f) = report.fallbacks.first() {
             bail!("{}: planner failed at step {}: {}", e.image_path, f.step, f.reason);
         }
+        flown.push((i, e, report));
+    }
+    flown.sort_by_key(|f| f.0);
+    Ok(flown.into_iter().map(|(_, e, r)| (e, r)).collect())
+}
+
+/// Flies `episodes` closed-loop with `policy` and scores each with OpenFly's metrics.
+pub fn run_episodes(
+    policy: Arc<dyn DecisionPolicy>,
+    router: Arc<DualEncoderRouter>,
+    cities: &BTreeMap<String, Arc<City>>,
+    episodes: &[Episode],
+    parallel: usize,
+    label: &str,
+) -> Result<Vec<EpisodeResult>> {
+    let flown = fly_episodes(policy, router, cities, episodes, parallel, label)?;
+    let mut rows = Vec::with_capacity(flown.len());
+    for (e, report) in flown {
         let m = report.trajectory(e.goal()).metrics();
         rows.push(EpisodeResult {
             episode: e.image_path.clone(),
@@ -233,7 +256,7 @@ fn rate(rows: &[&EpisodeResult], f: impl Fn(&EpisodeResult) -> bool) -> f64 {
     if rows.is_empty() { f64::NAN } else { rows.iter().filter(|r| f(r)).count() as f64 / rows.len() as f64 }
 }
 
-fn cities(data: &Path) -> Result<BTreeMap<String, Arc<City>>> {
+pub fn cities(data: &Path) -> Result<BTreeMap<String, Arc<City>>> {
     let envs = load_envs(&data.join("envs.json")).map_err(|e| anyhow!("{e}"))?;
     Ok(dreamfly_sim::dataset::cities(&envs).into_iter().map(|(k, c)| (k, Arc::new(c))).collect())
 }
@@ -380,6 +403,10 @@ pub struct LiteStopArgs {
     thresholds: Vec<f32>,
     #[arg(long, default_value_t = 16)]
     parallel: usize,
+    /// Corrected sets from `dreamfly dagger` whose steps LiteStop also learns from
+    /// (repeatable): the states where the policy, not the expert, would stop.
+    #[arg(long)]
+    dagger: Vec<PathBuf>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -401,7 +428,7 @@ pub fn litestop(a: LiteStopArgs) -> Result<()> {
         crate::train::Preset::Default => LiteStopTrainConfig::default_preset(),
         crate::train::Preset::Tiny => LiteStopTrainConfig::tiny_preset(),
     };
-    let cache = policy_data::step_cache(&a.data, "train", &a.router, &meta.model)?;
+    let cache = policy_data::training_cache(&a.data, &a.router, &meta.model, &a.dagger)?;
     let bar = crate::progress::bar(tc.steps as u64, "litestop");
     let (varmap, _head, mut ls_meta) = train_litestop(&policy, &cache, &tc, &mut |p| {
         bar.set_position(p.step as u64);

@@ -12,6 +12,7 @@ mod compute;
 mod config;
 mod console_cmd;
 mod console_load;
+mod dagger;
 mod datagen;
 mod demo;
 mod edge_cmd;
@@ -74,6 +75,8 @@ enum Command {
     Memory(memory_cmd::MemoryCommand),
     /// Closed-loop evaluation on benchmark splits: baselines, checkpoints, ablations.
     Eval(eval::EvalArgs),
+    /// Corrected training data: the policy flies train episodes, the expert labels its states.
+    Dagger(dagger::DaggerArgs),
     /// Train a model shipped in models/.
     #[command(subcommand)]
     Train(train::TrainCommand),
@@ -108,6 +111,7 @@ fn main() {
         Command::Check(a) => datagen::check(a),
         Command::Train(c) => train::run(c),
         Command::Eval(a) => eval::eval(a),
+        Command::Dagger(a) => dagger::dagger(a),
         Command::Memory(c) => memory_cmd::run(c),
     };
     if let Err(e) = result {

@@ -1,11 +1,12 @@
-//! Loading what the policy jobs share: the router, a dataset split, and its step cache.
+//! Loading what the policy jobs share: the router, a dataset split, and the step caches of
+//! splits and corrected (DAgger) sets.
 
 use anyhow::{Context, Result, anyhow};
 use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
 use dreamfly_cloud::policy::Config;
 use dreamfly_cloud::policy::data::{Sources, StepCache};
 use dreamfly_sim::dataset::{Episode, FrameSource, load_envs, load_split};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 pub fn router(dir: &Path) -> Result<DualEncoderRouter> {
     DualEncoderRouter::load(dir).map_err(|e| anyhow!("{e} (train it with `dreamfly train router`)"))
@@ -28,10 +29,12 @@ fn fnv(bytes: &[u8], h: u64) -> u64 {
     bytes.iter().fold(h, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
 }
 
-/// The cache key: everything a cached row depends on.
-fn cache_key(data: &Path, split: &str, router_dir: &Path, memory: &MemoryConfig, cfg: &Config) -> Result<String> {
-    let mut h = 0xcbf2_9ce4_8422_2325u64;
-    for f in [data.join(format!("{split}.json")), data.join("envs.json"), router_dir.join("router.safetensors")] {
+const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// The cache key: everything a cached row depends on (`source` is the split or corrected-set file).
+fn cache_key(source: &Path, data: &Path, router_dir: &Path, memory: &MemoryConfig, cfg: &Config) -> Result<String> {
+    let mut h = FNV_OFFSET;
+    for f in [source.to_path_buf(), data.join("envs.json"), router_dir.join("router.safetensors")] {
         h = fnv(&std::fs::read(&f).with_context(|| format!("reading {}", f.display()))?, h);
     }
     h = fnv(serde_json::to_string(memory)?.as_bytes(), h);
@@ -42,21 +45,69 @@ fn cache_key(data: &Path, split: &str, router_dir: &Path, memory: &MemoryConfig,
 
 /// The split's step cache under `<data>/cache/`, built (and saved) when missing or stale.
 pub fn step_cache(data: &Path, split_name: &str, router_dir: &Path, cfg: &Config) -> Result<StepCache> {
+    let file = data.join(format!("{split_name}.json"));
+    cached(&file, &format!("policy-{split_name}"), data, router_dir, cfg, &|| {
+        let (episodes, frames) = split(data, split_name)?;
+        Ok((episodes, Vec::new(), frames))
+    })
+}
+
+/// The step cache of a corrected (DAgger) set written by `dreamfly dagger`.
+pub fn corrected_cache(file: &Path, data: &Path, router_dir: &Path, cfg: &Config) -> Result<StepCache> {
+    let stem = file.file_stem().map_or("corrected".into(), |s| s.to_string_lossy().into_owned());
+    cached(file, &format!("policy-dagger-{stem}"), data, router_dir, cfg, &|| {
+        let set = crate::dagger::CorrectedSet::load(file)?;
+        let envs = load_envs(&data.join("envs.json")).map_err(|e| anyhow!("{e}"))?;
+        let (episodes, labels) = set.episodes.into_iter().map(|c| (c.episode, c.labels)).unzip();
+        Ok((episodes, labels, FrameSource::render(&envs)))
+    })
+}
+
+/// The train split's cache with every corrected set appended (in the order given).
+pub fn training_cache(data: &Path, router_dir: &Path, cfg: &Config, corrected: &[PathBuf]) -> Result<StepCache> {
+    let mut cache = step_cache(data, "train", router_dir, cfg)?;
+    for file in corrected {
+        let more = corrected_cache(file, data, router_dir, cfg)?;
+        eprintln!("  + {} corrected steps from {}", more.len(), file.display());
+        let key = format!("{:016x}", fnv(more.key().as_bytes(), fnv(cache.key().as_bytes(), FNV_OFFSET)));
+        cache.append(more, key)?;
+    }
+    Ok(cache)
+}
+
+type Loaded = (Vec<Episode>, Vec<Vec<Vec<dreamfly_proto::Action>>>, FrameSource);
+
+/// The cache `<data>/cache/<name>` of `source`, loaded, or built from `load` and saved.
+fn cached(
+    source: &Path,
+    name: &str,
+    data: &Path,
+    router_dir: &Path,
+    cfg: &Config,
+    load: &dyn Fn() -> Result<Loaded>,
+) -> Result<StepCache> {
     let memory = memory_config()?;
-    let key = cache_key(data, split_name, router_dir, &memory, cfg)?;
-    let stem = data.join("cache").join(format!("policy-{split_name}"));
+    let key = cache_key(source, data, router_dir, &memory, cfg)?;
+    let stem = data.join("cache").join(name);
     if let Some(c) = StepCache::load(&stem, &key)? {
         eprintln!("step cache {} ({} steps)", stem.display(), c.len());
         return Ok(c);
     }
     let router = router(router_dir)?;
-    let (episodes, frames) = split(data, split_name)?;
+    let (episodes, labels, frames) = load()?;
     let bar = crate::progress::bar(episodes.len() as u64, "prefix memories");
     let t = std::time::Instant::now();
-    let src = Sources { episodes: &episodes, frames: &frames, router: &router, vocab: router.vocab(), memory: &memory };
+    let src = Sources {
+        episodes: &episodes,
+        labels: &labels,
+        frames: &frames,
+        router: &router,
+        vocab: router.vocab(),
+        memory: &memory,
+    };
     let cache = StepCache::build(&key, &src, cfg, &|| bar.inc(1))?;
     bar.finish();
-    eprintln!("built {} steps of {split_name} in {:.0} s", cache.len(), t.elapsed().as_secs_f64());
+    eprintln!("built {} steps of {} in {:.0} s", cache.len(), source.display(), t.elapsed().as_secs_f64());
     cache.save(&stem)?;
     Ok(cache)
 }

@@ -5,7 +5,7 @@ use anyhow::{Result, anyhow};
 use clap::{Args, Subcommand, ValueEnum};
 use dreamfly_cloud::memory::router_train::{self, TrainConfig};
 use dreamfly_cloud::policy::Config;
-use dreamfly_cloud::policy::train::{PolicyTrainConfig, Progress, tiny_model, train_policy};
+use dreamfly_cloud::policy::train::{PolicyTrainConfig, Progress, Start, tiny_model, train_policy};
 use dreamfly_cloud::seq2seq::Seq2SeqConfig;
 use dreamfly_cloud::seq2seq::train::{Seq2SeqTrainConfig, train_seq2seq};
 use indicatif::ProgressBar;
@@ -90,8 +90,18 @@ pub struct PolicyArgs {
     #[arg(long)]
     no_last_action: bool,
     /// Continue from the checkpoint in --out.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "init")]
     resume: bool,
+    /// Start from this checkpoint's weights (same model config) with a new schedule:
+    /// fine-tuning, e.g. with --dagger.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Corrected sets from `dreamfly dagger` trained on beside the train split (repeatable).
+    #[arg(long)]
+    dagger: Vec<PathBuf>,
+    /// Override the preset's peak learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
 }
 
 pub fn run(cmd: TrainCommand) -> Result<()> {
@@ -150,8 +160,19 @@ fn policy(a: PolicyArgs) -> Result<()> {
     if let Some(s) = a.on.steps {
         tc.steps = s;
     }
+    if let Some(lr) = a.lr {
+        if !(lr > 0.0 && lr.is_finite()) {
+            return Err(anyhow!("--lr {lr}: expected a positive number"));
+        }
+        tc.lr = lr;
+    }
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
-    let cache = crate::policy_data::step_cache(&a.on.data, "train", &a.on.router, &model)?;
+    let cache = crate::policy_data::training_cache(&a.on.data, &a.on.router, &model, &a.dagger)?;
+    let start = match (a.resume, a.init) {
+        (_, Some(dir)) => Start::From(dir),
+        (true, None) => Start::Resume,
+        (false, None) => Start::Fresh,
+    };
     let bar = progress::bar(tc.steps as u64, "policy");
     let t = Instant::now();
     let meta = train_policy(
@@ -160,7 +181,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
         &tc,
         router.vocab().fingerprint(),
         &a.out,
-        a.resume,
+        &start,
         &mut smoothed_loss(&bar, "L_act"),
     )
     .map_err(|e| anyhow!("training the policy: {e}"))?;

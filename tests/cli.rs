@@ -172,6 +172,31 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     );
     let t = text(&o);
     assert!(o.status.success() && t.contains("η 0.50") && t.contains("η 0.80") && t.contains("chose η"), "{t}");
+    // DAgger: the policy flies train episodes, the expert labels every state it reached, and a
+    // fine-tune from its weights (and LiteStop) learns from them beside the expert data.
+    let o =
+        dreamfly(&["dagger", "--router", &router, "--policy", "p", "--episodes", "4", "--out", "dg.json"], dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("corrected steps -> dg.json") && t.contains("labelled"), "{t}");
+    let fine_tune = ["train", "policy", "--preset", "tiny", "--router", &router, "--init", "p", "--dagger", "dg.json"];
+    let o = dreamfly(&[&fine_tune[..], &["--history", "4", "--out", "p2", "--lr", "3e-4"]].concat(), dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("corrected steps from dg.json") && t.contains("step 20"), "{t}");
+    let o = dreamfly(&[&fine_tune[..], &["--out", "p3"]].concat(), dir.path());
+    assert!(!o.status.success() && text(&o).contains("another model config"), "{}", text(&o));
+    let o = dreamfly(
+        &["train", "litestop", "--preset", "tiny", "--router", &router, "--model", "p2", "--dagger", "dg.json"],
+        dir.path(),
+    );
+    assert!(o.status.success() && text(&o).contains("chose η"), "{}", text(&o));
+    let o = dreamfly(&["dagger", "--router", &router, "--policy", "p", "--split", "test_seen"], dir.path());
+    assert!(!o.status.success() && text(&o).contains("never a test split"), "{}", text(&o));
+    std::fs::write(dir.path().join("bad.json"), "{\"policy\": 1}").unwrap();
+    let o = dreamfly(
+        &[&fine_tune[..6], &["--init", "p", "--history", "4", "--dagger", "bad.json", "--out", "p4"]].concat(),
+        dir.path(),
+    );
+    assert!(!o.status.success() && text(&o).contains("bad.json: not a corrected set"), "{}", text(&o));
     let o = dreamfly(&["train", "seq2seq", "--preset", "tiny", "--router", &router, "--out", "s"], dir.path());
     let t = text(&o);
     assert!(o.status.success() && t.contains("seq2seq trained to step 10"), "{t}");

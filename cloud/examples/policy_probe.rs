@@ -32,7 +32,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             rows.push(r);
             words.push(context_words(cfg, &ep.words, &ep.actions[..t])?);
             steps.push(t);
-            targets.push(ep.actions[t].id() as usize);
+            targets.push(ep.expert_action(t).id() as usize);
         }
         let x = inputs(cfg, &rows, &dev)?;
         let words: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();

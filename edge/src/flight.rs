@@ -132,6 +132,8 @@ pub struct FlightReport {
     pub start: Pose,
     /// Pose after each executed decision.
     pub poses: Vec<Pose>,
+    /// The action of each executed decision (`actions[i]` led to `poses[i]`).
+    pub actions: Vec<Action>,
     pub path_length: f64,
     pub collisions: u32,
     pub end: EndReason,
@@ -191,6 +193,7 @@ pub async fn fly<P: Planner, V: Vehicle>(
     let mut report = FlightReport {
         start,
         poses: Vec::new(),
+        actions: Vec::new(),
         path_length: 0.0,
         collisions: 0,
         end: EndReason::StepLimit,
@@ -287,6 +290,7 @@ pub async fn fly<P: Planner, V: Vehicle>(
                 report.collisions += ex.collided as u32;
                 report.path_length += ex.travelled;
                 report.poses.push(ex.pose);
+                report.actions.push(action);
                 step += 1;
                 (FlightStatus::Flying, None)
             }

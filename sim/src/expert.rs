@@ -21,11 +21,14 @@ pub struct ExpertConfig {
     pub weight: f64,
     /// The search ends within this distance of the target, in metres.
     pub tolerance: f64,
+    /// The sphere the UAV is checked as while planning ([`dynamics::EXPERT_CLEARANCE`]; a
+    /// start closer than this to an obstacle has no route).
+    pub clearance: f64,
 }
 
 impl Default for ExpertConfig {
     fn default() -> Self {
-        ExpertConfig { max_expansions: 80_000, weight: 2.5, tolerance: 3.0 }
+        ExpertConfig { max_expansions: 80_000, weight: 2.5, tolerance: 3.0, clearance: dynamics::EXPERT_CLEARANCE }
     }
 }
 
@@ -91,7 +94,7 @@ pub fn search(
     target: [f64; 3],
     cfg: &ExpertConfig,
 ) -> Result<Vec<Action>, ExpertError> {
-    if city.occupied(start.position(), dynamics::EXPERT_CLEARANCE) {
+    if city.occupied(start.position(), cfg.clearance) {
         return Err(ExpertError::BlockedStart);
     }
     let h = |p: &Pose| dreamfly_proto::pose::distance(p.position(), target) / 3.0 * CONTINUED_FORWARD_COST;
@@ -121,7 +124,7 @@ pub fn search(
             break;
         }
         for (action, cost) in MOVES {
-            let out = dynamics::step_with_clearance(city, limits, &pose, action, dynamics::EXPERT_CLEARANCE);
+            let out = dynamics::step_with_clearance(city, limits, &pose, action, cfg.clearance);
             if out.blocked.is_some() {
                 continue;
             }

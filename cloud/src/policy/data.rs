@@ -4,6 +4,11 @@
 //! expert trajectories (`memory::prefix`, the deployment code path), then saved as one
 //! safetensors file plus a JSON index, keyed by a hash of everything it was built from, so
 //! every ablation and LiteStop trains on identical inputs.
+//!
+//! A cache can also hold *corrected* episodes (DAgger, `src/dagger.rs`): trajectories the
+//! policy flew itself, whose memories are built from the frames it saw and whose context
+//! holds the actions it executed, each step labelled with the expert's actions from the state
+//! it reached. [`CachedEpisode::labels_at`] is the one place a step's supervision is read.
 
 use super::features::{OwnedRows, Rows};
 use super::model::Config;
@@ -23,9 +28,32 @@ use std::path::{Path, PathBuf};
 pub struct CachedEpisode {
     pub name: String,
     pub words: Vec<u32>,
+    /// The executed decisions (the expert's own for an expert episode).
     pub actions: Vec<Action>,
+    /// Per step, the expert's actions from the state reached (corrected episodes only;
+    /// empty for an expert episode, whose own actions are its labels).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub labels: Vec<Vec<Action>>,
     /// Index of its first step in the cache.
     pub first: usize,
+}
+
+impl CachedEpisode {
+    /// What supervises step t: a sequence and the offset of a*_t in it. The supervised
+    /// horizon ends with the sequence (`loss::valid_prefix`): an expert route ends in Stop, a
+    /// corrected label is the start of one.
+    pub fn labels_at(&self, t: usize) -> (&[Action], usize) {
+        match self.labels.get(t) {
+            Some(l) => (l, 0),
+            None => (&self.actions, t),
+        }
+    }
+
+    /// a*_t, the expert's next action at step t.
+    pub fn expert_action(&self, t: usize) -> Action {
+        let (l, o) = self.labels_at(t);
+        l.get(o).copied().unwrap_or(Action::Stop)
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -42,6 +70,8 @@ struct Index {
 #[derive(Clone, Copy)]
 pub struct Sources<'a> {
     pub episodes: &'a [Episode],
+    /// Per episode, per step, the expert's labels (corrected episodes); empty for expert data.
+    pub labels: &'a [Vec<Vec<Action>>],
     pub frames: &'a FrameSource,
     pub router: &'a dyn Router,
     pub vocab: &'a Vocab,
@@ -70,6 +100,20 @@ fn file_err(file: &Path, e: impl std::fmt::Display) -> CacheError {
     CacheError::File { file: file.to_path_buf(), reason: e.to_string() }
 }
 
+/// Corrected labels: none, or one non-empty sequence per step.
+fn check_labels(labels: &[Vec<Action>], steps: usize) -> Result<(), String> {
+    if labels.is_empty() {
+        return Ok(());
+    }
+    if labels.len() != steps {
+        return Err(format!("{} label sequences for {steps} steps", labels.len()));
+    }
+    match labels.iter().position(|l| l.is_empty()) {
+        Some(t) => Err(format!("step {t} has no label")),
+        None => Ok(()),
+    }
+}
+
 impl StepCache {
     /// Renders (or reads) every frame, runs router + memory, and keeps the rows.
     pub fn build(
@@ -78,7 +122,13 @@ impl StepCache {
         cfg: &Config,
         tick: &(dyn Fn() + Sync),
     ) -> Result<StepCache, CacheError> {
-        let Sources { episodes, frames, router, vocab, memory } = *src;
+        let Sources { episodes, labels, frames, router, vocab, memory } = *src;
+        if !labels.is_empty() && labels.len() != episodes.len() {
+            return Err(CacheError::Episode {
+                episode: "(all)".into(),
+                reason: format!("{} label lists for {} episodes", labels.len(), episodes.len()),
+            });
+        }
         let res = POLICY_RESOLUTION;
         let per: Vec<Result<Vec<OwnedRows>, CacheError>> = episodes
             .par_iter()
@@ -116,8 +166,12 @@ impl StepCache {
             valid: Vec::new(),
             steps: Vec::new(),
         };
-        for (e, rows) in episodes.iter().zip(per) {
+        for (i, (e, rows)) in episodes.iter().zip(per).enumerate() {
             let rows = rows?;
+            let labels = labels.get(i).cloned().unwrap_or_default();
+            if let Err(reason) = check_labels(&labels, e.actions.len()) {
+                return Err(CacheError::Episode { episode: e.image_path.clone(), reason });
+            }
             let words = vocab.encode(&e.instruction);
             if words.len() > cfg.max_text {
                 return Err(CacheError::Episode {
@@ -130,6 +184,7 @@ impl StepCache {
                 name: e.image_path.clone(),
                 words,
                 actions: e.actions.clone(),
+                labels,
                 first: cache.steps.len(),
             });
             for (t, r) in rows.into_iter().enumerate() {
@@ -145,6 +200,28 @@ impl StepCache {
 
     pub fn key(&self) -> &str {
         &self.index.key
+    }
+
+    /// Appends another cache of the same row sizes; the key becomes `key` (it must name both).
+    pub fn append(&mut self, other: StepCache, key: String) -> Result<(), CacheError> {
+        let (a, b) = (&self.index, &other.index);
+        if (a.side, a.cell_width, a.slots, a.slot_width) != (b.side, b.cell_width, b.slots, b.slot_width) {
+            return Err(CacheError::File {
+                file: PathBuf::from(&b.key),
+                reason: "rows of another size than the cache it is appended to".into(),
+            });
+        }
+        let (episodes, steps) = (self.index.episodes.len() as u32, self.steps.len());
+        self.index.key = key;
+        self.index
+            .episodes
+            .extend(other.index.episodes.into_iter().map(|e| CachedEpisode { first: e.first + steps, ..e }));
+        self.steps.extend(other.steps.into_iter().map(|(e, t)| (e + episodes, t)));
+        self.pixels.extend(other.pixels);
+        self.cells.extend(other.cells);
+        self.slots.extend(other.slots);
+        self.valid.extend(other.valid);
+        Ok(())
     }
 
     pub fn len(&self) -> usize {
@@ -247,10 +324,83 @@ impl StepCache {
             && cache
                 .steps
                 .iter()
-                .all(|&(e, t)| ix.episodes.get(e as usize).is_some_and(|ep| (t as usize) < ep.actions.len()));
+                .all(|&(e, t)| ix.episodes.get(e as usize).is_some_and(|ep| (t as usize) < ep.actions.len()))
+            && ix.episodes.iter().all(|ep| check_labels(&ep.labels, ep.actions.len()).is_ok());
         if !sizes_ok {
             return Err(file_err(&st, "tensor sizes do not match the index (truncated or foreign file)"));
         }
         Ok(Some(cache))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use Action::*;
+
+    /// A cache of one episode with `n` steps of 1-pixel-wide rows whose values are `fill`.
+    fn cache(name: &str, actions: Vec<Action>, labels: Vec<Vec<Action>>, fill: f32) -> StepCache {
+        let n = actions.len();
+        let index = Index {
+            key: name.into(),
+            side: 1,
+            cell_width: 2,
+            slots: 1,
+            slot_width: 1,
+            episodes: vec![CachedEpisode { name: name.into(), words: vec![1], actions, labels, first: 0 }],
+        };
+        StepCache {
+            index,
+            pixels: vec![fill as u8; 3 * n],
+            cells: vec![fill; 2 * n],
+            slots: vec![fill; n],
+            valid: vec![1.0; n],
+            steps: (0..n as u32).map(|t| (0, t)).collect(),
+        }
+    }
+
+    #[test]
+    fn expert_steps_are_labelled_by_their_route_and_corrected_ones_by_their_labels() {
+        let expert = cache("e", vec![Forward9, TurnLeft, Stop], vec![], 1.0);
+        let ep = &expert.episodes()[0];
+        assert_eq!(ep.labels_at(1), (&[Forward9, TurnLeft, Stop][..], 1));
+        assert_eq!(ep.expert_action(2), Stop);
+        // The policy turned right twice; the expert would have gone back left each time.
+        let labels = vec![vec![Forward9, Stop], vec![TurnLeft, Forward9, Stop]];
+        let corrected = cache("c", vec![TurnRight, TurnRight], labels, 2.0);
+        let ep = &corrected.episodes()[0];
+        assert_eq!(ep.labels_at(1), (&[TurnLeft, Forward9, Stop][..], 0));
+        assert_eq!(ep.expert_action(0), Forward9);
+    }
+
+    #[test]
+    fn appending_keeps_each_steps_rows_and_episode() {
+        let mut all = cache("e", vec![Forward9, Stop], vec![], 1.0);
+        let more = cache("c", vec![TurnRight, Stop], vec![vec![TurnLeft], vec![Stop]], 2.0);
+        all.append(more, "e+c".into()).unwrap();
+        assert_eq!((all.len(), all.key(), all.episodes().len()), (4, "e+c", 2));
+        let (ep, t, rows) = all.step(3);
+        assert_eq!((ep.name.as_str(), ep.first, t, rows.cells), ("c", 2, 1, &[2.0, 2.0][..]));
+        assert_eq!(ep.expert_action(t), Stop);
+        assert_eq!(all.step(1).2.cells, &[1.0, 1.0]);
+        // Rows of another size do not mix.
+        let mut other = cache("x", vec![Stop], vec![], 0.0);
+        other.index.cell_width = 3;
+        other.cells = vec![0.0; 3];
+        assert!(all.append(other, "bad".into()).is_err());
+    }
+
+    #[test]
+    fn a_saved_cache_with_a_step_missing_its_label_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let stem = dir.path().join("c");
+        let good = cache("c", vec![TurnRight, Stop], vec![vec![TurnLeft], vec![Stop]], 2.0);
+        good.save(&stem).unwrap();
+        let back = StepCache::load(&stem, "c").unwrap().expect("same key");
+        assert_eq!(back.episodes(), good.episodes());
+        let bad = cache("c", vec![TurnRight, Stop], vec![vec![TurnLeft], vec![]], 2.0);
+        bad.save(&stem).unwrap();
+        assert!(StepCache::load(&stem, "c").is_err());
+        assert_eq!(check_labels(&[vec![Stop]], 2), Err("1 label sequences for 2 steps".into()));
     }
 }

@@ -15,7 +15,7 @@ use dreamfly_proto::Action;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -109,10 +109,11 @@ fn batch_tensors(
     let mut weights = Vec::with_capacity(idx.len() * cfg.k);
     for &i in idx {
         let (ep, t, r) = cache.step(i);
-        // The expert's own actions before t stand for the executed ones.
+        // The executed actions before t (the expert's own on an expert episode).
         let w = context_words(cfg, &ep.words, &ep.actions[..t]).map_err(candle_core::Error::msg)?;
         let layout = Layout { image_tokens: cfg.image_tokens(), text_tokens: w.len(), k: cfg.k };
-        let (tg, wt) = slot_weights(&layout, &vocab, &ep.actions, t, beta, gamma);
+        let (labels, at) = ep.labels_at(t);
+        let (tg, wt) = slot_weights(&layout, &vocab, labels, at, beta, gamma);
         targets.extend(tg);
         weights.extend(wt);
         rows.push(r);
@@ -135,6 +136,24 @@ fn batch_indices(by_length: &[usize], window: usize, batch: usize, rng: &mut Cha
     (0..batch).map(|_| by_length[start + rng.random_range(0..span)]).collect()
 }
 
+/// Where a training run's weights start.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Start {
+    /// Freshly initialised.
+    Fresh,
+    /// The checkpoint in `out`, trained on the same data, continued to `steps`.
+    Resume,
+    /// Another checkpoint's weights (same model config), a new schedule from step 0 on this
+    /// data: fine-tuning, e.g. on corrected (DAgger) data.
+    From(PathBuf),
+}
+
+fn read_meta(dir: &Path) -> Result<PolicyMeta, TrainError> {
+    let file = dir.join("policy.json");
+    let text = std::fs::read_to_string(&file).map_err(|e| TrainError::Invalid(format!("{}: {e}", file.display())))?;
+    serde_json::from_str(&text).map_err(|e| TrainError::Invalid(format!("{}: {e}", file.display())))
+}
+
 /// Trains (or resumes) the policy into `out`; checkpoints every `checkpoint_every` steps.
 pub fn train_policy(
     cache: &StepCache,
@@ -142,7 +161,7 @@ pub fn train_policy(
     tc: &PolicyTrainConfig,
     vocab_fingerprint: u64,
     out: &Path,
-    resume: bool,
+    start: &Start,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<PolicyMeta, TrainError> {
     model_cfg.validate().map_err(TrainError::Invalid)?;
@@ -165,18 +184,36 @@ pub fn train_policy(
         losses: Vec::new(),
         seconds: 0.0,
     };
-    if resume && weights.exists() {
-        let old: PolicyMeta = serde_json::from_str(
-            &std::fs::read_to_string(out.join("policy.json")).map_err(|e| TrainError::Invalid(e.to_string()))?,
-        )
-        .map_err(|e| TrainError::Invalid(format!("policy.json: {e}")))?;
-        if old.model != *model_cfg || old.data_key != meta.data_key {
-            return Err(TrainError::Invalid("cannot resume: the checkpoint has another model config or data".into()));
+    match start {
+        Start::Resume if weights.exists() => {
+            let old = read_meta(out)?;
+            if old.model != *model_cfg || old.data_key != meta.data_key {
+                return Err(TrainError::Invalid(
+                    "cannot resume: the checkpoint has another model config or data".into(),
+                ));
+            }
+            varmap.load(&weights)?;
+            meta.step = old.step;
+            meta.losses = old.losses;
+            meta.seconds = old.seconds;
         }
-        varmap.load(&weights)?;
-        meta.step = old.step;
-        meta.losses = old.losses;
-        meta.seconds = old.seconds;
+        Start::From(dir) => {
+            let old = read_meta(dir)?;
+            if old.model != *model_cfg {
+                return Err(TrainError::Invalid(format!(
+                    "cannot start from {}: it has another model config",
+                    dir.display()
+                )));
+            }
+            if old.vocab_fingerprint != vocab_fingerprint {
+                return Err(TrainError::Invalid(format!(
+                    "cannot start from {}: trained on another vocabulary",
+                    dir.display()
+                )));
+            }
+            varmap.load(dir.join("policy.safetensors"))?;
+        }
+        Start::Fresh | Start::Resume => {}
     }
     // AdamW's moments are not checkpointed (candle keeps them private): a resumed run
     // restarts them, which the warm-up-free late phase of the schedule tolerates.
@@ -289,7 +326,7 @@ pub fn train_litestop(
         .map(|&i| {
             let (ep, t, _) = cache.step(i);
             // y = 1[a*_t = Stop]: a Stop later in the chunk or in the padding does not count.
-            if ep.actions[t] == Action::Stop { 1.0 } else { 0.0 }
+            if ep.expert_action(t) == Action::Stop { 1.0 } else { 0.0 }
         })
         .collect();
     let width = model.cfg.k * Action::COUNT;

@@ -112,7 +112,7 @@ pub fn train_seq2seq(
         let steps: Vec<_> = idx.iter().map(|&i| cache.step(i)).collect();
         let rows: Vec<(&[u32], &[dreamfly_proto::Action], &[f32])> =
             steps.iter().map(|(ep, t, r)| (ep.words.as_slice(), &ep.actions[..*t], r.cells)).collect();
-        let targets: Vec<u32> = steps.iter().map(|(ep, t, _)| ep.actions[*t].id() as u32).collect();
+        let targets: Vec<u32> = steps.iter().map(|(ep, t, _)| ep.expert_action(*t).id() as u32).collect();
         let logits = model.forward(&inputs(cfg, &rows, &dev)?)?;
         let loss = candle_nn::loss::cross_entropy(&logits, &Tensor::from_vec(targets, tc.batch, &dev)?)?;
         opt.backward_step(&loss)?;
