@@ -39,6 +39,9 @@ pub struct DaggerArgs {
     /// Episodes flown, taken evenly across the split (0 = all).
     #[arg(long, default_value_t = 500)]
     episodes: usize,
+    /// Start the even spread this many episodes in (a later round flies other routes).
+    #[arg(long, default_value_t = 0)]
+    offset: usize,
     #[arg(long, default_value_t = 16)]
     parallel: usize,
     /// Expert actions kept per labelled step (the policy's chunk K or more).
@@ -146,7 +149,11 @@ pub fn dagger(a: DaggerArgs) -> Result<()> {
     let policy = build_policy(&spec, &router, &train)?;
     drop(train);
     let cities = cities(&a.data)?;
-    let (eps, _) = policy_data::split(&a.data, &a.split)?;
+    let (mut eps, _) = policy_data::split(&a.data, &a.split)?;
+    if !eps.is_empty() {
+        let n = eps.len();
+        eps.rotate_left(a.offset % n);
+    }
     let eps = subset(eps, a.episodes);
     let t = std::time::Instant::now();
     let flown = fly_episodes(policy, router, &cities, &eps, a.parallel, &format!("fly {}", a.split))?;
