@@ -219,16 +219,8 @@ pub fn fly_episodes(
     Ok(flown.into_iter().map(|(_, e, r)| (e, r)).collect())
 }
 
-/// Flies `episodes` closed-loop with `policy` and scores each with OpenFly's metrics.
-pub fn run_episodes(
-    policy: Arc<dyn DecisionPolicy>,
-    router: Arc<DualEncoderRouter>,
-    cities: &BTreeMap<String, Arc<City>>,
-    episodes: &[Episode],
-    parallel: usize,
-    label: &str,
-) -> Result<Vec<EpisodeResult>> {
-    let flown = fly_episodes(policy, router, cities, episodes, parallel, label)?;
+/// Each flown episode scored with OpenFly's metrics, sorted by episode.
+pub fn scored(flown: Vec<(Episode, FlightReport)>) -> Vec<EpisodeResult> {
     let mut rows = Vec::with_capacity(flown.len());
     for (e, report) in flown {
         let m = report.trajectory(e.goal()).metrics();
@@ -240,7 +232,7 @@ pub fn run_episodes(
         });
     }
     rows.sort_by(|a, b| a.episode.cmp(&b.episode));
-    Ok(rows)
+    rows
 }
 
 pub fn summary(rows: &[EpisodeResult]) -> Summary {
@@ -279,8 +271,14 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             let (eps, _) = policy_data::split(&a.data, split)?;
             let eps = subset(eps, a.episodes);
             let t = std::time::Instant::now();
-            let rows =
-                run_episodes(policy.clone(), router.clone(), &cities, &eps, a.parallel, &format!("{name}/{split}"))?;
+            let rows = scored(fly_episodes(
+                policy.clone(),
+                router.clone(),
+                &cities,
+                &eps,
+                a.parallel,
+                &format!("{name}/{split}"),
+            )?);
             let s = summary(&rows);
             eprintln!("{name:>16} {split:<12} {} ({:.0} s)", s.row(), t.elapsed().as_secs_f64());
             let file = a.out.join(format!("{name}-{split}.json"));
@@ -451,7 +449,7 @@ pub fn litestop(a: LiteStopArgs) -> Result<()> {
         if let Some((_, t)) = p.litestop.as_mut() {
             *t = eta;
         }
-        let res = run_episodes(Arc::new(p), router.clone(), &cities, &cal, a.parallel, &format!("η = {eta}"))?;
+        let res = scored(fly_episodes(Arc::new(p), router.clone(), &cities, &cal, a.parallel, &format!("η = {eta}"))?);
         let s = summary(&res);
         let row = CalibrationRow {
             eta,

@@ -98,9 +98,13 @@ async fn cloud_killed_mid_flight_brakes_the_vehicle_and_a_new_cloud_flies_on() {
     );
 
     // Hover fallbacks while no cloud was up, each issued within deadline + 50 ms, seen in telemetry.
+    // All at one step: the cut step, or the next one when the request in flight as the cut
+    // landed was still answered (the cut polls the step every 5 ms, late on a loaded machine).
     assert!(!report.fallbacks.is_empty(), "hovered while no cloud was up");
+    let hovered_at = report.fallbacks[0].step;
+    assert!(hovered_at == cut_at || hovered_at == cut_at + 1, "hovered at step {hovered_at}, cut at {cut_at}");
     for f in &report.fallbacks {
-        assert!(f.step == cut_at, "fallbacks only at the cut step: {f:?}");
+        assert!(f.step == hovered_at, "fallbacks only at the cut step: {f:?}");
         assert!(f.hover_issued_after <= Duration::from_millis(400 + 50), "hover after {:?}", f.hover_issued_after);
     }
     assert!(tel.iter().any(|t| t.status == FlightStatus::HoverFallback && t.mode == "BRAKE"));
