@@ -104,7 +104,7 @@ async fn cloud_killed_mid_flight_brakes_the_vehicle_and_a_new_cloud_flies_on() {
     let hovered_at = report.fallbacks[0].step;
     assert!(hovered_at == cut_at || hovered_at == cut_at + 1, "hovered at step {hovered_at}, cut at {cut_at}");
     for f in &report.fallbacks {
-        assert!(f.step == hovered_at, "fallbacks only at the cut step: {f:?}");
+        assert!(f.step == hovered_at, "fallbacks all at one step ({hovered_at}): {f:?}");
         assert!(f.hover_issued_after <= Duration::from_millis(400 + 50), "hover after {:?}", f.hover_issued_after);
     }
     assert!(tel.iter().any(|t| t.status == FlightStatus::HoverFallback && t.mode == "BRAKE"));
