@@ -17,6 +17,7 @@ mod datagen;
 mod demo;
 mod edge_cmd;
 mod eval;
+mod fit_cmd;
 mod loopback;
 mod mavlink_cmd;
 mod memory_cmd;
@@ -77,6 +78,8 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Corrected training data: the policy flies train episodes, the expert labels its states.
     Dagger(dagger::DaggerArgs),
+    /// How well policies fit the expert on its own states (teacher-forced accuracy per split).
+    Fit(fit_cmd::FitArgs),
     /// Train a model shipped in models/.
     #[command(subcommand)]
     Train(train::TrainCommand),
@@ -112,6 +115,7 @@ fn main() {
         Command::Train(c) => train::run(c),
         Command::Eval(a) => eval::eval(a),
         Command::Dagger(a) => dagger::dagger(a),
+        Command::Fit(a) => fit_cmd::run(a),
         Command::Memory(c) => memory_cmd::run(c),
     };
     if let Err(e) = result {

@@ -166,6 +166,16 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
         dir.path(),
     );
     assert!(o.status.success() && text(&o).contains("step 20"), "{}", text(&o));
+    // The teacher-forced fit: a row per split with the episodes asked for, recall per action.
+    let o = dreamfly(
+        &["fit", "--router", &router, "--policy", "p", "--splits", "train,calibration", "--episodes", "3"],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("| p | train | 3 |") && t.contains("| p | calibration | 3 |"), "{t}");
+    assert!(t.contains("p / train, arg-max recall by expert action: ") && t.contains("stop "), "{t}");
+    let o = dreamfly(&["fit", "--router", &router, "--policy", "nowhere"], dir.path());
+    assert!(!o.status.success() && text(&o).contains("nowhere"), "{}", text(&o));
     let o = dreamfly(
         &["train", "litestop", "--preset", "tiny", "--router", &router, "--model", "p", "--parallel", "4"],
         dir.path(),
@@ -182,6 +192,11 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     let o = dreamfly(&[&fine_tune[..], &["--history", "4", "--out", "p2", "--lr", "3e-4"]].concat(), dir.path());
     let t = text(&o);
     assert!(o.status.success() && t.contains("corrected steps from dg.json") && t.contains("step 20"), "{t}");
+    // The fine-tune records what it started from; its own step counts this run only.
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("p2/policy.json")).unwrap()).unwrap();
+    assert_eq!((meta["step"].as_u64(), meta["parent"]["dir"].as_str()), (Some(20), Some("p")), "{meta}");
+    assert_eq!(meta["parent"]["step"].as_u64(), Some(20), "{meta}");
     let o = dreamfly(&[&fine_tune[..], &["--out", "p3"]].concat(), dir.path());
     assert!(!o.status.success() && text(&o).contains("another model config"), "{}", text(&o));
     let o = dreamfly(

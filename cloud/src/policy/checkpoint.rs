@@ -1,7 +1,7 @@
 //! Policy and LiteStop checkpoints: safetensors weights + JSON metadata, validated on load.
 //!
 //! A directory holds `policy.safetensors` + `policy.json` (model config, sampler, vocabulary
-//! fingerprint, data key, step, loss curve) and, once trained, `litestop.safetensors` +
+//! fingerprint, data key, step, loss curve, the parent checkpoint of a fine-tune) and, once trained, `litestop.safetensors` +
 //! `litestop.json` (its config, the chosen η and the calibration table).
 
 use super::litestop::{LiteStop, LiteStopConfig};
@@ -27,6 +27,24 @@ pub struct PolicyMeta {
     /// (step, mean L_act over the logging window).
     pub losses: Vec<(usize, f32)>,
     pub seconds: f64,
+    /// The checkpoint whose weights this one started from (`train policy --init`); `step`,
+    /// `losses` and `seconds` above count this run only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parent: Option<Parent>,
+}
+
+/// A fine-tuned checkpoint's lineage: what its starting weights had been trained with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Parent {
+    /// The folder it was read from, as given.
+    pub dir: String,
+    pub data_key: String,
+    pub step: usize,
+    pub seconds: f64,
+    pub train: serde_json::Value,
+    /// Its own parent, when it was fine-tuned too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parent: Option<Box<Parent>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -45,6 +45,7 @@ pub fn write_checkpoint(dir: &Path, cfg: &Config, vocab_fingerprint: u64, seed: 
         train: serde_json::Value::Null,
         losses: vec![],
         seconds: 0.0,
+        parent: None,
     };
     write_json(&dir.join("policy.json"), &meta).unwrap();
 }

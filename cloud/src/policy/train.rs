@@ -1,7 +1,7 @@
 //! Training: the policy with L_act on cached prefix memories, then LiteStop alone on the
 //! frozen policy's H^(0).
 
-use super::checkpoint::{CheckpointError, LiteStopMeta, POLICY_FORMAT, PolicyMeta, write_json};
+use super::checkpoint::{CheckpointError, LiteStopMeta, POLICY_FORMAT, Parent, PolicyMeta, write_json};
 use super::data::StepCache;
 use super::features::{Rows, context_words, inputs, tokens};
 use super::litestop::{LiteStop, LiteStopConfig, stop_loss};
@@ -183,6 +183,7 @@ pub fn train_policy(
         train: serde_json::to_value(tc).map_err(|e| TrainError::Invalid(e.to_string()))?,
         losses: Vec::new(),
         seconds: 0.0,
+        parent: None,
     };
     match start {
         Start::Resume if weights.exists() => {
@@ -196,6 +197,7 @@ pub fn train_policy(
             meta.step = old.step;
             meta.losses = old.losses;
             meta.seconds = old.seconds;
+            meta.parent = old.parent;
         }
         Start::From(dir) => {
             let old = read_meta(dir)?;
@@ -212,6 +214,14 @@ pub fn train_policy(
                 )));
             }
             varmap.load(dir.join("policy.safetensors"))?;
+            meta.parent = Some(Parent {
+                dir: dir.display().to_string(),
+                data_key: old.data_key,
+                step: old.step,
+                seconds: old.seconds,
+                train: old.train,
+                parent: old.parent.map(Box::new),
+            });
         }
         Start::Fresh | Start::Resume => {}
     }

@@ -1,0 +1,112 @@
+//! `dreamfly fit`: how well policy checkpoints fit the expert on the expert's own states.
+//!
+//! The open-loop half of "what limits it": a policy that already errs on the expert's states
+//! needs more fitting (steps, capacity); one that is right there but fails closed-loop needs
+//! its own states (DAgger). The numbers come from `dreamfly_cloud::policy::fit`.
+
+use crate::policy_data;
+use anyhow::{Result, anyhow, bail};
+use clap::Args;
+use dreamfly_cloud::policy::checkpoint::load_policy;
+use dreamfly_cloud::policy::fit::{Fit, expert_state_fit};
+use dreamfly_proto::Action;
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct FitArgs {
+    /// Policy checkpoint folders (repeatable).
+    #[arg(long = "policy", required = true)]
+    policies: Vec<PathBuf>,
+    #[arg(long, default_value = "data")]
+    data: PathBuf,
+    #[arg(long, default_value = "models/router")]
+    router: PathBuf,
+    /// Expert splits scored (their step caches are built under <data>/cache when missing).
+    #[arg(long, value_delimiter = ',', default_value = "train,calibration")]
+    splits: Vec<String>,
+    /// Episodes per split (0 = all), taken evenly across the split.
+    #[arg(long, default_value_t = 64)]
+    episodes: usize,
+}
+
+/// `n` of `len` indices spread evenly (all of them when n is 0 or at least len).
+fn spread(len: usize, n: usize) -> Vec<usize> {
+    if n == 0 || n >= len {
+        return (0..len).collect();
+    }
+    let stride = len as f64 / n as f64;
+    (0..n).map(|i| (i as f64 * stride) as usize).collect()
+}
+
+fn print_fit(name: &str, split: &str, f: &Fit) {
+    println!(
+        "| {name} | {split} | {} | {} | {:.1}% | {:.1}% | {:.3} | {:.1}% | {:.1}% | {:.2}% |",
+        f.episodes,
+        f.steps,
+        100.0 * f.accuracy(),
+        100.0 * f.mean_p(),
+        f.mean_nll(),
+        100.0 * f.all_correct_rate(),
+        100.0 * f.mean_prefix_fraction(),
+        100.0 * f.mean_replay_p(),
+    );
+}
+
+fn print_recall(name: &str, split: &str, f: &Fit) {
+    let cells: Vec<String> = Action::ALL
+        .iter()
+        .filter_map(|&a| {
+            let (n, r) = f.recall(a);
+            (n > 0).then(|| format!("{} {:.0}% ({n})", a.name(), 100.0 * r))
+        })
+        .collect();
+    println!("  {name} / {split}, arg-max recall by expert action: {}", cells.join(", "));
+}
+
+pub fn run(a: FitArgs) -> Result<()> {
+    if a.splits.iter().any(|s| s.starts_with("test")) {
+        eprintln!("note: scoring a test split is for reporting only; choose nothing by it");
+    }
+    let router = policy_data::router(&a.router)?;
+    let fingerprint = router.vocab().fingerprint();
+    let mut rows = Vec::new();
+    for dir in &a.policies {
+        let (model, meta) = load_policy(dir, fingerprint).map_err(|e| anyhow!("{e}"))?;
+        for split in &a.splits {
+            let cache = policy_data::step_cache(&a.data, split, &a.router, &meta.model)?;
+            if cache.episodes().iter().any(|e| !e.labels.is_empty()) {
+                bail!("split {split} holds corrected episodes; `fit` scores expert trajectories");
+            }
+            let picked = spread(cache.episodes().len(), a.episodes);
+            let fit = expert_state_fit(&model, &cache, &picked)
+                .map_err(|e| anyhow!("scoring {} on {split}: {e}", dir.display()))?;
+            rows.push((dir.display().to_string(), split.clone(), fit));
+        }
+    }
+    println!(
+        "| policy | split | episodes | steps | arg-max acc. | mean p(a*) | NLL | routes all right | route before 1st error | P(replay at T=1) |"
+    );
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for (name, split, f) in &rows {
+        print_fit(name, split, f);
+    }
+    for (name, split, f) in &rows {
+        print_recall(name, split, f);
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::spread;
+
+    #[test]
+    fn spread_takes_evenly_and_never_repeats() {
+        assert_eq!(spread(10, 0), (0..10).collect::<Vec<_>>());
+        assert_eq!(spread(10, 20), (0..10).collect::<Vec<_>>());
+        assert_eq!(spread(10, 5), vec![0, 2, 4, 6, 8]);
+        let s = spread(2000, 64);
+        assert_eq!(s.len(), 64);
+        assert!(s.windows(2).all(|w| w[0] < w[1]) && *s.last().unwrap() < 2000);
+    }
+}
