@@ -35,9 +35,11 @@ mod tests {
     #[test]
     fn embedded_default_parses() {
         let c: DatagenConfig = parse(DATAGEN_DEFAULT, "datagen.toml").unwrap();
-        assert_eq!(c.split.len(), 4);
+        assert_eq!(c.split.len(), 5);
         let cal = c.split.iter().find(|s| s.name == "calibration").unwrap();
         assert_eq!(cal.cities().len() * cal.routes_per_env, 64);
+        let val = c.split.iter().find(|s| s.name == "validation").unwrap();
+        assert_eq!(val.cities().len() * val.routes_per_env, 256);
     }
 
     #[test]

@@ -132,9 +132,19 @@ pub fn run(a: DatagenArgs) -> Result<()> {
         done.push(data);
     }
     write_json(&a.out.join("envs.json"), &envs)?;
-    // Calibration must be disjoint from the test splits, and tests from training.
+    // What chooses (calibration, validation) must be disjoint from the test splits and from
+    // each other, and tests from training.
     let find = |n: &str| done.iter().find(|d| d.name == n);
-    for (a_name, b_name) in [("calibration", "test_seen"), ("calibration", "test_unseen"), ("test_seen", "train")] {
+    let pairs = [
+        ("calibration", "test_seen"),
+        ("calibration", "test_unseen"),
+        ("validation", "test_seen"),
+        ("validation", "test_unseen"),
+        ("validation", "calibration"),
+        ("validation", "train"),
+        ("test_seen", "train"),
+    ];
+    for (a_name, b_name) in pairs {
         if let (Some(x), Some(y)) = (find(a_name), find(b_name)) {
             let n = splits::overlaps(&x.episodes, &y.episodes);
             if n > 0 {
