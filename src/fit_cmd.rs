@@ -8,6 +8,7 @@ use crate::policy_data;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::policy::checkpoint::load_policy;
+use dreamfly_cloud::policy::data::StepCache;
 use dreamfly_cloud::policy::fit::{Fit, expert_state_fit};
 use dreamfly_proto::Action;
 use std::path::PathBuf;
@@ -69,20 +70,31 @@ pub fn run(a: FitArgs) -> Result<()> {
     }
     let router = policy_data::router(&a.router)?;
     let fingerprint = router.vocab().fingerprint();
+    let models = a
+        .policies
+        .iter()
+        .map(|dir| load_policy(dir, fingerprint).map_err(|e| anyhow!("{e}")))
+        .collect::<Result<Vec<_>>>()?;
     let mut rows = Vec::new();
-    for dir in &a.policies {
-        let (model, meta) = load_policy(dir, fingerprint).map_err(|e| anyhow!("{e}"))?;
-        for split in &a.splits {
-            let cache = policy_data::step_cache(&a.data, split, &a.router, &meta.model)?;
-            if cache.episodes().iter().any(|e| !e.labels.is_empty()) {
+    for split in &a.splits {
+        // The train split's cache is gigabytes: load it once for every model that fits it.
+        let mut cache: Option<(_, StepCache)> = None;
+        for (dir, (model, meta)) in a.policies.iter().zip(&models) {
+            let sizes = policy_data::cache_sizes(&meta.model);
+            let (_, steps) = match cache.take() {
+                Some((s, c)) if s == sizes => cache.insert((s, c)),
+                _ => cache.insert((sizes, policy_data::step_cache(&a.data, split, &a.router, &meta.model)?)),
+            };
+            if steps.episodes().iter().any(|e| !e.labels.is_empty()) {
                 bail!("split {split} holds corrected episodes; `fit` scores expert trajectories");
             }
-            let picked = spread(cache.episodes().len(), a.episodes);
-            let fit = expert_state_fit(&model, &cache, &picked)
+            let picked = spread(steps.episodes().len(), a.episodes);
+            let fit = expert_state_fit(model, steps, &picked)
                 .map_err(|e| anyhow!("scoring {} on {split}: {e}", dir.display()))?;
             rows.push((dir.display().to_string(), split.clone(), fit));
         }
     }
+    rows.sort_by_key(|r| a.policies.iter().position(|d| d.display().to_string() == r.0));
     println!(
         "| policy | split | episodes | steps | arg-max acc. | mean p(a*) | NLL | routes all right | route before 1st error | P(replay at T=1) |"
     );

@@ -31,6 +31,11 @@ fn fnv(bytes: &[u8], h: u64) -> u64 {
 
 const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
 
+/// The policy input sizes a cached row depends on: models that agree on them share a cache.
+pub fn cache_sizes(cfg: &Config) -> (usize, usize, usize, usize, usize) {
+    (cfg.image_size, cfg.patch, cfg.router_dim, cfg.slots, cfg.max_text)
+}
+
 /// The cache key: everything a cached row depends on (`source` is the split or corrected-set file).
 fn cache_key(source: &Path, data: &Path, router_dir: &Path, memory: &MemoryConfig, cfg: &Config) -> Result<String> {
     let mut h = FNV_OFFSET;
@@ -38,8 +43,7 @@ fn cache_key(source: &Path, data: &Path, router_dir: &Path, memory: &MemoryConfi
         h = fnv(&std::fs::read(&f).with_context(|| format!("reading {}", f.display()))?, h);
     }
     h = fnv(serde_json::to_string(memory)?.as_bytes(), h);
-    let sizes = (cfg.image_size, cfg.patch, cfg.router_dim, cfg.slots, cfg.max_text);
-    h = fnv(format!("{sizes:?}").as_bytes(), h);
+    h = fnv(format!("{:?}", cache_sizes(cfg)).as_bytes(), h);
     Ok(format!("{h:016x}"))
 }
 
