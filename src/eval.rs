@@ -137,8 +137,9 @@ pub fn build_policy(
     })
 }
 
-/// Every `n`-th episode so that a subset still covers every city and class.
-pub fn subset(episodes: Vec<Episode>, n: usize) -> Vec<Episode> {
+/// `n` episodes spread evenly over the split (all when n is 0 or at least its length), so a
+/// subset still covers every city and class.
+pub fn subset<T: Clone>(episodes: Vec<T>, n: usize) -> Vec<T> {
     if n == 0 || n >= episodes.len() {
         return episodes;
     }
@@ -482,7 +483,18 @@ pub fn litestop(a: LiteStopArgs) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::MethodSpec;
+    use super::{MethodSpec, subset};
+
+    #[test]
+    fn subset_takes_evenly_and_never_repeats() {
+        let all: Vec<usize> = (0..10).collect();
+        assert_eq!(subset(all.clone(), 0), all);
+        assert_eq!(subset(all.clone(), 20), all);
+        assert_eq!(subset(all, 5), vec![0, 2, 4, 6, 8]);
+        let s = subset((0..2000).collect::<Vec<usize>>(), 64);
+        assert_eq!(s.len(), 64);
+        assert!(s.windows(2).all(|w| w[0] < w[1]) && *s.last().unwrap() < 2000);
+    }
 
     #[test]
     fn method_flags_parse_and_bad_ones_are_named() {

@@ -1,9 +1,11 @@
 //! `dreamfly fit`: how well policy checkpoints fit the expert on the expert's own states.
 //!
 //! The open-loop half of "what limits it": a policy that already errs on the expert's states
-//! needs more fitting (steps, capacity); one that is right there but fails closed-loop needs
-//! its own states (DAgger). The numbers come from `dreamfly_cloud::policy::fit`.
+//! needs more data or fitting (routes, steps, capacity); one that is right there but fails
+//! closed-loop needs its own states (DAgger). The numbers come from
+//! `dreamfly_cloud::policy::fit`.
 
+use crate::eval::subset;
 use crate::policy_data;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
@@ -28,15 +30,6 @@ pub struct FitArgs {
     /// Episodes per split (0 = all), taken evenly across the split.
     #[arg(long, default_value_t = 64)]
     episodes: usize,
-}
-
-/// `n` of `len` indices spread evenly (all of them when n is 0 or at least len).
-fn spread(len: usize, n: usize) -> Vec<usize> {
-    if n == 0 || n >= len {
-        return (0..len).collect();
-    }
-    let stride = len as f64 / n as f64;
-    (0..n).map(|i| (i as f64 * stride) as usize).collect()
 }
 
 fn print_fit(name: &str, split: &str, f: &Fit) {
@@ -88,7 +81,7 @@ pub fn run(a: FitArgs) -> Result<()> {
             if steps.episodes().iter().any(|e| !e.labels.is_empty()) {
                 bail!("split {split} holds corrected episodes; `fit` scores expert trajectories");
             }
-            let picked = spread(steps.episodes().len(), a.episodes);
+            let picked = subset((0..steps.episodes().len()).collect(), a.episodes);
             let fit = expert_state_fit(model, steps, &picked)
                 .map_err(|e| anyhow!("scoring {} on {split}: {e}", dir.display()))?;
             rows.push((dir.display().to_string(), split.clone(), fit));
@@ -106,19 +99,4 @@ pub fn run(a: FitArgs) -> Result<()> {
         print_recall(name, split, f);
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::spread;
-
-    #[test]
-    fn spread_takes_evenly_and_never_repeats() {
-        assert_eq!(spread(10, 0), (0..10).collect::<Vec<_>>());
-        assert_eq!(spread(10, 20), (0..10).collect::<Vec<_>>());
-        assert_eq!(spread(10, 5), vec![0, 2, 4, 6, 8]);
-        let s = spread(2000, 64);
-        assert_eq!(s.len(), 64);
-        assert!(s.windows(2).all(|w| w[0] < w[1]) && *s.last().unwrap() < 2000);
-    }
 }

@@ -1,8 +1,9 @@
 //! Policy and LiteStop checkpoints: safetensors weights + JSON metadata, validated on load.
 //!
 //! A directory holds `policy.safetensors` + `policy.json` (model config, sampler, vocabulary
-//! fingerprint, data key, step, loss curve, the parent checkpoint of a fine-tune) and, once trained, `litestop.safetensors` +
-//! `litestop.json` (its config, the chosen η and the calibration table).
+//! fingerprint, data key, step, loss curve, the parent checkpoint of a fine-tune) and, once
+//! trained, `litestop.safetensors` + `litestop.json` (its config, the chosen η and the
+//! calibration table).
 
 use super::litestop::{LiteStop, LiteStopConfig};
 use super::model::{Config, DreamFlyPolicy};

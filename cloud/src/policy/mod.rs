@@ -4,8 +4,8 @@
 //! are in [`crate::kernels`]); `features` turns
 //! one decision's inputs into rows and batches into tensors; `loss` is L_act; `sampler` the
 //! origin sampler; `litestop` the termination head; `data` the cached prefix-memory training
-//! set; `train` both training stages; `fit` the teacher-forced fit on expert states; `checkpoint` their files; `planner` the decision the
-//! cloud serves.
+//! set; `train` both training stages; `fit` the teacher-forced fit on expert states;
+//! `checkpoint` their files; `planner` the decision the cloud serves.
 
 pub mod checkpoint;
 pub mod data;
