@@ -7,7 +7,7 @@
 
 use crate::eval::subset;
 use crate::policy_data;
-use anyhow::{Result, anyhow, bail};
+use anyhow::{Result, anyhow};
 use clap::Args;
 use dreamfly_cloud::policy::checkpoint::load_policy;
 use dreamfly_cloud::policy::data::StepCache;
@@ -72,31 +72,30 @@ pub fn run(a: FitArgs) -> Result<()> {
     for split in &a.splits {
         // The train split's cache is gigabytes: load it once for every model that fits it.
         let mut cache: Option<(_, StepCache)> = None;
-        for (dir, (model, meta)) in a.policies.iter().zip(&models) {
+        for (i, (dir, (model, meta))) in a.policies.iter().zip(&models).enumerate() {
             let sizes = policy_data::cache_sizes(&meta.model);
             let (_, steps) = match cache.take() {
                 Some((s, c)) if s == sizes => cache.insert((s, c)),
                 _ => cache.insert((sizes, policy_data::step_cache(&a.data, split, &a.router, &meta.model)?)),
             };
-            if steps.episodes().iter().any(|e| !e.labels.is_empty()) {
-                bail!("split {split} holds corrected episodes; `fit` scores expert trajectories");
-            }
             let picked = subset((0..steps.episodes().len()).collect(), a.episodes);
             let fit = expert_state_fit(model, steps, &picked)
                 .map_err(|e| anyhow!("scoring {} on {split}: {e}", dir.display()))?;
-            rows.push((dir.display().to_string(), split.clone(), fit));
+            rows.push((i, split, fit));
         }
     }
-    rows.sort_by_key(|r| a.policies.iter().position(|d| d.display().to_string() == r.0));
+    // Policy by policy, splits in the order given (the sort is stable).
+    rows.sort_by_key(|r| r.0);
     println!(
         "| policy | split | episodes | steps | arg-max acc. | mean p(a*) | NLL | routes all right | route before 1st error | P(replay at T=1) |"
     );
     println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
-    for (name, split, f) in &rows {
-        print_fit(name, split, f);
+    let name = |i: usize| a.policies[i].display().to_string();
+    for (i, split, f) in &rows {
+        print_fit(&name(*i), split, f);
     }
-    for (name, split, f) in &rows {
-        print_recall(name, split, f);
+    for (i, split, f) in &rows {
+        print_recall(&name(*i), split, f);
     }
     Ok(())
 }
