@@ -35,11 +35,13 @@ mod tests {
     #[test]
     fn embedded_default_parses() {
         let c: DatagenConfig = parse(DATAGEN_DEFAULT, "datagen.toml").unwrap();
-        assert_eq!(c.split.len(), 5);
+        assert_eq!(c.split.len(), 6);
         let cal = c.split.iter().find(|s| s.name == "calibration").unwrap();
         assert_eq!(cal.cities().len() * cal.routes_per_env, 64);
         let val = c.split.iter().find(|s| s.name == "validation").unwrap();
         assert_eq!(val.cities().len() * val.routes_per_env, 256);
+        let more = c.split.iter().find(|s| s.name == "train_more").unwrap();
+        assert_eq!(more.cities().len() * more.routes_per_env, 4000);
     }
 
     #[test]

@@ -33,7 +33,7 @@ pub struct DaggerArgs {
     data: PathBuf,
     #[arg(long, default_value = "models/router")]
     router: PathBuf,
-    /// The split whose episodes are flown (never a test split: this is training data).
+    /// The split whose episodes are flown (a training split: this is training data).
     #[arg(long, default_value = "train")]
     split: String,
     /// Episodes flown, taken evenly across the split (0 = all).
@@ -137,9 +137,7 @@ pub fn correct(
 }
 
 pub fn dagger(a: DaggerArgs) -> Result<()> {
-    if a.split.starts_with("test") {
-        bail!("--split {}: corrected data comes from training episodes, never a test split", a.split);
-    }
+    policy_data::ensure_training_split(&a.split)?;
     let spec: MethodSpec = a.policy.parse().map_err(|e: String| anyhow!("--policy {:?}: {e}", a.policy))?;
     if !matches!(spec, MethodSpec::Policy { .. }) {
         bail!("--policy {:?}: expected a checkpoint directory", a.policy);

@@ -132,25 +132,15 @@ pub fn run(a: DatagenArgs) -> Result<()> {
         done.push(data);
     }
     write_json(&a.out.join("envs.json"), &envs)?;
-    // What chooses (calibration, validation) must be disjoint from the test splits and from
-    // each other, and tests from training.
-    let find = |n: &str| done.iter().find(|d| d.name == n);
-    let pairs = [
-        ("calibration", "test_seen"),
-        ("calibration", "test_unseen"),
-        ("validation", "test_seen"),
-        ("validation", "test_unseen"),
-        ("validation", "calibration"),
-        ("validation", "train"),
-        ("test_seen", "train"),
-    ];
-    for (a_name, b_name) in pairs {
-        if let (Some(x), Some(y)) = (find(a_name), find(b_name)) {
+    // No two splits share a route: what chooses (calibration, validation) never saw training or
+    // test routes, tests are new routes, and a further training split adds only new ones.
+    for (i, x) in done.iter().enumerate() {
+        for y in &done[i + 1..] {
             let n = splits::overlaps(&x.episodes, &y.episodes);
             if n > 0 {
-                bail!("{a_name} and {b_name} share {n} routes; change a route_seed");
+                bail!("{} and {} share {n} routes; change a route_seed", x.name, y.name);
             }
-            println!("{a_name} ∩ {b_name}: 0 shared routes");
+            println!("{} ∩ {}: 0 shared routes", x.name, y.name);
         }
     }
     println!("wrote {} ({} environments)", a.out.display(), envs.len());

@@ -402,10 +402,10 @@ pub struct LiteStopArgs {
     thresholds: Vec<f32>,
     #[arg(long, default_value_t = 16)]
     parallel: usize,
-    /// Corrected sets from `dreamfly dagger` whose steps LiteStop also learns from
-    /// (repeatable): the states where the policy, not the expert, would stop.
-    #[arg(long)]
-    dagger: Vec<PathBuf>,
+    /// What LiteStop also learns from; corrected sets hold the states where the policy, not
+    /// the expert, would stop.
+    #[command(flatten)]
+    sets: policy_data::TrainingSets,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -427,7 +427,7 @@ pub fn litestop(a: LiteStopArgs) -> Result<()> {
         crate::train::Preset::Default => LiteStopTrainConfig::default_preset(),
         crate::train::Preset::Tiny => LiteStopTrainConfig::tiny_preset(),
     };
-    let cache = policy_data::training_cache(&a.data, &a.router, &meta.model, &a.dagger)?;
+    let cache = policy_data::training_cache(&a.data, &a.router, &meta.model, &a.sets)?;
     let bar = crate::progress::bar(tc.steps as u64, "litestop");
     let (varmap, _head, mut ls_meta) = train_litestop(&policy, &cache, &tc, &mut |p| {
         bar.set_position(p.step as u64);

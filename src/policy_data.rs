@@ -67,14 +67,45 @@ pub fn corrected_cache(file: &Path, data: &Path, router_dir: &Path, cfg: &Config
     })
 }
 
-/// The train split's cache with every corrected set appended (in the order given).
-pub fn training_cache(data: &Path, router_dir: &Path, cfg: &Config, corrected: &[PathBuf]) -> Result<StepCache> {
+/// What a policy or LiteStop training job learns from beside the train split.
+#[derive(clap::Args, Clone, Default)]
+pub struct TrainingSets {
+    /// More expert splits of --data learned from beside train (repeatable), e.g. train_more;
+    /// never a split that chooses (calibration, validation) or tests.
+    #[arg(long = "split")]
+    pub splits: Vec<String>,
+    /// Corrected sets from `dreamfly dagger` learned from beside the train split (repeatable):
+    /// the policy's own states, labelled by the expert.
+    #[arg(long)]
+    pub dagger: Vec<PathBuf>,
+}
+
+/// Refuses a split as training data where it chooses checkpoints or thresholds, or tests.
+pub fn ensure_training_split(name: &str) -> Result<()> {
+    if name.starts_with("test") || name == "calibration" || name == "validation" {
+        return Err(anyhow!("split {name}: training data never comes from a split that tests or chooses"));
+    }
+    Ok(())
+}
+
+/// The train split's cache with every further split, then every corrected set, appended (in
+/// the order given).
+pub fn training_cache(data: &Path, router_dir: &Path, cfg: &Config, sets: &TrainingSets) -> Result<StepCache> {
     let mut cache = step_cache(data, "train", router_dir, cfg)?;
-    for file in corrected {
-        let more = corrected_cache(file, data, router_dir, cfg)?;
-        eprintln!("  + {} corrected steps from {}", more.len(), file.display());
+    let mut add = |more: StepCache, what: String| -> Result<()> {
+        eprintln!("  + {} {what}", more.len());
         let key = format!("{:016x}", fnv(more.key().as_bytes(), fnv(cache.key().as_bytes(), FNV_OFFSET)));
-        cache.append(more, key)?;
+        Ok(cache.append(more, key)?)
+    };
+    for name in &sets.splits {
+        ensure_training_split(name)?;
+        if name == "train" {
+            return Err(anyhow!("--split train: the train split is always learned from; name further splits"));
+        }
+        add(step_cache(data, name, router_dir, cfg)?, format!("expert steps from split {name}"))?;
+    }
+    for file in &sets.dagger {
+        add(corrected_cache(file, data, router_dir, cfg)?, format!("corrected steps from {}", file.display()))?;
     }
     Ok(cache)
 }

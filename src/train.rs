@@ -96,9 +96,8 @@ pub struct PolicyArgs {
     /// fine-tuning, e.g. with --dagger.
     #[arg(long)]
     init: Option<PathBuf>,
-    /// Corrected sets from `dreamfly dagger` trained on beside the train split (repeatable).
-    #[arg(long)]
-    dagger: Vec<PathBuf>,
+    #[command(flatten)]
+    sets: crate::policy_data::TrainingSets,
     /// Override the preset's peak learning rate.
     #[arg(long)]
     lr: Option<f64>,
@@ -167,7 +166,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
         tc.lr = lr;
     }
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
-    let cache = crate::policy_data::training_cache(&a.on.data, &a.on.router, &model, &a.dagger)?;
+    let cache = crate::policy_data::training_cache(&a.on.data, &a.on.router, &model, &a.sets)?;
     let start = match (a.resume, a.init) {
         (_, Some(dir)) => Start::From(dir),
         (true, None) => Start::Resume,

@@ -19,6 +19,12 @@ route_seed = 1
 envs = [{ style = "bigcity", seeds = [0] }]
 
 [[split]]
+name = "train_more"
+routes_per_env = 2
+route_seed = 6
+envs = [{ style = "bigcity", seeds = [0] }]
+
+[[split]]
 name = "calibration"
 routes_per_env = 3
 route_seed = 4
@@ -205,7 +211,15 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     );
     assert!(o.status.success() && text(&o).contains("chose η"), "{}", text(&o));
     let o = dreamfly(&["dagger", "--router", &router, "--policy", "p", "--split", "test_seen"], dir.path());
-    assert!(!o.status.success() && text(&o).contains("never a test split"), "{}", text(&o));
+    assert!(!o.status.success() && text(&o).contains("split test_seen: training data never"), "{}", text(&o));
+    // Further expert splits are learned from beside train; a split that chooses is refused.
+    let o =
+        dreamfly(&[&fine_tune[..8], &["--split", "train_more", "--history", "4", "--out", "p5"]].concat(), dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("expert steps from split train_more"), "{t}");
+    let o =
+        dreamfly(&[&fine_tune[..8], &["--split", "calibration", "--history", "4", "--out", "p6"]].concat(), dir.path());
+    assert!(!o.status.success() && text(&o).contains("split calibration: training data never"), "{}", text(&o));
     std::fs::write(dir.path().join("bad.json"), "{\"policy\": 1}").unwrap();
     let o = dreamfly(
         &[&fine_tune[..6], &["--init", "p", "--history", "4", "--dagger", "bad.json", "--out", "p4"]].concat(),
