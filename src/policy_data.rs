@@ -68,7 +68,7 @@ pub fn corrected_cache(file: &Path, data: &Path, router_dir: &Path, cfg: &Config
 }
 
 /// What a policy or LiteStop training job learns from beside the train split.
-#[derive(clap::Args, Clone, Default)]
+#[derive(clap::Args)]
 pub struct TrainingSets {
     /// More expert splits of --data learned from beside train (repeatable), e.g. train_more;
     /// never a split that chooses (calibration, validation) or tests.
