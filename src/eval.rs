@@ -13,10 +13,13 @@ use dreamfly_cloud::seq2seq::Seq2SeqPlanner;
 use dreamfly_cloud::serve::baseline::SamplingBaseline;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
+use dreamfly_cloud::serve::text_follower::TextFollower;
 use dreamfly_edge::flight::{Failsafe, FlightConfig, FlightReport, Mission, fly};
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_sim::city::City;
 use dreamfly_sim::dataset::{Episode, load_envs};
+use dreamfly_sim::instruction_reading::Reading;
+use dreamfly_sim::legs::{Difference, LegAgreement, agreement};
 use dreamfly_sim::metrics::{EndReason, EpisodeMetrics, SUCCESS_RADIUS, Summary};
 use dreamfly_sim::render::POLICY_RESOLUTION;
 use serde::Serialize;
@@ -29,6 +32,8 @@ use std::sync::Arc;
 pub enum MethodSpec {
     Random,
     ActionSampling,
+    /// The blind reader of the benchmark's instruction grammar, its reading fitted on train.
+    TextFollower,
     /// A checkpoint directory (DreamFly, or Seq2Seq if it holds `seq2seq.json`);
     /// `litestop = false` ignores a DreamFly LiteStop head, `cached_context` samples with
     /// the prefix-cached attention variant, `temperature` replaces the checkpoint's sampler
@@ -47,6 +52,7 @@ impl std::str::FromStr for MethodSpec {
         match s {
             "random" => Ok(MethodSpec::Random),
             "action-sampling" => Ok(MethodSpec::ActionSampling),
+            "text-follower" => Ok(MethodSpec::TextFollower),
             _ => {
                 let (dir, flags) = s.split_once(':').unwrap_or((s, ""));
                 let (mut litestop, mut cached_context, mut temperature) = (true, false, None);
@@ -74,8 +80,8 @@ impl std::str::FromStr for MethodSpec {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// NAME=SPEC, repeatable; SPEC is `random`, `action-sampling`, a checkpoint DIR (DreamFly
-    /// or Seq2Seq), or a DreamFly DIR
+    /// NAME=SPEC, repeatable; SPEC is `random`, `action-sampling`, `text-follower` (the
+    /// benchmark's text-only ceiling), a checkpoint DIR (DreamFly or Seq2Seq), or a DreamFly DIR
     /// with comma-separated flags after a colon: no-litestop, cached-context, temperature=T
     /// (0: the most likely action), e.g. DIR:no-litestop,temperature=0.
     #[arg(long = "method", required = true)]
@@ -106,6 +112,8 @@ pub struct EpisodeResult {
     pub distance_class: String,
     pub start_distance: f64,
     pub metrics: EpisodeMetrics,
+    /// How far the flight followed the expert's legs for this episode.
+    pub legs: LegAgreement,
 }
 
 pub fn build_policy(
@@ -117,6 +125,15 @@ pub fn build_policy(
         MethodSpec::Random => Arc::new(SamplingBaseline::random(1, 0)),
         MethodSpec::ActionSampling => {
             Arc::new(SamplingBaseline::action_sampling(1, 0, train.iter().flat_map(|e| e.actions.iter())))
+        }
+        MethodSpec::TextFollower => {
+            let reading = Reading::fit(train.iter().map(|e| (e.instruction.as_str(), e.actions.as_slice())));
+            eprintln!(
+                "text-follower: {} of {} train instructions read into one clause per leg; \
+                 the fitted reading sizes {} of {} legs exactly",
+                reading.aligned_routes, reading.routes, reading.exact_legs, reading.fitted_legs
+            );
+            Arc::new(TextFollower { reading, k: 4 })
         }
         MethodSpec::Policy { dir, .. } if Seq2SeqPlanner::is_checkpoint(dir) => Arc::new(
             Seq2SeqPlanner::load(dir, router.vocab().clone())
@@ -230,6 +247,7 @@ pub fn scored(flown: Vec<(Episode, FlightReport)>) -> Vec<EpisodeResult> {
             distance_class: e.distance.map_or("unknown".into(), |d| format!("{d:?}").to_lowercase()),
             start_distance: dreamfly_proto::pose::distance(e.start().position(), e.goal()),
             metrics: m,
+            legs: agreement(&report.actions, &e.actions),
         });
     }
     rows.sort_by(|a, b| a.episode.cmp(&b.episode));
@@ -382,6 +400,28 @@ fn print_tables(table: &[(String, String, Vec<EpisodeResult>)]) {
             pct(split[0]),
             pct(split[1]),
             rows.len() - inside,
+        );
+    }
+    println!(
+        "\n| method | split | expert legs followed before the first difference | first difference: \
+         cut short / too long / another move / ended / none |"
+    );
+    println!("|---|---|---:|---|");
+    for (name, split, rows) in table {
+        let matched: usize = rows.iter().map(|r| r.legs.matched).sum();
+        let expert: usize = rows.iter().map(|r| r.legs.expert).sum();
+        let share = |d: Difference| {
+            let all: Vec<&EpisodeResult> = rows.iter().collect();
+            pct(rate(&all, |r| r.legs.first_difference == d))
+        };
+        println!(
+            "| {name} | {split} | {} ({matched} of {expert}) | {} / {} / {} / {} / {} |",
+            pct(matched as f64 / expert.max(1) as f64),
+            share(Difference::Shorter),
+            share(Difference::Longer),
+            share(Difference::OtherMove),
+            share(Difference::Ended),
+            share(Difference::None),
         );
     }
 }

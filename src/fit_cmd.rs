@@ -58,7 +58,7 @@ fn print_recall(name: &str, split: &str, f: &Fit) {
 }
 
 pub fn run(a: FitArgs) -> Result<()> {
-    if a.splits.iter().any(|s| s.starts_with("test")) {
+    if a.splits.iter().any(|s| policy_data::is_test_split(s)) {
         eprintln!("note: scoring a test split is for reporting only; choose nothing by it");
     }
     let router = policy_data::router(&a.router)?;

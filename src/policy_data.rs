@@ -80,9 +80,14 @@ pub struct TrainingSets {
     pub dagger: Vec<PathBuf>,
 }
 
+/// A split the benchmark tests on (test_seen, test_unseen): reported, never chosen by.
+pub fn is_test_split(name: &str) -> bool {
+    name.starts_with("test")
+}
+
 /// Refuses a split as training data where it chooses checkpoints or thresholds, or tests.
 pub fn ensure_training_split(name: &str) -> Result<()> {
-    if name.starts_with("test") || name == "calibration" || name == "validation" {
+    if is_test_split(name) || name == "calibration" || name == "validation" {
         return Err(anyhow!("split {name}: training data never comes from a split that tests or chooses"));
     }
     Ok(())
@@ -91,6 +96,16 @@ pub fn ensure_training_split(name: &str) -> Result<()> {
 /// The train split's cache with every further split, then every corrected set, appended (in
 /// the order given).
 pub fn training_cache(data: &Path, router_dir: &Path, cfg: &Config, sets: &TrainingSets) -> Result<StepCache> {
+    for (i, name) in sets.splits.iter().enumerate() {
+        if sets.splits[..i].contains(name) {
+            return Err(anyhow!("--split {name} is given twice: each set is learned from once"));
+        }
+    }
+    for (i, file) in sets.dagger.iter().enumerate() {
+        if sets.dagger[..i].contains(file) {
+            return Err(anyhow!("--dagger {} is given twice: each set is learned from once", file.display()));
+        }
+    }
     let mut cache = step_cache(data, "train", router_dir, cfg)?;
     let mut add = |more: StepCache, what: String| -> Result<()> {
         eprintln!("  + {} {what}", more.len());

@@ -220,6 +220,9 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     let o =
         dreamfly(&[&fine_tune[..8], &["--split", "calibration", "--history", "4", "--out", "p6"]].concat(), dir.path());
     assert!(!o.status.success() && text(&o).contains("split calibration: training data never"), "{}", text(&o));
+    let twice = ["--split", "train_more", "--split", "train_more", "--history", "4", "--out", "p7"];
+    let o = dreamfly(&[&fine_tune[..8], &twice[..]].concat(), dir.path());
+    assert!(!o.status.success() && text(&o).contains("--split train_more is given twice"), "{}", text(&o));
     std::fs::write(dir.path().join("bad.json"), "{\"policy\": 1}").unwrap();
     let o = dreamfly(
         &[&fine_tune[..6], &["--init", "p", "--history", "4", "--dagger", "bad.json", "--out", "p4"]].concat(),
@@ -247,6 +250,8 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
             "tiny-nols=p:no-litestop",
             "--method",
             "seq2seq=s",
+            "--method",
+            "text=text-follower",
             "--figures",
             "fig",
         ],
@@ -255,7 +260,14 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(t.contains("| random | calibration | 6 |") && t.contains("| tiny-nols | calibration |"), "{t}");
-    assert!(t.contains("| seq2seq | calibration | 6 |"), "{t}");
+    assert!(t.contains("| seq2seq | calibration | 6 |") && t.contains("| text | calibration | 6 |"), "{t}");
+    // The text follower reads every train instruction of the generator into its legs, and
+    // every method's flights are compared with the expert's legs.
+    let read = t.lines().find(|l| l.starts_with("text-follower: ")).unwrap_or_default();
+    let counts: Vec<&str> = read.split_whitespace().filter(|w| w.parse::<u32>().is_ok()).collect();
+    assert!(counts.len() == 4 && counts[0] == counts[1] && counts[0] != "0", "{t}");
+    let legs_row = t.lines().any(|l| l.starts_with("| tiny | calibration |") && l.contains(" of "));
+    assert!(t.contains("expert legs followed before the first difference") && legs_row, "{t}");
     assert!(dir.path().join("fig/sr_by_distance_calibration.png").exists());
     assert!(dir.path().join("fig/baselines_by_start_calibration.png").exists());
     // A bad method spec is a clear error.

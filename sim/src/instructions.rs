@@ -7,9 +7,11 @@
 //! too (goal first or last, joined or separate), so no fixed pattern is a shortcut.
 
 use crate::city::{City, InstanceRef, Landmark, LandmarkKind};
+use crate::legs::{Leg, legs};
 use crate::render::{Camera, Frame, render_into};
 use crate::route::Route;
-use dreamfly_proto::{Action, Pose, pose::wrap_yaw};
+use dreamfly_proto::action::STEP_M;
+use dreamfly_proto::{Pose, pose::wrap_yaw};
 use rand::Rng;
 use rand::seq::IndexedRandom;
 use std::collections::BTreeMap;
@@ -62,61 +64,40 @@ fn side_of(pose: &Pose, target: [f64; 2]) -> Side {
     }
 }
 
+/// The route's legs with what the UAV sees along them: landmarks passed on a straight run
+/// (each mentioned once, the goal never), the building a turn starts at.
 fn manoeuvres(city: &City, route: &Route, vis: &[BTreeMap<u32, f64>]) -> Vec<Manoeuvre> {
-    let mut out: Vec<Manoeuvre> = Vec::new();
     let mut mentioned: Vec<u32> = vec![route.landmark];
-    for (i, &a) in route.actions.iter().enumerate() {
-        let pose = &route.poses[i];
-        match a {
-            Action::Forward3 | Action::Forward6 | Action::Forward9 => {
+    legs(&route.actions)
+        .into_iter()
+        .map(|(range, leg)| match leg {
+            Leg::Straight { steps } => {
                 let mut seen = Vec::new();
-                for (&id, &share) in &vis[i] {
-                    if share >= SEEN_SHARE
-                        && !mentioned.contains(&id)
-                        && let Some(l) = city.landmark_by_instance(id)
-                    {
-                        seen.push((id, side_of(pose, l.center)));
-                        mentioned.push(id);
+                for i in range {
+                    for (&id, &share) in &vis[i] {
+                        if share >= SEEN_SHARE
+                            && !mentioned.contains(&id)
+                            && let Some(l) = city.landmark_by_instance(id)
+                        {
+                            seen.push((id, side_of(&route.poses[i], l.center)));
+                            mentioned.push(id);
+                        }
                     }
                 }
-                match out.last_mut() {
-                    Some(Manoeuvre::Straight { metres, seen: s }) => {
-                        *metres += a.forward_m();
-                        s.extend(seen);
-                    }
-                    _ => out.push(Manoeuvre::Straight { metres: a.forward_m(), seen }),
-                }
+                Manoeuvre::Straight { metres: f64::from(steps) * STEP_M, seen }
             }
-            Action::TurnLeft | Action::TurnRight => {
-                let left = a == Action::TurnLeft;
-                let at_building = vis[i]
+            Leg::Turn { left, turns } => {
+                let at_building = vis[range.start]
                     .iter()
                     .filter(|(id, share)| **share > 0.2 && matches!(city.instance(**id), InstanceRef::Building(_)))
                     .max_by(|a, b| a.1.total_cmp(b.1))
                     .map(|(id, _)| *id);
-                match out.last_mut() {
-                    Some(Manoeuvre::Turn { left: l, degrees, .. }) if *l == left => *degrees += 30,
-                    _ => out.push(Manoeuvre::Turn { left, degrees: 30, at_building }),
-                }
+                Manoeuvre::Turn { left, degrees: 30 * turns, at_building }
             }
-            Action::Up | Action::Down => {
-                let up = a == Action::Up;
-                match out.last_mut() {
-                    Some(Manoeuvre::Vertical { up: u, metres }) if *u == up => *metres += 3.0,
-                    _ => out.push(Manoeuvre::Vertical { up, metres: 3.0 }),
-                }
-            }
-            Action::Left | Action::Right => {
-                let left = a == Action::Left;
-                match out.last_mut() {
-                    Some(Manoeuvre::Shift { left: l, metres }) if *l == left => *metres += 3.0,
-                    _ => out.push(Manoeuvre::Shift { left, metres: 3.0 }),
-                }
-            }
-            Action::Stop => {}
-        }
-    }
-    out
+            Leg::Vertical { up, steps } => Manoeuvre::Vertical { up, metres: f64::from(steps) * STEP_M },
+            Leg::Shift { left, steps } => Manoeuvre::Shift { left, metres: f64::from(steps) * STEP_M },
+        })
+        .collect()
 }
 
 fn pick<'a, R: Rng>(rng: &mut R, options: &[&'a str]) -> &'a str {
