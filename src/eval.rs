@@ -114,6 +114,8 @@ pub struct EpisodeResult {
     pub metrics: EpisodeMetrics,
     /// How far the flight followed the expert's legs for this episode.
     pub legs: LegAgreement,
+    /// The executed actions, as OpenFly's ids.
+    pub actions: Vec<dreamfly_proto::Action>,
 }
 
 pub fn build_policy(
@@ -248,6 +250,7 @@ pub fn scored(flown: Vec<(Episode, FlightReport)>) -> Vec<EpisodeResult> {
             start_distance: dreamfly_proto::pose::distance(e.start().position(), e.goal()),
             metrics: m,
             legs: agreement(&report.actions, &e.actions),
+            actions: report.actions,
         });
     }
     rows.sort_by(|a, b| a.episode.cmp(&b.episode));
@@ -403,19 +406,21 @@ fn print_tables(table: &[(String, String, Vec<EpisodeResult>)]) {
         );
     }
     println!(
-        "\n| method | split | expert legs followed before the first difference | first difference: \
-         cut short / too long / another move / ended / none |"
+        "\n| method | split | first leg the expert's move | expert legs followed before the first \
+         difference | first difference: cut short / too long / another move / ended / none |"
     );
-    println!("|---|---|---:|---|");
+    println!("|---|---|---:|---:|---|");
     for (name, split, rows) in table {
         let matched: usize = rows.iter().map(|r| r.legs.matched).sum();
         let expert: usize = rows.iter().map(|r| r.legs.expert).sum();
-        let share = |d: Difference| {
-            let all: Vec<&EpisodeResult> = rows.iter().collect();
-            pct(rate(&all, |r| r.legs.first_difference == d))
-        };
+        let all: Vec<&EpisodeResult> = rows.iter().collect();
+        let share = |d: Difference| pct(rate(&all, |r| r.legs.first_difference == d));
+        let first_move = rate(&all, |r| {
+            r.legs.matched > 0 || matches!(r.legs.first_difference, Difference::Shorter | Difference::Longer)
+        });
         println!(
-            "| {name} | {split} | {} ({matched} of {expert}) | {} / {} / {} / {} / {} |",
+            "| {name} | {split} | {} | {} ({matched} of {expert}) | {} / {} / {} / {} / {} |",
+            pct(first_move),
             pct(matched as f64 / expert.max(1) as f64),
             share(Difference::Shorter),
             share(Difference::Longer),

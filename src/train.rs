@@ -89,6 +89,10 @@ pub struct PolicyArgs {
     /// Read the history only through the block, without the last action's embedding at [ASSIST].
     #[arg(long)]
     no_last_action: bool,
+    /// With a history: keep the instruction's position ids counted from [BOS], so its first
+    /// clause is always at the same ids; only the history, [ASSIST] and the slots are anchored.
+    #[arg(long, requires = "history")]
+    words_from_bos: bool,
     /// Continue from the checkpoint in --out.
     #[arg(long, conflicts_with = "init")]
     resume: bool,
@@ -156,6 +160,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
     model.history = a.history;
     model.slot_anchored_positions = a.history > 0;
     model.last_action_at_assist = a.history > 0 && !a.no_last_action;
+    model.words_from_bos = a.history > 0 && a.words_from_bos;
     if let Some(s) = a.on.steps {
         tc.steps = s;
     }

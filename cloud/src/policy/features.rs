@@ -133,9 +133,12 @@ fn layouts(cfg: &Config, words: &[&[u32]], slots: &[Vec<Option<Action>>]) -> Res
 
 /// The position id of sequence index `i` of a sample laid out as `l`: the index itself, or
 /// with `slot_anchored_positions` the token part counted back from [ASSIST], which then always
-/// has id P + 1 + max_text + history.
+/// has id P + 1 + max_text + history (with `words_from_bos`, [BOS] and the words keep their
+/// indices and only the history block onwards is counted back).
 fn position_of(cfg: &Config, l: &Layout, i: usize) -> u32 {
-    if !cfg.slot_anchored_positions || i < l.image_tokens {
+    // [BOS] at P, the n words, then the history block (context_words pads it to `history`).
+    let history_starts = l.image_tokens + 1 + l.text_tokens - cfg.history;
+    if !cfg.slot_anchored_positions || i < l.image_tokens || (cfg.words_from_bos && i < history_starts) {
         return i as u32;
     }
     (i + cfg.max_text + cfg.history - l.text_tokens) as u32
@@ -295,5 +298,33 @@ mod tests {
         assert!(ids.iter().flatten().all(|&i| (i as usize) < cfg.max_len()));
         let c = context_tokens(&cfg, &[&short, &long], &[1, 1], &Device::Cpu).unwrap();
         assert_eq!(c.slot_positions.to_vec2::<u32>().unwrap(), vec![vec![assist + 1, assist + 2]; 2]);
+    }
+
+    #[test]
+    fn words_from_bos_keep_the_instruction_start_in_place_and_the_read_out_anchored() {
+        let cfg = Config {
+            history: 2,
+            max_text: 6,
+            k: 2,
+            slot_anchored_positions: true,
+            words_from_bos: true,
+            ..Config::default_for_vocab(20)
+        };
+        let p = cfg.image_tokens();
+        let assist = (p + 1 + cfg.max_text + cfg.history) as u32;
+        for n in [2usize, 5, 6] {
+            let words: Vec<u32> = (4..4 + n as u32).collect();
+            let context = context_words(&cfg, &words, &[Action::Up]).unwrap();
+            let t = tokens(&cfg, &[&context], &[1], &[vec![None; 2]], &Device::Cpu).unwrap();
+            let row = &t.positions.to_vec2::<u32>().unwrap()[0];
+            let words_end = p + 1 + n;
+            assert_eq!(&row[..words_end], &(0..words_end as u32).collect::<Vec<_>>()[..], "[BOS], words in order");
+            let rest: Vec<u32> = (assist - cfg.history as u32..=assist + 2).collect();
+            assert_eq!(&row[words_end..], &rest[..], "history, [ASSIST], slots anchored");
+            assert!(row.iter().all(|&i| (i as usize) < cfg.max_len()));
+        }
+        // The layout changes no weight, so a checkpoint of the other layout fits it.
+        assert!(cfg.same_weights(&Config { words_from_bos: false, ..cfg.clone() }));
+        assert!(!cfg.same_weights(&Config { history: 3, ..cfg.clone() }));
     }
 }

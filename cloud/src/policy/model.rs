@@ -68,6 +68,12 @@ pub struct Config {
     /// instruction's length (false: ids in sequence order, the paper's layout read literally).
     #[serde(default)]
     pub slot_anchored_positions: bool,
+    /// With `slot_anchored_positions`: [BOS] and the words keep ids counted from the start
+    /// (the first clause is always at the same ids), and only the history block, [ASSIST] and
+    /// the slots are anchored. false: the words are anchored too, so where the instruction
+    /// begins moves with its length (docs/policy.md, "Where the instruction begins").
+    #[serde(default)]
+    pub words_from_bos: bool,
 }
 
 fn yes() -> bool {
@@ -95,6 +101,7 @@ impl Config {
             history: 0,
             last_action_at_assist: false,
             slot_anchored_positions: false,
+            words_from_bos: false,
         }
     }
 
@@ -113,6 +120,12 @@ impl Config {
 
     pub fn max_len(&self) -> usize {
         self.image_tokens() + self.max_text + self.history + 2 + self.k
+    }
+
+    /// Whether `other`'s weights fit this model: the same config up to the position layout,
+    /// which changes what the position rows mean but not any tensor's shape.
+    pub fn same_weights(&self, other: &Config) -> bool {
+        Config { words_from_bos: other.words_from_bos, ..self.clone() } == *other
     }
 
     pub fn validate(&self) -> std::result::Result<(), String> {

@@ -201,7 +201,7 @@ pub fn train_policy(
         }
         Start::From(dir) => {
             let old = read_meta(dir)?;
-            if old.model != *model_cfg {
+            if !old.model.same_weights(model_cfg) {
                 return Err(TrainError::Invalid(format!(
                     "cannot start from {}: it has another model config",
                     dir.display()
