@@ -8,6 +8,7 @@
 //! meant in a training split, and [`Reading::actions`] turns the legs into the action
 //! sequence a perfect, blind reader of the text would fly.
 
+use crate::instructions::phrases;
 use crate::legs::{Leg, legs};
 use dreamfly_proto::Action;
 use dreamfly_proto::action::STEP_M;
@@ -68,47 +69,25 @@ impl Heading {
     }
 }
 
-const CONNECTORS: [&str; 16] = [
-    "and then",
-    "after that",
-    "afterwards",
-    "once done",
-    "from there",
-    "then",
-    "next",
-    "finally",
-    "at last",
-    "in the end",
-    "lastly",
-    "from your current position",
-    "starting here",
-    "first",
-    "to begin",
-    "okay",
-];
-const FORWARD: [&str; 7] = [
-    "fly forward",
-    "go straight",
-    "head forward",
-    "continue ahead",
-    "move forward",
-    "keep flying straight",
-    "proceed forward",
-];
-const CLIMB: [&str; 5] = ["climb", "ascend", "rise", "go up", "gain altitude by"];
-const DESCEND: [&str; 5] = ["descend", "go down", "drop", "lower yourself", "lose altitude by"];
-const SHIFT: [&str; 4] = ["shift", "slide", "sidestep", "move sideways to the"];
-const SLIGHT: [&str; 4] = ["bear slightly", "veer a little to the", "turn slightly", "angle gently"];
-const AROUND: [&str; 3] = ["turn around", "make a u-turn", "turn back the way you came"];
-
 /// `s` without the leading phrase `p` and the space after it; None unless `p` is whole words.
 fn after<'a>(s: &'a str, p: &str) -> Option<&'a str> {
     let rest = s.strip_prefix(p)?;
     if rest.is_empty() { Some(rest) } else { rest.strip_prefix(' ') }
 }
 
-fn after_any<'a>(s: &'a str, phrases: &[&str]) -> Option<&'a str> {
-    phrases.iter().find_map(|p| after(s, p))
+/// `s` after whichever of `options` it starts with, compared in lower case (the text is
+/// lower-cased) and without an opener's trailing comma.
+fn after_any<'a>(s: &'a str, options: &[&str]) -> Option<&'a str> {
+    options
+        .iter()
+        .map(|p| p.trim_end_matches([',', ' ']).to_lowercase())
+        .filter(|p| !p.is_empty())
+        .find_map(|p| after(s, &p))
+}
+
+/// Everything that may stand before a clause without saying a leg.
+fn lead_in() -> impl Iterator<Item = &'static str> {
+    phrases::CONNECTORS.into_iter().chain(phrases::OPENERS).chain(phrases::FINALLY)
 }
 
 /// "left …" or "right …": the direction and what follows it.
@@ -121,10 +100,10 @@ fn distance(s: &str) -> Option<Said> {
         let n = rest.split(' ').next()?;
         return n.parse().ok().map(Said::Metres);
     }
-    if after_any(s, &["a short distance", "a few metres", "a little way"]).is_some() {
+    if after_any(s, &phrases::SHORT).is_some() {
         return Some(Said::Short);
     }
-    after_any(s, &["a long way", "quite a distance", "for a good while"]).map(|_| Said::Long)
+    after_any(s, &phrases::LONG).map(|_| Said::Long)
 }
 
 /// "about 120 degrees", the clause after "turn sharply left,".
@@ -135,22 +114,22 @@ fn degrees(s: &str) -> Option<u32> {
 /// One clause, and whether it also used the clause after it (a sharp turn's angle).
 fn clause(s: &str, next: Option<&str>) -> Option<(ReadLeg, bool)> {
     let leg = |heading, said| Some((ReadLeg { heading, said }, false));
-    if let Some(rest) = after_any(s, &FORWARD) {
+    if let Some(rest) = after_any(s, &phrases::STRAIGHT) {
         return leg(Heading::Straight, distance(rest)?);
     }
-    if let Some(rest) = after_any(s, &CLIMB) {
+    if let Some(rest) = after_any(s, &phrases::CLIMB) {
         return leg(Heading::Vertical { up: true }, distance(rest)?);
     }
-    if let Some(rest) = after_any(s, &DESCEND) {
+    if let Some(rest) = after_any(s, &phrases::DESCEND) {
         return leg(Heading::Vertical { up: false }, distance(rest)?);
     }
-    if let Some((left, rest)) = after_any(s, &SHIFT).and_then(direction) {
+    if let Some((left, rest)) = after_any(s, &phrases::SHIFT).and_then(direction) {
         return leg(Heading::Shift { left }, distance(rest)?);
     }
-    if after_any(s, &AROUND).is_some() {
+    if after_any(s, &phrases::AROUND).is_some() {
         return leg(Heading::Turn { left: true }, Said::Around);
     }
-    if let Some((left, _)) = after_any(s, &SLIGHT).and_then(direction) {
+    if let Some((left, _)) = after_any(s, &phrases::SLIGHT_TURN).and_then(direction) {
         return leg(Heading::Turn { left }, Said::Degrees(30));
     }
     if let Some((left, _)) = after(s, "turn sharply").and_then(direction) {
@@ -168,7 +147,9 @@ fn clause(s: &str, next: Option<&str>) -> Option<(ReadLeg, bool)> {
             _ => None,
         };
     }
-    let (left, rest) = after_any(s, &["bear", "swing"]).and_then(direction)?;
+    // "turn left" (60° or 90°) was read above; the other 60° verbs say only 60°.
+    let only_60: Vec<&str> = phrases::TURN_60.into_iter().filter(|p| *p != "turn").collect();
+    let (left, rest) = after_any(s, &only_60).and_then(direction)?;
     rest.is_empty().then_some((ReadLeg { heading: Heading::Turn { left }, said: Said::Degrees(60) }, false))
 }
 
@@ -176,11 +157,12 @@ fn clause(s: &str, next: Option<&str>) -> Option<(ReadLeg, bool)> {
 /// goal, "when you reach the red building") are skipped.
 pub fn parse(instruction: &str) -> Vec<ReadLeg> {
     let lower = instruction.to_lowercase();
+    let lead_in: Vec<&str> = lead_in().collect();
     let segments: Vec<&str> = lower
         .split(['.', ',', ';'])
         .map(|s| {
             let mut s = s.trim();
-            while let Some(rest) = after_any(s, &CONNECTORS) {
+            while let Some(rest) = after_any(s, &lead_in) {
                 s = rest.trim_start();
             }
             s

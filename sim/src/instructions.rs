@@ -100,6 +100,38 @@ fn manoeuvres(city: &City, route: &Route, vis: &[BTreeMap<u32, f64>]) -> Vec<Man
         .collect()
 }
 
+/// The phrasings of each clause, shared with [`crate::instruction_reading`], which reads them
+/// back: one list, so the reader follows the generator when a phrasing changes.
+pub mod phrases {
+    pub const STRAIGHT: [&str; 7] = [
+        "fly forward",
+        "go straight",
+        "head forward",
+        "continue ahead",
+        "move forward",
+        "keep flying straight",
+        "proceed forward",
+    ];
+    pub const CLIMB: [&str; 5] = ["climb", "ascend", "rise", "go up", "gain altitude by"];
+    pub const DESCEND: [&str; 5] = ["descend", "go down", "drop", "lower yourself", "lose altitude by"];
+    pub const SHIFT: [&str; 4] = ["shift", "slide", "sidestep", "move sideways to the"];
+    /// A 30° turn, before its direction.
+    pub const SLIGHT_TURN: [&str; 4] = ["bear slightly", "veer a little to the", "turn slightly", "angle gently"];
+    /// A 60° turn, before its direction ("turn left" also says 90°).
+    pub const TURN_60: [&str; 3] = ["turn", "bear", "swing"];
+    pub const AROUND: [&str; 3] = ["turn around", "make a U-turn", "turn back the way you came"];
+    /// Under 15 m, said without a number.
+    pub const SHORT: [&str; 3] = ["a short distance", "a few metres", "a little way"];
+    /// Over 90 m, said without a number.
+    pub const LONG: [&str; 3] = ["a long way", "quite a distance", "for a good while"];
+    /// Before a clause: joining it to the last, opening the instruction, or the goal sentence.
+    pub const CONNECTORS: [&str; 7] =
+        ["then", "after that", "next", "afterwards", "once done", "from there", "and then"];
+    pub const OPENERS: [&str; 7] =
+        ["", "", "From your current position, ", "Starting here, ", "First, ", "To begin, ", "Okay, "];
+    pub const FINALLY: [&str; 4] = ["Finally,", "At last,", "In the end,", "Lastly,"];
+}
+
 fn pick<'a, R: Rng>(rng: &mut R, options: &[&'a str]) -> &'a str {
     options.choose(rng).copied().unwrap_or("")
 }
@@ -158,8 +190,8 @@ fn describe_building(city: &City, id: u32, rng: &mut impl Rng) -> Option<String>
 fn distance_phrase<R: Rng>(metres: f64, rng: &mut R) -> String {
     let rounded = ((metres / 5.0).round() * 5.0).max(5.0) as u32;
     match rng.random_range(0..4) {
-        0 if metres < 15.0 => pick(rng, &["a short distance", "a few metres", "a little way"]).to_string(),
-        0 if metres > 90.0 => pick(rng, &["a long way", "quite a distance", "for a good while"]).to_string(),
+        0 if metres < 15.0 => pick(rng, &phrases::SHORT).to_string(),
+        0 if metres > 90.0 => pick(rng, &phrases::LONG).to_string(),
         1 => format!("about {rounded} metres"),
         2 => format!("roughly {rounded} m"),
         _ => format!("around {rounded} meters"),
@@ -177,18 +209,7 @@ fn side_word<R: Rng>(side: Side, rng: &mut R) -> &'static str {
 fn say<R: Rng>(city: &City, m: &Manoeuvre, rng: &mut R) -> String {
     match m {
         Manoeuvre::Straight { metres, seen } => {
-            let verb = pick(
-                rng,
-                &[
-                    "fly forward",
-                    "go straight",
-                    "head forward",
-                    "continue ahead",
-                    "move forward",
-                    "keep flying straight",
-                    "proceed forward",
-                ],
-            );
+            let verb = pick(rng, &phrases::STRAIGHT);
             let mut s = format!("{verb} {}", distance_phrase(*metres, rng));
             for (id, side) in seen.iter().take(2) {
                 if let Some(l) = city.landmark_by_instance(*id) {
@@ -206,19 +227,14 @@ fn say<R: Rng>(city: &City, m: &Manoeuvre, rng: &mut R) -> String {
         Manoeuvre::Turn { left, degrees, at_building } => {
             let dir = if *left { "left" } else { "right" };
             let core = match degrees {
-                30 => format!(
-                    "{} {dir}",
-                    pick(rng, &["bear slightly", "veer a little to the", "turn slightly", "angle gently"])
-                ),
-                60 => format!("{} {dir}", pick(rng, &["turn", "bear", "swing"])),
+                30 => format!("{} {dir}", pick(rng, &phrases::SLIGHT_TURN)),
+                60 => format!("{} {dir}", pick(rng, &phrases::TURN_60)),
                 90 => match rng.random_range(0..3) {
                     0 => format!("turn {dir} 90 degrees"),
                     1 => format!("make a {dir} turn"),
                     _ => format!("turn {dir}"),
                 },
-                d if *d >= 180 => {
-                    pick(rng, &["turn around", "make a U-turn", "turn back the way you came"]).to_string()
-                }
+                d if *d >= 180 => pick(rng, &phrases::AROUND).to_string(),
                 d => format!("turn sharply {dir}, about {d} degrees"),
             };
             match at_building.and_then(|b| describe_building(city, b, rng)) {
@@ -229,16 +245,12 @@ fn say<R: Rng>(city: &City, m: &Manoeuvre, rng: &mut R) -> String {
             }
         }
         Manoeuvre::Vertical { up, metres } => {
-            let verb = if *up {
-                pick(rng, &["climb", "ascend", "rise", "go up", "gain altitude by"])
-            } else {
-                pick(rng, &["descend", "go down", "drop", "lower yourself", "lose altitude by"])
-            };
+            let verb = if *up { pick(rng, &phrases::CLIMB) } else { pick(rng, &phrases::DESCEND) };
             format!("{verb} {}", distance_phrase(*metres, rng))
         }
         Manoeuvre::Shift { left, metres } => {
             let dir = if *left { "left" } else { "right" };
-            let verb = pick(rng, &["shift", "slide", "sidestep", "move sideways to the"]);
+            let verb = pick(rng, &phrases::SHIFT);
             format!("{verb} {dir} {}", distance_phrase(*metres, rng))
         }
     }
@@ -291,7 +303,6 @@ pub fn generate<R: Rng>(city: &City, route: &Route, rng: &mut R) -> String {
     let goal = city.landmark_by_instance(route.landmark);
     let final_pose = route.poses[route.poses.len() - 1];
     let mut clauses: Vec<String> = steps.iter().map(|m| say(city, m, rng)).collect();
-    let connectors = ["then", "after that", "next", "afterwards", "once done", "from there", "and then"];
     let mut sentences: Vec<String> = Vec::new();
     let goal_first = rng.random_bool(0.3);
     if let (Some(l), true) = (goal, goal_first) {
@@ -302,17 +313,16 @@ pub fn generate<R: Rng>(city: &City, route: &Route, rng: &mut R) -> String {
             _ => format!("The goal is {d}"),
         });
     }
-    let opener =
-        pick(rng, &["", "", "From your current position, ", "Starting here, ", "First, ", "To begin, ", "Okay, "]);
+    let opener = pick(rng, &phrases::OPENERS);
     let mut current = String::new();
     for (i, c) in clauses.drain(..).enumerate() {
         if i == 0 {
             current = format!("{opener}{c}");
         } else if rng.random_bool(0.5) {
-            current.push_str(&format!(", {} {c}", pick(rng, &connectors)));
+            current.push_str(&format!(", {} {c}", pick(rng, &phrases::CONNECTORS)));
         } else {
             sentences.push(std::mem::take(&mut current));
-            current = if rng.random_bool(0.5) { format!("{} {c}", pick(rng, &connectors)) } else { c };
+            current = if rng.random_bool(0.5) { format!("{} {c}", pick(rng, &phrases::CONNECTORS)) } else { c };
         }
     }
     if !current.is_empty() {
@@ -320,11 +330,7 @@ pub fn generate<R: Rng>(city: &City, route: &Route, rng: &mut R) -> String {
     }
     if let Some(l) = goal {
         let g = goal_sentence(l, &final_pose, rng);
-        sentences.push(if rng.random_bool(0.5) {
-            format!("{} {g}", pick(rng, &["Finally,", "At last,", "In the end,", "Lastly,"]))
-        } else {
-            g
-        });
+        sentences.push(if rng.random_bool(0.5) { format!("{} {g}", pick(rng, &phrases::FINALLY)) } else { g });
     }
     sentences.iter().map(|s| capitalise(s.trim())).filter(|s| !s.is_empty()).collect::<Vec<_>>().join(". ") + "."
 }
