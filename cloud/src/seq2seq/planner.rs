@@ -7,7 +7,7 @@ use crate::policy::features::cell_rows;
 use crate::serve::service::{Decision, DecisionPolicy, PolicyInput};
 use crate::text::Vocab;
 use candle_core::Device;
-use dreamfly_proto::{Action, Termination};
+use dreamfly_proto::Action;
 use std::path::Path;
 
 pub struct Seq2SeqPlanner {
@@ -74,9 +74,7 @@ impl DecisionPolicy for Seq2SeqPlanner {
             .iter()
             .map(|l| {
                 let best = (0..Action::COUNT).max_by(|&a, &b| l[a].total_cmp(&l[b])).unwrap_or(0);
-                let action = Action::ALL[best];
-                let termination = if action == Action::Stop { Termination::ActionStop } else { Termination::None };
-                Decision { chunk: vec![action], p_stop: 0.0, threshold: 1.0, termination, litestop_ms: 0.0 }
+                Decision::without_stop_head(vec![Action::ALL[best]])
             })
             .collect())
     }

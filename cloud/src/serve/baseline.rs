@@ -3,7 +3,7 @@
 
 use super::service::{Decision, DecisionPolicy, PolicyInput};
 use crate::rng::decision_rng;
-use dreamfly_proto::{Action, Termination};
+use dreamfly_proto::Action;
 use rand::Rng;
 
 /// Draws each chunk slot from `weights` (uniform for Random).
@@ -57,9 +57,7 @@ impl DecisionPolicy for SamplingBaseline {
             .map(|input| {
                 // Same (uav, episode, step) → same chunk: replays and takeovers stay reproducible.
                 let mut rng = decision_rng(self.seed, input.request);
-                let chunk: Vec<Action> = (0..self.k.max(1)).map(|_| self.draw(&mut rng)).collect();
-                let termination = if chunk[0] == Action::Stop { Termination::ActionStop } else { Termination::None };
-                Decision { chunk, p_stop: 0.0, threshold: 1.0, termination, litestop_ms: 0.0 }
+                Decision::without_stop_head((0..self.k.max(1)).map(|_| self.draw(&mut rng)).collect())
             })
             .collect())
     }

@@ -28,6 +28,16 @@ pub struct Decision {
     pub litestop_ms: f32,
 }
 
+impl Decision {
+    /// A decision of a policy with no stop head: the episode ends only when the chunk starts
+    /// with Stop. An empty chunk stays empty (the service refuses it).
+    pub fn without_stop_head(chunk: Vec<Action>) -> Decision {
+        let termination =
+            if chunk.first() == Some(&Action::Stop) { Termination::ActionStop } else { Termination::None };
+        Decision { chunk, p_stop: 0.0, threshold: 1.0, termination, litestop_ms: 0.0 }
+    }
+}
+
 /// One decision's inputs: M_<t, the router's view of O_t, and the request.
 pub struct PolicyInput<'a> {
     pub memory: MemoryView<'a>,

@@ -8,7 +8,7 @@
 //! to add: the ambiguous sizes, the obstacles a slightly wrong leg runs into).
 
 use super::service::{Decision, DecisionPolicy, PolicyInput};
-use dreamfly_proto::{Action, Termination};
+use dreamfly_proto::Action;
 use dreamfly_sim::instruction_reading::{Reading, parse};
 
 pub struct TextFollower {
@@ -35,9 +35,7 @@ impl DecisionPolicy for TextFollower {
         Ok(inputs
             .iter()
             .map(|input| {
-                let chunk = self.chunk(&input.request.instruction, input.request.step as usize);
-                let termination = if chunk[0] == Action::Stop { Termination::ActionStop } else { Termination::None };
-                Decision { chunk, p_stop: 0.0, threshold: 1.0, termination, litestop_ms: 0.0 }
+                Decision::without_stop_head(self.chunk(&input.request.instruction, input.request.step as usize))
             })
             .collect())
     }
