@@ -104,6 +104,18 @@ pub struct EvalArgs {
     /// Draw the paper's Fig. 4–5 style charts (PNG) into this folder.
     #[arg(long)]
     figures: Option<PathBuf>,
+    /// A diagnostic: every episode is flown with the instruction of the episode half the
+    /// (subset of the) split away, so a method that reads the text loses what it read.
+    #[arg(long)]
+    swap_instructions: bool,
+}
+
+/// Each episode with the instruction of the one `len / 2` places further on (wrapping).
+fn swapped_instructions(episodes: &[Episode]) -> Vec<Episode> {
+    let n = episodes.len();
+    (0..n)
+        .map(|i| Episode { instruction: episodes[(i + n / 2) % n].instruction.clone(), ..episodes[i].clone() })
+        .collect()
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -292,6 +304,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         for split in &a.splits {
             let (eps, _) = policy_data::split(&a.data, split)?;
             let eps = subset(eps, a.episodes);
+            let eps = if a.swap_instructions { swapped_instructions(&eps) } else { eps };
             let t = std::time::Instant::now();
             let rows = scored(fly_episodes(
                 policy.clone(),
@@ -528,7 +541,26 @@ pub fn litestop(a: LiteStopArgs) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{MethodSpec, subset};
+    use super::{Episode, MethodSpec, subset, swapped_instructions};
+
+    #[test]
+    fn swapped_instructions_move_every_text_half_the_split_on() {
+        let episode = |i: usize| Episode {
+            env: "e".into(),
+            image_path: format!("e/{i}"),
+            instruction: format!("text {i}"),
+            altitude: None,
+            distance: None,
+            actions: Vec::new(),
+            poses: Vec::new(),
+            frames: Vec::new(),
+        };
+        let eps: Vec<Episode> = (0..5).map(episode).collect();
+        let swapped = swapped_instructions(&eps);
+        let texts: Vec<&str> = swapped.iter().map(|e| e.instruction.as_str()).collect();
+        assert_eq!(texts, ["text 2", "text 3", "text 4", "text 0", "text 1"]);
+        assert!(swapped.iter().zip(&eps).all(|(s, e)| s.image_path == e.image_path));
+    }
 
     #[test]
     fn subset_takes_evenly_and_never_repeats() {
