@@ -93,18 +93,19 @@ pub fn ensure_training_split(name: &str) -> Result<()> {
     Ok(())
 }
 
+/// The first item that an earlier one already named.
+fn first_repeat<T: PartialEq>(items: &[T]) -> Option<&T> {
+    items.iter().enumerate().find(|(i, x)| items[..*i].contains(x)).map(|(_, x)| x)
+}
+
 /// The train split's cache with every further split, then every corrected set, appended (in
 /// the order given).
 pub fn training_cache(data: &Path, router_dir: &Path, cfg: &Config, sets: &TrainingSets) -> Result<StepCache> {
-    for (i, name) in sets.splits.iter().enumerate() {
-        if sets.splits[..i].contains(name) {
-            return Err(anyhow!("--split {name} is given twice: each set is learned from once"));
-        }
+    if let Some(name) = first_repeat(&sets.splits) {
+        return Err(anyhow!("--split {name} is given twice: each set is learned from once"));
     }
-    for (i, file) in sets.dagger.iter().enumerate() {
-        if sets.dagger[..i].contains(file) {
-            return Err(anyhow!("--dagger {} is given twice: each set is learned from once", file.display()));
-        }
+    if let Some(file) = first_repeat(&sets.dagger) {
+        return Err(anyhow!("--dagger {} is given twice: each set is learned from once", file.display()));
     }
     let mut cache = step_cache(data, "train", router_dir, cfg)?;
     let mut add = |more: StepCache, what: String| -> Result<()> {

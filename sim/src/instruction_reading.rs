@@ -49,13 +49,15 @@ pub struct ReadLeg {
 }
 
 impl Heading {
+    /// The leg's kind and direction, with its size in its units.
     fn of(leg: &Leg) -> (Heading, u32) {
-        match *leg {
-            Leg::Straight { steps } => (Heading::Straight, steps),
-            Leg::Turn { left, turns } => (Heading::Turn { left }, turns),
-            Leg::Vertical { up, steps } => (Heading::Vertical { up }, steps),
-            Leg::Shift { left, steps } => (Heading::Shift { left }, steps),
-        }
+        let heading = match *leg {
+            Leg::Straight { .. } => Heading::Straight,
+            Leg::Turn { left, .. } => Heading::Turn { left },
+            Leg::Vertical { up, .. } => Heading::Vertical { up },
+            Leg::Shift { left, .. } => Heading::Shift { left },
+        };
+        (heading, leg.units())
     }
 
     /// The size-free class a reading is fitted per (direction does not change what a phrase means).
