@@ -45,6 +45,19 @@ mod tests {
     }
 
     #[test]
+    fn reader_routes_use_a_seed_and_name_of_their_own() {
+        let reader: DatagenConfig =
+            parse(include_str!("../config/datagen-reader.toml"), "datagen-reader.toml").unwrap();
+        let default: DatagenConfig = parse(DATAGEN_DEFAULT, "datagen.toml").unwrap();
+        for extra in &reader.split {
+            for split in &default.split {
+                assert_ne!(extra.route_seed, split.route_seed, "{} shares {}'s seed", extra.name, split.name);
+                assert_ne!(extra.name, split.name);
+            }
+        }
+    }
+
+    #[test]
     fn memory_default_matches_the_code_defaults() {
         let c: dreamfly_cloud::memory::MemoryConfig = parse(MEMORY_DEFAULT, "memory.toml").unwrap();
         assert_eq!(c, dreamfly_cloud::memory::MemoryConfig::default());

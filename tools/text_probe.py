@@ -2,23 +2,33 @@
 
 A diagnostic, not part of the system: a text-only transformer of the shipped policy's size
 (hidden 128, 4 heads, FFN 256, 3 layers) learns p(a_t | instruction, the executed actions)
-from the expert decisions of the training splits, with the policy's context layout read
-literally: [BOS] words, a right-aligned block of the last 48 actions, [ASSIST]; position ids
-counted back from [ASSIST]; a linear head at [ASSIST]. No images, no memory, no diffusion:
-if this model cannot read the routes, DreamFly's vision and memory are not what limits it.
+from the expert routes of the training splits. No images, no memory, no diffusion: if this
+model cannot read the routes, DreamFly's vision and memory are not what limits it.
 
-It reports teacher-forced arg-max accuracy on the validation split (comparable to
+Two ways to lay out and supervise the text:
+
+- per decision (the default), the policy's context layout read literally: [BOS] words, a
+  right-aligned block of the last 48 actions, [ASSIST]; position ids counted back from
+  [ASSIST]; a linear head at [ASSIST]; one supervised decision per row, as DreamFly trains.
+- `--whole-routes`: [BOS] words [ASSIST] a_0 a_1 ... in sequence order, the words attending to
+  each other and each action only to what came before it (a prefix language model); every
+  action of a route is supervised in one forward, so a step sees about 36 times the decisions.
+
+It reports teacher-forced arg-max accuracy and NLL on the validation split (comparable to
 `dreamfly fit`), the confusion of expert against predicted action, and a blind arg-max
 rollout scored kinematically: the actions integrated from the start pose (3/6/9 m moves,
 30 degree turns, 3 m climbs and shifts; walls ignored), success when the end point is within
 OpenFly's 20 m of the expert's, oracle success when any point was.
 
-`--history-runs` adds two learned embeddings to each history token: its place in the run of
-same-kind actions it belongs to (the 3/6/9 m moves are one kind) and that run's index, i.e.
-how far along the current leg the UAV is and how many legs it has flown.
+`--history-runs` (per decision) adds two learned embeddings to each history token: its place
+in the run of same-kind actions it belongs to (the 3/6/9 m moves are one kind) and that run's
+index, i.e. how far along the current leg the UAV is and how many legs it has flown.
+
+`--splits` takes split names in `--data` or paths to more routes in the same format, e.g. a
+larger split made with `dreamfly datagen --config` (docs/results.md has the config).
 
     python3 -m venv venv && venv/bin/pip install torch
-    venv/bin/python tools/text_probe.py --data data --minutes 12 [--history-runs]
+    venv/bin/python tools/text_probe.py --data data --minutes 12 [--history-runs | --whole-routes]
 
 (docs/results.md, "What a learned reader gets from the text", has the numbers.)
 """
@@ -44,6 +54,8 @@ KIND = {0: 0, 1: 1, 8: 1, 9: 1, 2: 2, 3: 3, 4: 4, 5: 5, 6: 6, 7: 7}
 MAX_RUN, MAX_LEG = 15, 31
 FORWARD_M = {1: 3.0, 8: 6.0, 9: 9.0}
 SUCCESS_RADIUS = 20.0
+MAX_LEN = 512
+HEADS = 4
 
 
 def words(text):
@@ -62,55 +74,102 @@ def runs(actions):
     return out
 
 
-class Context:
-    """Builds the token row (and the run features) of one decision."""
+class Row:
+    """One token row: tokens, run features, where the words end, and the supervised targets."""
 
-    def __init__(self, vocab, history_runs):
-        self.vocab, self.history_runs = vocab, history_runs
+    def __init__(self, tokens, prefix, targets, place=None, leg=None):
+        self.tokens, self.prefix, self.targets = tokens, prefix, targets
+        self.place = place or [0] * len(tokens)
+        self.leg = leg or [0] * len(tokens)
 
-    def encode_words(self, instruction):
-        return [FIRST_WORD + self.vocab[w] if w in self.vocab else UNK for w in words(instruction)]
 
-    def row(self, ids, executed):
+class DecisionLayout:
+    """The policy's layout: one decision per row, read at [ASSIST]."""
+
+    anchored = True
+
+    def __init__(self, history_runs):
+        self.history_runs = history_runs
+
+    def row(self, ids, executed, action=None):
         recent = executed[-HISTORY:]
         tokens = [BOS] + ids + [PAD] * (HISTORY - len(recent)) + [FIRST_ACTION + a for a in recent] + [ASSIST]
         before = len(tokens) - 1 - len(recent)
         marks = runs(executed)[-HISTORY:] if self.history_runs else [(0, 0)] * len(recent)
         place = [0] * before + [p for p, _ in marks] + [0]
         leg = [0] * before + [g for _, g in marks] + [0]
-        return tokens, place, leg
+        targets = {len(tokens) - 1: action} if action is not None else {}
+        return Row(tokens, len(tokens), targets, place, leg)
+
+    def training_rows(self, ids, actions):
+        return [self.row(ids, actions[:t], actions[t]) for t in range(len(actions))]
+
+
+class RouteLayout:
+    """Whole routes as a prefix language model: a_t is read at the token before it."""
+
+    anchored = False
+
+    def row(self, ids, executed, action=None):
+        tokens = [BOS] + ids + [ASSIST] + [FIRST_ACTION + a for a in executed]
+        targets = {len(tokens) - 1: action} if action is not None else {}
+        return Row(tokens, len(ids) + 2, targets)
+
+    def training_rows(self, ids, actions):
+        row = self.row(ids, actions[:-1])
+        row.targets = {row.prefix - 1 + t: a for t, a in enumerate(actions)}
+        return [row]
 
 
 def batch(rows):
-    n = max(len(r[0]) for r in rows)
+    n = max(len(r.tokens) for r in rows)
     x = torch.zeros(len(rows), n, dtype=torch.long)
     place, leg = torch.zeros_like(x), torch.zeros_like(x)
-    mask = torch.zeros(len(rows), n, dtype=torch.bool)
-    for i, (t, p, g) in enumerate(rows):
-        x[i, : len(t)], place[i, : len(t)], leg[i, : len(t)] = torch.tensor(t), torch.tensor(p), torch.tensor(g)
-        mask[i, : len(t)] = True
-    return x, place, leg, mask
+    y = torch.full_like(x, -100)
+    lengths = torch.tensor([len(r.tokens) for r in rows])
+    prefix = torch.tensor([r.prefix for r in rows])
+    for i, r in enumerate(rows):
+        x[i, : len(r.tokens)], place[i, : len(r.tokens)], leg[i, : len(r.tokens)] = (
+            torch.tensor(r.tokens), torch.tensor(r.place), torch.tensor(r.leg))
+        for at, a in r.targets.items():
+            y[i, at] = a
+    return x, place, leg, lengths, prefix, y
 
 
 class TextPolicy(nn.Module):
-    def __init__(self, vocab_size, layers, d=128, max_len=512):
+    def __init__(self, vocab_size, layers, anchored, d=128):
         super().__init__()
         self.tokens = nn.Embedding(vocab_size, d)
-        self.positions = nn.Embedding(max_len, d)
+        self.positions = nn.Embedding(MAX_LEN, d)
         self.place = nn.Embedding(MAX_RUN + 1, d)
         self.leg = nn.Embedding(MAX_LEG + 1, d)
-        layer = nn.TransformerEncoderLayer(d, 4, 256, 0.0, activation="gelu", batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(d, HEADS, 256, 0.0, activation="gelu", batch_first=True, norm_first=True)
         self.blocks = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
         self.norm, self.head = nn.LayerNorm(d), nn.Linear(d, len(ACTIONS))
-        self.max_len = max_len
+        self.anchored = anchored
 
-    def forward(self, x, place, leg, mask):
-        # Position ids counted back from [ASSIST], the last real token (slot_anchored_positions).
-        lengths = mask.sum(1, keepdim=True)
-        pos = (torch.arange(x.shape[1])[None] - lengths + self.max_len - 1).clamp(0, self.max_len - 1)
+    def forward(self, x, place, leg, lengths, prefix):
+        """Logits at every position (b, n, actions)."""
+        at = torch.arange(x.shape[1])
+        if self.anchored:
+            # Position ids counted back from [ASSIST], the last real token (slot_anchored_positions).
+            pos = (at[None] - lengths[:, None] + MAX_LEN - 1).clamp(0, MAX_LEN - 1)
+        else:
+            pos = at[None].expand(x.shape[0], -1)
+        # Every position sees the prefix (all of it, for a decision row) and what came before it.
+        seen = (at[None, None, :] <= at[None, :, None]) | (at[None, None, :] < prefix[:, None, None])
+        seen = (seen & (at[None, None, :] < lengths[:, None, None])) | torch.eye(x.shape[1], dtype=torch.bool)
+        mask = torch.zeros(seen.shape).masked_fill(~seen, float("-inf")).repeat_interleave(HEADS, 0)
         h = self.tokens(x) + self.positions(pos) + self.place(place) + self.leg(leg)
-        h = self.blocks(h, src_key_padding_mask=~mask)
-        return self.head(self.norm(h[torch.arange(x.shape[0]), lengths[:, 0] - 1]))
+        return self.head(self.norm(self.blocks(h, mask=mask)))
+
+
+def next_actions(model, layout, contexts):
+    """Arg-max next action for each (instruction ids, executed actions)."""
+    rows = [layout.row(ids, executed) for ids, executed in contexts]
+    x, place, leg, lengths, prefix, _ = batch(rows)
+    logits = model(x, place, leg, lengths, prefix)
+    return logits[torch.arange(len(rows)), lengths - 1].argmax(1).tolist()
 
 
 def integrate(actions):
@@ -136,19 +195,23 @@ def integrate(actions):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", default="data")
-    ap.add_argument("--splits", default="train,train_more", help="training splits, comma-separated")
+    ap.add_argument("--splits", default="train,train_more",
+                    help="training splits, comma-separated: names in --data or paths to .json files")
     ap.add_argument("--minutes", type=float, default=12.0, help="training time (the schedule is by time)")
     ap.add_argument("--layers", type=int, default=3)
     ap.add_argument("--history-runs", action="store_true")
+    ap.add_argument("--whole-routes", action="store_true")
     ap.add_argument("--rollouts", type=int, default=128, help="validation routes flown blind")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
+    if a.whole_routes and a.history_runs:
+        ap.error("--history-runs marks the history block of a decision row; --whole-routes has none")
     torch.set_num_threads(2)
     torch.manual_seed(a.seed)
     rng = random.Random(a.seed)
 
     def load(split):
-        with open(f"{a.data}/{split}.json") as f:
+        with open(split if split.endswith(".json") else f"{a.data}/{split}.json") as f:
             return json.load(f)
 
     train = [e for s in a.splits.split(",") for e in load(s)]
@@ -157,60 +220,68 @@ def main():
     for e in train:
         for w in words(e["gpt_instruction"]):
             vocab.setdefault(w, len(vocab))
-    ctx = Context(vocab, a.history_runs)
 
-    def decisions(e):
-        ids, acts = ctx.encode_words(e["gpt_instruction"]), e["action"]
-        return [(ctx.row(ids, acts[:t]), acts[t]) for t in range(len(acts))]
+    def encode(instruction):
+        return [FIRST_WORD + vocab[w] if w in vocab else UNK for w in words(instruction)]
 
-    samples = sorted((d for e in train for d in decisions(e)), key=lambda d: len(d[0][0]))
-    model = TextPolicy(FIRST_WORD + len(vocab), a.layers)
+    layout = RouteLayout() if a.whole_routes else DecisionLayout(a.history_runs)
+    samples = sorted((r for e in train for r in layout.training_rows(encode(e["gpt_instruction"]), e["action"])),
+                     key=lambda r: len(r.tokens))
+    decisions = sum(len(e["action"]) for e in train)
+    # Batches from windows of rows of similar length (less padding): 32 routes (≈ 1160
+    # decisions) or 64 decisions, at about the same cost per step.
+    per_batch, window = (32, 512) if a.whole_routes else (64, 2048)
+    window = min(window, len(samples))
+    model = TextPolicy(FIRST_WORD + len(vocab), a.layers, layout.anchored)
     opt = torch.optim.AdamW(model.parameters(), 1e-3, weight_decay=0.01)
-    print(f"{len(samples)} decisions from {len(train)} routes, {len(vocab)} words, "
+    print(f"{decisions} decisions from {len(train)} routes, {len(vocab)} words, "
           f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
 
-    # Batches of 64 from windows of 2048 decisions of similar length (less padding).
-    start, step = time.time(), 0
+    start, step, seen = time.time(), 0, 0
     while (elapsed := time.time() - start) < a.minutes * 60:
-        lo = rng.randrange(0, len(samples) - 2048)
-        chosen = rng.sample(samples[lo : lo + 2048], 64)
-        x, place, leg, mask = batch([r for r, _ in chosen])
+        lo = rng.randrange(0, len(samples) - window + 1)
+        x, place, leg, lengths, prefix, y = batch(rng.sample(samples[lo : lo + window], per_batch))
         lr = 1e-3 * min(1.0, step / 100) * (0.1 + 0.45 * (1 + math.cos(math.pi * elapsed / (a.minutes * 60))))
         for g in opt.param_groups:
             g["lr"] = lr
-        loss = nn.functional.cross_entropy(model(x, place, leg, mask), torch.tensor([y for _, y in chosen]))
+        logits = model(x, place, leg, lengths, prefix)
+        loss = nn.functional.cross_entropy(logits.reshape(-1, len(ACTIONS)), y.reshape(-1))
         opt.zero_grad()
         loss.backward()
         opt.step()
         step += 1
+        seen += int((y >= 0).sum())
         if step % 500 == 0:
-            print(f"step {step}, {elapsed:.0f} s, loss {loss.item():.3f}", flush=True)
-    print(f"trained {step} steps in {time.time() - start:.0f} s", flush=True)
+            print(f"step {step}, {elapsed:.0f} s, {seen} decisions, loss {loss.item():.3f}", flush=True)
+    print(f"trained {step} steps ({seen} decisions) in {time.time() - start:.0f} s", flush=True)
 
     model.eval()
-    confusion = collections.Counter()
+    confusion, nll = collections.Counter(), 0.0
     with torch.no_grad():
         for e in validation:
-            d = decisions(e)
-            predicted = model(*batch([r for r, _ in d])).argmax(1).tolist()
-            for (_, y), p in zip(d, predicted):
-                confusion[(y, p)] += 1
+            x, place, leg, lengths, prefix, y = batch(layout.training_rows(encode(e["gpt_instruction"]), e["action"]))
+            logits = model(x, place, leg, lengths, prefix)
+            nll += nn.functional.cross_entropy(logits.reshape(-1, len(ACTIONS)), y.reshape(-1), reduction="sum").item()
+            chosen = y >= 0
+            for expert, predicted in zip(y[chosen].tolist(), logits.argmax(-1)[chosen].tolist()):
+                confusion[(expert, predicted)] += 1
     right = sum(n for (y, p), n in confusion.items() if y == p)
     total = sum(confusion.values())
-    print(f"validation teacher-forced arg-max accuracy {100 * right / total:.1f} % ({right}/{total})")
+    print(f"validation teacher-forced arg-max accuracy {100 * right / total:.1f} % ({right}/{total}), "
+          f"NLL {nll / total:.3f} nats")
     print("expert \\ predicted " + " ".join(f"{n:>5}" for n in ACTIONS))
     for y, name in enumerate(ACTIONS):
         print(f"{name:>18} " + " ".join(f"{confusion[(y, p)]:>5}" for p in range(len(ACTIONS))))
 
     flown = validation[: a.rollouts]
-    ids = [ctx.encode_words(e["gpt_instruction"]) for e in flown]
+    ids = [encode(e["gpt_instruction"]) for e in flown]
     executed = [[] for _ in flown]
     live = list(range(len(flown)))
     with torch.no_grad():
         for _ in range(100):
             if not live:
                 break
-            chosen = model(*batch([ctx.row(ids[i], executed[i]) for i in live])).argmax(1).tolist()
+            chosen = next_actions(model, layout, [(ids[i], executed[i]) for i in live])
             for i, act in zip(live, chosen):
                 executed[i].append(act)
             live = [i for i, act in zip(live, chosen) if act != 0]
