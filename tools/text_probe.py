@@ -13,6 +13,10 @@ Two ways to lay out and supervise the text:
 - `--whole-routes`: [BOS] words [ASSIST] a_0 a_1 ... in sequence order, the words attending to
   each other and each action only to what came before it (a prefix language model); every
   action of a route is supervised in one forward, so a step sees about 36 times the decisions.
+- `--then-slots MINUTES` continues a `--whole-routes` model one decision per row, DreamFly's
+  way: the executed actions, then K = 4 [MASK] slots that see the whole row, slot h read at
+  the position before it (Dream's shift), cross entropy weighted γ^h = 0.7^h. Whether the
+  reading survives that switch is what a pretrained DreamFly backbone would depend on.
 
 It reports teacher-forced arg-max accuracy and NLL on the validation split (comparable to
 `dreamfly fit`), the confusion of expert against predicted action, and a blind arg-max
@@ -28,7 +32,7 @@ index, i.e. how far along the current leg the UAV is and how many legs it has fl
 larger split made with `dreamfly datagen --config` (docs/results.md has the config).
 
     python3 -m venv venv && venv/bin/pip install torch
-    venv/bin/python tools/text_probe.py --data data --minutes 12 [--history-runs | --whole-routes]
+    venv/bin/python tools/text_probe.py --data data --minutes 12 [--history-runs | --whole-routes [--then-slots 6]]
 
 (docs/results.md, "What a learned reader gets from the text", has the numbers.)
 """
@@ -46,8 +50,8 @@ import torch.nn as nn
 
 HISTORY = 48
 ACTIONS = "Stop F3 TL TR Up Down L R F6 F9".split()
-PAD, BOS, ASSIST, UNK = 0, 1, 2, 3
-FIRST_ACTION = 4
+PAD, BOS, ASSIST, UNK, MASK = 0, 1, 2, 3, 4
+FIRST_ACTION = 5
 FIRST_WORD = FIRST_ACTION + len(ACTIONS)
 # Leg kinds, as sim/src/legs.rs cuts a route: the forward moves are one kind.
 KIND = {0: 0, 1: 1, 8: 1, 9: 1, 2: 2, 3: 3, 4: 4, 5: 5, 6: 6, 7: 7}
@@ -56,6 +60,8 @@ FORWARD_M = {1: 3.0, 8: 6.0, 9: 9.0}
 SUCCESS_RADIUS = 20.0
 MAX_LEN = 512
 HEADS = 4
+# The paper's chunk length and horizon weight (issue #4 defaults).
+K, GAMMA = 4, 0.7
 
 
 def words(text):
@@ -75,12 +81,16 @@ def runs(actions):
 
 
 class Row:
-    """One token row: tokens, run features, where the words end, and the supervised targets."""
+    """One token row. Every position sees the first `prefix` tokens and those before it;
+    positions from `open_from` on see the whole row. The next action is read at `read`;
+    `targets` maps a position to (expert action, loss weight), `scored` is what evaluation counts."""
 
-    def __init__(self, tokens, prefix, targets, place=None, leg=None):
-        self.tokens, self.prefix, self.targets = tokens, prefix, targets
+    def __init__(self, tokens, prefix, read, open_from=None, place=None, leg=None):
+        self.tokens, self.prefix, self.read = tokens, prefix, read
+        self.open_from = len(tokens) if open_from is None else open_from
         self.place = place or [0] * len(tokens)
         self.leg = leg or [0] * len(tokens)
+        self.targets, self.scored = {}, set()
 
 
 class DecisionLayout:
@@ -91,18 +101,22 @@ class DecisionLayout:
     def __init__(self, history_runs):
         self.history_runs = history_runs
 
-    def row(self, ids, executed, action=None):
+    def row(self, ids, executed):
         recent = executed[-HISTORY:]
         tokens = [BOS] + ids + [PAD] * (HISTORY - len(recent)) + [FIRST_ACTION + a for a in recent] + [ASSIST]
         before = len(tokens) - 1 - len(recent)
         marks = runs(executed)[-HISTORY:] if self.history_runs else [(0, 0)] * len(recent)
         place = [0] * before + [p for p, _ in marks] + [0]
         leg = [0] * before + [g for _, g in marks] + [0]
-        targets = {len(tokens) - 1: action} if action is not None else {}
-        return Row(tokens, len(tokens), targets, place, leg)
+        return Row(tokens, len(tokens), len(tokens) - 1, place=place, leg=leg)
 
     def training_rows(self, ids, actions):
-        return [self.row(ids, actions[:t], actions[t]) for t in range(len(actions))]
+        rows = []
+        for t, a in enumerate(actions):
+            row = self.row(ids, actions[:t])
+            row.targets, row.scored = {row.read: (a, 1.0)}, {row.read}
+            rows.append(row)
+        return rows
 
 
 class RouteLayout:
@@ -110,34 +124,57 @@ class RouteLayout:
 
     anchored = False
 
-    def row(self, ids, executed, action=None):
+    def row(self, ids, executed):
         tokens = [BOS] + ids + [ASSIST] + [FIRST_ACTION + a for a in executed]
-        targets = {len(tokens) - 1: action} if action is not None else {}
-        return Row(tokens, len(ids) + 2, targets)
+        return Row(tokens, len(ids) + 2, len(tokens) - 1)
 
     def training_rows(self, ids, actions):
         row = self.row(ids, actions[:-1])
-        row.targets = {row.prefix - 1 + t: a for t, a in enumerate(actions)}
+        row.targets = {row.prefix - 1 + t: (a, 1.0) for t, a in enumerate(actions)}
+        row.scored = set(row.targets)
         return [row]
+
+
+class SlotLayout:
+    """DreamFly's chunk read on the route layout: the executed actions, then K [MASK] slots
+    that see everything; slot h's logits are read at the position before it (Dream's shift),
+    so the first is read where the route layout reads a_t. Weighted γ^h, as L_act."""
+
+    anchored = False
+
+    def row(self, ids, executed):
+        context = [BOS] + ids + [ASSIST] + [FIRST_ACTION + a for a in executed]
+        return Row(context + [MASK] * K, len(ids) + 2, len(context) - 1, open_from=len(context))
+
+    def training_rows(self, ids, actions):
+        rows = []
+        for t in range(len(actions)):
+            row = self.row(ids, actions[:t])
+            row.targets = {row.read + h: (a, GAMMA**h) for h, a in enumerate(actions[t : t + K])}
+            row.scored = {row.read}
+            rows.append(row)
+        return rows
 
 
 def batch(rows):
     n = max(len(r.tokens) for r in rows)
     x = torch.zeros(len(rows), n, dtype=torch.long)
     place, leg = torch.zeros_like(x), torch.zeros_like(x)
-    y = torch.full_like(x, -100)
-    lengths = torch.tensor([len(r.tokens) for r in rows])
-    prefix = torch.tensor([r.prefix for r in rows])
+    y, weight = torch.full_like(x, -100), torch.zeros(x.shape)
+    scored = torch.zeros(x.shape, dtype=torch.bool)
     for i, r in enumerate(rows):
         x[i, : len(r.tokens)], place[i, : len(r.tokens)], leg[i, : len(r.tokens)] = (
             torch.tensor(r.tokens), torch.tensor(r.place), torch.tensor(r.leg))
-        for at, a in r.targets.items():
-            y[i, at] = a
-    return x, place, leg, lengths, prefix, y
+        for at, (a, w) in r.targets.items():
+            y[i, at], weight[i, at] = a, w
+        scored[i, list(r.scored)] = True
+    shape = {name: torch.tensor([getattr(r, name) for r in rows]) for name in ("prefix", "read", "open_from")}
+    shape["lengths"] = torch.tensor([len(r.tokens) for r in rows])
+    return x, place, leg, shape, y, weight, scored
 
 
 class TextPolicy(nn.Module):
-    def __init__(self, vocab_size, layers, anchored, d=128):
+    def __init__(self, vocab_size, layers, d=128):
         super().__init__()
         self.tokens = nn.Embedding(vocab_size, d)
         self.positions = nn.Embedding(MAX_LEN, d)
@@ -146,19 +183,18 @@ class TextPolicy(nn.Module):
         layer = nn.TransformerEncoderLayer(d, HEADS, 256, 0.0, activation="gelu", batch_first=True, norm_first=True)
         self.blocks = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
         self.norm, self.head = nn.LayerNorm(d), nn.Linear(d, len(ACTIONS))
-        self.anchored = anchored
 
-    def forward(self, x, place, leg, lengths, prefix):
+    def forward(self, x, place, leg, shape, anchored):
         """Logits at every position (b, n, actions)."""
-        at = torch.arange(x.shape[1])
-        if self.anchored:
+        at, lengths = torch.arange(x.shape[1]), shape["lengths"]
+        if anchored:
             # Position ids counted back from [ASSIST], the last real token (slot_anchored_positions).
             pos = (at[None] - lengths[:, None] + MAX_LEN - 1).clamp(0, MAX_LEN - 1)
         else:
             pos = at[None].expand(x.shape[0], -1)
-        # Every position sees the prefix (all of it, for a decision row) and what came before it.
-        seen = (at[None, None, :] <= at[None, :, None]) | (at[None, None, :] < prefix[:, None, None])
-        seen = (seen & (at[None, None, :] < lengths[:, None, None])) | torch.eye(x.shape[1], dtype=torch.bool)
+        q, k = at[None, :, None], at[None, None, :]
+        seen = (k <= q) | (k < shape["prefix"][:, None, None]) | (q >= shape["open_from"][:, None, None])
+        seen = (seen & (k < lengths[:, None, None])) | torch.eye(x.shape[1], dtype=torch.bool)
         mask = torch.zeros(seen.shape).masked_fill(~seen, float("-inf")).repeat_interleave(HEADS, 0)
         h = self.tokens(x) + self.positions(pos) + self.place(place) + self.leg(leg)
         return self.head(self.norm(self.blocks(h, mask=mask)))
@@ -166,10 +202,9 @@ class TextPolicy(nn.Module):
 
 def next_actions(model, layout, contexts):
     """Arg-max next action for each (instruction ids, executed actions)."""
-    rows = [layout.row(ids, executed) for ids, executed in contexts]
-    x, place, leg, lengths, prefix, _ = batch(rows)
-    logits = model(x, place, leg, lengths, prefix)
-    return logits[torch.arange(len(rows)), lengths - 1].argmax(1).tolist()
+    x, place, leg, shape, *_ = batch([layout.row(ids, executed) for ids, executed in contexts])
+    logits = model(x, place, leg, shape, layout.anchored)
+    return logits[torch.arange(x.shape[0]), shape["read"]].argmax(1).tolist()
 
 
 def integrate(actions):
@@ -192,78 +227,43 @@ def integrate(actions):
     return points
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", default="data")
-    ap.add_argument("--splits", default="train,train_more",
-                    help="training splits, comma-separated: names in --data or paths to .json files")
-    ap.add_argument("--minutes", type=float, default=12.0, help="training time (the schedule is by time)")
-    ap.add_argument("--layers", type=int, default=3)
-    ap.add_argument("--history-runs", action="store_true")
-    ap.add_argument("--whole-routes", action="store_true")
-    ap.add_argument("--rollouts", type=int, default=128, help="validation routes flown blind")
-    ap.add_argument("--seed", type=int, default=0)
-    a = ap.parse_args()
-    if a.whole_routes and a.history_runs:
-        ap.error("--history-runs marks the history block of a decision row; --whole-routes has none")
-    torch.set_num_threads(2)
-    torch.manual_seed(a.seed)
-    rng = random.Random(a.seed)
-
-    def load(split):
-        with open(split if split.endswith(".json") else f"{a.data}/{split}.json") as f:
-            return json.load(f)
-
-    train = [e for s in a.splits.split(",") for e in load(s)]
-    validation = load("validation")
-    vocab = {}
-    for e in train:
-        for w in words(e["gpt_instruction"]):
-            vocab.setdefault(w, len(vocab))
-
-    def encode(instruction):
-        return [FIRST_WORD + vocab[w] if w in vocab else UNK for w in words(instruction)]
-
-    layout = RouteLayout() if a.whole_routes else DecisionLayout(a.history_runs)
-    samples = sorted((r for e in train for r in layout.training_rows(encode(e["gpt_instruction"]), e["action"])),
-                     key=lambda r: len(r.tokens))
-    decisions = sum(len(e["action"]) for e in train)
-    # Batches from windows of rows of similar length (less padding): 32 routes (≈ 1160
-    # decisions) or 64 decisions, at about the same cost per step.
-    per_batch, window = (32, 512) if a.whole_routes else (64, 2048)
+def fit(model, layout, samples, minutes, rng):
+    """AdamW at 1e-3 with warm-up and a cosine schedule over `minutes`; batches from windows of
+    rows of similar length (less padding): 32 routes (≈ 1160 decisions) or 64 decision rows."""
+    per_batch, window = (32, 512) if isinstance(layout, RouteLayout) else (64, 2048)
     window = min(window, len(samples))
-    model = TextPolicy(FIRST_WORD + len(vocab), a.layers, layout.anchored)
     opt = torch.optim.AdamW(model.parameters(), 1e-3, weight_decay=0.01)
-    print(f"{decisions} decisions from {len(train)} routes, {len(vocab)} words, "
-          f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
-
+    model.train()
     start, step, seen = time.time(), 0, 0
-    while (elapsed := time.time() - start) < a.minutes * 60:
+    while (elapsed := time.time() - start) < minutes * 60:
         lo = rng.randrange(0, len(samples) - window + 1)
-        x, place, leg, lengths, prefix, y = batch(rng.sample(samples[lo : lo + window], per_batch))
-        lr = 1e-3 * min(1.0, step / 100) * (0.1 + 0.45 * (1 + math.cos(math.pi * elapsed / (a.minutes * 60))))
+        x, place, leg, shape, y, weight, _ = batch(rng.sample(samples[lo : lo + window], per_batch))
+        lr = 1e-3 * min(1.0, step / 100) * (0.1 + 0.45 * (1 + math.cos(math.pi * elapsed / (minutes * 60))))
         for g in opt.param_groups:
             g["lr"] = lr
-        logits = model(x, place, leg, lengths, prefix)
-        loss = nn.functional.cross_entropy(logits.reshape(-1, len(ACTIONS)), y.reshape(-1))
+        logits = model(x, place, leg, shape, layout.anchored)
+        ce = nn.functional.cross_entropy(logits.reshape(-1, len(ACTIONS)), y.reshape(-1), reduction="none")
+        loss = (ce * weight.reshape(-1)).sum() / weight.sum()
         opt.zero_grad()
         loss.backward()
         opt.step()
         step += 1
         seen += int((y >= 0).sum())
         if step % 500 == 0:
-            print(f"step {step}, {elapsed:.0f} s, {seen} decisions, loss {loss.item():.3f}", flush=True)
-    print(f"trained {step} steps ({seen} decisions) in {time.time() - start:.0f} s", flush=True)
+            print(f"step {step}, {elapsed:.0f} s, {seen} supervised actions, loss {loss.item():.3f}", flush=True)
+    print(f"trained {step} steps ({seen} supervised actions) in {time.time() - start:.0f} s", flush=True)
 
+
+def evaluate(model, layout, validation, encode, rollouts):
+    """Teacher-forced accuracy, NLL and confusion on validation, then blind arg-max flights."""
     model.eval()
     confusion, nll = collections.Counter(), 0.0
     with torch.no_grad():
         for e in validation:
-            x, place, leg, lengths, prefix, y = batch(layout.training_rows(encode(e["gpt_instruction"]), e["action"]))
-            logits = model(x, place, leg, lengths, prefix)
-            nll += nn.functional.cross_entropy(logits.reshape(-1, len(ACTIONS)), y.reshape(-1), reduction="sum").item()
-            chosen = y >= 0
-            for expert, predicted in zip(y[chosen].tolist(), logits.argmax(-1)[chosen].tolist()):
+            x, place, leg, shape, y, _, scored = batch(layout.training_rows(encode(e["gpt_instruction"]), e["action"]))
+            logits = model(x, place, leg, shape, layout.anchored)[scored]
+            nll += nn.functional.cross_entropy(logits, y[scored], reduction="sum").item()
+            for expert, predicted in zip(y[scored].tolist(), logits.argmax(-1).tolist()):
                 confusion[(expert, predicted)] += 1
     right = sum(n for (y, p), n in confusion.items() if y == p)
     total = sum(confusion.values())
@@ -273,7 +273,7 @@ def main():
     for y, name in enumerate(ACTIONS):
         print(f"{name:>18} " + " ".join(f"{confusion[(y, p)]:>5}" for p in range(len(ACTIONS))))
 
-    flown = validation[: a.rollouts]
+    flown = validation[:rollouts]
     ids = [encode(e["gpt_instruction"]) for e in flown]
     executed = [[] for _ in flown]
     live = list(range(len(flown)))
@@ -295,7 +295,60 @@ def main():
     n = len(flown)
     print(f"blind rollout on {n} validation routes (walls ignored): SR {100 * success / n:.1f} %, "
           f"OSR {100 * oracle / n:.1f} %, first move of the expert's kind {100 * first_leg / n:.1f} %, "
-          f"ended by Stop {sum(1 for x in executed if x[-1] == 0)} / {n}")
+          f"ended by Stop {sum(1 for x in executed if x[-1] == 0)} / {n}", flush=True)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", default="data")
+    ap.add_argument("--splits", default="train,train_more",
+                    help="training splits, comma-separated: names in --data or paths to .json files")
+    ap.add_argument("--minutes", type=float, default=12.0, help="training time (the schedule is by time)")
+    ap.add_argument("--layers", type=int, default=3)
+    ap.add_argument("--history-runs", action="store_true")
+    ap.add_argument("--whole-routes", action="store_true")
+    ap.add_argument("--then-slots", type=float, default=0.0, metavar="MINUTES",
+                    help="with --whole-routes: then fine-tune this long on K = 4 [MASK] slots per decision")
+    ap.add_argument("--rollouts", type=int, default=128, help="validation routes flown blind")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    if a.whole_routes and a.history_runs:
+        ap.error("--history-runs marks the history block of a decision row; --whole-routes has none")
+    if a.then_slots and not a.whole_routes:
+        ap.error("--then-slots continues a --whole-routes model (the same position layout)")
+    torch.set_num_threads(2)
+    torch.manual_seed(a.seed)
+    rng = random.Random(a.seed)
+
+    def load(split):
+        with open(split if split.endswith(".json") else f"{a.data}/{split}.json") as f:
+            return json.load(f)
+
+    train = [e for s in a.splits.split(",") for e in load(s)]
+    validation = load("validation")
+    vocab = {}
+    for e in train:
+        for w in words(e["gpt_instruction"]):
+            vocab.setdefault(w, len(vocab))
+
+    def encode(instruction):
+        return [FIRST_WORD + vocab[w] if w in vocab else UNK for w in words(instruction)]
+
+    def rows(layout):
+        made = (r for e in train for r in layout.training_rows(encode(e["gpt_instruction"]), e["action"]))
+        return sorted(made, key=lambda r: len(r.tokens))
+
+    layout = RouteLayout() if a.whole_routes else DecisionLayout(a.history_runs)
+    model = TextPolicy(FIRST_WORD + len(vocab), a.layers)
+    print(f"{sum(len(e['action']) for e in train)} decisions from {len(train)} routes, {len(vocab)} words, "
+          f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
+    fit(model, layout, rows(layout), a.minutes, rng)
+    evaluate(model, layout, validation, encode, a.rollouts)
+    if a.then_slots:
+        print(f"fine-tuning on {K} [MASK] slots per decision", flush=True)
+        slots = SlotLayout()
+        fit(model, slots, rows(slots), a.then_slots, rng)
+        evaluate(model, slots, validation, encode, a.rollouts)
 
 
 if __name__ == "__main__":
