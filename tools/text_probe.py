@@ -93,10 +93,29 @@ class Row:
         self.targets, self.scored = {}, set()
 
 
+def route_tokens(ids, executed):
+    """[BOS] words [ASSIST] executed actions, in sequence order."""
+    return [BOS] + ids + [ASSIST] + [FIRST_ACTION + a for a in executed]
+
+
+def decision_rows(layout, ids, actions, chunk):
+    """One row per decision t, supervising a_t … a_{t+chunk-1} from its read position on,
+    weighted γ^h; evaluation counts the first."""
+    rows = []
+    for t in range(len(actions)):
+        row = layout.row(ids, actions[:t])
+        row.targets = {row.read + h: (a, GAMMA**h) for h, a in enumerate(actions[t : t + chunk])}
+        row.scored = {row.read}
+        rows.append(row)
+    return rows
+
+
 class DecisionLayout:
     """The policy's layout: one decision per row, read at [ASSIST]."""
 
     anchored = True
+    # Rows per step, drawn from a window of this many rows of similar length (less padding).
+    per_batch, window = 64, 2048
 
     def __init__(self, history_runs):
         self.history_runs = history_runs
@@ -111,21 +130,18 @@ class DecisionLayout:
         return Row(tokens, len(tokens), len(tokens) - 1, place=place, leg=leg)
 
     def training_rows(self, ids, actions):
-        rows = []
-        for t, a in enumerate(actions):
-            row = self.row(ids, actions[:t])
-            row.targets, row.scored = {row.read: (a, 1.0)}, {row.read}
-            rows.append(row)
-        return rows
+        return decision_rows(self, ids, actions, 1)
 
 
 class RouteLayout:
     """Whole routes as a prefix language model: a_t is read at the token before it."""
 
     anchored = False
+    # 32 routes are about 1160 decisions.
+    per_batch, window = 32, 512
 
     def row(self, ids, executed):
-        tokens = [BOS] + ids + [ASSIST] + [FIRST_ACTION + a for a in executed]
+        tokens = route_tokens(ids, executed)
         return Row(tokens, len(ids) + 2, len(tokens) - 1)
 
     def training_rows(self, ids, actions):
@@ -141,19 +157,14 @@ class SlotLayout:
     so the first is read where the route layout reads a_t. Weighted γ^h, as L_act."""
 
     anchored = False
+    per_batch, window = DecisionLayout.per_batch, DecisionLayout.window
 
     def row(self, ids, executed):
-        context = [BOS] + ids + [ASSIST] + [FIRST_ACTION + a for a in executed]
+        context = route_tokens(ids, executed)
         return Row(context + [MASK] * K, len(ids) + 2, len(context) - 1, open_from=len(context))
 
     def training_rows(self, ids, actions):
-        rows = []
-        for t in range(len(actions)):
-            row = self.row(ids, actions[:t])
-            row.targets = {row.read + h: (a, GAMMA**h) for h, a in enumerate(actions[t : t + K])}
-            row.scored = {row.read}
-            rows.append(row)
-        return rows
+        return decision_rows(self, ids, actions, K)
 
 
 def batch(rows):
@@ -228,10 +239,8 @@ def integrate(actions):
 
 
 def fit(model, layout, samples, minutes, rng):
-    """AdamW at 1e-3 with warm-up and a cosine schedule over `minutes`; batches from windows of
-    rows of similar length (less padding): 32 routes (≈ 1160 decisions) or 64 decision rows."""
-    per_batch, window = (32, 512) if isinstance(layout, RouteLayout) else (64, 2048)
-    window = min(window, len(samples))
+    """AdamW at 1e-3 with warm-up and a cosine schedule over `minutes`, batches as the layout says."""
+    per_batch, window = layout.per_batch, min(layout.window, len(samples))
     opt = torch.optim.AdamW(model.parameters(), 1e-3, weight_decay=0.01)
     model.train()
     start, step, seen = time.time(), 0, 0
