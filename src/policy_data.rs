@@ -31,6 +31,15 @@ fn fnv(bytes: &[u8], h: u64) -> u64 {
 
 const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
 
+/// A key over the bytes of `files`, in order (what a run on them learned from).
+pub fn files_key(files: &[PathBuf]) -> Result<String> {
+    let mut h = FNV_OFFSET;
+    for f in files {
+        h = fnv(&std::fs::read(f).with_context(|| format!("reading {}", f.display()))?, h);
+    }
+    Ok(format!("{h:016x}"))
+}
+
 /// The policy input sizes a cached row depends on: models that agree on them share a cache.
 pub fn cache_sizes(cfg: &Config) -> (usize, usize, usize, usize, usize) {
     (cfg.image_size, cfg.patch, cfg.router_dim, cfg.slots, cfg.max_text)
@@ -94,7 +103,7 @@ pub fn ensure_training_split(name: &str) -> Result<()> {
 }
 
 /// The first item that an earlier one already named.
-fn first_repeat<T: PartialEq>(items: &[T]) -> Option<&T> {
+pub fn first_repeat<T: PartialEq>(items: &[T]) -> Option<&T> {
     items.iter().enumerate().find(|(i, x)| items[..*i].contains(x)).map(|(_, x)| x)
 }
 

@@ -5,6 +5,7 @@ use anyhow::{Result, anyhow};
 use clap::{Args, Subcommand, ValueEnum};
 use dreamfly_cloud::memory::router_train::{self, TrainConfig};
 use dreamfly_cloud::policy::Config;
+use dreamfly_cloud::policy::reader::{Route, train_reader};
 use dreamfly_cloud::policy::train::{PolicyTrainConfig, Progress, Start, tiny_model, train_policy};
 use dreamfly_cloud::seq2seq::Seq2SeqConfig;
 use dreamfly_cloud::seq2seq::train::{Seq2SeqTrainConfig, train_seq2seq};
@@ -18,6 +19,8 @@ pub enum TrainCommand {
     Router(RouterArgs),
     /// The DreamFly policy with L_act on prefix memories of the train split.
     Policy(PolicyArgs),
+    /// The policy's text path on whole expert routes (the reader's layout), for `policy --init`.
+    Reader(ReaderArgs),
     /// LiteStop on the frozen policy, then η on the calibration split.
     Litestop(crate::eval::LiteStopArgs),
     /// The Seq2Seq baseline (GRUs over the instruction and the executed actions).
@@ -67,6 +70,62 @@ pub struct RouterArgs {
 }
 
 #[derive(Args)]
+pub struct ReaderArgs {
+    #[arg(long, value_enum, default_value_t = Preset::Default)]
+    preset: Preset,
+    /// Override the preset's optimisation steps.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Dataset folder (from `dreamfly datagen`): its train split is always read.
+    #[arg(long, default_value = "data")]
+    data: PathBuf,
+    /// Where the vocabulary comes from.
+    #[arg(long, default_value = "models/router")]
+    router: PathBuf,
+    #[arg(long, default_value = "models/reader")]
+    out: PathBuf,
+    /// More expert splits of --data (repeatable), e.g. train_more; never one that chooses or tests.
+    #[arg(long = "split")]
+    splits: Vec<String>,
+    /// Route files of other datasets (repeatable), e.g. data-reader/train_big.json from
+    /// `dreamfly datagen --config config/datagen-reader.toml --out data-reader`.
+    #[arg(long)]
+    routes: Vec<PathBuf>,
+    /// Executed actions the policy reads (at most the 64 a memory keeps).
+    #[arg(long, default_value_t = 64)]
+    history: usize,
+    /// Action-chunk length K of the policy it starts.
+    #[arg(long, default_value_t = 4)]
+    k: usize,
+    /// Continue from the checkpoint in --out.
+    #[arg(long)]
+    resume: bool,
+    /// Override the preset's peak learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+}
+
+/// Sets the reader's layout on `model`: the latest `history` actions after [ASSIST], no step
+/// embedding (the actions say where the route is), the context never attending to the slots.
+fn reader_layout(model: &mut Config, history: usize) {
+    model.history = history;
+    model.actions_after_assist = true;
+    model.step_buckets = 0;
+    model.context_attends_slots = false;
+    model.slot_anchored_positions = false;
+    model.last_action_at_assist = false;
+    model.words_from_bos = false;
+}
+
+/// A peak learning rate from the command line, checked.
+fn learning_rate(lr: f64) -> Result<f64> {
+    if !(lr > 0.0 && lr.is_finite()) {
+        return Err(anyhow!("--lr {lr}: expected a positive number"));
+    }
+    Ok(lr)
+}
+
+#[derive(Args)]
 pub struct PolicyArgs {
     #[command(flatten)]
     on: StepArgs,
@@ -93,6 +152,10 @@ pub struct PolicyArgs {
     /// clause is always at the same ids; only the history, [ASSIST] and the slots are anchored.
     #[arg(long, requires = "history")]
     words_from_bos: bool,
+    /// The reader's layout: the history follows [ASSIST] in sequence order, read causally,
+    /// as `train reader` teaches it (start from its checkpoint with --init).
+    #[arg(long, requires = "history", conflicts_with_all = ["words_from_bos", "no_last_action"])]
+    reader_layout: bool,
     /// Continue from the checkpoint in --out.
     #[arg(long, conflicts_with = "init")]
     resume: bool,
@@ -111,6 +174,7 @@ pub fn run(cmd: TrainCommand) -> Result<()> {
     match cmd {
         TrainCommand::Router(a) => router(a),
         TrainCommand::Policy(a) => policy(a),
+        TrainCommand::Reader(a) => reader(a),
         TrainCommand::Litestop(a) => crate::eval::litestop(a),
         TrainCommand::Seq2seq(a) => seq2seq(a),
     }
@@ -161,14 +225,14 @@ fn policy(a: PolicyArgs) -> Result<()> {
     model.slot_anchored_positions = a.history > 0;
     model.last_action_at_assist = a.history > 0 && !a.no_last_action;
     model.words_from_bos = a.history > 0 && a.words_from_bos;
+    if a.reader_layout {
+        reader_layout(&mut model, a.history);
+    }
     if let Some(s) = a.on.steps {
         tc.steps = s;
     }
     if let Some(lr) = a.lr {
-        if !(lr > 0.0 && lr.is_finite()) {
-            return Err(anyhow!("--lr {lr}: expected a positive number"));
-        }
-        tc.lr = lr;
+        tc.lr = learning_rate(lr)?;
     }
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
     let cache = crate::policy_data::training_cache(&a.on.data, &a.on.router, &model, &a.sets)?;
@@ -196,6 +260,58 @@ fn policy(a: PolicyArgs) -> Result<()> {
         meta.step,
         t.elapsed().as_secs_f64(),
         meta.seconds,
+        a.out.display(),
+        meta.losses.last().map_or(f32::NAN, |l| l.1)
+    );
+    Ok(())
+}
+
+fn reader(a: ReaderArgs) -> Result<()> {
+    let router = crate::policy_data::router(&a.router)?;
+    let vocab = router.vocab();
+    let (mut model, mut tc) = match a.preset {
+        Preset::Default => (Config::default_for_vocab(vocab.len()), PolicyTrainConfig::reader_preset()),
+        Preset::Tiny => (tiny_model(vocab.len()), PolicyTrainConfig::tiny_preset()),
+    };
+    model.k = a.k;
+    reader_layout(&mut model, a.history);
+    if let Some(s) = a.steps {
+        tc.steps = s;
+    }
+    if let Some(lr) = a.lr {
+        tc.lr = learning_rate(lr)?;
+    }
+    model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
+    let mut files = vec![a.data.join("train.json")];
+    for name in &a.splits {
+        crate::policy_data::ensure_training_split(name)?;
+        files.push(a.data.join(format!("{name}.json")));
+    }
+    files.extend(a.routes.iter().cloned());
+    if let Some(f) = crate::policy_data::first_repeat(&files) {
+        return Err(anyhow!("{} is given twice: each set is learned from once", f.display()));
+    }
+    let mut routes = Vec::new();
+    for f in &files {
+        let episodes = dreamfly_sim::dataset::load_split(f).map_err(|e| anyhow!("{e}"))?;
+        let more = Route::from_episodes(&episodes, vocab, &model, &f.display().to_string()).map_err(|e| anyhow!(e))?;
+        eprintln!("  {} routes from {}", more.len(), f.display());
+        routes.extend(more);
+    }
+    let key = crate::policy_data::files_key(&files)?;
+    let start = if a.resume { Start::Resume } else { Start::Fresh };
+    let bar = progress::bar(tc.steps as u64, "reader");
+    let t = Instant::now();
+    let meta =
+        train_reader(&routes, &model, &tc, vocab.fingerprint(), &key, &a.out, &start, &mut smoothed_loss(&bar, "CE"))
+            .map_err(|e| anyhow!("training the reader: {e}"))?;
+    bar.finish();
+    crate::plots::loss_curve(&meta.losses, "cross-entropy", &a.out.join("reader_loss.png"))?;
+    println!(
+        "reader trained to step {} on {} routes in {:.0} s -> {}\nfinal cross-entropy {:.4}",
+        meta.step,
+        routes.len(),
+        t.elapsed().as_secs_f64(),
         a.out.display(),
         meta.losses.last().map_or(f32::NAN, |l| l.1)
     );

@@ -4,7 +4,7 @@
 //! so what the network sees in training and in flight is produced by the same code.
 
 use super::model::{Config, ContextTokens, Inputs, Tokens, downsample_rgb, pixel_tensor};
-use super::tokens::{Layout, pad_rows};
+use super::tokens::{Layout, attends, pad_rows};
 use crate::memory::{RouterOutput, SlotTensor};
 use crate::text::PAD;
 use candle_core::{Device, Result, Tensor};
@@ -99,15 +99,34 @@ pub fn inputs(cfg: &Config, batch: &[Rows<'_>], device: &Device) -> Result<Input
 /// The text the policy reads at step t: the instruction's words, then a block of
 /// `cfg.history` tokens holding the latest actions executed before t as their χ tokens (oldest
 /// first, right-aligned so the last one is just before [ASSIST], [PAD] where there was none
-/// yet). With `slot_anchored_positions` the block's position ids never change.
+/// yet). With `slot_anchored_positions` the block's position ids never change. In the reader's
+/// layout (`actions_after_assist`) the same latest actions follow unpadded; [`tokens`] puts
+/// them after [ASSIST].
 pub fn context_words(cfg: &Config, words: &[u32], executed: &[Action]) -> std::result::Result<Vec<u32>, String> {
     if words.len() > cfg.max_text {
         return Err(format!("instruction of {} tokens is longer than max_text {}", words.len(), cfg.max_text));
     }
     let vocab = cfg.vocab();
     let recent = &executed[executed.len().saturating_sub(cfg.history)..];
-    let none = std::iter::repeat_n(PAD, cfg.history - recent.len());
+    let padding = if cfg.actions_after_assist { 0 } else { cfg.history - recent.len() };
+    let none = std::iter::repeat_n(PAD, padding);
     Ok(words.iter().copied().chain(none).chain(recent.iter().map(|&a| vocab.action(a))).collect())
+}
+
+/// How many tokens at the end of a context from [`context_words`] are executed actions that
+/// go after [ASSIST]: in the reader's layout its trailing χ tokens (no word is one), else none.
+fn executed_tail(cfg: &Config, context: &[u32]) -> usize {
+    if !cfg.actions_after_assist {
+        return 0;
+    }
+    let actions = cfg.vocab().action_range();
+    context.iter().rev().take_while(|&&t| actions.contains(&(t as usize))).count()
+}
+
+/// Where things sit for a context from [`context_words`].
+pub fn layout(cfg: &Config, context: &[u32]) -> Layout {
+    let executed = executed_tail(cfg, context);
+    Layout { image_tokens: cfg.image_tokens(), text_tokens: context.len() - executed, executed, k: cfg.k }
 }
 
 /// Each sample's layout and token row (context and current slots); `words` from [`context_words`].
@@ -124,7 +143,7 @@ fn layouts(cfg: &Config, words: &[&[u32]], slots: &[Vec<Option<Action>>]) -> Res
                 cfg.history
             );
         }
-        let l = Layout { image_tokens: cfg.image_tokens(), text_tokens: w.len(), k: cfg.k };
+        let l = layout(cfg, w);
         rows.push(l.tokens(&vocab, w, s));
         layouts.push(l);
     }
@@ -136,9 +155,12 @@ fn layouts(cfg: &Config, words: &[&[u32]], slots: &[Vec<Option<Action>>]) -> Res
 /// has id P + 1 + max_text + history (with `words_from_bos`, [BOS] and the words keep their
 /// indices and only the history block onwards is counted back).
 fn position_of(cfg: &Config, l: &Layout, i: usize) -> u32 {
+    if !cfg.slot_anchored_positions {
+        return i as u32;
+    }
     // [BOS] at P, the n words, then the history block (context_words pads it to `history`).
     let history_starts = l.image_tokens + 1 + l.text_tokens - cfg.history;
-    if !cfg.slot_anchored_positions || i < l.image_tokens || (cfg.words_from_bos && i < history_starts) {
+    if i < l.image_tokens || (cfg.words_from_bos && i < history_starts) {
         return i as u32;
     }
     (i + cfg.max_text + cfg.history - l.text_tokens) as u32
@@ -177,6 +199,37 @@ fn steps_and_assist(
     Ok((Tensor::from_vec(step_ids, b, device)?, Tensor::from_vec(assist, (b, width, 1), device)?))
 }
 
+/// The additive bias (b, 1, T, T) of who may attend to whom beyond the key mask, or None
+/// where everyone may: the reader's layout ([`attends`]), or, with `context_attends_slots =
+/// false`, context queries kept off the slot keys. `rows` are the token rows (with or without
+/// their slots); padding rows see all (never read).
+fn structure(
+    cfg: &Config,
+    layouts: &[Layout],
+    rows: &[Vec<u32>],
+    total: usize,
+    device: &Device,
+) -> Result<Option<Tensor>> {
+    let slots_present = layouts.iter().zip(rows).any(|(l, r)| l.image_tokens + r.len() > l.first_slot());
+    if !cfg.actions_after_assist && (cfg.context_attends_slots || !slots_present) {
+        return Ok(None);
+    }
+    let mut bias = vec![0f32; layouts.len() * total * total];
+    for (i, (l, r)) in layouts.iter().zip(rows).enumerate() {
+        let valid = l.image_tokens + r.len();
+        for q in 0..valid.min(l.first_slot()) {
+            let row = &mut bias[(i * total + q) * total..][..valid];
+            for (k, b) in row.iter_mut().enumerate() {
+                let seen = if cfg.actions_after_assist { attends(l, q, k) } else { k < l.first_slot() };
+                if !seen {
+                    *b = -1e9;
+                }
+            }
+        }
+    }
+    Ok(Some(Tensor::from_vec(bias, (layouts.len(), 1, total, total), device)?))
+}
+
 /// The token part for a batch: each sample's words, decision step and current slot state.
 pub fn tokens(
     cfg: &Config,
@@ -196,27 +249,13 @@ pub fn tokens(
         .collect();
     let b = words.len();
     let (steps, assist) = steps_and_assist(cfg, &layouts, steps, width, device)?;
-    // Context queries (before the slots) get −1e9 on slot keys; slots and padding see all.
-    let context_blind = if cfg.context_attends_slots {
-        None
-    } else {
-        let mut blind = vec![0f32; b * total * total];
-        for (i, l) in layouts.iter().enumerate() {
-            let first_slot = l.assist() + 1;
-            for q in 0..first_slot {
-                let row = (i * total + q) * total;
-                blind[row + first_slot..row + first_slot + cfg.k].fill(-1e9);
-            }
-        }
-        Some(Tensor::from_vec(blind, (b, 1, total, total), device)?)
-    };
     Ok(Tokens {
         ids: Tensor::from_vec(ids, (b, width), device)?,
         key_mask: Tensor::from_vec(mask, (b, total), device)?,
         queries: Tensor::from_vec(queries, b * cfg.k, device)?,
         steps,
         assist,
-        context_blind,
+        structure: structure(cfg, &layouts, &rows, total, device)?,
         positions: position_ids(cfg, &layouts, &rows, width, device)?,
     })
 }
@@ -230,15 +269,17 @@ pub fn context_tokens(cfg: &Config, words: &[&[u32]], steps: &[usize], device: &
     let total = p + width;
     let b = words.len();
     let (steps, assist) = steps_and_assist(cfg, &layouts, steps, width, device)?;
-    let assist_index: Vec<u32> = layouts.iter().enumerate().map(|(i, l)| (i * total + l.assist()) as u32).collect();
+    // Slot 0 is read at [ASSIST], or at the last executed action in the reader's layout.
+    let assist_index: Vec<u32> = layouts.iter().enumerate().map(|(i, l)| (i * total + l.query(0)) as u32).collect();
     let slot_positions: Vec<u32> =
-        layouts.iter().flat_map(|l| (0..cfg.k).map(move |h| position_of(cfg, l, l.assist() + 1 + h))).collect();
+        layouts.iter().flat_map(|l| (0..cfg.k).map(move |h| position_of(cfg, l, l.first_slot() + h))).collect();
     Ok(ContextTokens {
         ids: Tensor::from_vec(ids, (b, width), device)?,
         key_mask: Tensor::from_vec(mask, (b, total), device)?,
         steps,
         assist,
         assist_index: Tensor::from_vec(assist_index, b, device)?,
+        structure: structure(cfg, &layouts, &rows, total, device)?,
         slot_positions: Tensor::from_vec(slot_positions, (b, cfg.k), device)?,
         positions: position_ids(cfg, &layouts, &rows, width, device)?,
     })

@@ -22,11 +22,12 @@ pub fn kernel(i: usize, j: usize, beta: f64) -> f64 {
 }
 
 /// c_{t,h} = max(1e-6, Σ_{i∈U_t} κ_{i,q_h}); U_t = valid non-action positions (image
-/// tokens, [BOS], words, [ASSIST]), i.e. 0..=assist. Action slots, including unsupervised
-/// tail slots, and padding are not in U_t.
+/// tokens, [BOS], words, [ASSIST], and in the reader's layout the executed actions after it),
+/// i.e. everything before slot 0. Action slots, including unsupervised tail slots, and padding
+/// are not in U_t.
 pub fn context_coefficient(layout: &Layout, h: usize, beta: f64) -> f64 {
     let q = layout.query(h);
-    (0..=layout.assist()).map(|i| kernel(i, q, beta)).sum::<f64>().max(1e-6)
+    (0..layout.first_slot()).map(|i| kernel(i, q, beta)).sum::<f64>().max(1e-6)
 }
 
 /// Per-slot weights v·c·γ^h for one decision step and its targets χ(ā*).
@@ -77,7 +78,7 @@ mod tests {
     #[test]
     fn car_coefficient_matches_a_hand_sum() {
         // 2 image tokens + BOS + 1 word: positions 0..=4, ASSIST at 4; K = 2.
-        let l = Layout { image_tokens: 2, text_tokens: 1, k: 2 };
+        let l = Layout { image_tokens: 2, text_tokens: 1, executed: 0, k: 2 };
         let beta = 0.1;
         // h = 0: q = 4 (ASSIST itself, κ = 0); neighbours at distance 1..4.
         let c0 = 0.05 * (1.0 + 0.9 + 0.81 + 0.729);
@@ -87,7 +88,7 @@ mod tests {
         assert!((context_coefficient(&l, 1, beta) - c1).abs() < 1e-12);
         assert_eq!(kernel(3, 3, beta), 0.0);
         // No context at all still gives a positive floor.
-        let empty = Layout { image_tokens: 0, text_tokens: 0, k: 1 };
+        let empty = Layout { image_tokens: 0, text_tokens: 0, executed: 0, k: 1 };
         assert!(context_coefficient(&empty, 0, 1.0) >= 1e-6);
     }
 
@@ -110,7 +111,7 @@ mod tests {
 
     #[test]
     fn slot_weights_combine_v_c_and_gamma() {
-        let l = Layout { image_tokens: 2, text_tokens: 1, k: 3 };
+        let l = Layout { image_tokens: 2, text_tokens: 1, executed: 0, k: 3 };
         let vocab = PolicyVocab::from_word_count(5);
         let acts = [Action::Forward3, Action::Stop];
         let (t, w) = slot_weights(&l, &vocab, &acts, 0, 0.1, 0.7);

@@ -74,6 +74,11 @@ pub struct Config {
     /// begins moves with its length (docs/policy.md, "Where the instruction begins").
     #[serde(default)]
     pub words_from_bos: bool,
+    /// The reader's layout (tokens.rs): the latest `history` executed actions follow [ASSIST]
+    /// in sequence order and are read causally, the text attends only to the text, and slot 0
+    /// is read at the last executed action, where `dreamfly train reader` teaches a_t.
+    #[serde(default)]
+    pub actions_after_assist: bool,
 }
 
 fn yes() -> bool {
@@ -102,6 +107,7 @@ impl Config {
             last_action_at_assist: false,
             slot_anchored_positions: false,
             words_from_bos: false,
+            actions_after_assist: false,
         }
     }
 
@@ -147,6 +153,15 @@ impl Config {
         if self.last_action_at_assist && self.history == 0 {
             return Err("last_action_at_assist needs a history (history ≥ 1)".into());
         }
+        if self.actions_after_assist
+            && (self.history == 0 || self.slot_anchored_positions || self.last_action_at_assist)
+        {
+            return Err(
+                "actions_after_assist reads a history (history ≥ 1) in sequence order: no slot_anchored_positions \
+                 or last_action_at_assist"
+                    .into(),
+            );
+        }
         if self.history > EXECUTED_KEPT {
             return Err(format!("history {} is longer than the {EXECUTED_KEPT} actions a memory keeps", self.history));
         }
@@ -170,29 +185,30 @@ pub struct Inputs {
 
 /// The sequence part after the image tokens, padded: ids (b, L), key mask (b, P + L),
 /// the flat indices b·T + q_h of the K query positions (b·K), and each sample's decision
-/// step (b) with a one-hot of its [ASSIST] position (b, L, 1). With `context_attends_slots =
-/// false`, `context_blind` is the additive bias (b, 1, T, T) that keeps context queries off
-/// the slot keys.
+/// step (b) with a one-hot of its [ASSIST] position (b, L, 1). `structure` is the additive
+/// bias (b, 1, T, T) of who may attend to whom beyond the key mask (features.rs), if any.
 pub struct Tokens {
     pub ids: Tensor,
     pub key_mask: Tensor,
     pub queries: Tensor,
     pub steps: Tensor,
     pub assist: Tensor,
-    pub context_blind: Option<Tensor>,
+    pub structure: Option<Tensor>,
     /// Position ids (b, P + L).
     pub positions: Tensor,
 }
 
 /// The context part alone, for the prefix cache: ids (b, Lc) of [BOS] words [ASSIST], key
 /// mask (b, P + Lc), decision steps (b), the [ASSIST] one-hot (b, Lc, 1), the flat index
-/// b·Tc + [ASSIST] (b), and each sample's slot positions (b, K).
+/// b·Tc + q_0 (b) of the position that predicts slot 0, and each sample's slot positions (b, K).
 pub struct ContextTokens {
     pub ids: Tensor,
     pub key_mask: Tensor,
     pub steps: Tensor,
     pub assist: Tensor,
     pub assist_index: Tensor,
+    /// The context's own attention structure (b, 1, Tc, Tc), if any.
+    pub structure: Option<Tensor>,
     pub slot_positions: Tensor,
     /// Position ids (b, P + Lc).
     pub positions: Tensor,
@@ -464,10 +480,7 @@ impl DreamFlyPolicy {
         let words = self.embed_words(&t.ids, &t.steps, &t.assist)?; // (b, L, d)
         let mut x = self.sequence(context, &words, &t.positions)?;
         let total = x.dim(1)?;
-        let bias = match &t.context_blind {
-            Some(blind) => key_bias(&t.key_mask)?.broadcast_add(blind)?,
-            None => key_bias(&t.key_mask)?,
-        };
+        let bias = with_structure(key_bias(&t.key_mask)?, &t.structure)?;
         for blk in &self.blocks {
             x = blk.forward(&x, &bias)?.0;
         }
@@ -483,9 +496,10 @@ impl DreamFlyPolicy {
         let mut x = self.sequence(context, &words, &t.positions)?; // (b, Tc, d)
         let total = x.dim(1)?;
         let bias = key_bias(&t.key_mask)?;
+        let structured = with_structure(bias.clone(), &t.structure)?;
         let (mut keys, mut values) = (Vec::new(), Vec::new());
         for blk in &self.blocks {
-            let (out, k, v) = blk.forward(&x, &bias)?;
+            let (out, k, v) = blk.forward(&x, &structured)?;
             keys.push(k);
             values.push(v);
             x = out;
@@ -508,6 +522,37 @@ impl DreamFlyPolicy {
         let picked =
             if k == 1 { cache.assist.clone() } else { Tensor::cat(&[&cache.assist, &x.narrow(1, 0, k - 1)?], 1)? }; // (b, K, d)
         self.lm_head.forward(&self.ln_f.forward(&picked)?)
+    }
+}
+
+impl DreamFlyPolicy {
+    /// The text-only reader's pass (`dreamfly train reader`): token rows without a frame,
+    /// ids and position ids (b, L), key mask (b, L), structure (b, 1, L, L), and the flat
+    /// indices b·L + i of the positions to read (n) → full-vocabulary logits (n, |V|).
+    pub fn forward_routes(
+        &self,
+        ids: &Tensor,
+        positions: &Tensor,
+        key_mask: &Tensor,
+        structure: &Tensor,
+        reads: &Tensor,
+    ) -> Result<Tensor> {
+        let (b, l) = ids.dims2()?;
+        let mut x = (self.tokens.forward(ids)? + self.positions.forward(positions)?)?; // (b, L, d)
+        let bias = key_bias(key_mask)?.broadcast_add(structure)?;
+        for blk in &self.blocks {
+            x = blk.forward(&x, &bias)?.0;
+        }
+        let picked = x.reshape((b * l, self.cfg.hidden))?.index_select(reads, 0)?; // (n, d)
+        self.lm_head.forward(&self.ln_f.forward(&picked)?)
+    }
+}
+
+/// The key bias plus a structure bias, if any.
+fn with_structure(bias: Tensor, structure: &Option<Tensor>) -> Result<Tensor> {
+    match structure {
+        Some(s) => bias.broadcast_add(s),
+        None => Ok(bias),
     }
 }
 
@@ -620,9 +665,35 @@ mod tests {
 
     #[test]
     fn the_prefix_cache_equals_the_full_pass_of_a_context_blind_model() {
+        use crate::policy::features::tokens;
+        let cfg = Config { context_attends_slots: false, k: 3, layers: 2, history: 2, ..tiny() };
+        let (model, words, steps, state) = prefix_cache_matches_the_full_pass(&cfg);
+        // The paper's bidirectional model is a different function of the same weights.
+        let dev = Device::Cpu;
+        let paper = DreamFlyPolicy { cfg: Config { context_attends_slots: true, ..cfg.clone() }, ..model };
+        let ctx = paper.encode_context(&random_inputs(&[[1., 0., 1.], [0., 1., 0.]])).unwrap();
+        let words: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
+        let bidirectional = paper.forward(&ctx, &tokens(&paper.cfg, &words, &steps, &state, &dev).unwrap()).unwrap();
+        let blind = DreamFlyPolicy { cfg: cfg.clone(), ..paper }
+            .forward(&ctx, &tokens(&cfg, &words, &steps, &state, &dev).unwrap())
+            .unwrap();
+        assert!(max_diff(&bidirectional, &blind) > 1e-4, "the blind mask changed nothing");
+    }
+
+    #[test]
+    fn the_prefix_cache_is_exact_for_the_reader_layout() {
+        let cfg = Config { actions_after_assist: true, k: 3, layers: 2, history: 2, step_buckets: 0, ..tiny() };
+        prefix_cache_matches_the_full_pass(&cfg);
+    }
+
+    type Decisions = (DreamFlyPolicy, Vec<Vec<u32>>, [usize; 2], Vec<Vec<Option<dreamfly_proto::Action>>>);
+
+    /// Checks the prefix-cached pass against the full one on two decisions of `cfg` (which must
+    /// keep the context off the slots); returns the model and the decisions' token inputs.
+    fn prefix_cache_matches_the_full_pass(cfg: &Config) -> Decisions {
         use crate::policy::features::{context_tokens, context_words, slot_ids, tokens};
         use dreamfly_proto::Action;
-        let cfg = Config { context_attends_slots: false, k: 3, layers: 2, history: 2, ..tiny() };
+        let cfg = cfg.clone();
         let dev = Device::Cpu;
         let (_varmap, model) = live_adapter_model(&cfg);
         let x = random_inputs(&[[1., 0., 1.], [0., 1., 0.]]);
@@ -658,11 +729,7 @@ mod tests {
         let per_row = model.forward_slots(&stacked, &slot_ids(&cfg, &state, &dev).unwrap()).unwrap();
         let diff = max_diff(&per_row, &cached);
         assert!(diff < 1e-4, "stacked per-row caches: {diff}");
-        // The paper's bidirectional model is a different function of the same weights.
-        let paper = DreamFlyPolicy { cfg: Config { context_attends_slots: true, ..cfg.clone() }, ..model };
-        let bidirectional = paper.forward(&ctx, &tokens(&paper.cfg, &words, &steps, &state, &dev).unwrap()).unwrap();
-        let diff = max_diff(&bidirectional, &full);
-        assert!(diff > 1e-4, "the blind mask changed nothing");
+        (model, owned, steps, state)
     }
 
     #[test]

@@ -11,6 +11,15 @@
 //! with every valid position before the batch padding, so positions never depend on what
 //! else is in a batch. Dream's shifted convention: the logits at position i − 1 predict the
 //! token at i, so action slot h is read at q_h = pos(a_h) − 1 ([ASSIST] for h = 0).
+//!
+//! The reader's layout (`Config::actions_after_assist`) puts the executed actions e_j between
+//! [ASSIST] and the slots, in sequence order, and reads them causally:
+//!
+//! ```text
+//!   img…  [BOS] w_0 … w_{n−1}  [ASSIST]  e_0 … e_{t−1}  a_0 … a_{K−1}
+//! ```
+//!
+//! so slot 0 is read at e_{t−1}, where a whole-route language model reads a_t ([`attends`]).
 
 use crate::text::{PAD, Vocab};
 use dreamfly_proto::Action;
@@ -81,18 +90,25 @@ impl PolicyVocab {
 pub struct Layout {
     pub image_tokens: usize,
     pub text_tokens: usize,
+    /// Executed actions between [ASSIST] and the slots (the reader's layout; 0 otherwise).
+    pub executed: usize,
     pub k: usize,
 }
 
 impl Layout {
-    /// Index of [ASSIST]; action slot h sits at `assist() + 1 + h`.
+    /// Index of [ASSIST].
     pub fn assist(&self) -> usize {
         self.image_tokens + 1 + self.text_tokens
     }
 
+    /// Index of action slot 0; slot h sits at `first_slot() + h`.
+    pub fn first_slot(&self) -> usize {
+        self.assist() + 1 + self.executed
+    }
+
     /// Valid length (everything but batch padding).
     pub fn len(&self) -> usize {
-        self.assist() + 1 + self.k
+        self.first_slot() + self.k
     }
 
     pub fn is_empty(&self) -> bool {
@@ -101,18 +117,38 @@ impl Layout {
 
     /// q_h: the shifted position whose logits predict action slot h.
     pub fn query(&self, h: usize) -> usize {
-        self.assist() + h
+        self.first_slot() - 1 + h
     }
 
-    /// The token part of the sequence (after the image tokens): [BOS] words [ASSIST] slots.
-    pub fn tokens(&self, vocab: &PolicyVocab, words: &[u32], slots: &[Option<Action>]) -> Vec<u32> {
-        debug_assert_eq!(words.len(), self.text_tokens);
+    /// The token part of the sequence (after the image tokens): [BOS] words [ASSIST], the
+    /// executed actions (the tail of `context`), the slots.
+    pub fn tokens(&self, vocab: &PolicyVocab, context: &[u32], slots: &[Option<Action>]) -> Vec<u32> {
+        debug_assert_eq!(context.len(), self.text_tokens + self.executed);
+        let (words, executed) = context.split_at(self.text_tokens);
         let mut t = Vec::with_capacity(self.len() - self.image_tokens);
         t.push(vocab.bos());
         t.extend_from_slice(words);
         t.push(vocab.assist());
+        t.extend_from_slice(executed);
         t.extend(slots.iter().map(|&s| vocab.slot(s)));
         t
+    }
+}
+
+/// Whether query `q` attends to key `k` in the reader's layout (both valid positions of `l`).
+/// [BOS], the words and [ASSIST] see each other and nothing else, so the instruction is read as
+/// the text-only reader read it; the frame's tokens see the frame and the text; an executed
+/// action sees the frame, the text and the actions up to itself; a slot sees everything.
+pub fn attends(l: &Layout, q: usize, k: usize) -> bool {
+    let text = l.image_tokens..=l.assist();
+    if q >= l.first_slot() {
+        true
+    } else if text.contains(&q) {
+        text.contains(&k)
+    } else if q < l.image_tokens {
+        k <= l.assist()
+    } else {
+        k <= q
     }
 }
 
@@ -137,7 +173,7 @@ mod tests {
     #[test]
     fn layout_puts_queries_one_before_their_slots() {
         let v = PolicyVocab::from_word_count(10);
-        let l = Layout { image_tokens: 4, text_tokens: 3, k: 2 };
+        let l = Layout { image_tokens: 4, text_tokens: 3, executed: 0, k: 2 };
         let toks = l.tokens(&v, &[5, 6, 7], &[None, Some(Action::Forward9)]);
         assert_eq!(toks, vec![v.bos(), 5, 6, 7, v.assist(), v.mask(), v.action(Action::Forward9)]);
         assert_eq!(l.len(), 4 + toks.len());
@@ -148,5 +184,23 @@ mod tests {
         assert_eq!(v.decode_action(v.mask()), None);
         assert_eq!(v.decode_action(3), None);
         assert_eq!(v.len(), 23);
+    }
+
+    #[test]
+    fn the_reader_layout_reads_slot_zero_at_the_last_executed_action() {
+        let v = PolicyVocab::from_word_count(10);
+        let l = Layout { image_tokens: 2, text_tokens: 2, executed: 2, k: 2 };
+        let (up, left) = (v.action(Action::Up), v.action(Action::TurnLeft));
+        let toks = l.tokens(&v, &[5, 6, up, left], &[None, None]);
+        assert_eq!(toks, vec![v.bos(), 5, 6, v.assist(), up, left, v.mask(), v.mask()]);
+        // 2 image, [BOS] 2, words 3–4, [ASSIST] 5, executed 6–7, slots 8–9.
+        assert_eq!((l.assist(), l.first_slot(), l.len()), (5, 8, 10));
+        assert_eq!((l.query(0), l.query(1)), (7, 8));
+        let sees = |q: usize| (0..l.len()).filter(|&k| attends(&l, q, k)).collect::<Vec<_>>();
+        assert_eq!(sees(0), vec![0, 1, 2, 3, 4, 5], "a frame token: the frame and the text");
+        assert_eq!(sees(3), vec![2, 3, 4, 5], "a word: the text only");
+        assert_eq!(sees(6), vec![0, 1, 2, 3, 4, 5, 6], "e_0: all before it and itself");
+        assert_eq!(sees(7), vec![0, 1, 2, 3, 4, 5, 6, 7]);
+        assert_eq!(sees(8), (0..10).collect::<Vec<_>>(), "a slot: everything");
     }
 }

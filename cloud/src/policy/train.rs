@@ -3,12 +3,11 @@
 
 use super::checkpoint::{CheckpointError, LiteStopMeta, POLICY_FORMAT, Parent, PolicyMeta, write_json};
 use super::data::StepCache;
-use super::features::{Rows, context_words, inputs, tokens};
+use super::features::{Rows, context_words, inputs, layout, tokens};
 use super::litestop::{LiteStop, LiteStopConfig, stop_loss};
 use super::loss::{l_act, slot_weights};
 use super::model::{Config, DreamFlyPolicy};
 use super::sampler::SamplerConfig;
-use super::tokens::Layout;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 use dreamfly_proto::Action;
@@ -53,6 +52,12 @@ impl PolicyTrainConfig {
             checkpoint_every: 250,
             length_window: 4096,
         }
+    }
+
+    /// `train reader`: 32 whole routes (about 1160 decisions) per step, from windows of similar
+    /// length; β_car and γ are unused (every action is supervised alike).
+    pub fn reader_preset() -> Self {
+        PolicyTrainConfig { steps: 4000, length_window: 512, ..Self::default_preset() }
     }
 
     /// Seconds; for tests.
@@ -111,7 +116,7 @@ fn batch_tensors(
         let (ep, t, r) = cache.step(i);
         // The executed actions before t (the expert's own on an expert episode).
         let w = context_words(cfg, &ep.words, &ep.actions[..t]).map_err(candle_core::Error::msg)?;
-        let layout = Layout { image_tokens: cfg.image_tokens(), text_tokens: w.len(), k: cfg.k };
+        let layout = layout(cfg, &w);
         let (labels, at) = ep.labels_at(t);
         let (tg, wt) = slot_weights(&layout, &vocab, labels, at, beta, gamma);
         targets.extend(tg);
@@ -169,6 +174,27 @@ pub fn train_policy(
     if cache.is_empty() || tc.batch == 0 {
         return Err(TrainError::Invalid("no training steps (empty cache or batch 0)".into()));
     }
+    let (varmap, model, mut meta) = prepare(model_cfg, tc, vocab_fingerprint, cache.key(), out, start)?;
+    let lengths: Vec<usize> = (0..cache.len()).map(|i| cache.step(i).0.words.len()).collect();
+    let dev = Device::Cpu;
+    optimise(&varmap, &mut meta, tc, &lengths, out, progress, &mut |idx| {
+        let (x, tk, targets, w) = batch_tensors(model_cfg, cache, idx, tc.beta_car, tc.gamma, &dev)?;
+        let ctx = model.encode_context(&x)?;
+        l_act(&model.forward(&ctx, &tk)?, &targets, &w)
+    })?;
+    Ok(meta)
+}
+
+/// A run's model and metadata, its weights fresh, resumed from `out` or taken from another
+/// checkpoint as `start` says.
+pub(super) fn prepare(
+    model_cfg: &Config,
+    tc: &PolicyTrainConfig,
+    vocab_fingerprint: u64,
+    data_key: &str,
+    out: &Path,
+    start: &Start,
+) -> Result<(VarMap, DreamFlyPolicy, PolicyMeta), TrainError> {
     let dev = Device::Cpu;
     let mut varmap = VarMap::new();
     let model = DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), model_cfg)?;
@@ -178,7 +204,7 @@ pub fn train_policy(
         model: model_cfg.clone(),
         sampler: SamplerConfig::default(),
         vocab_fingerprint,
-        data_key: cache.key().to_string(),
+        data_key: data_key.to_string(),
         step: 0,
         train: serde_json::to_value(tc).map_err(|e| TrainError::Invalid(e.to_string()))?,
         losses: Vec::new(),
@@ -225,32 +251,45 @@ pub fn train_policy(
         }
         Start::Fresh | Start::Resume => {}
     }
+    Ok((varmap, model, meta))
+}
+
+/// AdamW on `loss_of` (a batch's loss from the indices of its items, drawn by `lengths` as
+/// `length_window` says) from `meta.step` to `tc.steps`, with the logged losses and the
+/// checkpoints (weights and metadata) in `out`.
+pub(super) fn optimise(
+    varmap: &VarMap,
+    meta: &mut PolicyMeta,
+    tc: &PolicyTrainConfig,
+    lengths: &[usize],
+    out: &Path,
+    progress: &mut dyn FnMut(Progress),
+    loss_of: &mut dyn FnMut(&[usize]) -> candle_core::Result<Tensor>,
+) -> Result<(), TrainError> {
     // AdamW's moments are not checkpointed (candle keeps them private): a resumed run
     // restarts them, which the warm-up-free late phase of the schedule tolerates.
     let mut opt =
         AdamW::new(varmap.all_vars(), ParamsAdamW { lr: tc.lr, weight_decay: tc.weight_decay, ..Default::default() })?;
     std::fs::create_dir_all(out).map_err(|e| TrainError::Invalid(format!("{}: {e}", out.display())))?;
+    let weights = out.join("policy.safetensors");
     let started = Instant::now();
     let base_seconds = meta.seconds;
     let mut window = (0.0f64, 0usize);
     let mut t_window = Instant::now();
-    let save = |meta: &mut PolicyMeta, varmap: &VarMap| -> Result<(), TrainError> {
+    let save = |meta: &mut PolicyMeta| -> Result<(), TrainError> {
         meta.seconds = base_seconds + started.elapsed().as_secs_f64();
         varmap.save(&weights)?;
         write_json(&out.join("policy.json"), meta)?;
         Ok(())
     };
-    let mut by_length: Vec<usize> = (0..cache.len()).collect();
-    by_length.sort_by_key(|&i| (cache.step(i).0.words.len(), i));
+    let mut by_length: Vec<usize> = (0..lengths.len()).collect();
+    by_length.sort_by_key(|&i| (lengths[i], i));
     while meta.step < tc.steps {
         let step = meta.step;
         // The batch depends only on (seed, step): a resumed run sees the same data.
         let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let idx = batch_indices(&by_length, tc.length_window, tc.batch, &mut rng);
-        let (x, tk, targets, w) = batch_tensors(model_cfg, cache, &idx, tc.beta_car, tc.gamma, &dev)?;
-        let ctx = model.encode_context(&x)?;
-        let logits = model.forward(&ctx, &tk)?;
-        let loss = l_act(&logits, &targets, &w)?;
+        let loss = loss_of(&idx)?;
         opt.set_learning_rate(tc.lr_at(step));
         opt.backward_step(&loss)?;
         let l = loss.to_scalar::<f32>()?;
@@ -265,10 +304,10 @@ pub fn train_policy(
             window = (0.0, 0);
         }
         if meta.step.is_multiple_of(tc.checkpoint_every.max(1)) || meta.step == tc.steps {
-            save(&mut meta, &varmap)?;
+            save(meta)?;
         }
     }
-    Ok(meta)
+    Ok(())
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
