@@ -5,12 +5,14 @@ use anyhow::{Result, anyhow};
 use clap::{Args, Subcommand, ValueEnum};
 use dreamfly_cloud::memory::router_train::{self, TrainConfig};
 use dreamfly_cloud::policy::Config;
-use dreamfly_cloud::policy::reader::{Route, train_reader};
+use dreamfly_cloud::policy::checkpoint::load_policy;
+use dreamfly_cloud::policy::reader::{Route, reader_fit, train_reader};
 use dreamfly_cloud::policy::train::{PolicyTrainConfig, Progress, Start, tiny_model, train_policy};
 use dreamfly_cloud::seq2seq::Seq2SeqConfig;
 use dreamfly_cloud::seq2seq::train::{Seq2SeqTrainConfig, train_seq2seq};
+use dreamfly_cloud::text::Vocab;
 use indicatif::ProgressBar;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(Subcommand)]
@@ -97,12 +99,15 @@ pub struct ReaderArgs {
     /// Action-chunk length K of the policy it starts.
     #[arg(long, default_value_t = 4)]
     k: usize,
-    /// Continue from the checkpoint in --out.
+    /// Continue from the checkpoint in --out (a finished run only reports its fit).
     #[arg(long)]
     resume: bool,
     /// Override the preset's peak learning rate.
     #[arg(long)]
     lr: Option<f64>,
+    /// The split of --data whose routes the trained reader is scored on (reported, not chosen by).
+    #[arg(long, default_value = "validation")]
+    held_out: String,
 }
 
 /// Sets the reader's layout on `model`: the latest `history` actions after [ASSIST], no step
@@ -156,6 +161,13 @@ pub struct PolicyArgs {
     /// as `train reader` teaches it (start from its checkpoint with --init).
     #[arg(long, requires = "history", conflicts_with_all = ["words_from_bos", "no_last_action"])]
     reader_layout: bool,
+    /// With --reader-layout: whole routes per step whose reader loss is added to L_act, drawn
+    /// from train, the --split splits and --routes, so the reading from --init is kept.
+    #[arg(long, default_value_t = 0, requires = "reader_layout")]
+    rehearse: usize,
+    /// Route files of other datasets that --rehearse also draws from.
+    #[arg(long, requires = "rehearse")]
+    routes: Vec<PathBuf>,
     /// Continue from the checkpoint in --out.
     #[arg(long, conflicts_with = "init")]
     resume: bool,
@@ -235,7 +247,13 @@ fn policy(a: PolicyArgs) -> Result<()> {
         tc.lr = learning_rate(lr)?;
     }
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
+    tc.rehearse = a.rehearse;
     let cache = crate::policy_data::training_cache(&a.on.data, &a.on.router, &model, &a.sets)?;
+    let routes = if a.rehearse > 0 {
+        load_routes(&route_files(&a.on.data, &a.sets.splits, &a.routes)?, router.vocab(), &model)?
+    } else {
+        Vec::new()
+    };
     let start = match (a.resume, a.init) {
         (_, Some(dir)) => Start::From(dir),
         (true, None) => Start::Resume,
@@ -245,6 +263,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
     let t = Instant::now();
     let meta = train_policy(
         &cache,
+        &routes,
         &model,
         &tc,
         router.vocab().fingerprint(),
@@ -282,22 +301,8 @@ fn reader(a: ReaderArgs) -> Result<()> {
         tc.lr = learning_rate(lr)?;
     }
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
-    let mut files = vec![a.data.join("train.json")];
-    for name in &a.splits {
-        crate::policy_data::ensure_training_split(name)?;
-        files.push(a.data.join(format!("{name}.json")));
-    }
-    files.extend(a.routes.iter().cloned());
-    if let Some(f) = crate::policy_data::first_repeat(&files) {
-        return Err(anyhow!("{} is given twice: each set is learned from once", f.display()));
-    }
-    let mut routes = Vec::new();
-    for f in &files {
-        let episodes = dreamfly_sim::dataset::load_split(f).map_err(|e| anyhow!("{e}"))?;
-        let more = Route::from_episodes(&episodes, vocab, &model, &f.display().to_string()).map_err(|e| anyhow!(e))?;
-        eprintln!("  {} routes from {}", more.len(), f.display());
-        routes.extend(more);
-    }
+    let files = route_files(&a.data, &a.splits, &a.routes)?;
+    let routes = load_routes(&files, vocab, &model)?;
     let key = crate::policy_data::files_key(&files)?;
     let start = if a.resume { Start::Resume } else { Start::Fresh };
     let bar = progress::bar(tc.steps as u64, "reader");
@@ -315,7 +320,48 @@ fn reader(a: ReaderArgs) -> Result<()> {
         a.out.display(),
         meta.losses.last().map_or(f32::NAN, |l| l.1)
     );
+    let (trained, _) = load_policy(&a.out, vocab.fingerprint())?;
+    let held_out = a.data.join(format!("{}.json", a.held_out));
+    let episodes = dreamfly_sim::dataset::load_split(&held_out).map_err(|e| anyhow!("{e}"))?;
+    let routes =
+        Route::from_episodes(&episodes, vocab, &model, &held_out.display().to_string()).map_err(|e| anyhow!(e))?;
+    let fit = reader_fit(&trained, &routes)?;
+    println!(
+        "{} ({} routes, {} decisions, teacher-forced): next action right {:.1} %, first action right {:.1} %, NLL {:.3}",
+        a.held_out,
+        routes.len(),
+        fit.decisions,
+        100.0 * fit.accuracy,
+        100.0 * fit.first_accuracy,
+        fit.nll
+    );
     Ok(())
+}
+
+/// The route files a reader learns from: --data's train split, its further --split splits
+/// (never one that chooses or tests), then other datasets' route files; none twice.
+fn route_files(data: &Path, splits: &[String], more: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut files = vec![data.join("train.json")];
+    for name in splits {
+        crate::policy_data::ensure_training_split(name)?;
+        files.push(data.join(format!("{name}.json")));
+    }
+    files.extend(more.iter().cloned());
+    if let Some(f) = crate::policy_data::first_repeat(&files) {
+        return Err(anyhow!("{} is given twice: each set is learned from once", f.display()));
+    }
+    Ok(files)
+}
+
+fn load_routes(files: &[PathBuf], vocab: &Vocab, model: &Config) -> Result<Vec<Route>> {
+    let mut routes = Vec::new();
+    for f in files {
+        let episodes = dreamfly_sim::dataset::load_split(f).map_err(|e| anyhow!("{e}"))?;
+        let more = Route::from_episodes(&episodes, vocab, model, &f.display().to_string()).map_err(|e| anyhow!(e))?;
+        eprintln!("  {} routes from {}", more.len(), f.display());
+        routes.extend(more);
+    }
+    Ok(routes)
 }
 
 /// A training callback that shows the loss (smoothed, it is one noisy batch per step) and the

@@ -276,6 +276,59 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
 }
 
 #[test]
+fn the_reader_pretrains_on_whole_routes_and_a_policy_in_its_layout_starts_from_it() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+    let router = repo("models/router");
+    let o = dreamfly(&["datagen", "--config", "tiny.toml", "--out", "data"], dir.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let reader =
+        ["train", "reader", "--preset", "tiny", "--router", &router, "--history", "8", "--held-out", "calibration"];
+    let o = dreamfly(&[&reader[..], &["--split", "train_more", "--out", "r"]].concat(), dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("reader trained to step 20 on 6 routes"), "{t}");
+    assert!(t.contains("calibration (6 routes, ") && t.contains("next action right"), "{t}");
+    for f in ["policy.safetensors", "policy.json", "reader_loss.png"] {
+        assert!(dir.path().join("r").join(f).exists(), "{f}");
+    }
+    // A route file of another dataset is read beside the splits; one given twice is refused.
+    let more = ["--routes", "data/train_more.json"];
+    let o = dreamfly(&[&reader[..], &more[..], &more[..], &["--out", "r2"]].concat(), dir.path());
+    assert!(!o.status.success() && text(&o).contains("data/train_more.json is given twice"), "{}", text(&o));
+    let o = dreamfly(&[&reader[..], &["--split", "validation", "--out", "r3"]].concat(), dir.path());
+    assert!(!o.status.success() && text(&o).contains("split validation: training data never"), "{}", text(&o));
+    // The policy in the reader's layout fine-tunes from it; the paper's layout cannot.
+    let policy = ["train", "policy", "--preset", "tiny", "--router", &router, "--init", "r", "--history", "8"];
+    let rehearse = ["--reader-layout", "--rehearse", "2", "--split", "train_more", "--out", "p"];
+    let o = dreamfly(&[&policy[..], &rehearse[..]].concat(), dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("policy trained to step 20"), "{t}");
+    assert!(t.contains("4 routes from data/train.json") && t.contains("2 routes from data/train_more.json"), "{t}");
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("p/policy.json")).unwrap()).unwrap();
+    assert_eq!(meta["train"]["rehearse"].as_u64(), Some(2), "{meta}");
+    let o = dreamfly(&[&policy[..], &["--out", "p2"]].concat(), dir.path());
+    assert!(!o.status.success() && text(&o).contains("another model config"), "{}", text(&o));
+    // It flies: the planner lays out its executed actions after [ASSIST] as it was trained.
+    let o = dreamfly(
+        &[
+            "eval",
+            "--router",
+            &router,
+            "--method",
+            "reader=p:no-litestop",
+            "--splits",
+            "calibration",
+            "--episodes",
+            "2",
+        ],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("reader"), "{t}");
+}
+
+#[test]
 fn router_trains_and_memory_commands_run() {
     let dir = tempfile::tempdir().unwrap();
     let o = dreamfly(&["train", "router", "--preset", "tiny", "--out", "router"], dir.path());

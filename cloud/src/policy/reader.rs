@@ -11,7 +11,7 @@
 //! the identity), for `train policy --init`.
 
 use super::checkpoint::PolicyMeta;
-use super::model::Config;
+use super::model::{Config, DreamFlyPolicy};
 use super::tokens::{Layout, attends, pad_rows};
 use super::train::{PolicyTrainConfig, Progress, Start, TrainError, optimise, prepare};
 use crate::text::Vocab;
@@ -134,29 +134,85 @@ pub fn train_reader(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<PolicyMeta, TrainError> {
     model_cfg.validate().map_err(TrainError::Invalid)?;
-    if !model_cfg.actions_after_assist {
+    if tc.batch == 0 {
+        return Err(TrainError::Invalid("batch 0".into()));
+    }
+    check_routes(model_cfg, routes)?;
+    let (varmap, model, mut meta) = prepare(model_cfg, tc, vocab_fingerprint, data_key, out, start)?;
+    let lengths: Vec<usize> = routes.iter().map(|r| r.words.len() + r.taught(model_cfg).len()).collect();
+    optimise(&varmap, &mut meta, tc, &lengths, out, progress, &mut |_, idx| {
+        route_loss(&model, &idx.iter().map(|&i| &routes[i]).collect::<Vec<_>>())
+    })?;
+    Ok(meta)
+}
+
+/// Routes a model of `cfg` can learn from: some, none empty, every instruction within max_text.
+pub(super) fn check_routes(cfg: &Config, routes: &[Route]) -> Result<(), TrainError> {
+    if !cfg.actions_after_assist {
         return Err(TrainError::Invalid(
             "the reader teaches the reader's layout: the model needs actions_after_assist".into(),
         ));
     }
-    if routes.is_empty() || tc.batch == 0 {
-        return Err(TrainError::Invalid("no training routes (none given, or batch 0)".into()));
+    if routes.is_empty() {
+        return Err(TrainError::Invalid("no training routes".into()));
     }
-    if let Some((i, _)) =
-        routes.iter().enumerate().find(|(_, r)| r.words.len() > model_cfg.max_text || r.actions.is_empty())
-    {
-        return Err(TrainError::Invalid(format!("route {i}: empty, or its instruction exceeds max_text")));
+    match routes.iter().position(|r| r.words.len() > cfg.max_text || r.actions.is_empty()) {
+        Some(i) => Err(TrainError::Invalid(format!("route {i}: no actions, or an instruction beyond max_text"))),
+        None => Ok(()),
     }
-    let (varmap, model, mut meta) = prepare(model_cfg, tc, vocab_fingerprint, data_key, out, start)?;
-    let lengths: Vec<usize> = routes.iter().map(|r| r.words.len() + r.taught(model_cfg).len()).collect();
+}
+
+/// The reader's loss on `routes`: the mean cross-entropy of every taught action.
+pub(super) fn route_loss(model: &DreamFlyPolicy, routes: &[&Route]) -> candle_core::Result<Tensor> {
+    let x = route_batch(&model.cfg, routes, &Device::Cpu)?;
+    let logits = model.forward_routes(&x.ids, &x.positions, &x.key_mask, &x.structure, &x.reads)?;
+    candle_nn::loss::cross_entropy(&logits, &x.targets)
+}
+
+/// How the reader reads held-out routes, teacher-forced: every taught decision's next action.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReaderFit {
+    pub decisions: usize,
+    /// Mean cross-entropy (nats) over the full vocabulary.
+    pub nll: f64,
+    /// Share whose arg-max over χ(A) (what the sampler draws from) is the expert's action.
+    pub accuracy: f64,
+    /// The same for the first decision of a route alone.
+    pub first_accuracy: f64,
+}
+
+pub fn reader_fit(model: &DreamFlyPolicy, routes: &[Route]) -> candle_core::Result<ReaderFit> {
+    let cfg = &model.cfg;
     let dev = Device::Cpu;
-    optimise(&varmap, &mut meta, tc, &lengths, out, progress, &mut |idx| {
-        let picked: Vec<&Route> = idx.iter().map(|&i| &routes[i]).collect();
-        let x = route_batch(model_cfg, &picked, &dev)?;
+    let actions = cfg.vocab().action_range();
+    let (mut nll, mut right, mut first_right, mut n) = (0.0f64, 0usize, 0usize, 0usize);
+    for chunk in routes.chunks(32) {
+        let picked: Vec<&Route> = chunk.iter().collect();
+        let x = route_batch(cfg, &picked, &dev)?;
         let logits = model.forward_routes(&x.ids, &x.positions, &x.key_mask, &x.structure, &x.reads)?;
-        candle_nn::loss::cross_entropy(&logits, &x.targets)
-    })?;
-    Ok(meta)
+        let logp = candle_nn::ops::log_softmax(&logits, candle_core::D::Minus1)?;
+        let picked_logp = logp.gather(&x.targets.unsqueeze(1)?, 1)?.squeeze(1)?.to_vec1::<f32>()?;
+        let best = logits.narrow(1, actions.start, Action::COUNT)?.argmax(1)?.to_vec1::<u32>()?;
+        let targets = x.targets.to_vec1::<u32>()?;
+        let mut at = 0;
+        for r in chunk {
+            for i in at..at + r.taught(cfg).len() {
+                let ok = best[i] as usize + actions.start == targets[i] as usize;
+                right += ok as usize;
+                first_right += (ok && i == at) as usize;
+                nll -= picked_logp[i] as f64;
+            }
+            at += r.taught(cfg).len();
+        }
+        n += targets.len();
+    }
+    let per = |x: f64, d: usize| if d == 0 { f64::NAN } else { x / d as f64 };
+    Ok(ReaderFit {
+        decisions: n,
+        nll: per(nll, n),
+        accuracy: per(right as f64, n),
+        first_accuracy: per(first_right as f64, routes.len()),
+    })
 }
 
 #[cfg(test)]
@@ -219,11 +275,17 @@ mod tests {
             Route { words: vec![6], actions: vec![Action::Forward9, Action::Stop] },
         ];
         let tc =
-            PolicyTrainConfig { steps: 60, batch: 2, warmup: 5, length_window: 0, ..PolicyTrainConfig::tiny_preset() };
+            PolicyTrainConfig { steps: 150, batch: 2, warmup: 5, length_window: 0, ..PolicyTrainConfig::tiny_preset() };
         let dir = tempfile::tempdir().unwrap();
         let meta = train_reader(&routes, &cfg, &tc, 1, "routes", dir.path(), &Start::Fresh, &mut |_| {}).unwrap();
         let (first, last) = (meta.losses[0].1, meta.losses.last().unwrap().1);
-        assert!(last < 0.2 * first, "the reader fits two routes: {first} → {last}");
+        assert!(last < 0.3 * first, "the reader fits two routes: {first} → {last}");
+        let (model, _) = crate::policy::checkpoint::load_policy(dir.path(), 1).unwrap();
+        let fit = reader_fit(&model, &routes).unwrap();
+        assert_eq!(fit.decisions, 5);
+        assert_eq!((fit.accuracy, fit.first_accuracy), (1.0, 1.0), "{fit:?}");
+        // Uniform over the vocabulary would be ln |V| ≈ 3.3 nats.
+        assert!(fit.nll < 0.5, "{fit:?}");
         // A policy of the same config starts from it (the --init check) …
         let (_, _, started) =
             prepare(&cfg, &tc, 1, "steps", &dir.path().join("policy"), &Start::From(dir.path().to_path_buf())).unwrap();

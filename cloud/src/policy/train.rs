@@ -7,6 +7,7 @@ use super::features::{Rows, context_words, inputs, layout, tokens};
 use super::litestop::{LiteStop, LiteStopConfig, stop_loss};
 use super::loss::{l_act, slot_weights};
 use super::model::{Config, DreamFlyPolicy};
+use super::reader::{Route, check_routes, route_loss};
 use super::sampler::SamplerConfig;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
@@ -35,6 +36,10 @@ pub struct PolicyTrainConfig {
     /// length (0: uniformly from all), so it pads to little more than its own length.
     #[serde(default)]
     pub length_window: usize,
+    /// Whole routes per step whose reader loss (`train reader`'s) is added to L_act, so a
+    /// policy started from the reader keeps reading while it learns to see; 0 = none.
+    #[serde(default)]
+    pub rehearse: usize,
 }
 
 impl PolicyTrainConfig {
@@ -51,6 +56,7 @@ impl PolicyTrainConfig {
             gamma: 0.7,
             checkpoint_every: 250,
             length_window: 4096,
+            rehearse: 0,
         }
     }
 
@@ -160,8 +166,11 @@ fn read_meta(dir: &Path) -> Result<PolicyMeta, TrainError> {
 }
 
 /// Trains (or resumes) the policy into `out`; checkpoints every `checkpoint_every` steps.
+/// `routes` are what `tc.rehearse` draws its whole routes from.
+#[allow(clippy::too_many_arguments)]
 pub fn train_policy(
     cache: &StepCache,
+    routes: &[Route],
     model_cfg: &Config,
     tc: &PolicyTrainConfig,
     vocab_fingerprint: u64,
@@ -174,13 +183,22 @@ pub fn train_policy(
     if cache.is_empty() || tc.batch == 0 {
         return Err(TrainError::Invalid("no training steps (empty cache or batch 0)".into()));
     }
+    if tc.rehearse > 0 {
+        check_routes(model_cfg, routes)?;
+    }
     let (varmap, model, mut meta) = prepare(model_cfg, tc, vocab_fingerprint, cache.key(), out, start)?;
     let lengths: Vec<usize> = (0..cache.len()).map(|i| cache.step(i).0.words.len()).collect();
     let dev = Device::Cpu;
-    optimise(&varmap, &mut meta, tc, &lengths, out, progress, &mut |idx| {
+    optimise(&varmap, &mut meta, tc, &lengths, out, progress, &mut |step, idx| {
         let (x, tk, targets, w) = batch_tensors(model_cfg, cache, idx, tc.beta_car, tc.gamma, &dev)?;
         let ctx = model.encode_context(&x)?;
-        l_act(&model.forward(&ctx, &tk)?, &targets, &w)
+        let loss = l_act(&model.forward(&ctx, &tk)?, &targets, &w)?;
+        if tc.rehearse == 0 {
+            return Ok(loss);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(!tc.seed ^ (step as u64).wrapping_mul(0x2545_f491_4f6c_dd1d));
+        let picked: Vec<&Route> = (0..tc.rehearse).map(|_| &routes[rng.random_range(0..routes.len())]).collect();
+        loss + route_loss(&model, &picked)?
     })?;
     Ok(meta)
 }
@@ -254,7 +272,7 @@ pub(super) fn prepare(
     Ok((varmap, model, meta))
 }
 
-/// AdamW on `loss_of` (a batch's loss from the indices of its items, drawn by `lengths` as
+/// AdamW on `loss_of` (a step's loss from the indices of its items, drawn by `lengths` as
 /// `length_window` says) from `meta.step` to `tc.steps`, with the logged losses and the
 /// checkpoints (weights and metadata) in `out`.
 pub(super) fn optimise(
@@ -264,7 +282,7 @@ pub(super) fn optimise(
     lengths: &[usize],
     out: &Path,
     progress: &mut dyn FnMut(Progress),
-    loss_of: &mut dyn FnMut(&[usize]) -> candle_core::Result<Tensor>,
+    loss_of: &mut dyn FnMut(usize, &[usize]) -> candle_core::Result<Tensor>,
 ) -> Result<(), TrainError> {
     // AdamW's moments are not checkpointed (candle keeps them private): a resumed run
     // restarts them, which the warm-up-free late phase of the schedule tolerates.
@@ -289,7 +307,7 @@ pub(super) fn optimise(
         // The batch depends only on (seed, step): a resumed run sees the same data.
         let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let idx = batch_indices(&by_length, tc.length_window, tc.batch, &mut rng);
-        let loss = loss_of(&idx)?;
+        let loss = loss_of(step, &idx)?;
         opt.set_learning_rate(tc.lr_at(step));
         opt.backward_step(&loss)?;
         let l = loss.to_scalar::<f32>()?;
