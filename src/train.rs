@@ -259,6 +259,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
         (true, None) => Start::Resume,
         (false, None) => Start::Fresh,
     };
+    let objective = if a.rehearse > 0 { "L_act + reader CE" } else { "L_act" };
     let bar = progress::bar(tc.steps as u64, "policy");
     let t = Instant::now();
     let meta = train_policy(
@@ -269,13 +270,13 @@ fn policy(a: PolicyArgs) -> Result<()> {
         router.vocab().fingerprint(),
         &a.out,
         &start,
-        &mut smoothed_loss(&bar, "L_act"),
+        &mut smoothed_loss(&bar, objective),
     )
     .map_err(|e| anyhow!("training the policy: {e}"))?;
     bar.finish();
-    crate::plots::loss_curve(&meta.losses, "L_act", &a.out.join("policy_loss.png"))?;
+    crate::plots::loss_curve(&meta.losses, objective, &a.out.join("policy_loss.png"))?;
     println!(
-        "policy trained to step {} in {:.0} s ({:.0} s in total) -> {}\nfinal L_act {:.4}",
+        "policy trained to step {} in {:.0} s ({:.0} s in total) -> {}\nfinal {objective} {:.4}",
         meta.step,
         t.elapsed().as_secs_f64(),
         meta.seconds,
