@@ -29,7 +29,7 @@ pub enum TrainCommand {
     Seq2seq(Seq2SeqArgs),
 }
 
-/// What every training job on the train split's decision steps reads.
+/// What every training job on the train split reads.
 #[derive(Args)]
 pub struct StepArgs {
     #[arg(long, value_enum, default_value_t = Preset::Default)]
@@ -73,17 +73,9 @@ pub struct RouterArgs {
 
 #[derive(Args)]
 pub struct ReaderArgs {
-    #[arg(long, value_enum, default_value_t = Preset::Default)]
-    preset: Preset,
-    /// Override the preset's optimisation steps.
-    #[arg(long)]
-    steps: Option<usize>,
-    /// Dataset folder (from `dreamfly datagen`): its train split is always read.
-    #[arg(long, default_value = "data")]
-    data: PathBuf,
-    /// Where the vocabulary comes from.
-    #[arg(long, default_value = "models/router")]
-    router: PathBuf,
+    /// --data's train split is always read; --router gives the vocabulary.
+    #[command(flatten)]
+    on: StepArgs,
     #[arg(long, default_value = "models/reader")]
     out: PathBuf,
     /// More expert splits of --data (repeatable), e.g. train_more; never one that chooses or tests.
@@ -287,22 +279,22 @@ fn policy(a: PolicyArgs) -> Result<()> {
 }
 
 fn reader(a: ReaderArgs) -> Result<()> {
-    let router = crate::policy_data::router(&a.router)?;
+    let router = crate::policy_data::router(&a.on.router)?;
     let vocab = router.vocab();
-    let (mut model, mut tc) = match a.preset {
+    let (mut model, mut tc) = match a.on.preset {
         Preset::Default => (Config::default_for_vocab(vocab.len()), PolicyTrainConfig::reader_preset()),
         Preset::Tiny => (tiny_model(vocab.len()), PolicyTrainConfig::tiny_preset()),
     };
     model.k = a.k;
     reader_layout(&mut model, a.history);
-    if let Some(s) = a.steps {
+    if let Some(s) = a.on.steps {
         tc.steps = s;
     }
     if let Some(lr) = a.lr {
         tc.lr = learning_rate(lr)?;
     }
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
-    let files = route_files(&a.data, &a.splits, &a.routes)?;
+    let files = route_files(&a.on.data, &a.splits, &a.routes)?;
     let routes = load_routes(&files, vocab, &model)?;
     let key = crate::policy_data::files_key(&files)?;
     let start = if a.resume { Start::Resume } else { Start::Fresh };
@@ -322,7 +314,7 @@ fn reader(a: ReaderArgs) -> Result<()> {
         meta.losses.last().map_or(f32::NAN, |l| l.1)
     );
     let (trained, _) = load_policy(&a.out, vocab.fingerprint())?;
-    let held_out = a.data.join(format!("{}.json", a.held_out));
+    let held_out = a.on.data.join(format!("{}.json", a.held_out));
     let episodes = dreamfly_sim::dataset::load_split(&held_out).map_err(|e| anyhow!("{e}"))?;
     let routes =
         Route::from_episodes(&episodes, vocab, &model, &held_out.display().to_string()).map_err(|e| anyhow!(e))?;
