@@ -114,12 +114,18 @@ fn reader_layout(model: &mut Config, history: usize) {
     model.words_from_bos = false;
 }
 
-/// A peak learning rate from the command line, checked.
-fn learning_rate(lr: f64) -> Result<f64> {
-    if !(lr > 0.0 && lr.is_finite()) {
-        return Err(anyhow!("--lr {lr}: expected a positive number"));
+/// The command line's --steps and --lr over a preset, the rate checked.
+fn overrides(tc: &mut PolicyTrainConfig, steps: Option<usize>, lr: Option<f64>) -> Result<()> {
+    if let Some(s) = steps {
+        tc.steps = s;
     }
-    Ok(lr)
+    if let Some(lr) = lr {
+        if !(lr > 0.0 && lr.is_finite()) {
+            return Err(anyhow!("--lr {lr}: expected a positive number"));
+        }
+        tc.lr = lr;
+    }
+    Ok(())
 }
 
 #[derive(Args)]
@@ -232,12 +238,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
     if a.reader_layout {
         reader_layout(&mut model, a.history);
     }
-    if let Some(s) = a.on.steps {
-        tc.steps = s;
-    }
-    if let Some(lr) = a.lr {
-        tc.lr = learning_rate(lr)?;
-    }
+    overrides(&mut tc, a.on.steps, a.lr)?;
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
     tc.rehearse = a.rehearse;
     let cache = crate::policy_data::training_cache(&a.on.data, &a.on.router, &model, &a.sets)?;
@@ -287,12 +288,7 @@ fn reader(a: ReaderArgs) -> Result<()> {
     };
     model.k = a.k;
     reader_layout(&mut model, a.history);
-    if let Some(s) = a.on.steps {
-        tc.steps = s;
-    }
-    if let Some(lr) = a.lr {
-        tc.lr = learning_rate(lr)?;
-    }
+    overrides(&mut tc, a.on.steps, a.lr)?;
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
     let files = route_files(&a.on.data, &a.splits, &a.routes)?;
     let routes = load_routes(&files, vocab, &model)?;

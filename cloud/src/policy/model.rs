@@ -154,11 +154,15 @@ impl Config {
             return Err("last_action_at_assist needs a history (history ≥ 1)".into());
         }
         if self.actions_after_assist
-            && (self.history == 0 || self.slot_anchored_positions || self.last_action_at_assist)
+            && (self.history == 0
+                || self.slot_anchored_positions
+                || self.last_action_at_assist
+                || self.step_buckets > 0)
         {
+            // The reader it starts from (`forward_routes`) has none of these.
             return Err(
-                "actions_after_assist reads a history (history ≥ 1) in sequence order: no slot_anchored_positions \
-                 or last_action_at_assist"
+                "actions_after_assist reads a history (history ≥ 1) in sequence order: no slot_anchored_positions, \
+                 last_action_at_assist or step_buckets"
                     .into(),
             );
         }
@@ -768,6 +772,11 @@ mod tests {
         let mut cfg = tiny();
         cfg.heads = 3;
         assert!(cfg.validate().is_err());
+        let reader = Config { actions_after_assist: true, history: 2, step_buckets: 0, ..tiny() };
+        assert!(reader.validate().is_ok());
+        let err = Config { step_buckets: 4, ..reader.clone() }.validate().unwrap_err();
+        assert!(err.contains("step_buckets"), "{err}");
+        assert!(Config { history: 0, ..reader }.validate().is_err());
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
         assert!(DreamFlyPolicy::new(vb, &Config { k: 0, ..tiny() }).is_err());
