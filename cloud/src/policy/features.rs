@@ -365,7 +365,12 @@ mod tests {
             assert!(row.iter().all(|&i| (i as usize) < cfg.max_len()));
         }
         // The layout changes no weight, so a checkpoint of the other layout fits it.
-        assert!(cfg.same_weights(&Config { words_from_bos: false, ..cfg.clone() }));
-        assert!(!cfg.same_weights(&Config { history: 3, ..cfg.clone() }));
+        assert!(cfg.can_start_from(&Config { words_from_bos: false, ..cfg.clone() }));
+        assert!(!cfg.can_start_from(&Config { history: 3, ..cfg.clone() }));
+        // The ablations start from the full model's weights, and not the other way round.
+        let ablation = Config { k: 1, memory: false, ..cfg.clone() };
+        assert!(ablation.can_start_from(&cfg));
+        assert!(!cfg.can_start_from(&ablation));
+        assert!(cfg.can_start_from(&Config { k: 1, ..cfg.clone() }));
     }
 }

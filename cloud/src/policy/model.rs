@@ -128,10 +128,14 @@ impl Config {
         self.image_tokens() + self.max_text + self.history + 2 + self.k
     }
 
-    /// Whether `other`'s weights fit this model: the same config up to the position layout,
-    /// which changes what the position rows mean but not any tensor's shape.
-    pub fn same_weights(&self, other: &Config) -> bool {
-        Config { words_from_bos: other.words_from_bos, ..self.clone() } == *other
+    /// Whether this model can start from `other`'s weights (`train policy --init`): the same
+    /// config up to the position layout, which changes what the position rows mean but no
+    /// tensor's shape, and up to the paper's ablations of it, so that they start from the same
+    /// weights as the full model: another chunk length K (the slots' position rows are cut or
+    /// added) and no memory adapter (`other`'s is not read). Adding an adapter is not one.
+    pub fn can_start_from(&self, other: &Config) -> bool {
+        let memory = if self.memory { true } else { other.memory };
+        Config { words_from_bos: other.words_from_bos, k: other.k, memory, ..self.clone() } == *other
     }
 
     pub fn validate(&self) -> std::result::Result<(), String> {

@@ -290,6 +290,18 @@ mod tests {
         let (_, _, started) =
             prepare(&cfg, &tc, 1, "steps", &dir.path().join("policy"), &Start::From(dir.path().to_path_buf())).unwrap();
         assert_eq!(started.parent.map(|p| p.data_key), Some("routes".to_string()));
+        // … so do the ablations (K = 1, no memory), with the reader's weights where they share them.
+        let ablation = Config { k: 1, memory: false, ..cfg.clone() };
+        let (vars, _, _) =
+            prepare(&ablation, &tc, 1, "steps", &dir.path().join("w-o"), &Start::From(dir.path().to_path_buf()))
+                .unwrap();
+        let saved = candle_core::safetensors::load(dir.path().join("policy.safetensors"), &Device::Cpu).unwrap();
+        let vars = vars.data().lock().unwrap();
+        assert!(!vars.keys().any(|n| n.starts_with("memory.")));
+        let rows = |t: &Tensor| t.to_vec2::<f32>().unwrap();
+        assert_eq!(rows(&vars["lm_head.weight"]), rows(&saved["lm_head.weight"]));
+        let positions = rows(&saved["positions.weight"]);
+        assert_eq!(rows(&vars["positions.weight"]), positions[..ablation.max_len()], "the common position rows");
         // … and a model without the reader's layout is refused.
         let paper = Config { actions_after_assist: false, ..cfg.clone() };
         let err = train_reader(&routes, &paper, &tc, 1, "routes", dir.path(), &Start::Fresh, &mut |_| {}).unwrap_err();

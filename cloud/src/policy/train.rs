@@ -245,7 +245,7 @@ pub(super) fn prepare(
         }
         Start::From(dir) => {
             let old = read_meta(dir)?;
-            if !old.model.same_weights(model_cfg) {
+            if !model_cfg.can_start_from(&old.model) {
                 return Err(TrainError::Invalid(format!(
                     "cannot start from {}: it has another model config",
                     dir.display()
@@ -257,7 +257,7 @@ pub(super) fn prepare(
                     dir.display()
                 )));
             }
-            varmap.load(dir.join("policy.safetensors"))?;
+            load_start(&varmap, &dir.join("policy.safetensors"))?;
             meta.parent = Some(Parent {
                 dir: dir.display().to_string(),
                 data_key: old.data_key,
@@ -270,6 +270,37 @@ pub(super) fn prepare(
         Start::Fresh | Start::Resume => {}
     }
     Ok((varmap, model, meta))
+}
+
+/// Loads the weights of `path` into `varmap` by name, for a model that `can_start_from` the
+/// checkpoint's: a position table of another length (another K) gives its common rows and the
+/// rest keep their fresh values; tensors that the model does not have (the memory adapter of
+/// the w/o-memory ablation) are not read.
+fn load_start(varmap: &VarMap, path: &Path) -> Result<(), TrainError> {
+    let saved = candle_core::safetensors::load(path, &Device::Cpu)?;
+    let vars = varmap.data().lock().map_err(|_| TrainError::Invalid("the variable map is poisoned".into()))?;
+    for (name, var) in vars.iter() {
+        let Some(value) = saved.get(name) else {
+            return Err(TrainError::Invalid(format!("{}: no tensor {name}", path.display())));
+        };
+        let (have, want) = (value.dims(), var.dims());
+        if have == want {
+            var.set(value)?;
+        } else if name == "positions.weight" && have[1..] == want[1..] {
+            let common = have[0].min(want[0]);
+            let mut rows = vec![value.narrow(0, 0, common)?];
+            if want[0] > common {
+                rows.push(var.narrow(0, common, want[0] - common)?);
+            }
+            var.set(&Tensor::cat(&rows, 0)?)?;
+        } else {
+            return Err(TrainError::Invalid(format!(
+                "{}: {name} has shape {have:?}, the model needs {want:?}",
+                path.display()
+            )));
+        }
+    }
+    Ok(())
 }
 
 /// AdamW on `loss_of` (a step's loss from the indices of its items, drawn by `lengths` as
