@@ -134,7 +134,7 @@ impl Config {
     /// weights as the full model: another chunk length K (the slots' position rows are cut or
     /// added) and no memory adapter (`other`'s is not read). Adding an adapter is not one.
     pub fn can_start_from(&self, other: &Config) -> bool {
-        let memory = if self.memory { true } else { other.memory };
+        let memory = self.memory || other.memory;
         Config { words_from_bos: other.words_from_bos, k: other.k, memory, ..self.clone() } == *other
     }
 
