@@ -28,6 +28,10 @@ OpenFly's 20 m of the expert's, oracle success when any point was.
 in the run of same-kind actions it belongs to (the 3/6/9 m moves are one kind) and that run's
 index, i.e. how far along the current leg the UAV is and how many legs it has flown.
 
+`--candle-init` draws the linear weights as candle_nn::linear does (Kaiming normal with gain
+sqrt 2, about 2.4 times PyTorch's default scale), to tell the policy's initialisation apart from
+what else differs between this model and DreamFly's reader. `--rollouts 0` skips the flights.
+
 `--splits` takes split names in `--data` or paths to more routes in the same format, e.g. a
 larger split made with `dreamfly datagen --config` (docs/results.md has the config).
 
@@ -195,6 +199,19 @@ class TextPolicy(nn.Module):
         self.blocks = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
         self.norm, self.head = nn.LayerNorm(d), nn.Linear(d, len(ACTIONS))
 
+    def candle_init(self):
+        """Every linear weight as candle_nn::linear draws it (Kaiming normal, gain sqrt 2, fan in),
+        biases uniform in +-1/sqrt(fan in): what DreamFly's policy starts from."""
+        with torch.no_grad():
+            for m in self.modules():
+                if isinstance(m, nn.Linear):
+                    nn.init.normal_(m.weight, 0.0, math.sqrt(2.0 / m.in_features))
+                    if m.bias is not None:
+                        nn.init.uniform_(m.bias, -1 / math.sqrt(m.in_features), 1 / math.sqrt(m.in_features))
+                elif isinstance(m, nn.MultiheadAttention):
+                    nn.init.normal_(m.in_proj_weight, 0.0, math.sqrt(2.0 / m.embed_dim))
+                    nn.init.uniform_(m.in_proj_bias, -1 / math.sqrt(m.embed_dim), 1 / math.sqrt(m.embed_dim))
+
     def forward(self, x, place, leg, shape, anchored):
         """Logits at every position (b, n, actions)."""
         at, lengths = torch.arange(x.shape[1]), shape["lengths"]
@@ -258,7 +275,7 @@ def fit(model, layout, samples, minutes, rng):
         opt.step()
         step += 1
         seen += int((y >= 0).sum())
-        if step % 500 == 0:
+        if step % 250 == 0:
             print(f"step {step}, {elapsed:.0f} s, {seen} supervised actions, loss {loss.item():.3f}", flush=True)
     print(f"trained {step} steps ({seen} supervised actions) in {time.time() - start:.0f} s", flush=True)
 
@@ -282,6 +299,8 @@ def evaluate(model, layout, validation, encode, rollouts):
     for y, name in enumerate(ACTIONS):
         print(f"{name:>18} " + " ".join(f"{confusion[(y, p)]:>5}" for p in range(len(ACTIONS))))
 
+    if rollouts == 0:
+        return
     flown = validation[:rollouts]
     ids = [encode(e["gpt_instruction"]) for e in flown]
     executed = [[] for _ in flown]
@@ -320,6 +339,8 @@ def main():
                     help="with --whole-routes: then fine-tune this long on K = 4 [MASK] slots per decision")
     ap.add_argument("--rollouts", type=int, default=128, help="validation routes flown blind")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--candle-init", action="store_true",
+                    help="draw the linear weights as candle_nn::linear does (the policy's init)")
     a = ap.parse_args()
     if a.whole_routes and a.history_runs:
         ap.error("--history-runs marks the history block of a decision row; --whole-routes has none")
@@ -349,6 +370,8 @@ def main():
 
     layout = RouteLayout() if a.whole_routes else DecisionLayout(a.history_runs)
     model = TextPolicy(FIRST_WORD + len(vocab), a.layers)
+    if a.candle_init:
+        model.candle_init()
     print(f"{sum(len(e['action']) for e in train)} decisions from {len(train)} routes, {len(vocab)} words, "
           f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
     fit(model, layout, rows(layout), a.minutes, rng)
