@@ -189,15 +189,19 @@ def batch(rows):
 
 
 class TextPolicy(nn.Module):
-    def __init__(self, vocab_size, layers, d=128):
+    def __init__(self, vocab_size, layers, d=128, silu=False, full_head=False):
         super().__init__()
+        # With a head over the whole vocabulary (DreamFly's LM head) the actions' logits are
+        # its slice from FIRST_ACTION on.
+        self.offset = FIRST_ACTION if full_head else 0
         self.tokens = nn.Embedding(vocab_size, d)
         self.positions = nn.Embedding(MAX_LEN, d)
         self.place = nn.Embedding(MAX_RUN + 1, d)
         self.leg = nn.Embedding(MAX_LEG + 1, d)
-        layer = nn.TransformerEncoderLayer(d, HEADS, 256, 0.0, activation="gelu", batch_first=True, norm_first=True)
+        activation = nn.functional.silu if silu else "gelu"
+        layer = nn.TransformerEncoderLayer(d, HEADS, 256, 0.0, activation=activation, batch_first=True, norm_first=True)
         self.blocks = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
-        self.norm, self.head = nn.LayerNorm(d), nn.Linear(d, len(ACTIONS))
+        self.norm, self.head = nn.LayerNorm(d), nn.Linear(d, vocab_size if full_head else len(ACTIONS))
 
     def candle_init(self):
         """Every linear weight as candle_nn::linear draws it (Kaiming normal, gain sqrt 2, fan in),
@@ -212,8 +216,15 @@ class TextPolicy(nn.Module):
                     nn.init.normal_(m.in_proj_weight, 0.0, math.sqrt(2.0 / m.embed_dim))
                     nn.init.uniform_(m.in_proj_bias, -1 / math.sqrt(m.embed_dim), 1 / math.sqrt(m.embed_dim))
 
+    def head_targets(self, y):
+        """Expert actions (-100 where none) as indices into the head's output."""
+        return torch.where(y >= 0, y + self.offset, y)
+
+    def action_logits(self, logits):
+        return logits[..., self.offset : self.offset + len(ACTIONS)]
+
     def forward(self, x, place, leg, shape, anchored):
-        """Logits at every position (b, n, actions)."""
+        """The head's logits at every position (b, n, actions or the whole vocabulary)."""
         at, lengths = torch.arange(x.shape[1]), shape["lengths"]
         if anchored:
             # Position ids counted back from [ASSIST], the last real token (slot_anchored_positions).
@@ -232,7 +243,7 @@ def next_actions(model, layout, contexts):
     """Arg-max next action for each (instruction ids, executed actions)."""
     x, place, leg, shape, *_ = batch([layout.row(ids, executed) for ids, executed in contexts])
     logits = model(x, place, leg, shape, layout.anchored)
-    return logits[torch.arange(x.shape[0]), shape["read"]].argmax(1).tolist()
+    return model.action_logits(logits[torch.arange(x.shape[0]), shape["read"]]).argmax(1).tolist()
 
 
 def integrate(actions):
@@ -255,20 +266,26 @@ def integrate(actions):
     return points
 
 
-def fit(model, layout, samples, minutes, rng):
-    """AdamW at 1e-3 with warm-up and a cosine schedule over `minutes`, batches as the layout says."""
+def fit(model, layout, samples, minutes, rng, steps=None):
+    """AdamW at 1e-3 with warm-up and a cosine schedule over `minutes` (or `steps`, if given),
+    batches as the layout says."""
     per_batch, window = layout.per_batch, min(layout.window, len(samples))
     opt = torch.optim.AdamW(model.parameters(), 1e-3, weight_decay=0.01)
     model.train()
     start, step, seen = time.time(), 0, 0
-    while (elapsed := time.time() - start) < minutes * 60:
+    def done():
+        return step / steps if steps else (time.time() - start) / (minutes * 60)
+
+    while done() < 1.0:
+        elapsed = time.time() - start
         lo = rng.randrange(0, len(samples) - window + 1)
         x, place, leg, shape, y, weight, _ = batch(rng.sample(samples[lo : lo + window], per_batch))
-        lr = 1e-3 * min(1.0, step / 100) * (0.1 + 0.45 * (1 + math.cos(math.pi * elapsed / (minutes * 60))))
+        lr = 1e-3 * min(1.0, step / 100) * (0.1 + 0.45 * (1 + math.cos(math.pi * done())))
         for g in opt.param_groups:
             g["lr"] = lr
         logits = model(x, place, leg, shape, layout.anchored)
-        ce = nn.functional.cross_entropy(logits.reshape(-1, len(ACTIONS)), y.reshape(-1), reduction="none")
+        ce = nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), model.head_targets(y).reshape(-1),
+                                         reduction="none")
         loss = (ce * weight.reshape(-1)).sum() / weight.sum()
         opt.zero_grad()
         loss.backward()
@@ -288,8 +305,8 @@ def evaluate(model, layout, validation, encode, rollouts):
         for e in validation:
             x, place, leg, shape, y, _, scored = batch(layout.training_rows(encode(e["gpt_instruction"]), e["action"]))
             logits = model(x, place, leg, shape, layout.anchored)[scored]
-            nll += nn.functional.cross_entropy(logits, y[scored], reduction="sum").item()
-            for expert, predicted in zip(y[scored].tolist(), logits.argmax(-1).tolist()):
+            nll += nn.functional.cross_entropy(logits, model.head_targets(y[scored]), reduction="sum").item()
+            for expert, predicted in zip(y[scored].tolist(), model.action_logits(logits).argmax(-1).tolist()):
                 confusion[(expert, predicted)] += 1
     right = sum(n for (y, p), n in confusion.items() if y == p)
     total = sum(confusion.values())
@@ -341,12 +358,17 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--candle-init", action="store_true",
                     help="draw the linear weights as candle_nn::linear does (the policy's init)")
+    ap.add_argument("--silu", action="store_true", help="SiLU in the feed-forward layers, as DreamFly's blocks")
+    ap.add_argument("--full-head", action="store_true",
+                    help="a head over the whole vocabulary, as DreamFly's LM head (accuracy over the actions' slice)")
+    ap.add_argument("--steps", type=int, help="train this many steps, the schedule by step, instead of --minutes")
+    ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     if a.whole_routes and a.history_runs:
         ap.error("--history-runs marks the history block of a decision row; --whole-routes has none")
     if a.then_slots and not a.whole_routes:
         ap.error("--then-slots continues a --whole-routes model (the same position layout)")
-    torch.set_num_threads(2)
+    torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
     rng = random.Random(a.seed)
 
@@ -369,12 +391,12 @@ def main():
         return sorted(made, key=lambda r: len(r.tokens))
 
     layout = RouteLayout() if a.whole_routes else DecisionLayout(a.history_runs)
-    model = TextPolicy(FIRST_WORD + len(vocab), a.layers)
+    model = TextPolicy(FIRST_WORD + len(vocab), a.layers, silu=a.silu, full_head=a.full_head)
     if a.candle_init:
         model.candle_init()
     print(f"{sum(len(e['action']) for e in train)} decisions from {len(train)} routes, {len(vocab)} words, "
           f"{sum(p.numel() for p in model.parameters())} parameters", flush=True)
-    fit(model, layout, rows(layout), a.minutes, rng)
+    fit(model, layout, rows(layout), a.minutes, rng, a.steps)
     evaluate(model, layout, validation, encode, a.rollouts)
     if a.then_slots:
         print(f"fine-tuning on {K} [MASK] slots per decision", flush=True)
