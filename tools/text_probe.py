@@ -30,7 +30,10 @@ index, i.e. how far along the current leg the UAV is and how many legs it has fl
 
 `--candle-init` draws the linear weights as candle_nn::linear does (Kaiming normal with gain
 sqrt 2, about 2.4 times PyTorch's default scale), to tell the policy's initialisation apart from
-what else differs between this model and DreamFly's reader. `--rollouts 0` skips the flights.
+what else differs between this model and DreamFly's reader; `--silu` and `--full-head` give it
+the policy's feed-forward activation and a head over the whole vocabulary. `--steps N` trains N
+steps with the schedule by step instead of by `--minutes` (the `--then-slots` stage stays timed),
+and `--rollouts 0` skips the flights.
 
 `--splits` takes split names in `--data` or paths to more routes in the same format, e.g. a
 larger split made with `dreamfly datagen --config` (docs/results.md has the config).
@@ -206,15 +209,18 @@ class TextPolicy(nn.Module):
     def candle_init(self):
         """Every linear weight as candle_nn::linear draws it (Kaiming normal, gain sqrt 2, fan in),
         biases uniform in +-1/sqrt(fan in): what DreamFly's policy starts from."""
+        def draw(weight, bias, fan_in):
+            nn.init.normal_(weight, 0.0, math.sqrt(2.0 / fan_in))
+            if bias is not None:
+                nn.init.uniform_(bias, -1 / math.sqrt(fan_in), 1 / math.sqrt(fan_in))
+
         with torch.no_grad():
             for m in self.modules():
                 if isinstance(m, nn.Linear):
-                    nn.init.normal_(m.weight, 0.0, math.sqrt(2.0 / m.in_features))
-                    if m.bias is not None:
-                        nn.init.uniform_(m.bias, -1 / math.sqrt(m.in_features), 1 / math.sqrt(m.in_features))
+                    draw(m.weight, m.bias, m.in_features)
                 elif isinstance(m, nn.MultiheadAttention):
-                    nn.init.normal_(m.in_proj_weight, 0.0, math.sqrt(2.0 / m.embed_dim))
-                    nn.init.uniform_(m.in_proj_bias, -1 / math.sqrt(m.embed_dim), 1 / math.sqrt(m.embed_dim))
+                    # Its packed q/k/v projection is not an nn.Linear (candle's is one Linear).
+                    draw(m.in_proj_weight, m.in_proj_bias, m.embed_dim)
 
     def head_targets(self, y):
         """Expert actions (-100 where none) as indices into the head's output."""
