@@ -4,10 +4,10 @@ use crate::progress;
 use anyhow::{Result, anyhow};
 use clap::{Args, Subcommand, ValueEnum};
 use dreamfly_cloud::memory::router_train::{self, TrainConfig};
-use dreamfly_cloud::policy::Config;
 use dreamfly_cloud::policy::checkpoint::load_policy;
 use dreamfly_cloud::policy::reader::{Route, reader_fit, train_reader};
 use dreamfly_cloud::policy::train::{PolicyTrainConfig, Progress, Start, tiny_model, train_policy};
+use dreamfly_cloud::policy::{Config, LinearInit};
 use dreamfly_cloud::seq2seq::Seq2SeqConfig;
 use dreamfly_cloud::seq2seq::train::{Seq2SeqTrainConfig, train_seq2seq};
 use dreamfly_cloud::text::Vocab;
@@ -91,6 +91,11 @@ pub struct ReaderArgs {
     /// Action-chunk length K of the policy it starts.
     #[arg(long, default_value_t = 4)]
     k: usize,
+    /// How the linear layers are drawn before training: candle (candle_nn's Kaiming normal,
+    /// every checkpoint before this flag) or torch (PyTorch's U(±1/√fan_in); docs/policy.md).
+    /// --resume needs the checkpoint's.
+    #[arg(long, default_value = "candle")]
+    linear_init: LinearInit,
     /// Continue from the checkpoint in --out (a finished run only reports its fit).
     #[arg(long)]
     resume: bool,
@@ -166,6 +171,11 @@ pub struct PolicyArgs {
     /// Route files of other datasets that --rehearse also draws from.
     #[arg(long, requires = "rehearse")]
     routes: Vec<PathBuf>,
+    /// How the linear layers are drawn before training: candle (candle_nn's Kaiming normal,
+    /// every checkpoint before this flag) or torch (PyTorch's U(±1/√fan_in); docs/policy.md).
+    /// --init and --resume need the checkpoint's.
+    #[arg(long, default_value = "candle")]
+    linear_init: LinearInit,
     /// Continue from the checkpoint in --out.
     #[arg(long, conflicts_with = "init")]
     resume: bool,
@@ -229,6 +239,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
         Preset::Tiny => (tiny_model(words), PolicyTrainConfig::tiny_preset()),
     };
     model.k = a.k;
+    model.linear_init = a.linear_init;
     model.memory = !a.no_memory;
     model.context_attends_slots = !a.context_blind;
     model.history = a.history;
@@ -287,6 +298,7 @@ fn reader(a: ReaderArgs) -> Result<()> {
         Preset::Tiny => (tiny_model(vocab.len()), PolicyTrainConfig::tiny_preset()),
     };
     model.k = a.k;
+    model.linear_init = a.linear_init;
     reader_layout(&mut model, a.history);
     overrides(&mut tc, a.on.steps, a.lr)?;
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;

@@ -309,6 +309,10 @@ fn the_reader_pretrains_on_whole_routes_and_a_policy_in_its_layout_starts_from_i
     assert_eq!(meta["train"]["rehearse"].as_u64(), Some(2), "{meta}");
     let o = dreamfly(&[&policy[..], &["--out", "p2"]].concat(), dir.path());
     assert!(!o.status.success() && text(&o).contains("another model config"), "{}", text(&o));
+    // Nor can a run whose linear layers would have been drawn otherwise.
+    let o = dreamfly(&[&policy[..], &rehearse[..], &["--linear-init", "torch"]].concat(), dir.path());
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("drawn with --linear-init candle, this run's with torch"), "{t}");
     // It flies: the planner lays out its executed actions after [ASSIST] as it was trained.
     let o = dreamfly(
         &[

@@ -23,6 +23,6 @@ pub(crate) mod test_model;
 pub mod tokens;
 pub mod train;
 
-pub use model::{Config, DreamFlyPolicy};
+pub use model::{Config, DreamFlyPolicy, LinearInit};
 pub use planner::DreamFlyPlanner;
 pub use sampler::SamplerConfig;

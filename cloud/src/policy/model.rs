@@ -21,7 +21,7 @@ use super::tokens::PolicyVocab;
 use crate::kernels::{LayerNorm, layer_norm, masked_softmax, silu};
 use crate::memory::EXECUTED_KEPT;
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::{Embedding, Linear, VarBuilder, embedding, linear, linear_no_bias};
+use candle_nn::{Embedding, Linear, VarBuilder, embedding};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -79,10 +79,48 @@ pub struct Config {
     /// is read at the last executed action, where `dreamfly train reader` teaches a_t.
     #[serde(default)]
     pub actions_after_assist: bool,
+    /// How the linear layers' weights are drawn before training (docs/results.md, "A longer
+    /// reader": the reader learns faster from PyTorch's smaller draw).
+    #[serde(default)]
+    pub linear_init: LinearInit,
 }
 
 fn yes() -> bool {
     true
+}
+
+/// The starting draw of every linear layer (the zero-initialised memory gate excepted).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LinearInit {
+    /// candle_nn's `linear`: weights Kaiming normal with gain √2 (std √(2/fan_in)), biases
+    /// U(±1/√fan_in). Every checkpoint before this option was drawn so.
+    #[default]
+    Candle,
+    /// PyTorch's `nn.Linear`: weights and biases U(±1/√fan_in), std 1/√(3·fan_in), about
+    /// 2.4 times smaller than candle's.
+    Torch,
+}
+
+impl std::fmt::Display for LinearInit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            LinearInit::Candle => "candle",
+            LinearInit::Torch => "torch",
+        })
+    }
+}
+
+impl std::str::FromStr for LinearInit {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "candle" => Ok(LinearInit::Candle),
+            "torch" => Ok(LinearInit::Torch),
+            _ => Err(format!("{s:?}: expected candle or torch")),
+        }
+    }
 }
 
 impl Config {
@@ -108,6 +146,7 @@ impl Config {
             slot_anchored_positions: false,
             words_from_bos: false,
             actions_after_assist: false,
+            linear_init: LinearInit::Candle,
         }
     }
 
@@ -302,6 +341,20 @@ fn key_bias(mask: &Tensor) -> Result<Tensor> {
     ((mask - 1.0)? * 1e9)?.unsqueeze(1)?.unsqueeze(1)
 }
 
+/// A linear layer (in → out) drawn as `cfg.linear_init` says.
+fn dense(in_dim: usize, out_dim: usize, bias: bool, cfg: &Config, vb: VarBuilder) -> Result<Linear> {
+    match cfg.linear_init {
+        LinearInit::Candle => candle_nn::linear_b(in_dim, out_dim, bias, vb),
+        LinearInit::Torch => {
+            let bound = 1.0 / (in_dim as f64).sqrt();
+            let draw = candle_nn::Init::Uniform { lo: -bound, up: bound };
+            let weight = vb.get_with_hints((out_dim, in_dim), "weight", draw)?;
+            let bias = if bias { Some(vb.get_with_hints(out_dim, "bias", draw)?) } else { None };
+            Ok(Linear::new(weight, bias))
+        }
+    }
+}
+
 struct Block {
     ln1: LayerNorm,
     qkv: Linear,
@@ -317,11 +370,11 @@ impl Block {
         let d = cfg.hidden;
         Ok(Block {
             ln1: layer_norm(d, 1e-5, vb.pp("ln1"))?,
-            qkv: linear(d, 3 * d, vb.pp("qkv"))?,
-            out: linear(d, d, vb.pp("out"))?,
+            qkv: dense(d, 3 * d, true, cfg, vb.pp("qkv"))?,
+            out: dense(d, d, true, cfg, vb.pp("out"))?,
             ln2: layer_norm(d, 1e-5, vb.pp("ln2"))?,
-            up: linear(d, cfg.ffn, vb.pp("up"))?,
-            down: linear(cfg.ffn, d, vb.pp("down"))?,
+            up: dense(d, cfg.ffn, true, cfg, vb.pp("up"))?,
+            down: dense(cfg.ffn, d, true, cfg, vb.pp("down"))?,
             heads: cfg.heads,
         })
     }
@@ -378,11 +431,11 @@ impl MemoryAdapter {
         let d = cfg.hidden;
         let zero = candle_nn::Init::Const(0.0);
         Ok(MemoryAdapter {
-            phi1: linear(cfg.slot_width(), d, vb.pp("phi1"))?,
-            phi2: linear(d, d, vb.pp("phi2"))?,
-            wq: linear_no_bias(d, d, vb.pp("wq"))?,
-            wk: linear_no_bias(d, d, vb.pp("wk"))?,
-            wv: linear_no_bias(d, d, vb.pp("wv"))?,
+            phi1: dense(cfg.slot_width(), d, true, cfg, vb.pp("phi1"))?,
+            phi2: dense(d, d, true, cfg, vb.pp("phi2"))?,
+            wq: dense(d, d, false, cfg, vb.pp("wq"))?,
+            wk: dense(d, d, false, cfg, vb.pp("wk"))?,
+            wv: dense(d, d, false, cfg, vb.pp("wv"))?,
             wo: Linear::new(vb.pp("wo").get_with_hints((d, d), "weight", zero)?, None),
             wg: Linear::new(
                 vb.pp("wg").get_with_hints((d, d), "weight", zero)?,
@@ -427,15 +480,15 @@ impl DreamFlyPolicy {
         let v = cfg.vocab().len();
         let blocks = (0..cfg.layers).map(|i| Block::new(vb.pp(format!("blocks.{i}")), cfg)).collect::<Result<_>>()?;
         Ok(DreamFlyPolicy {
-            patch_embed: linear(3 * cfg.patch * cfg.patch, d, vb.pp("patch_embed"))?,
-            project: linear(d + cfg.router_dim + 1, d, vb.pp("project"))?,
+            patch_embed: dense(3 * cfg.patch * cfg.patch, d, true, cfg, vb.pp("patch_embed"))?,
+            project: dense(d + cfg.router_dim + 1, d, true, cfg, vb.pp("project"))?,
             adapter: if cfg.memory { Some(MemoryAdapter::new(vb.pp("memory"), cfg)?) } else { None },
             tokens: embedding(v, d, vb.pp("tokens"))?,
             positions: embedding(cfg.max_len(), d, vb.pp("positions"))?,
             steps: if cfg.step_buckets > 0 { Some(embedding(cfg.step_buckets, d, vb.pp("steps"))?) } else { None },
             blocks,
             ln_f: layer_norm(d, 1e-5, vb.pp("ln_f"))?,
-            lm_head: linear(d, v, vb.pp("lm_head"))?,
+            lm_head: dense(d, v, true, cfg, vb.pp("lm_head"))?,
             cfg: cfg.clone(),
         })
     }
@@ -644,6 +697,32 @@ mod tests {
         let without = no_mem.encode_context(&x).unwrap();
         let diff = max_diff(&with, &without);
         assert_eq!(diff, 0.0);
+    }
+
+    /// Each init's weight scale on a layer wide enough to measure (ffn → hidden, fan-in 256),
+    /// the bound of the uniform draw, and the zero gate that either init keeps.
+    #[test]
+    fn linear_init_draws_as_named() {
+        let wide = Config { hidden: 32, heads: 2, memory_heads: 2, ffn: 256, ..tiny() };
+        let drawn = |init: LinearInit| {
+            let varmap = VarMap::new();
+            let cfg = Config { linear_init: init, ..wide.clone() };
+            DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu), &cfg).unwrap();
+            let data = varmap.data().lock().unwrap();
+            let values = |name: &str| data[name].as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let down = values("blocks.0.down.weight");
+            let std = (down.iter().map(|w| w * w).sum::<f32>() / down.len() as f32).sqrt();
+            let widest = down.iter().fold(0f32, |m, w| m.max(w.abs()));
+            let gate = values("memory.wo.weight").iter().fold(0f32, |m, w| m.max(w.abs()));
+            (std, widest, gate)
+        };
+        let (candle_std, candle_widest, candle_gate) = drawn(LinearInit::Candle);
+        let (torch_std, torch_widest, torch_gate) = drawn(LinearInit::Torch);
+        // 32 × 256 draws: the sample std is within a few per cent of the true one.
+        assert!((candle_std / (2.0f32 / 256.0).sqrt() - 1.0).abs() < 0.05, "candle std {candle_std}");
+        assert!((torch_std / (1.0f32 / (3.0 * 256.0)).sqrt() - 1.0).abs() < 0.05, "torch std {torch_std}");
+        assert!(torch_widest <= 1.0 / 16.0 && candle_widest > 1.0 / 16.0);
+        assert_eq!((candle_gate, torch_gate), (0.0, 0.0));
     }
 
     /// A model of `cfg` whose memory adapter has random weights: the zero-initialised adapter

@@ -245,6 +245,14 @@ pub(super) fn prepare(
         }
         Start::From(dir) => {
             let old = read_meta(dir)?;
+            if old.model.linear_init != model_cfg.linear_init {
+                return Err(TrainError::Invalid(format!(
+                    "cannot start from {}: its linear layers were drawn with --linear-init {}, this run's with {}",
+                    dir.display(),
+                    old.model.linear_init,
+                    model_cfg.linear_init
+                )));
+            }
             if !model_cfg.can_start_from(&old.model) {
                 return Err(TrainError::Invalid(format!(
                     "cannot start from {}: it has another model config",
