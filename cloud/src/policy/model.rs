@@ -79,8 +79,8 @@ pub struct Config {
     /// is read at the last executed action, where `dreamfly train reader` teaches a_t.
     #[serde(default)]
     pub actions_after_assist: bool,
-    /// How the linear layers' weights are drawn before training (docs/results.md, "A longer
-    /// reader": the reader learns faster from PyTorch's smaller draw).
+    /// How the linear layers' weights are drawn before training (docs/results.md, "PyTorch's
+    /// linear init in candle": the reader learns faster from PyTorch's smaller draw).
     #[serde(default)]
     pub linear_init: LinearInit,
 }
