@@ -101,7 +101,14 @@ async fn fly_every_kind_of_action(firmware: Firmware, flying: &str, hovering: &s
     assert_eq!(v.mode(), flying);
     v.land_and_wait().await.unwrap();
     assert_eq!(v.landed_state(), Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND));
-    assert!(v.pose().z <= 0.01 && !state.borrow().armed, "landed and disarmed: {:?}", v.pose());
+    // ON_GROUND can arrive a telemetry frame before the last position and the disarm.
+    let settled = async {
+        while !(v.pose().z <= 0.01 && !state.borrow().armed) {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    };
+    let settled = tokio::time::timeout(Duration::from_secs(2), settled).await.is_ok();
+    assert!(settled, "landed and disarmed: {:?}", v.pose());
     sim.abort();
 }
 
