@@ -103,7 +103,7 @@ async fn fly_every_kind_of_action(firmware: Firmware, flying: &str, hovering: &s
     assert_eq!(v.landed_state(), Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND));
     // ON_GROUND can arrive a telemetry frame before the last position and the disarm.
     let settled = async {
-        while !(v.pose().z <= 0.01 && !state.borrow().armed) {
+        while v.pose().z > 0.01 || state.borrow().armed {
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     };
