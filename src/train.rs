@@ -88,14 +88,8 @@ pub struct ReaderArgs {
     /// Executed actions the policy reads (at most the 64 a memory keeps).
     #[arg(long, default_value_t = 64)]
     history: usize,
-    /// Action-chunk length K of the policy it starts.
-    #[arg(long, default_value_t = 4)]
-    k: usize,
-    /// How the linear layers are drawn before training: candle (candle_nn's Kaiming normal,
-    /// every checkpoint before this flag) or torch (PyTorch's U(±1/√fan_in); docs/policy.md).
-    /// --resume needs the checkpoint's.
-    #[arg(long, default_value = "candle")]
-    linear_init: LinearInit,
+    #[command(flatten)]
+    drawn: Drawn,
     /// Continue from the checkpoint in --out (a finished run only reports its fit).
     #[arg(long)]
     resume: bool,
@@ -105,6 +99,26 @@ pub struct ReaderArgs {
     /// The split of --data whose routes the trained reader is scored on (reported, not chosen by).
     #[arg(long, default_value = "validation")]
     held_out: String,
+}
+
+/// What a new model is drawn with, the same for a reader and the policy it starts; --init and
+/// --resume need the checkpoint's.
+#[derive(Args)]
+pub struct Drawn {
+    /// Action-chunk length K (1 = the "w/o chunk" ablation; a reader's is the policy's it starts).
+    #[arg(long, default_value_t = 4)]
+    k: usize,
+    /// How the linear layers are drawn before training: candle (candle_nn's Kaiming normal,
+    /// every checkpoint before this flag) or torch (PyTorch's U(±1/√fan_in); docs/policy.md).
+    #[arg(long, default_value = "candle")]
+    linear_init: LinearInit,
+}
+
+impl Drawn {
+    fn apply(&self, model: &mut Config) {
+        model.k = self.k;
+        model.linear_init = self.linear_init;
+    }
 }
 
 /// Sets the reader's layout on `model`: the latest `history` actions after [ASSIST], no step
@@ -139,9 +153,8 @@ pub struct PolicyArgs {
     on: StepArgs,
     #[arg(long, default_value = "models/policy")]
     out: PathBuf,
-    /// Action-chunk length K (1 = the "w/o chunk" ablation).
-    #[arg(long, default_value_t = 4)]
-    k: usize,
+    #[command(flatten)]
+    drawn: Drawn,
     /// Train without the memory adapter (the "w/o memory" ablation).
     #[arg(long)]
     no_memory: bool,
@@ -171,11 +184,6 @@ pub struct PolicyArgs {
     /// Route files of other datasets that --rehearse also draws from.
     #[arg(long, requires = "rehearse")]
     routes: Vec<PathBuf>,
-    /// How the linear layers are drawn before training: candle (candle_nn's Kaiming normal,
-    /// every checkpoint before this flag) or torch (PyTorch's U(±1/√fan_in); docs/policy.md).
-    /// --init and --resume need the checkpoint's.
-    #[arg(long, default_value = "candle")]
-    linear_init: LinearInit,
     /// Continue from the checkpoint in --out.
     #[arg(long, conflicts_with = "init")]
     resume: bool,
@@ -238,8 +246,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
         Preset::Default => (Config::default_for_vocab(words), PolicyTrainConfig::default_preset()),
         Preset::Tiny => (tiny_model(words), PolicyTrainConfig::tiny_preset()),
     };
-    model.k = a.k;
-    model.linear_init = a.linear_init;
+    a.drawn.apply(&mut model);
     model.memory = !a.no_memory;
     model.context_attends_slots = !a.context_blind;
     model.history = a.history;
@@ -297,8 +304,7 @@ fn reader(a: ReaderArgs) -> Result<()> {
         Preset::Default => (Config::default_for_vocab(vocab.len()), PolicyTrainConfig::reader_preset()),
         Preset::Tiny => (tiny_model(vocab.len()), PolicyTrainConfig::tiny_preset()),
     };
-    model.k = a.k;
-    model.linear_init = a.linear_init;
+    a.drawn.apply(&mut model);
     reader_layout(&mut model, a.history);
     overrides(&mut tc, a.on.steps, a.lr)?;
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;

@@ -81,6 +81,9 @@ pub struct Summary {
     pub spl: f64,
     pub spl_openfly: f64,
     pub ne: f64,
+    /// Decisions flown per episode, on average (Table 1's "mean steps").
+    #[serde(default)]
+    pub mean_steps: f64,
     pub collisions: u64,
     pub ended_by_litestop: usize,
     pub ended_by_action_stop: usize,
@@ -103,6 +106,7 @@ impl Summary {
             spl: mean(&|e| e.spl),
             spl_openfly: mean(&|e| e.spl_openfly),
             ne: mean(&|e| e.ne),
+            mean_steps: mean(&|e| e.steps as f64),
             collisions: episodes.iter().map(|e| e.collisions as u64).sum(),
             ended_by_litestop: count(EndReason::LiteStop),
             ended_by_action_stop: count(EndReason::ActionStop),
@@ -176,12 +180,13 @@ mod tests {
     #[test]
     fn summary_means_and_counts() {
         let a = traj(vec![[85.0, 0.0, 0.0]], 100.0).metrics();
-        let mut b = traj(vec![[10.0, 0.0, 0.0]], 10.0).metrics();
+        let mut b = traj(vec![[4.0, 0.0, 0.0], [7.0, 0.0, 0.0], [10.0, 0.0, 0.0]], 10.0).metrics();
         b.end = EndReason::StepLimit;
         b.collisions = 2;
         let s = Summary::of(&[a, b]);
         assert_eq!((s.episodes, s.sr, s.osr, s.collisions), (2, 0.5, 0.5, 2));
         assert_eq!((s.ended_by_action_stop, s.ended_by_step_limit, s.ended_by_litestop), (1, 1, 0));
         assert!((s.ne - (15.0 + 90.0) / 2.0).abs() < 1e-12);
+        assert_eq!(s.mean_steps, 2.0);
     }
 }
