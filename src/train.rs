@@ -101,8 +101,8 @@ pub struct ReaderArgs {
     held_out: String,
 }
 
-/// What a new model is drawn with, the same for a reader and the policy it starts; --init and
-/// --resume need the checkpoint's.
+/// What a new model is drawn with, the same for a reader and the policy it starts. --resume
+/// needs the checkpoint's; --init its linear init, while K may differ (the w/o-chunk ablation).
 #[derive(Args)]
 pub struct Drawn {
     /// Action-chunk length K (1 = the "w/o chunk" ablation; a reader's is the policy's it starts).
