@@ -1,5 +1,7 @@
 //! End-to-end: the `dreamfly` binary as a user runs it, including its errors on bad input.
 
+mod port;
+
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -130,7 +132,7 @@ fn repo(path: &str) -> String {
 }
 
 fn free_port() -> String {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string()
+    port::free_port().to_string()
 }
 
 #[test]
@@ -377,7 +379,7 @@ fn bench_fleet_flies_a_small_fleet_and_refuses_bad_arguments() {
 
 #[test]
 fn bench_zenoh_reports_the_added_latency() {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port().to_string();
+    let port = free_port();
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/router");
     let dir = tempfile::tempdir().unwrap();
     let o = dreamfly(

@@ -7,6 +7,9 @@
 //! `zenohd` processes (Eclipse Zenoh's router binary, `cargo install zenohd --version 1.10.2
 //! --locked`; `.ci/run` installs it) given by `DREAMFLY_ZENOHD`.
 
+mod port;
+
+use port::free_port;
 use std::io::{Read, Write};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -14,10 +17,6 @@ use std::time::{Duration, Instant};
 
 fn repo(path: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(path).display().to_string()
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 /// Kills the process when the test ends, however it ends.

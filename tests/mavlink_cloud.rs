@@ -4,8 +4,9 @@
 //! second cloud comes up the flight goes on, back in GUIDED, to the route's end.
 
 mod common;
+mod port;
 
-use common::{free_port, open, replace_cloud_at, route, start_cloud};
+use common::{open, replace_cloud_at, route, start_cloud};
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
 use dreamfly_edge::mavlink::autopilot::{AutopilotConfig, MavlinkVehicle};
 use dreamfly_edge::mavlink::copter_sim::{self, Copter, CopterSimConfig};
@@ -14,6 +15,7 @@ use dreamfly_edge::zenoh_planner::ZenohPlanner;
 use dreamfly_proto::{FlightStatus, Telemetry};
 use dreamfly_sim::metrics::EndReason;
 use dreamfly_sim::render::POLICY_RESOLUTION;
+use port::free_port;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};

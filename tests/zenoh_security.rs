@@ -7,14 +7,13 @@
 //! - over TLS (certificates made here by the recipe's steps, with rcgen): the roles work, a
 //!   client that does not trust the hub's CA, or speaks plain TCP to it, gets no session.
 
+mod port;
+
+use port::free_port;
 use std::time::{Duration, Instant};
 use zenoh::Session;
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
 
 fn config(file: &str, port: u16) -> zenoh::Config {
     let mut c = zenoh::Config::from_file(format!("{ROOT}/config/zenoh/{file}")).unwrap();

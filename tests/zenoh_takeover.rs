@@ -4,8 +4,9 @@
 //! memory intact, and a garbage payload on `plan`.
 
 mod common;
+mod port;
 
-use common::{free_port, open, replace_cloud_at, route, service, start_cloud};
+use common::{open, replace_cloud_at, route, service, start_cloud};
 use dreamfly_cloud::serve::service::LocalPlanner;
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
 use dreamfly_edge::sim_vehicle::SimVehicle;
@@ -13,6 +14,7 @@ use dreamfly_edge::zenoh_planner::ZenohPlanner;
 use dreamfly_proto::{ErrorReply, Telemetry, decode};
 use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::metrics::EndReason;
+use port::free_port;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;

@@ -60,10 +60,6 @@ pub fn service(e: &Episode) -> Arc<PlanService> {
     })
 }
 
-pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
 pub async fn open(mode: &str, listen: Vec<String>, connect: Vec<String>) -> zenoh::Session {
     let s = ZenohSettings { mode: mode.into(), listen, connect, ..ZenohSettings::default() };
     zenoh::open(s.to_config().unwrap()).await.unwrap()
