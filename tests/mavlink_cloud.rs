@@ -28,7 +28,7 @@ async fn cloud_killed_mid_flight_brakes_the_vehicle_and_a_new_cloud_flies_on() {
     assert!(e.actions.len() > cut_at as usize + 4, "a route long enough to cut");
 
     // The vehicle, at fast but rate-limited speeds so the test stays short.
-    let udp = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let udp = free_port();
     let sim_cfg = CopterSimConfig {
         url: format!("udpin:127.0.0.1:{udp}"),
         speed_m_s: 30.0,

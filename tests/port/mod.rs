@@ -6,20 +6,20 @@
 //! Linux never hands out ports below 32768 as ephemeral ones by default, and a counter keeps the
 //! tests of one binary on different ports.
 
-use std::net::TcpListener;
+use std::net::{TcpListener, UdpSocket};
 use std::sync::atomic::{AtomicU16, Ordering};
 
 const FIRST: u16 = 20_000;
 const SPAN: u16 = 12_000;
 static NEXT: AtomicU16 = AtomicU16::new(0);
 
-/// A loopback TCP port that nothing listens on now and that no other test here will be given.
+/// A loopback port, free for TCP and UDP now, that no other test here will be given.
 pub fn free_port() -> u16 {
     // Binaries start apart, so one left running by an earlier test binary is not met again.
     let start = (std::process::id() % 97) as u16 * 120;
     for _ in 0..SPAN {
         let port = FIRST + (start + NEXT.fetch_add(1, Ordering::Relaxed) % SPAN) % SPAN;
-        if TcpListener::bind(("127.0.0.1", port)).is_ok() {
+        if TcpListener::bind(("127.0.0.1", port)).is_ok() && UdpSocket::bind(("127.0.0.1", port)).is_ok() {
             return port;
         }
     }
