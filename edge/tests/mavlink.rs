@@ -6,6 +6,10 @@
 //! cases — an unknown URL scheme, a silent vehicle, a refused command, the wrong firmware —
 //! each a clear error, never a hang.
 
+// The root package's port helper: one place that keeps test ports out of the ephemeral range.
+#[path = "../../tests/port/mod.rs"]
+mod port;
+
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
 use dreamfly_edge::mavlink::autopilot::{AutopilotConfig, MavlinkVehicle};
 use dreamfly_edge::mavlink::copter_sim::{self, Copter, CopterSimConfig};
@@ -16,14 +20,11 @@ use dreamfly_proto::{Action, FlightStatus, PlanError, PlanReply, PlanRequest, Pl
 use dreamfly_sim::city::{City, CitySpec, Style};
 use dreamfly_sim::metrics::EndReason;
 use mavlink::dialects::ardupilotmega::{MavLandedState, MavMessage};
+use port::free_port;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::watch;
-
-fn free_udp_port() -> u16 {
-    std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
 
 fn city() -> Arc<City> {
     Arc::new(City::generate(CitySpec::new(0, Style::SmallCity)))
@@ -63,7 +64,7 @@ fn near(a: &Pose, b: &Pose, tol_m: f64) -> bool {
 /// Flies every kind of action, hovers, flies again and lands; `flying` and `hovering` are the
 /// modes the firmware should show.
 async fn fly_every_kind_of_action(firmware: Firmware, flying: &str, hovering: &str) {
-    let port = free_udp_port();
+    let port = free_port();
     let (sim, state) = start_vehicle(port, firmware);
     let mut v = MavlinkVehicle::connect(autopilot(port), city(), -45.0, 64).await.unwrap();
     assert_eq!(v.firmware(), firmware, "learnt from the heartbeat");
@@ -130,13 +131,13 @@ async fn bad_urls_silent_vehicles_and_refusals_are_clear_errors() {
     let e = MavlinkVehicle::connect(bad, c.clone(), 0.0, 32).await.err().expect("bad scheme refused");
     assert!(e.to_string().contains("carrier-pigeon"), "{e}");
 
-    let silent = AutopilotConfig { link_timeout_s: 0.5, ..autopilot(free_udp_port()) };
+    let silent = AutopilotConfig { link_timeout_s: 0.5, ..autopilot(free_port()) };
     let started = Instant::now();
     let e = MavlinkVehicle::connect(silent, c.clone(), 0.0, 32).await.err().expect("no vehicle there");
     assert!(e.to_string().contains("no HEARTBEAT"), "{e}");
     assert!(started.elapsed() < Duration::from_secs(3), "gave up in time");
 
-    let port = free_udp_port();
+    let port = free_port();
     let (sim, _) = start_vehicle(port, Firmware::ArduPilot);
     let v = MavlinkVehicle::connect(autopilot(port), c.clone(), 0.0, 32).await.unwrap();
     // Taking off without arming: the vehicle NACKs and we say so.
@@ -150,7 +151,7 @@ async fn bad_urls_silent_vehicles_and_refusals_are_clear_errors() {
     sim.abort();
 
     // A PX4 where the config says ArduPilot: refused at connect, naming both.
-    let port = free_udp_port();
+    let port = free_port();
     let (sim, _) = start_vehicle(port, Firmware::Px4);
     let wrong = AutopilotConfig { firmware: Some(Firmware::ArduPilot), ..autopilot(port) };
     let e = MavlinkVehicle::connect(wrong, c.clone(), 0.0, 32).await.err().expect("firmware mismatch");
@@ -166,7 +167,7 @@ async fn bad_urls_silent_vehicles_and_refusals_are_clear_errors() {
 /// vehicle sees as BRAKE; the next plan puts it back in GUIDED and the flight goes on.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_edge_loop_flies_mavlink_and_hovers_as_brake() {
-    let port = free_udp_port();
+    let port = free_port();
     let (sim, _) = start_vehicle(port, Firmware::ArduPilot);
     let mut v = MavlinkVehicle::connect(autopilot(port), city(), -45.0, 64).await.unwrap();
     v.take_off().await.unwrap();
@@ -260,7 +261,7 @@ impl Planner for CutAtStep {
 /// when the link is back flies on to the same end as an uncut flight — re-entering OFFBOARD on
 /// PX4, which left it for AUTO.LOITER when the setpoints stopped.
 async fn survive_a_link_outage(firmware: Firmware) {
-    let vehicle_port = free_udp_port();
+    let vehicle_port = free_port();
     let (sim, state) = start_vehicle(vehicle_port, firmware);
     let r = relay(vehicle_port).await;
     // Heartbeats come at 1 Hz: 1.5 s without one is a lost link.
