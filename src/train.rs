@@ -112,12 +112,17 @@ pub struct Drawn {
     /// every checkpoint before this flag) or torch (PyTorch's U(±1/√fan_in); docs/policy.md).
     #[arg(long, default_value = "candle")]
     linear_init: LinearInit,
+    /// Mark each executed action with its place in its leg and its leg's index (the reader's
+    /// layout only; docs/results.md, "Where a leg ends").
+    #[arg(long)]
+    run_marks: bool,
 }
 
 impl Drawn {
     fn apply(&self, model: &mut Config) {
         model.k = self.k;
         model.linear_init = self.linear_init;
+        model.run_marks = self.run_marks;
     }
 }
 

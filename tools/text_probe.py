@@ -24,9 +24,12 @@ rollout scored kinematically: the actions integrated from the start pose (3/6/9 
 30 degree turns, 3 m climbs and shifts; walls ignored), success when the end point is within
 OpenFly's 20 m of the expert's, oracle success when any point was.
 
-`--history-runs` (per decision) adds two learned embeddings to each history token: its place
-in the run of same-kind actions it belongs to (the 3/6/9 m moves are one kind) and that run's
-index, i.e. how far along the current leg the UAV is and how many legs it has flown.
+`--history-runs` adds two learned embeddings to each executed action's token (the history
+block per decision, every action with `--whole-routes`): its place in the run of same-kind
+actions it belongs to (the 3/6/9 m moves are one kind) and that run's index, i.e. how far
+along the current leg the UAV is and how many legs it has flown (DreamFly's `--run-marks`).
+`--clauses` (with `--whole-routes`) adds one to each word: the index of its clause, the
+pieces of the text between , . ; and :.
 
 `--candle-init` draws the linear weights as candle_nn::linear does (Kaiming normal with gain
 sqrt 2, about 2.4 times PyTorch's default scale), to tell the policy's initialisation apart from
@@ -39,7 +42,7 @@ and `--rollouts 0` skips the flights.
 larger split made with `dreamfly datagen --config` (docs/results.md has the config).
 
     python3 -m venv venv && venv/bin/pip install torch
-    venv/bin/python tools/text_probe.py --data data --minutes 12 [--history-runs | --whole-routes [--then-slots 6]]
+    venv/bin/python tools/text_probe.py --data data --minutes 12 [--history-runs] [--whole-routes [--clauses] [--then-slots 6]]
 
 (docs/results.md, "What a learned reader gets from the text", has the numbers.)
 """
@@ -76,6 +79,11 @@ def words(text):
     return [w.lower() for w in re.split(r"[^\w-]", text) if w and w != "-"]
 
 
+def clauses(text):
+    """Each word's clause, from 1 and capped: the pieces between , . ; : (segment ids)."""
+    return [min(i + 1, MAX_LEG) for i, piece in enumerate(re.split(r"[,.;:]", text)) for _ in words(piece)]
+
+
 def runs(actions):
     """(place in its run, run index) of each action, both from 1 and capped."""
     out, leg, place = [], 0, 0
@@ -92,11 +100,12 @@ class Row:
     positions from `open_from` on see the whole row. The next action is read at `read`;
     `targets` maps a position to (expert action, loss weight), `scored` is what evaluation counts."""
 
-    def __init__(self, tokens, prefix, read, open_from=None, place=None, leg=None):
+    def __init__(self, tokens, prefix, read, open_from=None, place=None, leg=None, clause=None):
         self.tokens, self.prefix, self.read = tokens, prefix, read
         self.open_from = len(tokens) if open_from is None else open_from
         self.place = place or [0] * len(tokens)
         self.leg = leg or [0] * len(tokens)
+        self.clause = clause or [0] * len(tokens)
         self.targets, self.scored = {}, set()
 
 
@@ -128,6 +137,7 @@ class DecisionLayout:
         self.history_runs = history_runs
 
     def row(self, ids, executed):
+        ids = ids[0]
         recent = executed[-HISTORY:]
         tokens = [BOS] + ids + [PAD] * (HISTORY - len(recent)) + [FIRST_ACTION + a for a in recent] + [ASSIST]
         before = len(tokens) - 1 - len(recent)
@@ -141,15 +151,26 @@ class DecisionLayout:
 
 
 class RouteLayout:
-    """Whole routes as a prefix language model: a_t is read at the token before it."""
+    """Whole routes as a prefix language model: a_t is read at the token before it.
+    With `history_runs` each executed action carries its (place in run, run index) marks; a
+    word's clause (`clauses`) rides along in `ids` as (id, clause) pairs when given."""
 
     anchored = False
     # 32 routes are about 1160 decisions.
     per_batch, window = 32, 512
 
+    def __init__(self, history_runs=False):
+        self.history_runs = history_runs
+
     def row(self, ids, executed):
-        tokens = route_tokens(ids, executed)
-        return Row(tokens, len(ids) + 2, len(tokens) - 1)
+        word_ids, word_clauses = ids
+        tokens = route_tokens(word_ids, executed)
+        marks = runs(executed) if self.history_runs else [(0, 0)] * len(executed)
+        before = len(word_ids) + 2
+        place = [0] * before + [p for p, _ in marks]
+        leg = [0] * before + [g for _, g in marks]
+        clause = [0] + word_clauses + [0] * (len(executed) + 1)
+        return Row(tokens, before, len(tokens) - 1, place=place, leg=leg, clause=clause)
 
     def training_rows(self, ids, actions):
         row = self.row(ids, actions[:-1])
@@ -167,8 +188,8 @@ class SlotLayout:
     per_batch, window = DecisionLayout.per_batch, DecisionLayout.window
 
     def row(self, ids, executed):
-        context = route_tokens(ids, executed)
-        return Row(context + [MASK] * K, len(ids) + 2, len(context) - 1, open_from=len(context))
+        context = route_tokens(ids[0], executed)
+        return Row(context + [MASK] * K, len(ids[0]) + 2, len(context) - 1, open_from=len(context))
 
     def training_rows(self, ids, actions):
         return decision_rows(self, ids, actions, K)
@@ -177,18 +198,19 @@ class SlotLayout:
 def batch(rows):
     n = max(len(r.tokens) for r in rows)
     x = torch.zeros(len(rows), n, dtype=torch.long)
-    place, leg = torch.zeros_like(x), torch.zeros_like(x)
+    place, leg, clause = torch.zeros_like(x), torch.zeros_like(x), torch.zeros_like(x)
     y, weight = torch.full_like(x, -100), torch.zeros(x.shape)
     scored = torch.zeros(x.shape, dtype=torch.bool)
     for i, r in enumerate(rows):
         x[i, : len(r.tokens)], place[i, : len(r.tokens)], leg[i, : len(r.tokens)] = (
             torch.tensor(r.tokens), torch.tensor(r.place), torch.tensor(r.leg))
+        clause[i, : len(r.tokens)] = torch.tensor(r.clause)
         for at, (a, w) in r.targets.items():
             y[i, at], weight[i, at] = a, w
         scored[i, list(r.scored)] = True
     shape = {name: torch.tensor([getattr(r, name) for r in rows]) for name in ("prefix", "read", "open_from")}
     shape["lengths"] = torch.tensor([len(r.tokens) for r in rows])
-    return x, place, leg, shape, y, weight, scored
+    return x, (place, leg, clause), shape, y, weight, scored
 
 
 class TextPolicy(nn.Module):
@@ -201,6 +223,7 @@ class TextPolicy(nn.Module):
         self.positions = nn.Embedding(MAX_LEN, d)
         self.place = nn.Embedding(MAX_RUN + 1, d)
         self.leg = nn.Embedding(MAX_LEG + 1, d)
+        self.clause = nn.Embedding(MAX_LEG + 1, d)
         activation = nn.functional.silu if silu else "gelu"
         layer = nn.TransformerEncoderLayer(d, HEADS, 256, 0.0, activation=activation, batch_first=True, norm_first=True)
         self.blocks = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
@@ -229,7 +252,7 @@ class TextPolicy(nn.Module):
     def action_logits(self, logits):
         return logits[..., self.offset : self.offset + len(ACTIONS)]
 
-    def forward(self, x, place, leg, shape, anchored):
+    def forward(self, x, marks, shape, anchored):
         """The head's logits at every position (b, n, actions or the whole vocabulary)."""
         at, lengths = torch.arange(x.shape[1]), shape["lengths"]
         if anchored:
@@ -241,14 +264,15 @@ class TextPolicy(nn.Module):
         seen = (k <= q) | (k < shape["prefix"][:, None, None]) | (q >= shape["open_from"][:, None, None])
         seen = (seen & (k < lengths[:, None, None])) | torch.eye(x.shape[1], dtype=torch.bool)
         mask = torch.zeros(seen.shape).masked_fill(~seen, float("-inf")).repeat_interleave(HEADS, 0)
-        h = self.tokens(x) + self.positions(pos) + self.place(place) + self.leg(leg)
+        place, leg, clause = marks
+        h = self.tokens(x) + self.positions(pos) + self.place(place) + self.leg(leg) + self.clause(clause)
         return self.head(self.norm(self.blocks(h, mask=mask)))
 
 
 def next_actions(model, layout, contexts):
     """Arg-max next action for each (instruction ids, executed actions)."""
-    x, place, leg, shape, *_ = batch([layout.row(ids, executed) for ids, executed in contexts])
-    logits = model(x, place, leg, shape, layout.anchored)
+    x, marks, shape, *_ = batch([layout.row(ids, executed) for ids, executed in contexts])
+    logits = model(x, marks, shape, layout.anchored)
     return model.action_logits(logits[torch.arange(x.shape[0]), shape["read"]]).argmax(1).tolist()
 
 
@@ -285,11 +309,11 @@ def fit(model, layout, samples, minutes, rng, steps=None):
     while done() < 1.0:
         elapsed = time.time() - start
         lo = rng.randrange(0, len(samples) - window + 1)
-        x, place, leg, shape, y, weight, _ = batch(rng.sample(samples[lo : lo + window], per_batch))
+        x, marks, shape, y, weight, _ = batch(rng.sample(samples[lo : lo + window], per_batch))
         lr = 1e-3 * min(1.0, step / 100) * (0.1 + 0.45 * (1 + math.cos(math.pi * done())))
         for g in opt.param_groups:
             g["lr"] = lr
-        logits = model(x, place, leg, shape, layout.anchored)
+        logits = model(x, marks, shape, layout.anchored)
         ce = nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), model.head_targets(y).reshape(-1),
                                          reduction="none")
         loss = (ce * weight.reshape(-1)).sum() / weight.sum()
@@ -309,8 +333,8 @@ def evaluate(model, layout, validation, encode, rollouts):
     confusion, nll = collections.Counter(), 0.0
     with torch.no_grad():
         for e in validation:
-            x, place, leg, shape, y, _, scored = batch(layout.training_rows(encode(e["gpt_instruction"]), e["action"]))
-            logits = model(x, place, leg, shape, layout.anchored)[scored]
+            x, marks, shape, y, _, scored = batch(layout.training_rows(encode(e["gpt_instruction"]), e["action"]))
+            logits = model(x, marks, shape, layout.anchored)[scored]
             nll += nn.functional.cross_entropy(logits, model.head_targets(y[scored]), reduction="sum").item()
             for expert, predicted in zip(y[scored].tolist(), model.action_logits(logits).argmax(-1).tolist()):
                 confusion[(expert, predicted)] += 1
@@ -357,6 +381,8 @@ def main():
     ap.add_argument("--minutes", type=float, default=12.0, help="training time (the schedule is by time)")
     ap.add_argument("--layers", type=int, default=3)
     ap.add_argument("--history-runs", action="store_true")
+    ap.add_argument("--clauses", action="store_true",
+                    help="with --whole-routes: each word carries its clause (pieces between , . ; :)")
     ap.add_argument("--whole-routes", action="store_true")
     ap.add_argument("--then-slots", type=float, default=0.0, metavar="MINUTES",
                     help="with --whole-routes: then fine-tune this long on K = 4 [MASK] slots per decision")
@@ -370,8 +396,8 @@ def main():
     ap.add_argument("--steps", type=int, help="train this many steps, the schedule by step, instead of --minutes")
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
-    if a.whole_routes and a.history_runs:
-        ap.error("--history-runs marks the history block of a decision row; --whole-routes has none")
+    if a.clauses and not a.whole_routes:
+        ap.error("--clauses marks the words of the route layout (--whole-routes)")
     if a.then_slots and not a.whole_routes:
         ap.error("--then-slots continues a --whole-routes model (the same position layout)")
     torch.set_num_threads(a.threads)
@@ -390,13 +416,16 @@ def main():
             vocab.setdefault(w, len(vocab))
 
     def encode(instruction):
-        return [FIRST_WORD + vocab[w] if w in vocab else UNK for w in words(instruction)]
+        ids = [FIRST_WORD + vocab[w] if w in vocab else UNK for w in words(instruction)]
+        marks = clauses(instruction) if a.clauses else [0] * len(ids)
+        assert len(marks) == len(ids), "clauses() splits the text into the same words"
+        return ids, marks
 
     def rows(layout):
         made = (r for e in train for r in layout.training_rows(encode(e["gpt_instruction"]), e["action"]))
         return sorted(made, key=lambda r: len(r.tokens))
 
-    layout = RouteLayout() if a.whole_routes else DecisionLayout(a.history_runs)
+    layout = RouteLayout(a.history_runs) if a.whole_routes else DecisionLayout(a.history_runs)
     model = TextPolicy(FIRST_WORD + len(vocab), a.layers, silu=a.silu, full_head=a.full_head)
     if a.candle_init:
         model.candle_init()

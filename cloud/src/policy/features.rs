@@ -3,7 +3,7 @@
 //! The training cache stores exactly these rows and the planner builds them from a request,
 //! so what the network sees in training and in flight is produced by the same code.
 
-use super::model::{Config, ContextTokens, Inputs, Tokens, downsample_rgb, pixel_tensor};
+use super::model::{Config, ContextTokens, Inputs, RunMarks, Tokens, downsample_rgb, pixel_tensor};
 use super::tokens::{Layout, attends, pad_rows};
 use crate::memory::{RouterOutput, SlotTensor};
 use crate::text::PAD;
@@ -230,6 +230,28 @@ fn structure(
     Ok(Some(Tensor::from_vec(bias, (layouts.len(), 1, total, total), device)?))
 }
 
+/// The run marks (b, width) of the padded token rows, if the model reads them; padding gets 0.
+pub(super) fn mark_tensors(
+    cfg: &Config,
+    layouts: &[Layout],
+    rows: &[Vec<u32>],
+    width: usize,
+    device: &Device,
+) -> Result<Option<RunMarks>> {
+    if !cfg.run_marks {
+        return Ok(None);
+    }
+    let vocab = cfg.vocab();
+    let (mut place, mut leg) = (Vec::with_capacity(rows.len() * width), Vec::with_capacity(rows.len() * width));
+    for (l, r) in layouts.iter().zip(rows) {
+        let (p, g) = l.marks(&vocab, r);
+        place.extend(p.into_iter().chain(std::iter::repeat_n(0, width - r.len())));
+        leg.extend(g.into_iter().chain(std::iter::repeat_n(0, width - r.len())));
+    }
+    let shape = (rows.len(), width);
+    Ok(Some(RunMarks { place: Tensor::from_vec(place, shape, device)?, leg: Tensor::from_vec(leg, shape, device)? }))
+}
+
 /// The token part for a batch: each sample's words, decision step and current slot state.
 pub fn tokens(
     cfg: &Config,
@@ -257,6 +279,7 @@ pub fn tokens(
         assist,
         structure: structure(cfg, &layouts, &rows, total, device)?,
         positions: position_ids(cfg, &layouts, &rows, width, device)?,
+        marks: mark_tensors(cfg, &layouts, &rows, width, device)?,
     })
 }
 
@@ -282,6 +305,7 @@ pub fn context_tokens(cfg: &Config, words: &[&[u32]], steps: &[usize], device: &
         structure: structure(cfg, &layouts, &rows, total, device)?,
         slot_positions: Tensor::from_vec(slot_positions, (b, cfg.k), device)?,
         positions: position_ids(cfg, &layouts, &rows, width, device)?,
+        marks: mark_tensors(cfg, &layouts, &rows, width, device)?,
     })
 }
 

@@ -17,7 +17,7 @@
 //! exact for a model trained with `context_attends_slots = false`, and an approximation of the
 //! paper's fully bidirectional model otherwise.
 
-use super::tokens::PolicyVocab;
+use super::tokens::{MAX_LEG, MAX_PLACE, PolicyVocab};
 use crate::kernels::{LayerNorm, layer_norm, masked_softmax, silu};
 use crate::memory::EXECUTED_KEPT;
 use candle_core::{DType, Device, Module, Result, Tensor};
@@ -83,6 +83,11 @@ pub struct Config {
     /// linear init in candle": the reader learns faster from PyTorch's smaller draw).
     #[serde(default)]
     pub linear_init: LinearInit,
+    /// In the reader's layout: each executed action's token also gets a learned embedding of
+    /// its place in its leg and one of its leg's index (tokens.rs, `run_marks`), so that how far
+    /// a leg has gone need not be counted by attention (docs/results.md, "Where a leg ends").
+    #[serde(default)]
+    pub run_marks: bool,
 }
 
 fn yes() -> bool {
@@ -147,6 +152,7 @@ impl Config {
             words_from_bos: false,
             actions_after_assist: false,
             linear_init: LinearInit::Candle,
+            run_marks: false,
         }
     }
 
@@ -209,6 +215,9 @@ impl Config {
                     .into(),
             );
         }
+        if self.run_marks && !self.actions_after_assist {
+            return Err("run_marks marks the executed actions of the reader's layout (actions_after_assist)".into());
+        }
         if self.history > EXECUTED_KEPT {
             return Err(format!("history {} is longer than the {EXECUTED_KEPT} actions a memory keeps", self.history));
         }
@@ -243,6 +252,14 @@ pub struct Tokens {
     pub structure: Option<Tensor>,
     /// Position ids (b, P + L).
     pub positions: Tensor,
+    /// With `Config::run_marks`: the token part's run marks.
+    pub marks: Option<RunMarks>,
+}
+
+/// Each token's place in its leg and its leg's index (b, L), 0 where it is no executed action.
+pub struct RunMarks {
+    pub place: Tensor,
+    pub leg: Tensor,
 }
 
 /// The context part alone, for the prefix cache: ids (b, Lc) of [BOS] words [ASSIST], key
@@ -259,6 +276,8 @@ pub struct ContextTokens {
     pub slot_positions: Tensor,
     /// Position ids (b, P + Lc).
     pub positions: Tensor,
+    /// With `Config::run_marks`: the context's run marks (b, Lc).
+    pub marks: Option<RunMarks>,
 }
 
 /// What a decision keeps from its context pass: per layer the context's keys and values
@@ -467,6 +486,8 @@ pub struct DreamFlyPolicy {
     tokens: Embedding,
     positions: Embedding,
     steps: Option<Embedding>,
+    /// With `Config::run_marks`: (place in leg, leg index) tables.
+    marks: Option<(Embedding, Embedding)>,
     blocks: Vec<Block>,
     ln_f: LayerNorm,
     lm_head: Linear,
@@ -486,6 +507,11 @@ impl DreamFlyPolicy {
             tokens: embedding(v, d, vb.pp("tokens"))?,
             positions: embedding(cfg.max_len(), d, vb.pp("positions"))?,
             steps: if cfg.step_buckets > 0 { Some(embedding(cfg.step_buckets, d, vb.pp("steps"))?) } else { None },
+            marks: if cfg.run_marks {
+                Some((embedding(MAX_PLACE + 1, d, vb.pp("run_place"))?, embedding(MAX_LEG + 1, d, vb.pp("run_leg"))?))
+            } else {
+                None
+            },
             blocks,
             ln_f: layer_norm(d, 1e-5, vb.pp("ln_f"))?,
             lm_head: dense(d, v, true, cfg, vb.pp("lm_head"))?,
@@ -508,10 +534,20 @@ impl DreamFlyPolicy {
         }
     }
 
+    /// Token embeddings (b, L, d), with the run marks' embeddings, if the model has them.
+    fn embed(&self, ids: &Tensor, marks: Option<&RunMarks>) -> Result<Tensor> {
+        let x = self.tokens.forward(ids)?;
+        match (&self.marks, marks) {
+            (Some((place, leg)), Some(m)) => x + place.forward(&m.place)? + leg.forward(&m.leg)?,
+            (None, None) => Ok(x),
+            _ => candle_core::bail!("run marks given to a model without them, or missing for one with them"),
+        }
+    }
+
     /// Token embeddings (b, L, d), with the decision step's embedding (and the last action's)
     /// added at [ASSIST].
-    fn embed_words(&self, ids: &Tensor, steps: &Tensor, assist: &Tensor) -> Result<Tensor> {
-        let mut words = self.tokens.forward(ids)?;
+    fn embed_words(&self, ids: &Tensor, marks: Option<&RunMarks>, steps: &Tensor, assist: &Tensor) -> Result<Tensor> {
+        let mut words = self.embed(ids, marks)?;
         if let Some(table) = &self.steps {
             words = (words + assist.broadcast_mul(&table.forward(steps)?.unsqueeze(1)?)?)?;
         }
@@ -538,7 +574,7 @@ impl DreamFlyPolicy {
     /// Full-vocabulary logits at the K query positions: (b, K, |V|).
     pub fn forward(&self, context: &Tensor, t: &Tokens) -> Result<Tensor> {
         let (b, _, d) = context.dims3()?;
-        let words = self.embed_words(&t.ids, &t.steps, &t.assist)?; // (b, L, d)
+        let words = self.embed_words(&t.ids, t.marks.as_ref(), &t.steps, &t.assist)?; // (b, L, d)
         let mut x = self.sequence(context, &words, &t.positions)?;
         let total = x.dim(1)?;
         let bias = with_structure(key_bias(&t.key_mask)?, &t.structure)?;
@@ -553,7 +589,7 @@ impl DreamFlyPolicy {
     /// The context pass of the prefix-cached variant: once per decision.
     pub fn encode_prefix(&self, context: &Tensor, t: &ContextTokens) -> Result<PrefixCache> {
         let (b, _, d) = context.dims3()?;
-        let words = self.embed_words(&t.ids, &t.steps, &t.assist)?; // (b, Lc, d)
+        let words = self.embed_words(&t.ids, t.marks.as_ref(), &t.steps, &t.assist)?; // (b, Lc, d)
         let mut x = self.sequence(context, &words, &t.positions)?; // (b, Tc, d)
         let total = x.dim(1)?;
         let bias = key_bias(&t.key_mask)?;
@@ -572,7 +608,15 @@ impl DreamFlyPolicy {
     /// One denoising step of the prefix-cached variant: slot ids (b, K) → logits (b, K, |V|).
     pub fn forward_slots(&self, cache: &PrefixCache, slot_ids: &Tensor) -> Result<Tensor> {
         let (b, k) = slot_ids.dims2()?;
-        let mut x = (self.tokens.forward(slot_ids)? + self.positions.forward(&cache.slot_positions)?)?; // (b, K, d)
+        // The slots are no executed actions: their run marks are 0.
+        let none = match self.marks {
+            Some(_) => {
+                let zero = Tensor::zeros((b, k), DType::U32, slot_ids.device())?;
+                Some(RunMarks { place: zero.clone(), leg: zero })
+            }
+            None => None,
+        };
+        let mut x = (self.embed(slot_ids, none.as_ref())? + self.positions.forward(&cache.slot_positions)?)?; // (b, K, d)
         // Slots see every valid context key and each other.
         let open = Tensor::zeros((b, 1, 1, k), cache.bias.dtype(), cache.bias.device())?;
         let bias = Tensor::cat(&[&cache.bias, &open], 3)?;
@@ -588,18 +632,19 @@ impl DreamFlyPolicy {
 
 impl DreamFlyPolicy {
     /// The text-only reader's pass (`dreamfly train reader`): token rows without a frame,
-    /// ids and position ids (b, L), key mask (b, L), structure (b, 1, L, L), and the flat
-    /// indices b·L + i of the positions to read (n) → full-vocabulary logits (n, |V|).
+    /// ids, run marks and position ids (b, L), key mask (b, L), structure (b, 1, L, L), and the
+    /// flat indices b·L + i of the positions to read (n) → full-vocabulary logits (n, |V|).
     pub fn forward_routes(
         &self,
         ids: &Tensor,
+        marks: Option<&RunMarks>,
         positions: &Tensor,
         key_mask: &Tensor,
         structure: &Tensor,
         reads: &Tensor,
     ) -> Result<Tensor> {
         let (b, l) = ids.dims2()?;
-        let mut x = (self.tokens.forward(ids)? + self.positions.forward(positions)?)?; // (b, L, d)
+        let mut x = (self.embed(ids, marks)? + self.positions.forward(positions)?)?; // (b, L, d)
         let bias = key_bias(key_mask)?.broadcast_add(structure)?;
         for blk in &self.blocks {
             x = blk.forward(&x, &bias)?.0;
@@ -771,6 +816,25 @@ mod tests {
     fn the_prefix_cache_is_exact_for_the_reader_layout() {
         let cfg = Config { actions_after_assist: true, k: 3, layers: 2, history: 2, step_buckets: 0, ..tiny() };
         prefix_cache_matches_the_full_pass(&cfg);
+    }
+
+    #[test]
+    fn the_prefix_cache_is_exact_with_run_marks_and_the_marks_are_read() {
+        use crate::policy::features::tokens;
+        let cfg = Config { actions_after_assist: true, k: 3, layers: 2, history: 2, step_buckets: 0, ..tiny() };
+        let marked = Config { run_marks: true, ..cfg.clone() };
+        let (model, words, steps, state) = prefix_cache_matches_the_full_pass(&marked);
+        let dev = Device::Cpu;
+        let ctx = model.encode_context(&random_inputs(&[[1., 0., 1.], [0., 1., 0.]])).unwrap();
+        let words: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
+        let with = model.forward(&ctx, &tokens(&marked, &words, &steps, &state, &dev).unwrap()).unwrap();
+        let unmarked = tokens(&cfg, &words, &steps, &state, &dev).unwrap();
+        assert!(unmarked.marks.is_none());
+        assert!(model.forward(&ctx, &unmarked).is_err(), "a marked model refuses rows without marks");
+        let without = DreamFlyPolicy { marks: None, cfg: cfg.clone(), ..model }.forward(&ctx, &unmarked).unwrap();
+        assert!(max_diff(&with, &without) > 1e-4, "the marks changed nothing");
+        let err = Config { actions_after_assist: false, step_buckets: 0, run_marks: true, ..tiny() }.validate();
+        assert!(err.unwrap_err().contains("run_marks"));
     }
 
     type Decisions = (DreamFlyPolicy, Vec<Vec<u32>>, [usize; 2], Vec<Vec<Option<dreamfly_proto::Action>>>);

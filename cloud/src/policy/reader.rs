@@ -11,7 +11,8 @@
 //! the identity), for `train policy --init`.
 
 use super::checkpoint::PolicyMeta;
-use super::model::{Config, DreamFlyPolicy};
+use super::features::mark_tensors;
+use super::model::{Config, DreamFlyPolicy, RunMarks};
 use super::tokens::{Layout, attends, pad_rows};
 use super::train::{PolicyTrainConfig, Progress, Start, TrainError, optimise, prepare};
 use crate::text::Vocab;
@@ -64,10 +65,11 @@ impl Route {
     }
 }
 
-/// A batch of routes as tensors: ids and position ids (b, L), key mask (b, L), structure
-/// (b, 1, L, L), the flat read indices (n) and their targets χ(a_t) (n).
+/// A batch of routes as tensors: ids, run marks and position ids (b, L), key mask (b, L),
+/// structure (b, 1, L, L), the flat read indices (n) and their targets χ(a_t) (n).
 struct RouteBatch {
     ids: Tensor,
+    marks: Option<RunMarks>,
     positions: Tensor,
     key_mask: Tensor,
     structure: Tensor,
@@ -112,6 +114,7 @@ fn route_batch(cfg: &Config, routes: &[&Route], dev: &Device) -> candle_core::Re
     }
     let n = targets.len();
     Ok(RouteBatch {
+        marks: mark_tensors(cfg, &layouts, &rows, width, dev)?,
         ids: Tensor::from_vec(ids, (b, width), dev)?,
         positions: Tensor::from_vec(positions, (b, width), dev)?,
         key_mask: Tensor::from_vec(mask, (b, width), dev)?,
@@ -165,7 +168,7 @@ pub(super) fn check_routes(cfg: &Config, routes: &[Route]) -> Result<(), TrainEr
 /// The reader's loss on `routes`: the mean cross-entropy of every taught action.
 pub(super) fn route_loss(model: &DreamFlyPolicy, routes: &[&Route]) -> candle_core::Result<Tensor> {
     let x = route_batch(&model.cfg, routes, &Device::Cpu)?;
-    let logits = model.forward_routes(&x.ids, &x.positions, &x.key_mask, &x.structure, &x.reads)?;
+    let logits = model.forward_routes(&x.ids, x.marks.as_ref(), &x.positions, &x.key_mask, &x.structure, &x.reads)?;
     candle_nn::loss::cross_entropy(&logits, &x.targets)
 }
 
@@ -189,7 +192,8 @@ pub fn reader_fit(model: &DreamFlyPolicy, routes: &[Route]) -> candle_core::Resu
     for chunk in routes.chunks(32) {
         let picked: Vec<&Route> = chunk.iter().collect();
         let x = route_batch(cfg, &picked, &dev)?;
-        let logits = model.forward_routes(&x.ids, &x.positions, &x.key_mask, &x.structure, &x.reads)?;
+        let logits =
+            model.forward_routes(&x.ids, x.marks.as_ref(), &x.positions, &x.key_mask, &x.structure, &x.reads)?;
         let logp = candle_nn::ops::log_softmax(&logits, candle_core::D::Minus1)?;
         let picked_logp = logp.gather(&x.targets.unsqueeze(1)?, 1)?.squeeze(1)?.to_vec1::<f32>()?;
         let best = logits.narrow(1, actions.start, Action::COUNT)?.argmax(1)?.to_vec1::<u32>()?;

@@ -20,9 +20,15 @@
 //! ```
 //!
 //! so slot 0 is read at e_{t−1}, where a whole-route language model reads a_t ([`attends`]).
+//! With `Config::run_marks` each e_j also carries where it sits in the route ([`run_marks`]).
 
 use crate::text::{PAD, Vocab};
 use dreamfly_proto::Action;
+use dreamfly_sim::legs::legs;
+
+/// The last place in a leg and the last leg index [`run_marks`] tells apart.
+pub const MAX_PLACE: usize = 15;
+pub const MAX_LEG: usize = 31;
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct PolicyVocab {
@@ -120,6 +126,20 @@ impl Layout {
         self.first_slot() - 1 + h
     }
 
+    /// The token part's run marks (place, leg), one per token of `row` (from [`Layout::tokens`]):
+    /// [`run_marks`] of the executed actions, 0 for [BOS], the words, [ASSIST] and the slots.
+    pub fn marks(&self, vocab: &PolicyVocab, row: &[u32]) -> (Vec<u32>, Vec<u32>) {
+        let (mut place, mut leg) = (vec![0; row.len()], vec![0; row.len()]);
+        let first = self.assist() + 1 - self.image_tokens;
+        let executed: Vec<Action> =
+            row[first..first + self.executed].iter().filter_map(|&t| vocab.decode_action(t)).collect();
+        debug_assert_eq!(executed.len(), self.executed, "the executed block holds only action tokens");
+        for (i, (p, l)) in run_marks(&executed).into_iter().enumerate() {
+            (place[first + i], leg[first + i]) = (p, l);
+        }
+        (place, leg)
+    }
+
     /// The token part of the sequence (after the image tokens): [BOS] words [ASSIST], the
     /// executed actions (the tail of `context`), the slots.
     pub fn tokens(&self, vocab: &PolicyVocab, context: &[u32], slots: &[Option<Action>]) -> Vec<u32> {
@@ -133,6 +153,22 @@ impl Layout {
         t.extend(slots.iter().map(|&s| vocab.slot(s)));
         t
     }
+}
+
+/// Each executed action's place in its leg and its leg's index, both from 1 and capped at
+/// [`MAX_PLACE`] and [`MAX_LEG`] (legs as sim/src/legs.rs cuts a route: the forward moves are
+/// one kind). Counted over the actions given, so a policy whose history window has dropped the
+/// route's start counts from the window's, at training and in flight alike. Reading these off
+/// the action tokens is counting, which a small transformer does badly (docs/results.md, "Where
+/// a leg ends").
+pub fn run_marks(executed: &[Action]) -> Vec<(u32, u32)> {
+    let mut marks = vec![(0, 0); executed.len()];
+    for (n, (range, _)) in legs(executed).into_iter().enumerate() {
+        for (i, at) in range.enumerate() {
+            marks[at] = ((i + 1).min(MAX_PLACE) as u32, (n + 1).min(MAX_LEG) as u32);
+        }
+    }
+    marks
 }
 
 /// Whether query `q` attends to key `k` in the reader's layout (both valid positions of `l`).
@@ -184,6 +220,25 @@ mod tests {
         assert_eq!(v.decode_action(v.mask()), None);
         assert_eq!(v.decode_action(3), None);
         assert_eq!(v.len(), 23);
+    }
+
+    #[test]
+    fn run_marks_count_places_in_legs_and_legs_in_the_route() {
+        use Action::*;
+        let marks = run_marks(&[Forward9, Forward9, Forward3, TurnLeft, TurnLeft, TurnRight, Up, Forward6]);
+        assert_eq!(marks, vec![(1, 1), (2, 1), (3, 1), (1, 2), (2, 2), (1, 3), (1, 4), (1, 5)]);
+        let long = run_marks(&[Forward9; 20]);
+        assert_eq!((long[14], long[19]), ((15, 1), (15, 1)), "places capped");
+        let zigzag: Vec<Action> = (0..40).map(|i| if i % 2 == 0 { Up } else { Down }).collect();
+        assert_eq!(run_marks(&zigzag)[39], (1, MAX_LEG as u32), "legs capped");
+        // In a row: 0 for [BOS], the words, [ASSIST] and the slots.
+        let v = PolicyVocab::from_word_count(10);
+        let l = Layout { image_tokens: 2, text_tokens: 2, executed: 3, k: 2 };
+        let context = [5, 6, v.action(Up), v.action(Forward9), v.action(Forward9)];
+        let row = l.tokens(&v, &context, &[None, None]);
+        let (place, leg) = l.marks(&v, &row);
+        assert_eq!(place, vec![0, 0, 0, 0, 1, 1, 2, 0, 0]);
+        assert_eq!(leg, vec![0, 0, 0, 0, 1, 2, 2, 0, 0]);
     }
 
     #[test]
