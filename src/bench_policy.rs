@@ -11,9 +11,10 @@ use crate::stats::quantile;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::memory::{CausalMemory, Observation, Router};
-use dreamfly_cloud::policy::features::{OwnedRows, context_tokens, inputs, slot_ids, tokens};
+use dreamfly_cloud::policy::features::{OwnedRows, context_tokens, context_words, inputs, slot_ids, tokens};
 use dreamfly_cloud::policy::{DreamFlyPlanner, SamplerConfig};
 use dreamfly_cloud::serve::service::PlanService;
+use dreamfly_cloud::text::clauses;
 use dreamfly_proto::{ImageEncoding, ImagePayload, PROTOCOL_VERSION, PlanRequest, Pose};
 use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::render::POLICY_RESOLUTION;
@@ -113,7 +114,8 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     let obs = Observation { routed: &routed, rgb: &img.pixels, width: img.width, height: img.height };
     let rows = mem.decide(&obs, |v| OwnedRows::build(cfg, &img.pixels, img.width, img.height, &routed, &v.tensor())).0;
     let rows = rows.map_err(|e| anyhow!(e))?;
-    let words = router.vocab().encode(&reqs[0].instruction);
+    let text = &reqs[0].instruction;
+    let words = context_words(cfg, &router.vocab().encode(text), &clauses(text), &[]).map_err(|e| anyhow!(e))?;
     let dev = candle_core::Device::Cpu;
     let mut fwd = Vec::new();
     for _ in 0..50 {

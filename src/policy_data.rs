@@ -149,8 +149,12 @@ fn cached(
     let memory = memory_config()?;
     let key = cache_key(source, data, router_dir, &memory, cfg)?;
     let stem = data.join("cache").join(name);
-    if let Some(c) = StepCache::load(&stem, &key)? {
+    if let Some(mut c) = StepCache::load(&stem, &key)? {
         eprintln!("step cache {} ({} steps)", stem.display(), c.len());
+        if c.lacks_clauses() {
+            // Built before the words' clauses were kept: they come from the source's text.
+            c.fill_clauses(&load()?.0)?;
+        }
         return Ok(c);
     }
     let router = router(router_dir)?;

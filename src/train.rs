@@ -116,6 +116,10 @@ pub struct Drawn {
     /// layout only; docs/results.md, "Where a leg ends").
     #[arg(long)]
     run_marks: bool,
+    /// Mark each word with its clause, its piece of the text between punctuation (the reader's
+    /// layout only; docs/results.md, "Where a leg ends").
+    #[arg(long)]
+    clause_marks: bool,
 }
 
 impl Drawn {
@@ -123,6 +127,7 @@ impl Drawn {
         model.k = self.k;
         model.linear_init = self.linear_init;
         model.run_marks = self.run_marks;
+        model.clause_marks = self.clause_marks;
     }
 }
 

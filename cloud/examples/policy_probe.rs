@@ -8,7 +8,7 @@
 use candle_core::Device;
 use dreamfly_cloud::policy::checkpoint::load_policy;
 use dreamfly_cloud::policy::data::StepCache;
-use dreamfly_cloud::policy::features::{context_words, inputs, tokens};
+use dreamfly_cloud::policy::features::{Context, context_words, inputs, tokens};
 use dreamfly_cloud::text::Vocab;
 use dreamfly_proto::Action;
 use std::path::Path;
@@ -30,12 +30,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for &i in chunk {
             let (ep, t, r) = cache.step(i);
             rows.push(r);
-            words.push(context_words(cfg, &ep.words, &ep.actions[..t])?);
+            words.push(context_words(cfg, &ep.words, &ep.clauses, &ep.actions[..t])?);
             steps.push(t);
             targets.push(ep.expert_action(t).id() as usize);
         }
         let x = inputs(cfg, &rows, &dev)?;
-        let words: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
+        let words: Vec<&Context> = words.iter().collect();
         let tk = tokens(cfg, &words, &steps, &vec![vec![None; cfg.k]; chunk.len()], &dev)?;
         let logits = model.forward(&model.encode_context(&x)?, &tk)?;
         for (slots, &want) in logits.narrow(2, range.start, Action::COUNT)?.to_vec3::<f32>()?.iter().zip(&targets) {

@@ -21,6 +21,19 @@ pub enum VocabError {
     BadSpecials,
 }
 
+/// The last clause index [`clauses`] tells apart.
+pub const MAX_CLAUSE: usize = 31;
+
+/// Each word's clause, from 1 and capped at [`MAX_CLAUSE`]: the pieces of the text between
+/// , . ; and :, one mark per word of [`words`]. A segment id from punctuation, so that which
+/// clause a word is in need not be counted by attention (docs/results.md, "Where a leg ends").
+pub fn clauses(text: &str) -> Vec<u32> {
+    text.split([',', '.', ';', ':'])
+        .enumerate()
+        .flat_map(|(i, piece)| std::iter::repeat_n((i + 1).min(MAX_CLAUSE) as u32, words(piece).count()))
+        .collect()
+}
+
 /// Splits text into lower-case word tokens.
 pub fn words(text: &str) -> impl Iterator<Item = String> + '_ {
     text.split(|c: char| !(c.is_alphanumeric() || c == '-'))
@@ -133,6 +146,16 @@ mod tests {
     fn words_keep_hyphens_and_lower_case() {
         let w: Vec<String> = words("Turn LEFT at the red-brick block, then climb 15 m - done.").collect();
         assert_eq!(w, ["turn", "left", "at", "the", "red-brick", "block", "then", "climb", "15", "m", "done"]);
+    }
+
+    #[test]
+    fn clauses_mark_every_word_with_its_piece_between_punctuation() {
+        let text = "Turn LEFT at the red-brick block, then climb 15 m - done. Go; on: 2.5";
+        assert_eq!(clauses(text), [1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 3, 4, 5, 6]);
+        assert_eq!(clauses(text).len(), words(text).count());
+        let many = "a, ".repeat(40);
+        assert_eq!(clauses(&many).last(), Some(&(MAX_CLAUSE as u32)));
+        assert!(clauses("").is_empty());
     }
 
     #[test]

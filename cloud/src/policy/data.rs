@@ -14,7 +14,7 @@ use super::features::{OwnedRows, Rows};
 use super::model::Config;
 use crate::memory::prefix::{RecordedFrame, prefix_memories};
 use crate::memory::{MemoryConfig, Router};
-use crate::text::Vocab;
+use crate::text::{Vocab, clauses};
 use candle_core::{Device, Tensor};
 use dreamfly_proto::Action;
 use dreamfly_sim::dataset::{Episode, FrameSource};
@@ -28,6 +28,10 @@ use std::path::{Path, PathBuf};
 pub struct CachedEpisode {
     pub name: String,
     pub words: Vec<u32>,
+    /// Each word's clause (`text::clauses`); empty in caches built before clause marks, which
+    /// [`StepCache::fill_clauses`] completes.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub clauses: Vec<u32>,
     /// The executed decisions (the expert's own for an expert episode).
     pub actions: Vec<Action>,
     /// Per step, the expert's actions from the state reached (corrected episodes only;
@@ -182,6 +186,7 @@ impl StepCache {
             let ei = cache.index.episodes.len() as u32;
             cache.index.episodes.push(CachedEpisode {
                 name: e.image_path.clone(),
+                clauses: clauses(&e.instruction),
                 words,
                 actions: e.actions.clone(),
                 labels,
@@ -200,6 +205,32 @@ impl StepCache {
 
     pub fn key(&self) -> &str {
         &self.index.key
+    }
+
+    /// Whether some episode lacks its clauses (a cache built before they were kept).
+    pub fn lacks_clauses(&self) -> bool {
+        self.index.episodes.iter().any(|e| e.clauses.len() != e.words.len())
+    }
+
+    /// Sets each episode's clauses from `episodes`, the ones the cache was built from, in order.
+    pub fn fill_clauses(&mut self, episodes: &[Episode]) -> Result<(), CacheError> {
+        if episodes.len() != self.index.episodes.len() {
+            return Err(CacheError::Episode {
+                episode: "(all)".into(),
+                reason: format!("{} episodes for a cache of {}", episodes.len(), self.index.episodes.len()),
+            });
+        }
+        for (cached, e) in self.index.episodes.iter_mut().zip(episodes) {
+            let clauses = clauses(&e.instruction);
+            if cached.name != e.image_path || clauses.len() != cached.words.len() {
+                return Err(CacheError::Episode {
+                    episode: cached.name.clone(),
+                    reason: format!("is not {} of the source, or its text has changed", e.image_path),
+                });
+            }
+            cached.clauses = clauses;
+        }
+        Ok(())
     }
 
     /// Appends another cache of the same row sizes; the key becomes `key` (it must name both).
@@ -347,7 +378,14 @@ mod tests {
             cell_width: 2,
             slots: 1,
             slot_width: 1,
-            episodes: vec![CachedEpisode { name: name.into(), words: vec![1], actions, labels, first: 0 }],
+            episodes: vec![CachedEpisode {
+                name: name.into(),
+                words: vec![1],
+                clauses: vec![1],
+                actions,
+                labels,
+                first: 0,
+            }],
         };
         StepCache {
             index,

@@ -3,7 +3,7 @@
 //! The training cache stores exactly these rows and the planner builds them from a request,
 //! so what the network sees in training and in flight is produced by the same code.
 
-use super::model::{Config, ContextTokens, Inputs, RunMarks, Tokens, downsample_rgb, pixel_tensor};
+use super::model::{Config, ContextTokens, Inputs, Marks, Tokens, downsample_rgb, pixel_tensor};
 use super::tokens::{Layout, attends, pad_rows};
 use crate::memory::{RouterOutput, SlotTensor};
 use crate::text::PAD;
@@ -96,21 +96,41 @@ pub fn inputs(cfg: &Config, batch: &[Rows<'_>], device: &Device) -> Result<Input
     })
 }
 
+/// What the policy reads at step t beside the frame and the memory: the token ids of
+/// [`context_words`] and each word's clause (`text::clauses`; empty when not given).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Context {
+    pub tokens: Vec<u32>,
+    pub clauses: Vec<u32>,
+}
+
 /// The text the policy reads at step t: the instruction's words, then a block of
 /// `cfg.history` tokens holding the latest actions executed before t as their χ tokens (oldest
 /// first, right-aligned so the last one is just before [ASSIST], [PAD] where there was none
 /// yet). With `slot_anchored_positions` the block's position ids never change. In the reader's
 /// layout (`actions_after_assist`) the same latest actions follow unpadded; [`tokens`] puts
-/// them after [ASSIST].
-pub fn context_words(cfg: &Config, words: &[u32], executed: &[Action]) -> std::result::Result<Vec<u32>, String> {
+/// them after [ASSIST]. `clauses` holds one clause per word, or nothing.
+pub fn context_words(
+    cfg: &Config,
+    words: &[u32],
+    clauses: &[u32],
+    executed: &[Action],
+) -> std::result::Result<Context, String> {
     if words.len() > cfg.max_text {
         return Err(format!("instruction of {} tokens is longer than max_text {}", words.len(), cfg.max_text));
+    }
+    if !clauses.is_empty() && clauses.len() != words.len() {
+        return Err(format!("{} clause marks for {} words", clauses.len(), words.len()));
+    }
+    if cfg.clause_marks && clauses.is_empty() && !words.is_empty() {
+        return Err("the model reads clause marks and none were given with the words".into());
     }
     let vocab = cfg.vocab();
     let recent = &executed[executed.len().saturating_sub(cfg.history)..];
     let padding = if cfg.actions_after_assist { 0 } else { cfg.history - recent.len() };
     let none = std::iter::repeat_n(PAD, padding);
-    Ok(words.iter().copied().chain(none).chain(recent.iter().map(|&a| vocab.action(a))).collect())
+    let tokens = words.iter().copied().chain(none).chain(recent.iter().map(|&a| vocab.action(a))).collect();
+    Ok(Context { tokens, clauses: clauses.to_vec() })
 }
 
 /// How many tokens at the end of a context from [`context_words`] are executed actions that
@@ -129,12 +149,13 @@ pub fn layout(cfg: &Config, context: &[u32]) -> Layout {
     Layout { image_tokens: cfg.image_tokens(), text_tokens: context.len() - executed, executed, k: cfg.k }
 }
 
-/// Each sample's layout and token row (context and current slots); `words` from [`context_words`].
-fn layouts(cfg: &Config, words: &[&[u32]], slots: &[Vec<Option<Action>>]) -> Result<(Vec<Layout>, Vec<Vec<u32>>)> {
+/// Each sample's layout and token row (context and current slots).
+fn layouts(cfg: &Config, contexts: &[&Context], slots: &[Vec<Option<Action>>]) -> Result<(Vec<Layout>, Vec<Vec<u32>>)> {
     let vocab = cfg.vocab();
-    let mut rows = Vec::with_capacity(words.len());
-    let mut layouts = Vec::with_capacity(words.len());
-    for (w, s) in words.iter().zip(slots) {
+    let mut rows = Vec::with_capacity(contexts.len());
+    let mut layouts = Vec::with_capacity(contexts.len());
+    for (c, s) in contexts.iter().zip(slots) {
+        let w = &c.tokens;
         if w.len() > cfg.max_text + cfg.history {
             candle_core::bail!(
                 "context of {} tokens is longer than max_text {} + history {}",
@@ -230,38 +251,47 @@ fn structure(
     Ok(Some(Tensor::from_vec(bias, (layouts.len(), 1, total, total), device)?))
 }
 
-/// The run marks (b, width) of the padded token rows, if the model reads them; padding gets 0.
+/// The marks (b, width) of the padded token rows, if the model reads any; padding gets 0.
+/// `clauses` holds each row's word clauses.
 pub(super) fn mark_tensors(
     cfg: &Config,
     layouts: &[Layout],
     rows: &[Vec<u32>],
+    clauses: &[&[u32]],
     width: usize,
     device: &Device,
-) -> Result<Option<RunMarks>> {
-    if !cfg.run_marks {
+) -> Result<Option<Marks>> {
+    if !cfg.run_marks && !cfg.clause_marks {
         return Ok(None);
     }
     let vocab = cfg.vocab();
-    let (mut place, mut leg) = (Vec::with_capacity(rows.len() * width), Vec::with_capacity(rows.len() * width));
-    for (l, r) in layouts.iter().zip(rows) {
-        let (p, g) = l.marks(&vocab, r);
-        place.extend(p.into_iter().chain(std::iter::repeat_n(0, width - r.len())));
-        leg.extend(g.into_iter().chain(std::iter::repeat_n(0, width - r.len())));
+    let n = rows.len() * width;
+    let (mut place, mut leg, mut clause) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+    for ((l, r), c) in layouts.iter().zip(rows).zip(clauses) {
+        let (p, g, w) = l.marks(&vocab, r, c);
+        let pad = || std::iter::repeat_n(0, width - r.len());
+        place.extend(p.into_iter().chain(pad()));
+        leg.extend(g.into_iter().chain(pad()));
+        clause.extend(w.into_iter().chain(pad()));
     }
     let shape = (rows.len(), width);
-    Ok(Some(RunMarks { place: Tensor::from_vec(place, shape, device)?, leg: Tensor::from_vec(leg, shape, device)? }))
+    Ok(Some(Marks {
+        place: Tensor::from_vec(place, shape, device)?,
+        leg: Tensor::from_vec(leg, shape, device)?,
+        clause: Tensor::from_vec(clause, shape, device)?,
+    }))
 }
 
 /// The token part for a batch: each sample's words, decision step and current slot state.
 pub fn tokens(
     cfg: &Config,
-    words: &[&[u32]],
+    contexts: &[&Context],
     steps: &[usize],
     slots: &[Vec<Option<Action>>],
     device: &Device,
 ) -> Result<Tokens> {
     let p = cfg.image_tokens();
-    let (layouts, rows) = layouts(cfg, words, slots)?;
+    let (layouts, rows) = layouts(cfg, contexts, slots)?;
     let (ids, mask, width) = pad_rows(&rows, p);
     let total = p + width;
     let queries: Vec<u32> = layouts
@@ -269,8 +299,9 @@ pub fn tokens(
         .enumerate()
         .flat_map(|(i, l)| (0..cfg.k).map(move |h| (i * total + l.query(h)) as u32))
         .collect();
-    let b = words.len();
+    let b = contexts.len();
     let (steps, assist) = steps_and_assist(cfg, &layouts, steps, width, device)?;
+    let clauses: Vec<&[u32]> = contexts.iter().map(|c| c.clauses.as_slice()).collect();
     Ok(Tokens {
         ids: Tensor::from_vec(ids, (b, width), device)?,
         key_mask: Tensor::from_vec(mask, (b, total), device)?,
@@ -279,18 +310,19 @@ pub fn tokens(
         assist,
         structure: structure(cfg, &layouts, &rows, total, device)?,
         positions: position_ids(cfg, &layouts, &rows, width, device)?,
-        marks: mark_tensors(cfg, &layouts, &rows, width, device)?,
+        marks: mark_tensors(cfg, &layouts, &rows, &clauses, width, device)?,
     })
 }
 
 /// The context part for the prefix cache: [BOS] words [ASSIST] per sample, padded.
-pub fn context_tokens(cfg: &Config, words: &[&[u32]], steps: &[usize], device: &Device) -> Result<ContextTokens> {
+pub fn context_tokens(cfg: &Config, contexts: &[&Context], steps: &[usize], device: &Device) -> Result<ContextTokens> {
     let p = cfg.image_tokens();
-    let none = vec![Vec::new(); words.len()];
-    let (layouts, rows) = layouts(cfg, words, &none)?;
+    let none = vec![Vec::new(); contexts.len()];
+    let (layouts, rows) = layouts(cfg, contexts, &none)?;
     let (ids, mask, width) = pad_rows(&rows, p);
     let total = p + width;
-    let b = words.len();
+    let b = contexts.len();
+    let clauses: Vec<&[u32]> = contexts.iter().map(|c| c.clauses.as_slice()).collect();
     let (steps, assist) = steps_and_assist(cfg, &layouts, steps, width, device)?;
     // Slot 0 is read at [ASSIST], or at the last executed action in the reader's layout.
     let assist_index: Vec<u32> = layouts.iter().enumerate().map(|(i, l)| (i * total + l.query(0)) as u32).collect();
@@ -305,7 +337,7 @@ pub fn context_tokens(cfg: &Config, words: &[&[u32]], steps: &[usize], device: &
         structure: structure(cfg, &layouts, &rows, total, device)?,
         slot_positions: Tensor::from_vec(slot_positions, (b, cfg.k), device)?,
         positions: position_ids(cfg, &layouts, &rows, width, device)?,
-        marks: mark_tensors(cfg, &layouts, &rows, width, device)?,
+        marks: mark_tensors(cfg, &layouts, &rows, &clauses, width, device)?,
     })
 }
 
@@ -325,19 +357,26 @@ mod tests {
     fn the_context_is_the_words_then_the_latest_actions() {
         let cfg = Config { history: 2, max_text: 3, ..Config::default_for_vocab(20) };
         let v = cfg.vocab();
-        assert_eq!(context_words(&cfg, &[4, 5], &[]).unwrap(), vec![4, 5, PAD, PAD]);
-        assert_eq!(context_words(&cfg, &[4, 5], &[Action::Up]).unwrap(), vec![4, 5, PAD, v.action(Action::Up)]);
+        assert_eq!(context_words(&cfg, &[4, 5], &[], &[]).unwrap().tokens, vec![4, 5, PAD, PAD]);
+        assert_eq!(
+            context_words(&cfg, &[4, 5], &[], &[Action::Up]).unwrap().tokens,
+            vec![4, 5, PAD, v.action(Action::Up)]
+        );
         let acted = [Action::TurnLeft, Action::Forward9, Action::Up];
         assert_eq!(
-            context_words(&cfg, &[4, 5], &acted).unwrap(),
+            context_words(&cfg, &[4, 5], &[], &acted).unwrap().tokens,
             vec![4, 5, v.action(Action::Forward9), v.action(Action::Up)]
         );
         let none = Config { history: 0, ..cfg.clone() };
-        assert_eq!(context_words(&none, &[4, 5], &acted).unwrap(), vec![4, 5]);
-        let err = context_words(&cfg, &[4, 5, 6, 7], &acted).unwrap_err();
+        assert_eq!(context_words(&none, &[4, 5], &[], &acted).unwrap().tokens, vec![4, 5]);
+        assert_eq!(context_words(&none, &[4, 5], &[1], &acted).unwrap_err(), "1 clause marks for 2 words");
+        let marked = Config { actions_after_assist: true, clause_marks: true, step_buckets: 0, ..cfg.clone() };
+        assert!(context_words(&marked, &[4, 5], &[], &acted).unwrap_err().contains("clause marks"));
+        assert_eq!(context_words(&marked, &[4, 5], &[1, 2], &acted).unwrap().clauses, vec![1, 2]);
+        let err = context_words(&cfg, &[4, 5, 6, 7], &[], &acted).unwrap_err();
         assert_eq!(err, "instruction of 4 tokens is longer than max_text 3");
         // The longest instruction plus a full history fits the positions.
-        let full = context_words(&cfg, &[4, 5, 6], &acted).unwrap();
+        let full = context_words(&cfg, &[4, 5, 6], &[], &acted).unwrap();
         let (_, rows) = layouts(&cfg, &[&full], &[vec![None; cfg.k]]).unwrap();
         assert!(cfg.image_tokens() + rows[0].len() <= cfg.max_len());
     }
@@ -347,8 +386,8 @@ mod tests {
         let cfg =
             Config { history: 2, max_text: 6, k: 2, slot_anchored_positions: true, ..Config::default_for_vocab(20) };
         let p = cfg.image_tokens();
-        let short = context_words(&cfg, &[4, 5], &[Action::Up]).unwrap();
-        let long = context_words(&cfg, &[4, 5, 6, 7, 8], &[Action::Up]).unwrap();
+        let short = context_words(&cfg, &[4, 5], &[], &[Action::Up]).unwrap();
+        let long = context_words(&cfg, &[4, 5, 6, 7, 8], &[], &[Action::Up]).unwrap();
         let t = tokens(&cfg, &[&short, &long], &[1, 1], &[vec![None; 2], vec![None; 2]], &Device::Cpu).unwrap();
         let ids = t.positions.to_vec2::<u32>().unwrap();
         let assist = (p + 1 + cfg.max_text + cfg.history) as u32;
@@ -379,7 +418,7 @@ mod tests {
         let assist = (p + 1 + cfg.max_text + cfg.history) as u32;
         for n in [2usize, 5, 6] {
             let words: Vec<u32> = (4..4 + n as u32).collect();
-            let context = context_words(&cfg, &words, &[Action::Up]).unwrap();
+            let context = context_words(&cfg, &words, &[], &[Action::Up]).unwrap();
             let t = tokens(&cfg, &[&context], &[1], &[vec![None; 2]], &Device::Cpu).unwrap();
             let row = &t.positions.to_vec2::<u32>().unwrap()[0];
             let words_end = p + 1 + n;

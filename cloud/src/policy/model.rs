@@ -20,6 +20,7 @@
 use super::tokens::{MAX_LEG, MAX_PLACE, PolicyVocab};
 use crate::kernels::{LayerNorm, layer_norm, masked_softmax, silu};
 use crate::memory::EXECUTED_KEPT;
+use crate::text::MAX_CLAUSE;
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder, embedding};
 use serde::{Deserialize, Serialize};
@@ -88,6 +89,11 @@ pub struct Config {
     /// a leg has gone need not be counted by attention (docs/results.md, "Where a leg ends").
     #[serde(default)]
     pub run_marks: bool,
+    /// In the reader's layout: each word also gets a learned embedding of its clause, the
+    /// piece of the text between punctuation it is in (text.rs, `clauses`), so that which clause
+    /// goes with which leg can be matched rather than counted (docs/results.md, "Where a leg ends").
+    #[serde(default)]
+    pub clause_marks: bool,
 }
 
 fn yes() -> bool {
@@ -153,6 +159,7 @@ impl Config {
             actions_after_assist: false,
             linear_init: LinearInit::Candle,
             run_marks: false,
+            clause_marks: false,
         }
     }
 
@@ -215,8 +222,8 @@ impl Config {
                     .into(),
             );
         }
-        if self.run_marks && !self.actions_after_assist {
-            return Err("run_marks marks the executed actions of the reader's layout (actions_after_assist)".into());
+        if (self.run_marks || self.clause_marks) && !self.actions_after_assist {
+            return Err("run_marks and clause_marks mark the reader's layout (actions_after_assist)".into());
         }
         if self.history > EXECUTED_KEPT {
             return Err(format!("history {} is longer than the {EXECUTED_KEPT} actions a memory keeps", self.history));
@@ -252,14 +259,16 @@ pub struct Tokens {
     pub structure: Option<Tensor>,
     /// Position ids (b, P + L).
     pub positions: Tensor,
-    /// With `Config::run_marks`: the token part's run marks.
-    pub marks: Option<RunMarks>,
+    /// With `Config::run_marks` or `clause_marks`: the token part's marks.
+    pub marks: Option<Marks>,
 }
 
-/// Each token's place in its leg and its leg's index (b, L), 0 where it is no executed action.
-pub struct RunMarks {
+/// Each token's place in its leg and its leg's index, 0 where it is no executed action, and
+/// its clause, 0 where it is no word (each (b, L)).
+pub struct Marks {
     pub place: Tensor,
     pub leg: Tensor,
+    pub clause: Tensor,
 }
 
 /// The context part alone, for the prefix cache: ids (b, Lc) of [BOS] words [ASSIST], key
@@ -276,8 +285,8 @@ pub struct ContextTokens {
     pub slot_positions: Tensor,
     /// Position ids (b, P + Lc).
     pub positions: Tensor,
-    /// With `Config::run_marks`: the context's run marks (b, Lc).
-    pub marks: Option<RunMarks>,
+    /// With `Config::run_marks` or `clause_marks`: the context's marks (b, Lc).
+    pub marks: Option<Marks>,
 }
 
 /// What a decision keeps from its context pass: per layer the context's keys and values
@@ -487,7 +496,9 @@ pub struct DreamFlyPolicy {
     positions: Embedding,
     steps: Option<Embedding>,
     /// With `Config::run_marks`: (place in leg, leg index) tables.
-    marks: Option<(Embedding, Embedding)>,
+    runs: Option<(Embedding, Embedding)>,
+    /// With `Config::clause_marks`: the clause table.
+    clauses: Option<Embedding>,
     blocks: Vec<Block>,
     ln_f: LayerNorm,
     lm_head: Linear,
@@ -507,11 +518,12 @@ impl DreamFlyPolicy {
             tokens: embedding(v, d, vb.pp("tokens"))?,
             positions: embedding(cfg.max_len(), d, vb.pp("positions"))?,
             steps: if cfg.step_buckets > 0 { Some(embedding(cfg.step_buckets, d, vb.pp("steps"))?) } else { None },
-            marks: if cfg.run_marks {
+            runs: if cfg.run_marks {
                 Some((embedding(MAX_PLACE + 1, d, vb.pp("run_place"))?, embedding(MAX_LEG + 1, d, vb.pp("run_leg"))?))
             } else {
                 None
             },
+            clauses: if cfg.clause_marks { Some(embedding(MAX_CLAUSE + 1, d, vb.pp("clause"))?) } else { None },
             blocks,
             ln_f: layer_norm(d, 1e-5, vb.pp("ln_f"))?,
             lm_head: dense(d, v, true, cfg, vb.pp("lm_head"))?,
@@ -534,19 +546,27 @@ impl DreamFlyPolicy {
         }
     }
 
-    /// Token embeddings (b, L, d), with the run marks' embeddings, if the model has them.
-    fn embed(&self, ids: &Tensor, marks: Option<&RunMarks>) -> Result<Tensor> {
-        let x = self.tokens.forward(ids)?;
-        match (&self.marks, marks) {
-            (Some((place, leg)), Some(m)) => x + place.forward(&m.place)? + leg.forward(&m.leg)?,
-            (None, None) => Ok(x),
-            _ => candle_core::bail!("run marks given to a model without them, or missing for one with them"),
+    /// Token embeddings (b, L, d), with the marks' embeddings the model has.
+    fn embed(&self, ids: &Tensor, marks: Option<&Marks>) -> Result<Tensor> {
+        let mut x = self.tokens.forward(ids)?;
+        let reads_marks = self.runs.is_some() || self.clauses.is_some();
+        let m = match marks {
+            Some(m) if reads_marks => m,
+            None if !reads_marks => return Ok(x),
+            _ => candle_core::bail!("marks given to a model without them, or missing for one with them"),
+        };
+        if let Some((place, leg)) = &self.runs {
+            x = (x + place.forward(&m.place)? + leg.forward(&m.leg)?)?;
         }
+        if let Some(clause) = &self.clauses {
+            x = (x + clause.forward(&m.clause)?)?;
+        }
+        Ok(x)
     }
 
     /// Token embeddings (b, L, d), with the decision step's embedding (and the last action's)
     /// added at [ASSIST].
-    fn embed_words(&self, ids: &Tensor, marks: Option<&RunMarks>, steps: &Tensor, assist: &Tensor) -> Result<Tensor> {
+    fn embed_words(&self, ids: &Tensor, marks: Option<&Marks>, steps: &Tensor, assist: &Tensor) -> Result<Tensor> {
         let mut words = self.embed(ids, marks)?;
         if let Some(table) = &self.steps {
             words = (words + assist.broadcast_mul(&table.forward(steps)?.unsqueeze(1)?)?)?;
@@ -608,13 +628,12 @@ impl DreamFlyPolicy {
     /// One denoising step of the prefix-cached variant: slot ids (b, K) → logits (b, K, |V|).
     pub fn forward_slots(&self, cache: &PrefixCache, slot_ids: &Tensor) -> Result<Tensor> {
         let (b, k) = slot_ids.dims2()?;
-        // The slots are no executed actions: their run marks are 0.
-        let none = match self.marks {
-            Some(_) => {
-                let zero = Tensor::zeros((b, k), DType::U32, slot_ids.device())?;
-                Some(RunMarks { place: zero.clone(), leg: zero })
-            }
-            None => None,
+        // The slots are no executed actions and no words: their marks are 0.
+        let none = if self.runs.is_some() || self.clauses.is_some() {
+            let zero = Tensor::zeros((b, k), DType::U32, slot_ids.device())?;
+            Some(Marks { place: zero.clone(), leg: zero.clone(), clause: zero })
+        } else {
+            None
         };
         let mut x = (self.embed(slot_ids, none.as_ref())? + self.positions.forward(&cache.slot_positions)?)?; // (b, K, d)
         // Slots see every valid context key and each other.
@@ -637,7 +656,7 @@ impl DreamFlyPolicy {
     pub fn forward_routes(
         &self,
         ids: &Tensor,
-        marks: Option<&RunMarks>,
+        marks: Option<&Marks>,
         positions: &Tensor,
         key_mask: &Tensor,
         structure: &Tensor,
@@ -706,6 +725,7 @@ mod tests {
     use candle_nn::VarMap;
 
     use crate::kernels::max_diff;
+    use crate::policy::features::Context;
 
     fn tiny() -> Config {
         Config {
@@ -804,7 +824,7 @@ mod tests {
         let dev = Device::Cpu;
         let paper = DreamFlyPolicy { cfg: Config { context_attends_slots: true, ..cfg.clone() }, ..model };
         let ctx = paper.encode_context(&random_inputs(&[[1., 0., 1.], [0., 1., 0.]])).unwrap();
-        let words: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
+        let words: Vec<&Context> = words.iter().collect();
         let bidirectional = paper.forward(&ctx, &tokens(&paper.cfg, &words, &steps, &state, &dev).unwrap()).unwrap();
         let blind = DreamFlyPolicy { cfg: cfg.clone(), ..paper }
             .forward(&ctx, &tokens(&cfg, &words, &steps, &state, &dev).unwrap())
@@ -819,25 +839,31 @@ mod tests {
     }
 
     #[test]
-    fn the_prefix_cache_is_exact_with_run_marks_and_the_marks_are_read() {
+    fn the_prefix_cache_is_exact_with_marks_and_each_kind_of_mark_is_read() {
         use crate::policy::features::tokens;
         let cfg = Config { actions_after_assist: true, k: 3, layers: 2, history: 2, step_buckets: 0, ..tiny() };
-        let marked = Config { run_marks: true, ..cfg.clone() };
+        let marked = Config { run_marks: true, clause_marks: true, ..cfg.clone() };
         let (model, words, steps, state) = prefix_cache_matches_the_full_pass(&marked);
         let dev = Device::Cpu;
         let ctx = model.encode_context(&random_inputs(&[[1., 0., 1.], [0., 1., 0.]])).unwrap();
-        let words: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
-        let with = model.forward(&ctx, &tokens(&marked, &words, &steps, &state, &dev).unwrap()).unwrap();
+        let words: Vec<&Context> = words.iter().collect();
+        let t = tokens(&marked, &words, &steps, &state, &dev).unwrap();
+        let with = model.forward(&ctx, &t).unwrap();
         let unmarked = tokens(&cfg, &words, &steps, &state, &dev).unwrap();
         assert!(unmarked.marks.is_none());
         assert!(model.forward(&ctx, &unmarked).is_err(), "a marked model refuses rows without marks");
-        let without = DreamFlyPolicy { marks: None, cfg: cfg.clone(), ..model }.forward(&ctx, &unmarked).unwrap();
-        assert!(max_diff(&with, &without) > 1e-4, "the marks changed nothing");
-        let err = Config { actions_after_assist: false, step_buckets: 0, run_marks: true, ..tiny() }.validate();
-        assert!(err.unwrap_err().contains("run_marks"));
+        let clauses = model.clauses.clone();
+        let no_clauses = DreamFlyPolicy { clauses: None, ..model };
+        assert!(max_diff(&with, &no_clauses.forward(&ctx, &t).unwrap()) > 1e-4, "the clause marks changed nothing");
+        let no_runs = DreamFlyPolicy { runs: None, clauses, ..no_clauses };
+        assert!(max_diff(&with, &no_runs.forward(&ctx, &t).unwrap()) > 1e-4, "the run marks changed nothing");
+        let plain = DreamFlyPolicy { runs: None, clauses: None, cfg: cfg.clone(), ..no_runs };
+        assert!(max_diff(&with, &plain.forward(&ctx, &unmarked).unwrap()) > 1e-4);
+        let err = Config { actions_after_assist: false, step_buckets: 0, clause_marks: true, ..tiny() }.validate();
+        assert!(err.unwrap_err().contains("clause_marks"));
     }
 
-    type Decisions = (DreamFlyPolicy, Vec<Vec<u32>>, [usize; 2], Vec<Vec<Option<dreamfly_proto::Action>>>);
+    type Decisions = (DreamFlyPolicy, Vec<Context>, [usize; 2], Vec<Vec<Option<dreamfly_proto::Action>>>);
 
     /// Checks the prefix-cached pass against the full one on two decisions of `cfg` (which must
     /// keep the context off the slots); returns the model and the decisions' token inputs.
@@ -852,8 +878,10 @@ mod tests {
         // Different instruction lengths (padding), histories and a partly resolved chunk.
         let raw: [&[u32]; 2] = [&[4, 5, 6, 7, 8], &[9, 4]];
         let acted: [&[Action]; 2] = [&[Action::Up, Action::TurnLeft, Action::Forward9], &[]];
-        let owned: Vec<Vec<u32>> = raw.iter().zip(acted).map(|(w, a)| context_words(&cfg, w, a).unwrap()).collect();
-        let words: Vec<&[u32]> = owned.iter().map(Vec::as_slice).collect();
+        // Two clauses in the first instruction, one in the second.
+        let clauses: [&[u32]; 2] = [&[1, 1, 2, 2, 2], &[1, 1]];
+        let owned: Vec<Context> = (0..2).map(|i| context_words(&cfg, raw[i], clauses[i], acted[i]).unwrap()).collect();
+        let words: Vec<&Context> = owned.iter().collect();
         let steps = [3, 0];
         let state = vec![
             vec![None, Some(dreamfly_proto::Action::TurnLeft), None],
@@ -890,7 +918,7 @@ mod tests {
         let dev = Device::Cpu;
         let (varmap, model) = live_adapter_model(&cfg);
         let x = random_inputs(&[[1., 1., 0.]]);
-        let words = context_words(&cfg, &[4, 5, 6], &[]).unwrap();
+        let words = context_words(&cfg, &[4, 5, 6], &[], &[]).unwrap();
         let t = tokens(&cfg, &[&words], &[1], &[vec![None; cfg.k]], &dev).unwrap();
         let logits = model.forward(&model.encode_context(&x).unwrap(), &t).unwrap();
         let grads = logits.sqr().unwrap().sum_all().unwrap().backward().unwrap();

@@ -2,13 +2,13 @@
 //! shared forwards, LiteStop on H^(0), termination = LiteStop ∨ â⁰ = Stop.
 
 use super::checkpoint::{CheckpointError, load_litestop, load_policy};
-use super::features::{OwnedRows, Rows, context_tokens, context_words, inputs, slot_ids, tokens};
+use super::features::{Context, OwnedRows, Rows, context_tokens, context_words, inputs, slot_ids, tokens};
 use super::litestop::{LiteStop, sigmoid};
 use super::model::{DreamFlyPolicy, PrefixCache};
 use super::sampler::{ActionLogits, SamplerConfig, sample};
 use crate::rng::decision_rng;
 use crate::serve::service::{Decision, DecisionPolicy, PolicyInput};
-use crate::text::Vocab;
+use crate::text::{Vocab, clauses};
 use candle_core::{Device, Tensor};
 use dreamfly_proto::{Action, Termination};
 use std::path::Path;
@@ -85,7 +85,7 @@ impl DreamFlyPlanner {
     pub fn plan(
         &self,
         rows: &[Rows<'_>],
-        words: &[&[u32]],
+        words: &[&Context],
         steps: &[usize],
         rngs: &mut [rand_chacha::ChaCha8Rng],
     ) -> candle_core::Result<(Vec<Planned>, f32)> {
@@ -128,7 +128,7 @@ impl DreamFlyPlanner {
             })?
         } else {
             sample(&self.sampler, cfg.k, rngs, |which, states| -> candle_core::Result<ActionLogits> {
-                let (ctx, w, st): (Tensor, Vec<&[u32]>, Vec<usize>) = if which.len() == all {
+                let (ctx, w, st): (Tensor, Vec<&Context>, Vec<usize>) = if which.len() == all {
                     (ctx.clone(), words.to_vec(), steps.to_vec())
                 } else {
                     (
@@ -179,12 +179,15 @@ impl DecisionPolicy for DreamFlyPlanner {
                 OwnedRows::build(cfg, &b.image.pixels, b.image.width, b.image.height, b.routed, &b.memory.tensor())
             })
             .collect::<Result<_, _>>()?;
-        let words: Vec<Vec<u32>> = batch
+        let words: Vec<Context> = batch
             .iter()
-            .map(|b| context_words(cfg, &self.vocab.encode(&b.request.instruction), b.memory.executed()))
+            .map(|b| {
+                let text = &b.request.instruction;
+                context_words(cfg, &self.vocab.encode(text), &clauses(text), b.memory.executed())
+            })
             .collect::<Result<_, _>>()?;
         let rows: Vec<Rows> = owned.iter().map(OwnedRows::as_rows).collect();
-        let word_refs: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
+        let word_refs: Vec<&Context> = words.iter().collect();
         let mut rngs: Vec<_> = batch.iter().map(|b| decision_rng(self.seed, b.request)).collect();
         let steps: Vec<usize> = batch.iter().map(|b| b.request.step as usize).collect();
         let (planned, litestop_ms) = self.plan(&rows, &word_refs, &steps, &mut rngs).map_err(|e| e.to_string())?;
@@ -249,9 +252,9 @@ mod tests {
         let p = planner();
         let cfg = p.model.cfg.clone();
         let (a, b) = (observation(1, &cfg), observation(2, &cfg));
-        let words_a = context_words(&cfg, &[4, 5, 6], &[Action::Up, Action::TurnRight]).unwrap();
-        let words_b = context_words(&cfg, &[4, 7, 8, 9, 2, 3], &[]).unwrap();
-        let run = |rows: &[Rows], words: &[&[u32]], seeds: &[u64]| {
+        let words_a = context_words(&cfg, &[4, 5, 6], &[], &[Action::Up, Action::TurnRight]).unwrap();
+        let words_b = context_words(&cfg, &[4, 7, 8, 9, 2, 3], &[], &[]).unwrap();
+        let run = |rows: &[Rows], words: &[&Context], seeds: &[u64]| {
             let mut rngs: Vec<ChaCha8Rng> = seeds.iter().map(|&s| ChaCha8Rng::seed_from_u64(s)).collect();
             let steps: Vec<usize> = (0..rows.len()).map(|i| i + 1).rev().collect();
             p.plan(rows, words, &steps, &mut rngs).unwrap().0

@@ -12,19 +12,21 @@
 
 use super::checkpoint::PolicyMeta;
 use super::features::mark_tensors;
-use super::model::{Config, DreamFlyPolicy, RunMarks};
+use super::model::{Config, DreamFlyPolicy, Marks};
 use super::tokens::{Layout, attends, pad_rows};
 use super::train::{PolicyTrainConfig, Progress, Start, TrainError, optimise, prepare};
-use crate::text::Vocab;
+use crate::text::{Vocab, clauses};
 use candle_core::{Device, Tensor};
 use dreamfly_proto::Action;
 use dreamfly_sim::dataset::Episode;
 use std::path::Path;
 
-/// One expert route as the reader learns it: the instruction's tokens and every action.
+/// One expert route as the reader learns it: the instruction's tokens, each one's clause, and
+/// every action.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Route {
     pub words: Vec<u32>,
+    pub clauses: Vec<u32>,
     pub actions: Vec<Action>,
 }
 
@@ -53,7 +55,7 @@ impl Route {
                 if e.actions.is_empty() {
                     return Err(format!("{source}, episode {i} ({}): no actions", e.image_path));
                 }
-                Ok(Route { words, actions: e.actions.clone() })
+                Ok(Route { words, clauses: clauses(&e.instruction), actions: e.actions.clone() })
             })
             .collect()
     }
@@ -69,7 +71,7 @@ impl Route {
 /// structure (b, 1, L, L), the flat read indices (n) and their targets χ(a_t) (n).
 struct RouteBatch {
     ids: Tensor,
-    marks: Option<RunMarks>,
+    marks: Option<Marks>,
     positions: Tensor,
     key_mask: Tensor,
     structure: Tensor,
@@ -114,7 +116,14 @@ fn route_batch(cfg: &Config, routes: &[&Route], dev: &Device) -> candle_core::Re
     }
     let n = targets.len();
     Ok(RouteBatch {
-        marks: mark_tensors(cfg, &layouts, &rows, width, dev)?,
+        marks: mark_tensors(
+            cfg,
+            &layouts,
+            &rows,
+            &routes.iter().map(|r| r.clauses.as_slice()).collect::<Vec<_>>(),
+            width,
+            dev,
+        )?,
         ids: Tensor::from_vec(ids, (b, width), dev)?,
         positions: Tensor::from_vec(positions, (b, width), dev)?,
         key_mask: Tensor::from_vec(mask, (b, width), dev)?,
@@ -233,13 +242,14 @@ mod tests {
     fn a_route_row_is_the_policy_row_of_its_last_decision_without_frame_and_slots() {
         let cfg = reader_cfg();
         let v = cfg.vocab();
-        let route = Route { words: vec![4, 5], actions: vec![Action::Up, Action::TurnLeft, Action::Stop] };
+        let route =
+            Route { words: vec![4, 5], clauses: vec![1, 2], actions: vec![Action::Up, Action::TurnLeft, Action::Stop] };
         let x = route_batch(&cfg, &[&route], &Device::Cpu).unwrap();
         let row = x.ids.to_vec2::<u32>().unwrap().remove(0);
         let (up, left) = (v.action(Action::Up), v.action(Action::TurnLeft));
         assert_eq!(row, vec![v.bos(), 4, 5, v.assist(), up, left]);
         // The policy at t = 2 reads the same tokens, at the same ids, after its frame.
-        let context = context_words(&cfg, &route.words, &route.actions[..2]).unwrap();
+        let context = context_words(&cfg, &route.words, &route.clauses, &route.actions[..2]).unwrap();
         let policy = tokens(&cfg, &[&context], &[2], &[vec![None; cfg.k]], &Device::Cpu).unwrap();
         let p = cfg.image_tokens();
         let policy_ids = policy.ids.to_vec2::<u32>().unwrap().remove(0);
@@ -256,13 +266,25 @@ mod tests {
         let open = |q: usize, k: usize| s[q * 6 + k] == 0.0;
         assert!(open(1, 3) && !open(1, 4), "a word sees [ASSIST], not e_0");
         assert!(open(4, 2) && open(4, 4) && !open(4, 5));
+        // With marks, the same marks as the policy's row.
+        let marked = Config { run_marks: true, clause_marks: true, ..cfg.clone() };
+        let x = route_batch(&marked, &[&route], &Device::Cpu).unwrap();
+        let policy = tokens(&marked, &[&context], &[2], &[vec![None; cfg.k]], &Device::Cpu).unwrap();
+        let (route_marks, policy_marks) = (x.marks.unwrap(), policy.marks.unwrap());
+        let pick = |m: &Marks| [&m.place, &m.leg, &m.clause].map(|t| t.to_vec2::<u32>().unwrap().remove(0));
+        let (a, b) = (pick(&route_marks), pick(&policy_marks));
+        for (r, p) in a.iter().zip(&b) {
+            assert_eq!(r[..], p[..row.len()]);
+        }
+        assert_eq!(a[2], vec![0, 1, 2, 0, 0, 0], "the words' clauses");
+        assert_eq!((a[0][4..].to_vec(), a[1][4..].to_vec()), (vec![1, 1], vec![1, 2]), "Up, then TurnLeft");
     }
 
     #[test]
     fn decisions_past_the_history_are_not_taught_and_padding_is_masked() {
         let cfg = reader_cfg();
-        let long = Route { words: vec![4], actions: vec![Action::Up; 6] };
-        let short = Route { words: vec![4, 5, 6], actions: vec![Action::Stop] };
+        let long = Route { words: vec![4], clauses: vec![], actions: vec![Action::Up; 6] };
+        let short = Route { words: vec![4, 5, 6], clauses: vec![], actions: vec![Action::Stop] };
         let x = route_batch(&cfg, &[&long, &short], &Device::Cpu).unwrap();
         // history 3: a_0 … a_3 taught, read at [ASSIST] (2) and e_0 … e_2 (3–5).
         let (b, width) = x.ids.dims2().unwrap();
@@ -275,8 +297,8 @@ mod tests {
     fn the_reader_learns_a_route_and_its_checkpoint_starts_a_policy() {
         let cfg = reader_cfg();
         let routes = vec![
-            Route { words: vec![4, 5], actions: vec![Action::Up, Action::TurnLeft, Action::Stop] },
-            Route { words: vec![6], actions: vec![Action::Forward9, Action::Stop] },
+            Route { words: vec![4, 5], clauses: vec![], actions: vec![Action::Up, Action::TurnLeft, Action::Stop] },
+            Route { words: vec![6], clauses: vec![], actions: vec![Action::Forward9, Action::Stop] },
         ];
         let tc =
             PolicyTrainConfig { steps: 150, batch: 2, warmup: 5, length_window: 0, ..PolicyTrainConfig::tiny_preset() };

@@ -20,7 +20,8 @@
 //! ```
 //!
 //! so slot 0 is read at e_{t−1}, where a whole-route language model reads a_t ([`attends`]).
-//! With `Config::run_marks` each e_j also carries where it sits in the route ([`run_marks`]).
+//! With `Config::run_marks` each e_j also carries where it sits in the route ([`run_marks`]),
+//! with `Config::clause_marks` each word its clause (`text::clauses`).
 
 use crate::text::{PAD, Vocab};
 use dreamfly_proto::Action;
@@ -126,10 +127,14 @@ impl Layout {
         self.first_slot() - 1 + h
     }
 
-    /// The token part's run marks (place, leg), one per token of `row` (from [`Layout::tokens`]):
-    /// [`run_marks`] of the executed actions, 0 for [BOS], the words, [ASSIST] and the slots.
-    pub fn marks(&self, vocab: &PolicyVocab, row: &[u32]) -> (Vec<u32>, Vec<u32>) {
-        let (mut place, mut leg) = (vec![0; row.len()], vec![0; row.len()]);
+    /// The token part's marks (place, leg, clause), one each per token of `row` (from
+    /// [`Layout::tokens`]): [`run_marks`] of the executed actions, the words' `clauses` (one per
+    /// word, or none), 0 everywhere else.
+    pub fn marks(&self, vocab: &PolicyVocab, row: &[u32], clauses: &[u32]) -> (Vec<u32>, Vec<u32>, Vec<u32>) {
+        let (mut place, mut leg, mut clause) = (vec![0; row.len()], vec![0; row.len()], vec![0; row.len()]);
+        for (i, &c) in clauses.iter().take(self.text_tokens).enumerate() {
+            clause[1 + i] = c;
+        }
         let first = self.assist() + 1 - self.image_tokens;
         let executed: Vec<Action> =
             row[first..first + self.executed].iter().filter_map(|&t| vocab.decode_action(t)).collect();
@@ -137,7 +142,7 @@ impl Layout {
         for (i, (p, l)) in run_marks(&executed).into_iter().enumerate() {
             (place[first + i], leg[first + i]) = (p, l);
         }
-        (place, leg)
+        (place, leg, clause)
     }
 
     /// The token part of the sequence (after the image tokens): [BOS] words [ASSIST], the
@@ -236,9 +241,11 @@ mod tests {
         let l = Layout { image_tokens: 2, text_tokens: 2, executed: 3, k: 2 };
         let context = [5, 6, v.action(Up), v.action(Forward9), v.action(Forward9)];
         let row = l.tokens(&v, &context, &[None, None]);
-        let (place, leg) = l.marks(&v, &row);
+        let (place, leg, clause) = l.marks(&v, &row, &[1, 2]);
         assert_eq!(place, vec![0, 0, 0, 0, 1, 1, 2, 0, 0]);
         assert_eq!(leg, vec![0, 0, 0, 0, 1, 2, 2, 0, 0]);
+        assert_eq!(clause, vec![0, 1, 2, 0, 0, 0, 0, 0, 0], "[BOS] w_0 w_1 [ASSIST] …");
+        assert_eq!(l.marks(&v, &row, &[]).2, vec![0; row.len()]);
     }
 
     #[test]

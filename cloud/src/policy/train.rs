@@ -3,7 +3,7 @@
 
 use super::checkpoint::{CheckpointError, LiteStopMeta, POLICY_FORMAT, Parent, PolicyMeta, write_json};
 use super::data::StepCache;
-use super::features::{Rows, context_words, inputs, layout, tokens};
+use super::features::{Context, Rows, context_words, inputs, layout, tokens};
 use super::litestop::{LiteStop, LiteStopConfig, stop_loss};
 use super::loss::{l_act, slot_weights};
 use super::model::{Config, DreamFlyPolicy};
@@ -114,15 +114,15 @@ fn batch_tensors(
 ) -> candle_core::Result<(super::model::Inputs, super::model::Tokens, Tensor, Tensor)> {
     let vocab = cfg.vocab();
     let mut rows: Vec<Rows> = Vec::with_capacity(idx.len());
-    let mut words: Vec<Vec<u32>> = Vec::with_capacity(idx.len());
+    let mut words = Vec::with_capacity(idx.len());
     let mut steps = Vec::with_capacity(idx.len());
     let mut targets = Vec::with_capacity(idx.len() * cfg.k);
     let mut weights = Vec::with_capacity(idx.len() * cfg.k);
     for &i in idx {
         let (ep, t, r) = cache.step(i);
         // The executed actions before t (the expert's own on an expert episode).
-        let w = context_words(cfg, &ep.words, &ep.actions[..t]).map_err(candle_core::Error::msg)?;
-        let layout = layout(cfg, &w);
+        let w = context_words(cfg, &ep.words, &ep.clauses, &ep.actions[..t]).map_err(candle_core::Error::msg)?;
+        let layout = layout(cfg, &w.tokens);
         let (labels, at) = ep.labels_at(t);
         let (tg, wt) = slot_weights(&layout, &vocab, labels, at, beta, gamma);
         targets.extend(tg);
@@ -133,7 +133,7 @@ fn batch_tensors(
     }
     let masked = vec![vec![None; cfg.k]; idx.len()];
     let x = inputs(cfg, &rows, dev)?;
-    let word_refs: Vec<&[u32]> = words.iter().map(Vec::as_slice).collect();
+    let word_refs: Vec<&Context> = words.iter().collect();
     let tk = tokens(cfg, &word_refs, &steps, &masked, dev)?;
     let n = targets.len();
     Ok((x, tk, Tensor::from_vec(targets, n, dev)?, Tensor::from_vec(weights, n, dev)?))
