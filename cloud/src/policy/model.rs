@@ -546,13 +546,16 @@ impl DreamFlyPolicy {
         }
     }
 
+    fn reads_marks(&self) -> bool {
+        self.runs.is_some() || self.clauses.is_some()
+    }
+
     /// Token embeddings (b, L, d), with the marks' embeddings the model has.
     fn embed(&self, ids: &Tensor, marks: Option<&Marks>) -> Result<Tensor> {
         let mut x = self.tokens.forward(ids)?;
-        let reads_marks = self.runs.is_some() || self.clauses.is_some();
         let m = match marks {
-            Some(m) if reads_marks => m,
-            None if !reads_marks => return Ok(x),
+            Some(m) if self.reads_marks() => m,
+            None if !self.reads_marks() => return Ok(x),
             _ => candle_core::bail!("marks given to a model without them, or missing for one with them"),
         };
         if let Some((place, leg)) = &self.runs {
@@ -629,7 +632,7 @@ impl DreamFlyPolicy {
     pub fn forward_slots(&self, cache: &PrefixCache, slot_ids: &Tensor) -> Result<Tensor> {
         let (b, k) = slot_ids.dims2()?;
         // The slots are no executed actions and no words: their marks are 0.
-        let none = if self.runs.is_some() || self.clauses.is_some() {
+        let none = if self.reads_marks() {
             let zero = Tensor::zeros((b, k), DType::U32, slot_ids.device())?;
             Some(Marks { place: zero.clone(), leg: zero.clone(), clause: zero })
         } else {
@@ -651,7 +654,7 @@ impl DreamFlyPolicy {
 
 impl DreamFlyPolicy {
     /// The text-only reader's pass (`dreamfly train reader`): token rows without a frame,
-    /// ids, run marks and position ids (b, L), key mask (b, L), structure (b, 1, L, L), and the
+    /// ids, marks and position ids (b, L), key mask (b, L), structure (b, 1, L, L), and the
     /// flat indices b·L + i of the positions to read (n) → full-vocabulary logits (n, |V|).
     pub fn forward_routes(
         &self,
