@@ -67,7 +67,7 @@ impl Route {
     }
 }
 
-/// A batch of routes as tensors: ids, run marks and position ids (b, L), key mask (b, L),
+/// A batch of routes as tensors: ids, marks and position ids (b, L), key mask (b, L),
 /// structure (b, 1, L, L), the flat read indices (n) and their targets χ(a_t) (n).
 struct RouteBatch {
     ids: Tensor,
