@@ -152,8 +152,9 @@ fn cached(
     if let Some(mut c) = StepCache::load(&stem, &key)? {
         eprintln!("step cache {} ({} steps)", stem.display(), c.len());
         if c.lacks_clauses() {
-            // Built before the words' clauses were kept: they come from the source's text.
+            // Built before the words' clauses were kept: they come from the source's text, once.
             c.fill_clauses(&load()?.0)?;
+            c.save_index(&stem)?;
         }
         return Ok(c);
     }

@@ -318,9 +318,17 @@ impl StepCache {
         }
         let st = stem.with_extension("safetensors");
         candle_core::safetensors::save(&tensors, &st).map_err(|e| file_err(&st, e))?;
+        self.save_index(stem)
+    }
+
+    /// `<stem>.json` alone (the rows unchanged), written whole or not at all: a reader that
+    /// loads it meanwhile sees the old index or the new one.
+    pub fn save_index(&self, stem: &Path) -> Result<(), CacheError> {
         let js = stem.with_extension("json");
+        let part = stem.with_extension("json.part");
         let text = serde_json::to_string(&self.index).map_err(|e| file_err(&js, e))?;
-        std::fs::write(&js, text).map_err(|e| file_err(&js, e))
+        std::fs::write(&part, text).map_err(|e| file_err(&part, e))?;
+        std::fs::rename(&part, &js).map_err(|e| file_err(&js, e))
     }
 
     /// Loads a saved cache; `None` when absent or built from different inputs (`key`).
@@ -440,5 +448,34 @@ mod tests {
         bad.save(&stem).unwrap();
         assert!(StepCache::load(&stem, "c").is_err());
         assert_eq!(check_labels(&[vec![Stop]], 2), Err("1 label sequences for 2 steps".into()));
+    }
+
+    #[test]
+    fn clauses_filled_into_an_old_cache_are_kept_by_saving_its_index() {
+        let dir = tempfile::tempdir().unwrap();
+        let stem = dir.path().join("c");
+        let mut old = cache("c", vec![Forward9, Stop], vec![], 1.0);
+        old.index.episodes[0].clauses.clear();
+        old.save(&stem).unwrap();
+        let mut back = StepCache::load(&stem, "c").unwrap().expect("same key");
+        assert!(back.lacks_clauses());
+        let source = Episode {
+            env: "env".into(),
+            image_path: "c".into(),
+            instruction: "Up.".into(), // one word, as the cached words
+            altitude: None,
+            distance: None,
+            actions: vec![Forward9, Stop],
+            poses: vec![],
+            frames: vec![],
+        };
+        let wrong = Episode { image_path: "other".into(), ..source.clone() };
+        assert!(back.fill_clauses(std::slice::from_ref(&wrong)).is_err());
+        back.fill_clauses(std::slice::from_ref(&source)).unwrap();
+        back.save_index(&stem).unwrap();
+        let again = StepCache::load(&stem, "c").unwrap().expect("same key");
+        assert!(!again.lacks_clauses());
+        assert_eq!(again.episodes()[0].clauses, vec![1]);
+        assert!(!stem.with_extension("json.part").exists(), "the partial index was renamed into place");
     }
 }
