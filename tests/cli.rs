@@ -168,6 +168,12 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     for f in ["policy.safetensors", "policy.json", "policy_loss.png"] {
         assert!(dir.path().join("p").join(f).exists(), "{f}");
     }
+    // The same seed trains the same bits: fresh weights and batches both come from it.
+    let again = ["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p-again", "--history", "4"];
+    let o = dreamfly(&again, dir.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let weights = |run: &str| std::fs::read(dir.path().join(run).join("policy.safetensors")).unwrap();
+    assert!(weights("p") == weights("p-again"), "two runs of one seed trained different weights");
     // Resuming a finished run trains nothing more and keeps the step.
     let o = dreamfly(
         &["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p", "--history", "4", "--resume"],

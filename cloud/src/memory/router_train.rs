@@ -11,9 +11,10 @@
 
 use super::dual_encoder::{Config, DualEncoder};
 use super::router::{DualEncoderRouter, ROUTER_FORMAT, RouterMeta, image_tensor, window_tensors};
+use crate::init::SeededVarMap;
 use crate::text::{self, Vocab};
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use dreamfly_sim::city::{City, Landmark, LandmarkKind, Style};
 use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::instructions::{describe_landmark, type_words};
@@ -207,7 +208,7 @@ pub fn train(
         return Err("no training frame shows a landmark".into());
     }
     let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+    let vb = SeededVarMap::builder(&varmap, cfg.seed, DType::F32, &device);
     let model = DualEncoder::new(vb, &model_cfg)?;
     let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 1e-4, ..Default::default() })?;
     let cells = model_cfg.cells();

@@ -9,8 +9,9 @@ use super::loss::{l_act, slot_weights};
 use super::model::{Config, DreamFlyPolicy};
 use super::reader::{Route, check_routes, route_loss};
 use super::sampler::SamplerConfig;
+use crate::init::SeededVarMap;
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use dreamfly_proto::Action;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -215,7 +216,7 @@ pub(super) fn prepare(
 ) -> Result<(VarMap, DreamFlyPolicy, PolicyMeta), TrainError> {
     let dev = Device::Cpu;
     let mut varmap = VarMap::new();
-    let model = DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), model_cfg)?;
+    let model = DreamFlyPolicy::new(SeededVarMap::builder(&varmap, tc.seed, DType::F32, &dev), model_cfg)?;
     let weights = out.join("policy.safetensors");
     let mut meta = PolicyMeta {
         format: POLICY_FORMAT,
@@ -438,7 +439,7 @@ pub fn train_litestop(
     let width = model.cfg.k * Action::COUNT;
     let cfg = LiteStopConfig { input: width, hidden: tc.hidden };
     let varmap = VarMap::new();
-    let head = LiteStop::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &cfg)?;
+    let head = LiteStop::new(SeededVarMap::builder(&varmap, tc.seed, DType::F32, &dev), &cfg)?;
     let mut opt = AdamW::new(varmap.all_vars(), ParamsAdamW { lr: tc.lr, weight_decay: 1e-4, ..Default::default() })?;
     let t0 = Instant::now();
     for step in 0..tc.steps {

@@ -2,12 +2,13 @@
 //! expert's earlier actions standing for the executed ones; checkpoints as safetensors + JSON.
 
 use super::model::{Seq2Seq, Seq2SeqConfig, Seq2SeqInputs};
+use crate::init::SeededVarMap;
 use crate::policy::checkpoint::{CheckpointError, POLICY_FORMAT, write_json};
 use crate::policy::data::StepCache;
 use crate::policy::train::{Progress, TrainError};
 use crate::text::PAD;
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -89,7 +90,7 @@ pub fn train_seq2seq(
     }
     let dev = Device::Cpu;
     let varmap = VarMap::new();
-    let model = Seq2Seq::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), cfg)?;
+    let model = Seq2Seq::new(SeededVarMap::builder(&varmap, tc.seed, DType::F32, &dev), cfg)?;
     let mut opt =
         AdamW::new(varmap.all_vars(), ParamsAdamW { lr: tc.lr, weight_decay: tc.weight_decay, ..Default::default() })?;
     std::fs::create_dir_all(out).map_err(|e| TrainError::Invalid(format!("{}: {e}", out.display())))?;
