@@ -57,9 +57,10 @@ impl SeededVarMap {
 
 impl SimpleBackend for SeededVarMap {
     fn get(&self, shape: Shape, name: &str, init: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
+        // One lock across lookup, draw and insert: a name is drawn once even if two builders race.
         let data = self.map.data();
-        let known = data.lock().map_err(|_| candle_core::Error::Msg("VarMap poisoned".into()))?.get(name).cloned();
-        if let Some(var) = known {
+        let mut vars = data.lock().map_err(|_| candle_core::Error::Msg("VarMap poisoned".into()))?;
+        if let Some(var) = vars.get(name) {
             let t = var.as_tensor();
             if t.shape() != &shape {
                 candle_core::bail!("shape mismatch on {name}: {shape:?} <> {:?}", t.shape());
@@ -68,7 +69,7 @@ impl SimpleBackend for SeededVarMap {
         }
         let var = Var::from_tensor(&self.draw(&shape, init, dtype, dev)?)?;
         let t = var.as_tensor().clone();
-        data.lock().map_err(|_| candle_core::Error::Msg("VarMap poisoned".into()))?.insert(name.to_string(), var);
+        vars.insert(name.to_string(), var);
         Ok(t)
     }
 
