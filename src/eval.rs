@@ -464,6 +464,9 @@ pub struct LiteStopArgs {
     thresholds: Vec<f32>,
     #[arg(long, default_value_t = 16)]
     parallel: usize,
+    /// Seed of the head's init and of the steps it draws (default: the preset's, 11).
+    #[arg(long)]
+    seed: Option<u64>,
     /// What LiteStop also learns from; corrected sets hold the states where the policy, not
     /// the expert, would stop.
     #[command(flatten)]
@@ -485,10 +488,13 @@ pub fn litestop(a: LiteStopArgs) -> Result<()> {
     let router = Arc::new(policy_data::router(&a.router)?);
     let vocab = router.vocab().clone();
     let (policy, meta) = load_policy(&a.model, vocab.fingerprint()).map_err(|e| anyhow!("{e}"))?;
-    let tc = match a.preset {
+    let mut tc = match a.preset {
         crate::train::Preset::Default => LiteStopTrainConfig::default_preset(),
         crate::train::Preset::Tiny => LiteStopTrainConfig::tiny_preset(),
     };
+    if let Some(seed) = a.seed {
+        tc.seed = seed;
+    }
     let cache = policy_data::training_cache(&a.data, &a.router, &meta.model, &a.sets)?;
     let bar = crate::progress::bar(tc.steps as u64, "litestop");
     let (varmap, _head, mut ls_meta) = train_litestop(&policy, &cache, &tc, &mut |p| {

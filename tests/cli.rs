@@ -214,10 +214,16 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     let o = dreamfly(&[&fine_tune[..], &["--out", "p3"]].concat(), dir.path());
     assert!(!o.status.success() && text(&o).contains("another model config"), "{}", text(&o));
     let o = dreamfly(
-        &["train", "litestop", "--preset", "tiny", "--router", &router, "--model", "p2", "--dagger", "dg.json"],
+        &[
+            "train", "litestop", "--preset", "tiny", "--router", &router, "--model", "p2", "--dagger", "dg.json",
+            "--seed", "5",
+        ],
         dir.path(),
     );
     assert!(o.status.success() && text(&o).contains("chose η"), "{}", text(&o));
+    let head: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("p2/litestop.json")).unwrap()).unwrap();
+    assert_eq!(head["seed"].as_u64(), Some(5), "the head records the seed it was trained with: {head}");
     let o = dreamfly(&["dagger", "--router", &router, "--policy", "p", "--split", "test_seen"], dir.path());
     assert!(!o.status.success() && text(&o).contains("split test_seen: training data never"), "{}", text(&o));
     // Further expert splits are learned from beside train; a split that chooses is refused.

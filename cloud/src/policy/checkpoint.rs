@@ -56,6 +56,9 @@ pub struct LiteStopMeta {
     pub threshold: f32,
     pub step: usize,
     pub lambda_pos: f64,
+    /// The seed of the head's init and its draws; heads written before it was recorded lack it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
     pub calibration: serde_json::Value,
 }
 

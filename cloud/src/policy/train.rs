@@ -459,6 +459,7 @@ pub fn train_litestop(
         threshold: 0.5,
         step: tc.steps,
         lambda_pos: tc.lambda_pos,
+        seed: Some(tc.seed),
         calibration: serde_json::Value::Null,
     };
     Ok((varmap, head, meta))
