@@ -37,6 +37,9 @@ pub struct StepArgs {
     /// Override the preset's optimisation steps.
     #[arg(long)]
     steps: Option<usize>,
+    /// Override the preset's seed: the fresh weights' init and the order of the batches.
+    #[arg(long)]
+    seed: Option<u64>,
     /// Dataset folder (from `dreamfly datagen`).
     #[arg(long, default_value = "data")]
     data: PathBuf,
@@ -144,9 +147,12 @@ fn reader_layout(model: &mut Config, history: usize) {
 }
 
 /// The command line's --steps and --lr over a preset, the rate checked.
-fn overrides(tc: &mut PolicyTrainConfig, steps: Option<usize>, lr: Option<f64>) -> Result<()> {
-    if let Some(s) = steps {
+fn overrides(tc: &mut PolicyTrainConfig, on: &StepArgs, lr: Option<f64>) -> Result<()> {
+    if let Some(s) = on.steps {
         tc.steps = s;
+    }
+    if let Some(seed) = on.seed {
+        tc.seed = seed;
     }
     if let Some(lr) = lr {
         if !(lr > 0.0 && lr.is_finite()) {
@@ -228,6 +234,9 @@ fn seq2seq(a: Seq2SeqArgs) -> Result<()> {
     if let Some(s) = a.on.steps {
         tc.steps = s;
     }
+    if let Some(seed) = a.on.seed {
+        tc.seed = seed;
+    }
     // The same decision steps as the policy's (frames, router cells, memory rows cached once).
     let sizes = match a.on.preset {
         Preset::Default => Config::default_for_vocab(words),
@@ -266,7 +275,7 @@ fn policy(a: PolicyArgs) -> Result<()> {
     if a.reader_layout {
         reader_layout(&mut model, a.history);
     }
-    overrides(&mut tc, a.on.steps, a.lr)?;
+    overrides(&mut tc, &a.on, a.lr)?;
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
     tc.rehearse = a.rehearse;
     let cache = crate::policy_data::training_cache(&a.on.data, &a.on.router, &model, &a.sets)?;
@@ -316,7 +325,7 @@ fn reader(a: ReaderArgs) -> Result<()> {
     };
     a.drawn.apply(&mut model);
     reader_layout(&mut model, a.history);
-    overrides(&mut tc, a.on.steps, a.lr)?;
+    overrides(&mut tc, &a.on, a.lr)?;
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
     let files = route_files(&a.on.data, &a.splits, &a.routes)?;
     let routes = load_routes(&files, vocab, &model)?;

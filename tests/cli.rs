@@ -174,6 +174,11 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     assert!(o.status.success(), "{}", text(&o));
     let weights = |run: &str| std::fs::read(dir.path().join(run).join("policy.safetensors")).unwrap();
     assert!(weights("p") == weights("p-again"), "two runs of one seed trained different weights");
+    let o = dreamfly(&[&again[..7], &["p-seed3", "--history", "4", "--seed", "3"]].concat(), dir.path());
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(weights("p") != weights("p-seed3"), "--seed 3 trained the same weights as the preset's seed");
+    let o = dreamfly(&[&again[..7], &["p-seed3", "--history", "4", "--resume"]].concat(), dir.path());
+    assert!(!o.status.success() && text(&o).contains("trained with seed 3"), "{}", text(&o));
     // Resuming a finished run trains nothing more and keeps the step.
     let o = dreamfly(
         &["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p", "--history", "4", "--resume"],

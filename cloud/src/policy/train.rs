@@ -238,6 +238,15 @@ pub(super) fn prepare(
                     "cannot resume: the checkpoint has another model config or data".into(),
                 ));
             }
+            // The batches depend on (seed, step): another seed would not continue the same run.
+            let old_seed = old.train.get("seed").and_then(serde_json::Value::as_u64);
+            if let Some(seed) = old_seed.filter(|&s| s != tc.seed) {
+                let now = tc.seed;
+                return Err(TrainError::Invalid(format!(
+                    "cannot resume: the checkpoint was trained with seed {seed}, this run has seed {now}; \
+                     pass --seed {seed}"
+                )));
+            }
             varmap.load(&weights)?;
             meta.step = old.step;
             meta.losses = old.losses;
