@@ -47,6 +47,18 @@ pub struct StepArgs {
     router: PathBuf,
 }
 
+impl StepArgs {
+    /// The command line's --steps and --seed over a preset's.
+    fn apply(&self, steps: &mut usize, seed: &mut u64) {
+        if let Some(s) = self.steps {
+            *steps = s;
+        }
+        if let Some(s) = self.seed {
+            *seed = s;
+        }
+    }
+}
+
 #[derive(Args)]
 pub struct Seq2SeqArgs {
     #[command(flatten)]
@@ -146,14 +158,9 @@ fn reader_layout(model: &mut Config, history: usize) {
     model.words_from_bos = false;
 }
 
-/// The command line's --steps and --lr over a preset, the rate checked.
+/// The command line's --steps, --seed and --lr over a preset, the rate checked.
 fn overrides(tc: &mut PolicyTrainConfig, on: &StepArgs, lr: Option<f64>) -> Result<()> {
-    if let Some(s) = on.steps {
-        tc.steps = s;
-    }
-    if let Some(seed) = on.seed {
-        tc.seed = seed;
-    }
+    on.apply(&mut tc.steps, &mut tc.seed);
     if let Some(lr) = lr {
         if !(lr > 0.0 && lr.is_finite()) {
             return Err(anyhow!("--lr {lr}: expected a positive number"));
@@ -231,12 +238,7 @@ fn seq2seq(a: Seq2SeqArgs) -> Result<()> {
         Preset::Default => (Seq2SeqConfig::default_for_vocab(words), Seq2SeqTrainConfig::default_preset()),
         Preset::Tiny => (Seq2SeqConfig::tiny(words), Seq2SeqTrainConfig::tiny_preset()),
     };
-    if let Some(s) = a.on.steps {
-        tc.steps = s;
-    }
-    if let Some(seed) = a.on.seed {
-        tc.seed = seed;
-    }
+    a.on.apply(&mut tc.steps, &mut tc.seed);
     // The same decision steps as the policy's (frames, router cells, memory rows cached once).
     let sizes = match a.on.preset {
         Preset::Default => Config::default_for_vocab(words),
