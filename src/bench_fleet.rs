@@ -13,7 +13,6 @@
 //! its planning workers, as separate machines would. They still have to keep up: a starved
 //! edge asks less often, which the per-UAV rate shows.
 
-use crate::policy_data;
 use crate::stats::quantile;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
@@ -48,9 +47,6 @@ pub struct BenchFleetArgs {
     router: PathBuf,
     #[arg(long, default_value_t = 7470)]
     port: u16,
-    /// Sample with prefix-cached attention.
-    #[arg(long)]
-    cached_context: bool,
     /// Only this batching mode (`on` or `off`); both when absent.
     #[arg(long)]
     batching: Option<String>,
@@ -89,10 +85,9 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
         );
     }
     crate::compute::set_kernel_threads(a.workers);
-    let router = Arc::new(policy_data::router(&a.router)?);
-    let mut planner = DreamFlyPlanner::load(&a.model, router.vocab().clone())
-        .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?;
-    planner.sampler.cached_context |= a.cached_context;
+    let router = Arc::new(crate::models::router(&a.router)?);
+    let planner = DreamFlyPlanner::load(&a.model, router.vocab().clone())
+        .map_err(|e| anyhow!("{e} (train it with `dreamfly lab train --recipe config/recipes/shipped.toml`)"))?;
     let planner = Arc::new(planner);
     let modes: Vec<bool> = match a.batching.as_deref() {
         None => vec![false, true],
@@ -125,7 +120,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
         for &batching in &modes {
             let service = Arc::new(PlanService {
                 router: router.clone(),
-                memory: policy_data::memory_config()?,
+                memory: crate::models::memory_config()?,
                 policy: planner.clone(),
                 dim,
                 max_steps: 100,

@@ -6,7 +6,6 @@
 //! network forwards actually run, the ratio to one full forward, and throughput when 16
 //! UAVs share each call.
 
-use crate::policy_data;
 use crate::stats::quantile;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
@@ -36,9 +35,6 @@ pub struct BenchPolicyArgs {
     /// Run all S forwards instead of reusing unchanged logits.
     #[arg(long)]
     every_step: bool,
-    /// Prefix-cached attention: the context's keys/values once, then only the slots per step.
-    #[arg(long)]
-    cached_context: bool,
 }
 
 /// Each step of the episodes as the request a UAV would send (snapshots filled in later).
@@ -71,23 +67,20 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     if a.decisions < 20 {
         bail!("--decisions must be at least 20");
     }
-    let router = Arc::new(policy_data::router(&a.router)?);
+    let router = Arc::new(crate::models::router(&a.router)?);
     let mut planner = DreamFlyPlanner::load(&a.model, router.vocab().clone()).map_err(|e| anyhow!("{e}"))?;
-    planner.sampler = SamplerConfig {
-        reuse_unchanged: !a.every_step,
-        cached_context: a.cached_context || planner.sampler.cached_context,
-        ..planner.sampler
-    };
+    planner.sampler = SamplerConfig { reuse_unchanged: !a.every_step, ..planner.sampler };
     if planner.litestop.is_none() {
         eprintln!("note: {} has no LiteStop head; timing the policy alone", a.model.display());
     }
     let planner = Arc::new(planner);
-    let (episodes, frames) = policy_data::split(&a.data, "test_unseen")?;
+    let (episodes, frames) = dreamfly_sim::dataset::open_split(&a.data, "test_unseen")
+        .map_err(|e| anyhow!("{e} (generate data with `dreamfly datagen`)"))?;
     let reqs = requests(&episodes, &frames, a.decisions)?;
     let dim = router.model().cfg.dim;
     let service = PlanService {
         router: router.clone(),
-        memory: policy_data::memory_config()?,
+        memory: crate::models::memory_config()?,
         policy: planner.clone(),
         dim,
         max_steps: 100,
@@ -110,7 +103,7 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     let img = reqs[0].image.decode()?;
     let instr = router.encode_instruction(&reqs[0].instruction).map_err(|e| anyhow!("{e}"))?;
     let routed = router.route(&img.pixels, img.width, img.height, &instr).map_err(|e| anyhow!("{e}"))?;
-    let mem = CausalMemory::new(policy_data::memory_config()?, dim);
+    let mem = CausalMemory::new(crate::models::memory_config()?, dim);
     let obs = Observation { routed: &routed, rgb: &img.pixels, width: img.width, height: img.height };
     let rows = mem.decide(&obs, |v| OwnedRows::build(cfg, &img.pixels, img.width, img.height, &routed, &v.tensor())).0;
     let rows = rows.map_err(|e| anyhow!(e))?;
@@ -121,18 +114,17 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     for _ in 0..50 {
         let t = Instant::now();
         let ctx = planner.model.encode_context(&inputs(cfg, &[rows.as_rows()], &dev)?)?;
-        planner.model.forward(&ctx, &tokens(cfg, &[&words], &[0], &[vec![None; cfg.k]], &dev)?)?;
+        planner.model.forward(&ctx, &tokens(cfg, &[&words], &[vec![None; cfg.k]], &dev)?)?;
         fwd.push(t.elapsed().as_secs_f64() * 1e3);
     }
     fwd.sort_by(f64::total_cmp);
     times.sort_by(f64::total_cmp);
-    let cached = planner.sampler.cached_context || !cfg.context_attends_slots;
-    if cached {
+    {
         let (mut context_ms, mut slot_ms) = (Vec::new(), Vec::new());
         for _ in 0..50 {
             let t = Instant::now();
             let ctx = planner.model.encode_context(&inputs(cfg, &[rows.as_rows()], &dev)?)?;
-            let cache = planner.model.encode_prefix(&ctx, &context_tokens(cfg, &[&words], &[0], &dev)?)?;
+            let cache = planner.model.encode_prefix(&ctx, &context_tokens(cfg, &[&words], &dev)?)?;
             context_ms.push(t.elapsed().as_secs_f64() * 1e3);
             let t = Instant::now();
             planner.model.forward_slots(&cache, &slot_ids(cfg, &[vec![None; cfg.k]], &dev)?)?;

@@ -25,9 +25,6 @@ struct CloudConfig {
     /// "dreamfly" (the checkpoint in `checkpoint`) or "random".
     policy: String,
     checkpoint: PathBuf,
-    /// Sample with prefix-cached attention (see `dreamfly_cloud::policy::model`).
-    #[serde(default)]
-    cached_context: bool,
     /// Chunk length of the random baseline (the DreamFly checkpoint has its own K).
     chunk: usize,
     max_steps: u32,
@@ -61,14 +58,14 @@ pub fn run(a: CloudArgs) -> Result<()> {
     }
     crate::compute::set_kernel_threads(cfg.batch.workers);
     let router =
-        DualEncoderRouter::load(&cfg.router).map_err(|e| anyhow!("{e} (train it with `dreamfly train router`)"))?;
+        DualEncoderRouter::load(&cfg.router).map_err(|e| anyhow!("{e} (train it with `dreamfly lab train router`)"))?;
     let dim = router.model().cfg.dim;
     let policy: Arc<dyn DecisionPolicy> = match cfg.policy.as_str() {
         "random" => Arc::new(SamplingBaseline::random(cfg.chunk, 0)),
         "dreamfly" => {
-            let mut p = DreamFlyPlanner::load(&cfg.checkpoint, router.vocab().clone())
-                .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?;
-            p.sampler.cached_context |= cfg.cached_context;
+            let p = DreamFlyPlanner::load(&cfg.checkpoint, router.vocab().clone()).map_err(|e| {
+                anyhow!("{e} (train it with `dreamfly lab train --recipe config/recipes/shipped.toml`)")
+            })?;
             Arc::new(p)
         }
         other => bail!("policy {other:?}: expected \"dreamfly\" or \"random\""),

@@ -7,8 +7,6 @@ use std::path::Path;
 
 /// The default datagen config, as shipped in `config/datagen.toml`.
 pub const DATAGEN_DEFAULT: &str = include_str!("../config/datagen.toml");
-/// The default memory thresholds, as shipped in `config/memory.toml`.
-pub const MEMORY_DEFAULT: &str = include_str!("../config/memory.toml");
 
 /// Parses TOML text; `origin` names where it came from in errors.
 pub fn parse<T: DeserializeOwned>(text: &str, origin: &str) -> Result<T> {
@@ -59,7 +57,8 @@ mod tests {
 
     #[test]
     fn memory_default_matches_the_code_defaults() {
-        let c: dreamfly_cloud::memory::MemoryConfig = parse(MEMORY_DEFAULT, "memory.toml").unwrap();
+        let c: dreamfly_cloud::memory::MemoryConfig =
+            parse(dreamfly_cloud::memory::causal::MEMORY_TOML, "memory.toml").unwrap();
         assert_eq!(c, dreamfly_cloud::memory::MemoryConfig::default());
     }
 

@@ -2,7 +2,6 @@
 //! replays its expert actions through the dynamics.
 
 use crate::config;
-use crate::progress;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use dreamfly_proto::Action;
@@ -10,6 +9,7 @@ use dreamfly_sim::city::City;
 use dreamfly_sim::dataset::{self, Envs};
 use dreamfly_sim::dynamics::Limits;
 use dreamfly_sim::metrics::Summary;
+use dreamfly_sim::progress;
 use dreamfly_sim::route;
 use dreamfly_sim::splits::{self, DatagenConfig, SplitData};
 use std::collections::BTreeMap;

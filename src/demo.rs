@@ -8,7 +8,6 @@
 //! flown path on a map and prints the metrics table; with `--keep-open` the UAVs then take new
 //! missions from the console until Ctrl-C. Ctrl-C stops everything and closes the sessions.
 
-use crate::policy_data;
 use anyhow::{Context, Result, anyhow};
 use clap::Args;
 use dreamfly_cloud::policy::DreamFlyPlanner;
@@ -58,9 +57,9 @@ pub struct DemoArgs {
 const FLEET: &str = "demo";
 
 pub fn run(a: DemoArgs) -> Result<()> {
-    let router = Arc::new(policy_data::router(&a.router)?);
+    let router = Arc::new(crate::models::router(&a.router)?);
     let planner = DreamFlyPlanner::load(&a.model, router.vocab().clone())
-        .map_err(|e| anyhow!("{e} (train it with `dreamfly train policy`)"))?;
+        .map_err(|e| anyhow!("{e} (train it with `dreamfly lab train --recipe config/recipes/shipped.toml`)"))?;
     println!(
         "cloud: {} with K = {}, LiteStop {}",
         planner.model_id(),
@@ -73,7 +72,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let dim = router.model().cfg.dim;
     let service = Arc::new(PlanService {
         router,
-        memory: policy_data::memory_config()?,
+        memory: crate::models::memory_config()?,
         policy: Arc::new(planner),
         dim,
         max_steps: FlightConfig::default().max_steps,

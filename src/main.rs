@@ -1,8 +1,9 @@
 //! `dreamfly`: one binary for every DreamFly process and job.
 //!
-//! Each subcommand lives in its own module and is a thin shell over the crates: argument
-//! parsing and printing here, the work in `dreamfly-sim` (and, as they land, the edge, cloud
-//! and console crates).
+//! The product's commands come first (demo, cloud, edge, console, the simulator, datagen, the
+//! MAVLink tools, the benchmarks); each lives in its own module and is a thin shell over the
+//! crates: argument parsing and printing here, the work in them. Research (training,
+//! evaluation, DAgger) is one subcommand, `dreamfly lab`, implemented by `dreamfly-lab`.
 
 mod bench_fleet;
 mod bench_policy;
@@ -12,23 +13,16 @@ mod compute;
 mod config;
 mod console_cmd;
 mod console_load;
-mod dagger;
 mod datagen;
 mod demo;
 mod edge_cmd;
-mod eval;
-mod fit_cmd;
 mod loopback;
 mod mavlink_cmd;
-mod memory_cmd;
-mod plots;
-mod policy_data;
-mod progress;
+mod models;
 mod router_cmd;
 mod sim_cmd;
 mod sim_vehicle_cmd;
 mod stats;
-mod train;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -71,18 +65,9 @@ enum Command {
     Datagen(datagen::DatagenArgs),
     /// Validate a dataset split and replay its expert actions.
     Check(datagen::CheckArgs),
-    /// The causal memory with the shipped router: benchmark, evaluate, draw.
+    /// Research: train, evaluate, DAgger, fits and memory studies (the `dreamfly-lab` crate).
     #[command(subcommand)]
-    Memory(memory_cmd::MemoryCommand),
-    /// Closed-loop evaluation on benchmark splits: baselines, checkpoints, ablations.
-    Eval(eval::EvalArgs),
-    /// Corrected training data: the policy flies train episodes, the expert labels its states.
-    Dagger(dagger::DaggerArgs),
-    /// How well policies fit the expert on its own states (teacher-forced accuracy per split).
-    Fit(fit_cmd::FitArgs),
-    /// Train a model shipped in models/.
-    #[command(subcommand)]
-    Train(train::TrainCommand),
+    Lab(dreamfly_lab::cli::LabCommand),
 }
 
 fn main() {
@@ -112,11 +97,7 @@ fn main() {
         Command::MavlinkPreflight(a) => mavlink_cmd::run(a),
         Command::Datagen(a) => datagen::run(a),
         Command::Check(a) => datagen::check(a),
-        Command::Train(c) => train::run(c),
-        Command::Eval(a) => eval::eval(a),
-        Command::Dagger(a) => dagger::dagger(a),
-        Command::Fit(a) => fit_cmd::run(a),
-        Command::Memory(c) => memory_cmd::run(c),
+        Command::Lab(c) => dreamfly_lab::cli::run(c),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -13,25 +13,8 @@ fn text(o: &Output) -> String {
     format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
 }
 
-const TINY: &str = r#"
-[[split]]
-name = "train"
-routes_per_env = 4
-route_seed = 1
-envs = [{ style = "bigcity", seeds = [0] }]
-
-[[split]]
-name = "train_more"
-routes_per_env = 2
-route_seed = 6
-envs = [{ style = "bigcity", seeds = [0] }]
-
-[[split]]
-name = "calibration"
-routes_per_env = 3
-route_seed = 4
-envs = [{ style = "bigcity", seeds = [0] }, { style = "smallcity", seeds = [100] }]
-"#;
+/// A few routes in two cities: seconds to generate.
+const TINY: &str = include_str!("fixtures/datagen-tiny.toml");
 
 #[test]
 fn render_writes_a_frame_with_depth_and_instances() {
@@ -158,57 +141,56 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     let router = repo("models/router");
     let o = dreamfly(&["datagen", "--config", "tiny.toml", "--out", "data"], dir.path());
     assert!(o.status.success(), "{}", text(&o));
-    // With an action history, so training, LiteStop and the planner all read the memory's record.
-    let o = dreamfly(
-        &["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p", "--history", "4"],
-        dir.path(),
-    );
+    let o = dreamfly(&["lab", "train", "policy", "--preset", "tiny", "--router", &router, "--out", "p"], dir.path());
     let t = text(&o);
     assert!(o.status.success() && t.contains("policy trained to step 20"), "{t}");
     for f in ["policy.safetensors", "policy.json", "policy_loss.png"] {
         assert!(dir.path().join("p").join(f).exists(), "{f}");
     }
     // The same seed trains the same bits: fresh weights and batches both come from it.
-    let again = ["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p-again", "--history", "4"];
+    let again = ["lab", "train", "policy", "--preset", "tiny", "--router", &router, "--out", "p-again"];
     let o = dreamfly(&again, dir.path());
     assert!(o.status.success(), "{}", text(&o));
     let weights = |run: &str| std::fs::read(dir.path().join(run).join("policy.safetensors")).unwrap();
     assert!(weights("p") == weights("p-again"), "two runs of one seed trained different weights");
-    let o = dreamfly(&[&again[..7], &["p-seed3", "--history", "4", "--seed", "3"]].concat(), dir.path());
+    let o = dreamfly(&[&again[..8], &["p-seed3", "--seed", "3"]].concat(), dir.path());
     assert!(o.status.success(), "{}", text(&o));
     assert!(weights("p") != weights("p-seed3"), "--seed 3 trained the same weights as the preset's seed");
-    let o = dreamfly(&[&again[..7], &["p-seed3", "--history", "4", "--resume"]].concat(), dir.path());
+    let o = dreamfly(&[&again[..8], &["p-seed3", "--resume"]].concat(), dir.path());
     assert!(!o.status.success() && text(&o).contains("trained with seed 3"), "{}", text(&o));
     // Resuming a finished run trains nothing more and keeps the step.
     let o = dreamfly(
-        &["train", "policy", "--preset", "tiny", "--router", &router, "--out", "p", "--history", "4", "--resume"],
+        &["lab", "train", "policy", "--preset", "tiny", "--router", &router, "--out", "p", "--resume"],
         dir.path(),
     );
     assert!(o.status.success() && text(&o).contains("step 20"), "{}", text(&o));
     // The teacher-forced fit: a row per split with the episodes asked for, recall per action.
     let o = dreamfly(
-        &["fit", "--router", &router, "--policy", "p", "--splits", "train,calibration", "--episodes", "3"],
+        &["lab", "fit", "--router", &router, "--policy", "p", "--splits", "train,calibration", "--episodes", "3"],
         dir.path(),
     );
     let t = text(&o);
     assert!(o.status.success() && t.contains("| p | train | 3 |") && t.contains("| p | calibration | 3 |"), "{t}");
     assert!(t.contains("p / train, arg-max recall by expert action: ") && t.contains("stop "), "{t}");
-    let o = dreamfly(&["fit", "--router", &router, "--policy", "nowhere"], dir.path());
+    let o = dreamfly(&["lab", "fit", "--router", &router, "--policy", "nowhere"], dir.path());
     assert!(!o.status.success() && text(&o).contains("nowhere"), "{}", text(&o));
     let o = dreamfly(
-        &["train", "litestop", "--preset", "tiny", "--router", &router, "--model", "p", "--parallel", "4"],
+        &["lab", "train", "litestop", "--preset", "tiny", "--router", &router, "--model", "p", "--parallel", "4"],
         dir.path(),
     );
     let t = text(&o);
     assert!(o.status.success() && t.contains("η 0.50") && t.contains("η 0.80") && t.contains("chose η"), "{t}");
     // DAgger: the policy flies train episodes, the expert labels every state it reached, and a
     // fine-tune from its weights (and LiteStop) learns from them beside the expert data.
-    let o =
-        dreamfly(&["dagger", "--router", &router, "--policy", "p", "--episodes", "4", "--out", "dg.json"], dir.path());
+    let o = dreamfly(
+        &["lab", "dagger", "--router", &router, "--policy", "p", "--episodes", "4", "--out", "dg.json"],
+        dir.path(),
+    );
     let t = text(&o);
     assert!(o.status.success() && t.contains("corrected steps -> dg.json") && t.contains("labelled"), "{t}");
-    let fine_tune = ["train", "policy", "--preset", "tiny", "--router", &router, "--init", "p", "--dagger", "dg.json"];
-    let o = dreamfly(&[&fine_tune[..], &["--history", "4", "--out", "p2", "--lr", "3e-4"]].concat(), dir.path());
+    let fine_tune =
+        ["lab", "train", "policy", "--preset", "tiny", "--router", &router, "--init", "p", "--dagger", "dg.json"];
+    let o = dreamfly(&[&fine_tune[..], &["--out", "p2", "--lr", "3e-4"]].concat(), dir.path());
     let t = text(&o);
     assert!(o.status.success() && t.contains("corrected steps from dg.json") && t.contains("step 20"), "{t}");
     // The fine-tune records what it started from; its own step counts this run only.
@@ -216,12 +198,10 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("p2/policy.json")).unwrap()).unwrap();
     assert_eq!((meta["step"].as_u64(), meta["parent"]["dir"].as_str()), (Some(20), Some("p")), "{meta}");
     assert_eq!(meta["parent"]["step"].as_u64(), Some(20), "{meta}");
-    let o = dreamfly(&[&fine_tune[..], &["--out", "p3"]].concat(), dir.path());
-    assert!(!o.status.success() && text(&o).contains("another model config"), "{}", text(&o));
     let o = dreamfly(
         &[
-            "train", "litestop", "--preset", "tiny", "--router", &router, "--model", "p2", "--dagger", "dg.json",
-            "--seed", "5",
+            "lab", "train", "litestop", "--preset", "tiny", "--router", &router, "--model", "p2", "--dagger",
+            "dg.json", "--seed", "5",
         ],
         dir.path(),
     );
@@ -229,26 +209,21 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     let head: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("p2/litestop.json")).unwrap()).unwrap();
     assert_eq!(head["seed"].as_u64(), Some(5), "the head records the seed it was trained with: {head}");
-    let o = dreamfly(&["dagger", "--router", &router, "--policy", "p", "--split", "test_seen"], dir.path());
+    let o = dreamfly(&["lab", "dagger", "--router", &router, "--policy", "p", "--split", "test_seen"], dir.path());
     assert!(!o.status.success() && text(&o).contains("split test_seen: training data never"), "{}", text(&o));
     // Further expert splits are learned from beside train; a split that chooses is refused.
-    let o =
-        dreamfly(&[&fine_tune[..8], &["--split", "train_more", "--history", "4", "--out", "p5"]].concat(), dir.path());
+    let o = dreamfly(&[&fine_tune[..9], &["--split", "train_more", "--out", "p5"]].concat(), dir.path());
     let t = text(&o);
     assert!(o.status.success() && t.contains("expert steps from split train_more"), "{t}");
-    let o =
-        dreamfly(&[&fine_tune[..8], &["--split", "calibration", "--history", "4", "--out", "p6"]].concat(), dir.path());
+    let o = dreamfly(&[&fine_tune[..9], &["--split", "calibration", "--out", "p6"]].concat(), dir.path());
     assert!(!o.status.success() && text(&o).contains("split calibration: training data never"), "{}", text(&o));
-    let twice = ["--split", "train_more", "--split", "train_more", "--history", "4", "--out", "p7"];
-    let o = dreamfly(&[&fine_tune[..8], &twice[..]].concat(), dir.path());
+    let twice = ["--split", "train_more", "--split", "train_more", "--out", "p7"];
+    let o = dreamfly(&[&fine_tune[..9], &twice[..]].concat(), dir.path());
     assert!(!o.status.success() && text(&o).contains("--split train_more is given twice"), "{}", text(&o));
     std::fs::write(dir.path().join("bad.json"), "{\"policy\": 1}").unwrap();
-    let o = dreamfly(
-        &[&fine_tune[..6], &["--init", "p", "--history", "4", "--dagger", "bad.json", "--out", "p4"]].concat(),
-        dir.path(),
-    );
+    let o = dreamfly(&[&fine_tune[..7], &["--init", "p", "--dagger", "bad.json", "--out", "p4"]].concat(), dir.path());
     assert!(!o.status.success() && text(&o).contains("bad.json: not a corrected set"), "{}", text(&o));
-    let o = dreamfly(&["train", "seq2seq", "--preset", "tiny", "--router", &router, "--out", "s"], dir.path());
+    let o = dreamfly(&["lab", "train", "seq2seq", "--preset", "tiny", "--router", &router, "--out", "s"], dir.path());
     let t = text(&o);
     assert!(o.status.success() && t.contains("seq2seq trained to step 10"), "{t}");
     for f in ["seq2seq.safetensors", "seq2seq.json", "seq2seq_loss.png"] {
@@ -256,6 +231,7 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     }
     let o = dreamfly(
         &[
+            "lab",
             "eval",
             "--router",
             &router,
@@ -290,7 +266,7 @@ fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     assert!(dir.path().join("fig/sr_by_distance_calibration.png").exists());
     assert!(dir.path().join("fig/baselines_by_start_calibration.png").exists());
     // A bad method spec is a clear error.
-    let o = dreamfly(&["eval", "--router", &router, "--method", "x=p:fast"], dir.path());
+    let o = dreamfly(&["lab", "eval", "--router", &router, "--method", "x=p:fast"], dir.path());
     assert!(!o.status.success() && text(&o).contains("fast"), "{}", text(&o));
 }
 
@@ -301,8 +277,7 @@ fn the_reader_pretrains_on_whole_routes_and_a_policy_in_its_layout_starts_from_i
     let router = repo("models/router");
     let o = dreamfly(&["datagen", "--config", "tiny.toml", "--out", "data"], dir.path());
     assert!(o.status.success(), "{}", text(&o));
-    let reader =
-        ["train", "reader", "--preset", "tiny", "--router", &router, "--history", "8", "--held-out", "calibration"];
+    let reader = ["lab", "train", "reader", "--preset", "tiny", "--router", &router, "--held-out", "calibration"];
     let o = dreamfly(&[&reader[..], &["--split", "train_more", "--out", "r"]].concat(), dir.path());
     let t = text(&o);
     assert!(o.status.success() && t.contains("reader trained to step 20 on 6 routes"), "{t}");
@@ -316,9 +291,9 @@ fn the_reader_pretrains_on_whole_routes_and_a_policy_in_its_layout_starts_from_i
     assert!(!o.status.success() && text(&o).contains("data/train_more.json is given twice"), "{}", text(&o));
     let o = dreamfly(&[&reader[..], &["--split", "validation", "--out", "r3"]].concat(), dir.path());
     assert!(!o.status.success() && text(&o).contains("split validation: training data never"), "{}", text(&o));
-    // The policy in the reader's layout fine-tunes from it; the paper's layout cannot.
-    let policy = ["train", "policy", "--preset", "tiny", "--router", &router, "--init", "r", "--history", "8"];
-    let rehearse = ["--reader-layout", "--rehearse", "2", "--split", "train_more", "--out", "p"];
+    // The policy fine-tunes from it, rehearsing whole routes so that the reading is kept.
+    let policy = ["lab", "train", "policy", "--preset", "tiny", "--router", &router, "--init", "r"];
+    let rehearse = ["--rehearse", "2", "--split", "train_more", "--out", "p"];
     let o = dreamfly(&[&policy[..], &rehearse[..]].concat(), dir.path());
     let t = text(&o);
     assert!(o.status.success() && t.contains("policy trained to step 20"), "{t}");
@@ -326,15 +301,10 @@ fn the_reader_pretrains_on_whole_routes_and_a_policy_in_its_layout_starts_from_i
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("p/policy.json")).unwrap()).unwrap();
     assert_eq!(meta["train"]["rehearse"].as_u64(), Some(2), "{meta}");
-    let o = dreamfly(&[&policy[..], &["--out", "p2"]].concat(), dir.path());
-    assert!(!o.status.success() && text(&o).contains("another model config"), "{}", text(&o));
-    // Nor can a run whose linear layers would have been drawn otherwise.
-    let o = dreamfly(&[&policy[..], &rehearse[..], &["--linear-init", "torch"]].concat(), dir.path());
-    let t = text(&o);
-    assert!(!o.status.success() && t.contains("drawn with --linear-init candle, this run's with torch"), "{t}");
     // It flies: the planner lays out its executed actions after [ASSIST] as it was trained.
     let o = dreamfly(
         &[
+            "lab",
             "eval",
             "--router",
             &router,
@@ -354,29 +324,30 @@ fn the_reader_pretrains_on_whole_routes_and_a_policy_in_its_layout_starts_from_i
 #[test]
 fn router_trains_and_memory_commands_run() {
     let dir = tempfile::tempdir().unwrap();
-    let o = dreamfly(&["train", "router", "--preset", "tiny", "--out", "router"], dir.path());
+    let o = dreamfly(&["lab", "train", "router", "--preset", "tiny", "--out", "router"], dir.path());
     let t = text(&o);
     assert!(o.status.success() && t.contains("AUC"), "{t}");
     for f in ["router.safetensors", "router.json", "vocab.json"] {
         assert!(dir.path().join("router").join(f).exists(), "{f}");
     }
-    let o = dreamfly(&["memory", "bench", "--router", "router", "--routes-per-env", "1"], dir.path());
+    let o = dreamfly(&["lab", "memory", "bench", "--router", "router", "--routes-per-env", "1"], dir.path());
     let t = text(&o);
     assert!(o.status.success() && t.contains("median") && t.contains("p99"), "{t}");
-    let o = dreamfly(&["memory", "eval", "--router", "router", "--routes-per-env", "1"], dir.path());
+    let o = dreamfly(&["lab", "memory", "eval", "--router", "router", "--routes-per-env", "1"], dir.path());
     assert!(o.status.success() && text(&o).contains("valid slot"), "{}", text(&o));
     // A missing or corrupt checkpoint says which file and how to make one.
     std::fs::create_dir_all(dir.path().join("empty")).unwrap();
-    let o = dreamfly(&["memory", "bench", "--router", "empty"], dir.path());
+    let o = dreamfly(&["lab", "memory", "bench", "--router", "empty"], dir.path());
     let t = text(&o);
-    assert!(!o.status.success() && t.contains("router.json") && t.contains("dreamfly train router"), "{t}");
+    assert!(!o.status.success() && t.contains("router.json") && t.contains("dreamfly lab train router"), "{t}");
 }
 
 #[test]
 fn shipped_router_loads_and_the_memory_keeps_landmarks() {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/router");
     let dir = tempfile::tempdir().unwrap();
-    let o = dreamfly(&["memory", "eval", "--router", models.to_str().unwrap(), "--routes-per-env", "2"], dir.path());
+    let o =
+        dreamfly(&["lab", "memory", "eval", "--router", models.to_str().unwrap(), "--routes-per-env", "2"], dir.path());
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(t.contains("goal landmark in a valid slot"), "{t}");

@@ -1,15 +1,14 @@
-//! DreamFly cloud: the planner side of the system.
+//! DreamFly cloud: what serves plans, and nothing that trains.
 //!
-//! [`kernels`] holds the CPU kernels the networks share, [`init`] draws fresh weights from a
-//! seed, [`memory`] is the causally aligned memory, [`policy`] the diffusion policy with its
-//! sampler and LiteStop, [`seq2seq`] the recurrent baseline, [`serve`] answers plan requests,
-//! [`text`] is the shared tokenizer and [`rng`] the per-decision seeding.
+//! [`kernels`] holds the CPU kernels the networks share, [`memory`] is the causally aligned
+//! memory, [`policy`] the diffusion policy with its sampler, LiteStop and checkpoints,
+//! [`serve`] answers plan requests (plan service, batcher, metrics, Zenoh queryable), [`text`]
+//! is the shared tokenizer and [`rng`] the per-decision seeding. Training and evaluation live
+//! in the `dreamfly-lab` crate, which depends on this one and never the other way round.
 
-pub mod init;
 pub mod kernels;
 pub mod memory;
 pub mod policy;
 pub mod rng;
-pub mod seq2seq;
 pub mod serve;
 pub mod text;

@@ -9,23 +9,34 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+/// Name of the session cookie a login sets.
 pub const COOKIE: &str = "df_session";
 
+/// Who is asking: an operator the config names, proven by token or session.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Operator {
+    /// The configured name, stamped on every command this operator sends.
     pub name: String,
 }
 
+/// Why a request is not an operator's. `Missing` and `Rejected` are 401s; `Random` is the
+/// server's failure, a 500.
 #[derive(Debug, thiserror::Error)]
 pub enum AuthError {
+    /// Neither a bearer header nor the session cookie.
     #[error("no credentials")]
     Missing,
+    /// A token no operator has, a malformed `Authorization` header, or an unknown or expired
+    /// session. One variant for all, so a client learns nothing about which.
     #[error("unknown or expired credentials")]
     Rejected,
+    /// The OS random source failed while making a session id.
     #[error("cannot make a session id: {0}")]
     Random(#[from] getrandom::Error),
 }
 
+/// The configured operators and the open sessions. A std `Mutex` guards the sessions: it is
+/// held for a map lookup only, never across an await.
 pub struct Auth {
     operators: Vec<OperatorConfig>,
     ttl: Duration,
@@ -37,6 +48,7 @@ fn same(a: &[u8], b: &[u8]) -> bool {
 }
 
 impl Auth {
+    /// Sessions opened by [`Auth::login`] last `ttl`.
     pub fn new(operators: Vec<OperatorConfig>, ttl: Duration) -> Self {
         Auth { operators, ttl, sessions: Mutex::new(HashMap::new()) }
     }
@@ -65,10 +77,12 @@ impl Auth {
         Ok((op, id))
     }
 
+    /// Ends a session; an unknown id is not an error (logging out twice is fine).
     pub fn logout(&self, session: &str) {
         self.sessions.lock().unwrap_or_else(|p| p.into_inner()).remove(session);
     }
 
+    /// The operator of a live session; [`AuthError::Rejected`] if unknown or expired.
     pub fn by_session(&self, session: &str) -> Result<Operator, AuthError> {
         let s = self.sessions.lock().unwrap_or_else(|p| p.into_inner());
         match s.get(session) {

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 /// The shortest operator token accepted: guessing 24 random characters is not a practical attack.
 pub const MIN_TOKEN_LEN: usize = 24;
 
+/// One `[[operator]]` entry: who may log in, and with what.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OperatorConfig {
@@ -17,9 +18,12 @@ pub struct OperatorConfig {
     pub token: String,
 }
 
+/// The whole file. Unknown keys are refused, so a misspelt bound fails at start instead of
+/// silently keeping its default; [`ConsoleConfig::validate`] checks the rest.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ConsoleConfig {
+    /// The fleet watched (`dreamfly/<fleet>/**`) and commanded; a valid key chunk.
     pub fleet: String,
     /// HTTP address, e.g. "127.0.0.1:8080".
     #[serde(default = "default_http")]
@@ -36,11 +40,13 @@ pub struct ConsoleConfig {
     /// A UAV with no telemetry for this long shows as OFFLINE.
     #[serde(default = "default_offline_after_s")]
     pub offline_after_s: f64,
-    /// How long a login lasts.
+    /// How long a login lasts, in hours.
     #[serde(default = "default_session_hours")]
     pub session_hours: f64,
+    /// The `[[operator]]` entries; at least one, each token unique.
     #[serde(rename = "operator", default)]
     pub operators: Vec<OperatorConfig>,
+    /// The Zenoh session the console opens.
     #[serde(default)]
     pub zenoh: ZenohSettings,
 }
@@ -64,10 +70,13 @@ fn default_session_hours() -> f64 {
     12.0
 }
 
+/// A config the console refuses to start with, naming the key.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("console config: {field}: {reason}")]
 pub struct ConfigError {
+    /// The key as the file spells it, e.g. `operator[0].token`.
     pub field: String,
+    /// What is wrong with its value.
     pub reason: String,
 }
 

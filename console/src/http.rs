@@ -24,6 +24,8 @@ use tokio::sync::broadcast::error::RecvError;
 /// so this leaves no room for anything else that big).
 pub const MAX_COMMAND_BODY: usize = 16 * 1024;
 
+/// Every route of the console, sharing `app`; docs/console.md is the API. The UI's files are
+/// compiled in, so the binary needs nothing beside it.
 pub fn router(app: App) -> Router {
     Router::new()
         .route("/", get(|| async { Html(include_str!("../assets/index.html")) }))

@@ -13,41 +13,65 @@ use tokio::sync::broadcast;
 /// Messages that failed to decode, by topic.
 #[derive(Debug, Default)]
 pub struct Malformed {
+    /// On `.../telemetry`.
     pub telemetry: AtomicU64,
+    /// On `.../event`.
     pub event: AtomicU64,
+    /// On `.../camera`.
     pub camera: AtomicU64,
+    /// On `.../command` (another console's, or a forgery).
     pub command: AtomicU64,
-    /// Keys that are not `dreamfly/<fleet>/<uav>/<topic>`, and UAVs past the fleet limit.
+    /// Keys that are not `dreamfly/<fleet>/<uav>/<topic>`.
     pub other: AtomicU64,
 }
 
+/// The console's health counters, bumped from any task without a lock (relaxed atomics:
+/// each is an independent tally, read only for display).
 #[derive(Debug, Default)]
 pub struct Counters {
+    /// Zenoh messages skipped, by topic.
     pub malformed: Malformed,
+    /// Frames dropped from slow browsers' queues.
     pub ws_dropped: AtomicU64,
+    /// Browsers connected now (the one gauge here; decremented on disconnect).
     pub ws_clients: AtomicU64,
+    /// Operator commands published onto Zenoh.
     pub commands_sent: AtomicU64,
+    /// Requests and logins refused for want of valid credentials.
     pub unauthorized: AtomicU64,
+    /// Decision events ingested.
     pub events: AtomicU64,
 }
 
-/// `GET /api/stats`.
+/// `GET /api/stats`: a plain copy of [`Counters`], for JSON.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct Stats {
+    /// See [`Counters::malformed`].
     pub malformed: MalformedStats,
+    /// See [`Counters::ws_dropped`].
     pub ws_dropped: u64,
+    /// See [`Counters::ws_clients`].
     pub ws_clients: u64,
+    /// See [`Counters::commands_sent`].
     pub commands_sent: u64,
+    /// See [`Counters::unauthorized`].
     pub unauthorized: u64,
+    /// See [`Counters::events`].
     pub events: u64,
 }
 
+/// A plain copy of [`Malformed`], for JSON.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct MalformedStats {
+    /// See [`Malformed::telemetry`].
     pub telemetry: u64,
+    /// See [`Malformed::event`].
     pub event: u64,
+    /// See [`Malformed::camera`].
     pub camera: u64,
+    /// See [`Malformed::command`].
     pub command: u64,
+    /// See [`Malformed::other`].
     pub other: u64,
 }
 
@@ -55,11 +79,14 @@ fn get(c: &AtomicU64) -> u64 {
     c.load(Ordering::Relaxed)
 }
 
+/// Adds `by` to a counter.
 pub fn bump(c: &AtomicU64, by: u64) {
     c.fetch_add(by, Ordering::Relaxed);
 }
 
 impl Counters {
+    /// Reads every counter. Not one atomic instant: counters bumped meanwhile may disagree by
+    /// a few, which a display does not mind.
     pub fn snapshot(&self) -> Stats {
         let m = &self.malformed;
         Stats {
@@ -79,13 +106,18 @@ impl Counters {
     }
 }
 
+/// The one sender of browser frames, and the counters. Cloning is shallow: clones share the
+/// channel and the counters.
 #[derive(Clone)]
 pub struct Hub {
     tx: broadcast::Sender<Arc<str>>,
+    /// Shared with every clone, and read by `GET /api/stats`.
     pub counters: Arc<Counters>,
 }
 
 impl Hub {
+    /// A hub whose browsers may each fall `client_queue` frames behind (at least 1) before
+    /// they lose the oldest.
     pub fn new(client_queue: usize) -> Self {
         let (tx, _) = broadcast::channel(client_queue.max(1));
         Hub { tx, counters: Arc::new(Counters::default()) }
@@ -102,6 +134,7 @@ impl Hub {
         }
     }
 
+    /// A new browser's queue: it receives frames published from now on, as JSON text.
     pub fn subscribe(&self) -> broadcast::Receiver<Arc<str>> {
         self.tx.subscribe()
     }

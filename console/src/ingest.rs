@@ -9,8 +9,11 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::Session;
 
+/// The fleet state as every task holds it. A std `Mutex`, not tokio's: each hold is a short
+/// fold or read, never across an await.
 pub type Shared = Arc<Mutex<FleetState>>;
 
+/// Locks the state, recovering it if a panicking holder poisoned the lock.
 pub fn lock(s: &Shared) -> std::sync::MutexGuard<'_, FleetState> {
     // The state is plain data; a panic elsewhere cannot leave it half-written in a way that
     // matters more than going dark would.

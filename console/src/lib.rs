@@ -5,6 +5,8 @@
 //! bounded, drop-oldest queue each; [`http`] serves the embedded UI, the JSON API and the
 //! WebSocket; [`auth`] decides who is an operator. docs/console.md has the API.
 
+#![warn(missing_docs)]
+
 pub mod auth;
 pub mod config;
 pub mod http;
@@ -23,25 +25,35 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use zenoh::Session;
 
-/// What every route handler shares.
+/// What every route handler shares. Cloning is shallow: every field is a handle.
 #[derive(Clone)]
 pub struct App {
+    /// The fleet watched and commanded.
     pub fleet: String,
+    /// What the console knows of each UAV, written by ingestion, read by the routes.
     pub state: Shared,
+    /// Fan-out to browsers, and the counters.
     pub hub: Hub,
+    /// Operators and their sessions.
     pub auth: Arc<Auth>,
+    /// The Zenoh session commands are published on and ingestion subscribes with.
     pub session: Session,
 }
 
+/// Why the console did not start or stopped serving.
 #[derive(Debug, thiserror::Error)]
 pub enum ConsoleError {
+    /// The config failed [`ConsoleConfig::validate`].
     #[error(transparent)]
     Config(#[from] config::ConfigError),
+    /// The HTTP server failed (the listener's I/O).
     #[error("http server: {0}")]
     Http(#[from] std::io::Error),
 }
 
 impl App {
+    /// Validates `cfg` and builds the shared state on an open Zenoh `session`; nothing runs
+    /// until [`serve`].
     pub fn new(cfg: &ConsoleConfig, session: Session) -> Result<Self, ConsoleError> {
         cfg.validate()?;
         let bounds = Bounds {

@@ -16,53 +16,89 @@ pub const MAX_UAVS: usize = 4096;
 /// The fleet page's row for one UAV (and the head of its page).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct UavSummary {
+    /// The UAV's name.
     pub uav: String,
-    /// The edge's `FlightStatus`, or `OFFLINE`.
+    /// The edge's `FlightStatus` in its wire spelling, or `OFFLINE`; a string so that the
+    /// console's own `OFFLINE` needs no protocol status.
     pub status: String,
+    /// The latest telemetry's reason for that status.
     pub reason: Option<String>,
+    /// False once no message arrived for `offline_after_s`.
     pub online: bool,
+    /// The backend's mode name, from telemetry.
     pub mode: String,
+    /// From telemetry.
     pub instruction: Option<String>,
+    /// From telemetry; a change clears the old episode's history.
     pub episode: Option<String>,
+    /// From telemetry.
     pub step: u32,
+    /// From telemetry, world frame.
     pub pose: Pose,
+    /// The edge-measured round trip of the last plan, milliseconds.
     pub last_latency_ms: Option<f32>,
+    /// From the last decision event; `None` before the first of this episode.
     pub p_stop: Option<f32>,
+    /// From the last decision event.
     pub threshold: Option<f32>,
+    /// From the last decision event.
     pub termination: Option<Termination>,
+    /// The mission's goal, world frame, when the edge reports one.
     pub goal: Option<[f64; 3]>,
+    /// The latest command acknowledgement; kept until the next one arrives.
     pub ack: Option<CommandAck>,
     /// Wall clock of the last message, ms since the Unix epoch.
     pub last_seen_ms: u64,
+    /// Camera frames received, 0 = none yet; the browser appends it to the image URL so a
+    /// new frame is a new URL.
     pub camera_seq: u64,
 }
 
 /// One memory slot as the browser draws it; the crop is served separately.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SlotView {
+    /// [`dreamfly_proto::SlotSummary::index`].
     pub index: u8,
+    /// [`dreamfly_proto::SlotSummary::valid`].
     pub valid: bool,
+    /// [`dreamfly_proto::SlotSummary::has_prototype`].
     pub has_prototype: bool,
+    /// [`dreamfly_proto::SlotSummary::age`], decision steps.
     pub age: u32,
+    /// [`dreamfly_proto::SlotSummary::source_step`].
     pub source_step: u32,
+    /// [`dreamfly_proto::SlotSummary::bbox`], normalised `[x0, y0, x1, y1]`.
     pub bbox: [f32; 4],
+    /// [`dreamfly_proto::SlotSummary::utility`].
     pub utility: f32,
+    /// Whether `GET /api/uav/{uav}/slot/{index}.png` has an image.
     pub has_crop: bool,
 }
 
 /// One decision of the cloud, as the browser draws it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EventView {
+    /// The decision step.
     pub step: u32,
+    /// When the cloud replied, microseconds since the Unix epoch.
     pub time_us: u64,
+    /// The episode it belongs to.
     pub episode: String,
+    /// The planned actions by [`dreamfly_proto::Action::name`]; `chunk[0]` is executed.
     pub chunk: Vec<&'static str>,
+    /// The action executed, by name.
     pub action: &'static str,
+    /// LiteStop's stop probability.
     pub p_stop: f32,
+    /// The threshold η.
     pub threshold: f32,
+    /// Whether and why the episode ended here.
     pub termination: Termination,
+    /// Where the observation was taken, world frame.
     pub pose: Pose,
+    /// The memory the decision read.
     pub memory: Vec<SlotView>,
+    /// The cloud's time breakdown.
     pub timing: Timing,
     /// The edge's round trip minus the cloud's own time, once the edge has reported it.
     pub network_ms: Option<f32>,
@@ -72,19 +108,50 @@ pub struct EventView {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum Frame {
-    Hello { fleet: String, operator: String },
-    Uav { summary: UavSummary },
-    Event { uav: String, event: EventView },
-    Camera { uav: String, seq: u64 },
-    Lagged { dropped: u64 },
+    /// First on every connection.
+    Hello {
+        /// The fleet this console watches.
+        fleet: String,
+        /// The logged-in operator's name.
+        operator: String,
+    },
+    /// A UAV's summary changed.
+    Uav {
+        /// The whole new summary (small, so no diffs).
+        summary: UavSummary,
+    },
+    /// One decision of the cloud, or an earlier one now carrying its `network_ms`.
+    Event {
+        /// The UAV decided for.
+        uav: String,
+        /// The decision.
+        event: EventView,
+    },
+    /// A new camera frame is ready; the image itself is fetched over HTTP, so the queue
+    /// carries no image bytes.
+    Camera {
+        /// The UAV whose frame it is.
+        uav: String,
+        /// Its [`UavSummary::camera_seq`].
+        seq: u64,
+    },
+    /// This browser fell behind and lost frames; it should re-fetch what it shows.
+    Lagged {
+        /// How many frames were dropped.
+        dropped: u64,
+    },
 }
 
 /// The UAV page's whole state, for `GET /api/uav/{uav}`.
 #[derive(Debug, Clone, Serialize)]
 pub struct UavDetail {
+    /// As on the fleet page.
     pub summary: UavSummary,
+    /// The kept decisions of the current episode, oldest first.
     pub events: Vec<EventView>,
+    /// The kept positions, world frame metres, oldest first.
     pub path: Vec<[f64; 3]>,
+    /// The mission's goal, when the edge reports one.
     pub goal: Option<[f64; 3]>,
 }
 
@@ -99,13 +166,20 @@ struct UavState {
     last_seen: Instant,
 }
 
+/// How much [`FleetState`] keeps per UAV, from the config.
 #[derive(Debug, Clone, Copy)]
 pub struct Bounds {
+    /// Decision events kept.
     pub history: usize,
+    /// Positions kept for the map.
     pub path_points: usize,
+    /// Silence after which a UAV shows as OFFLINE.
     pub offline_after: Duration,
 }
 
+/// Every UAV the console has heard from, by name. Plain data with no I/O: each `apply_*`
+/// folds one message and returns the frames browsers must see. Once [`MAX_UAVS`] are known,
+/// messages about a new one are dropped (no frames, no counter).
 pub struct FleetState {
     bounds: Bounds,
     uavs: BTreeMap<String, UavState>,
@@ -207,6 +281,7 @@ fn event_view(e: &DecisionEvent) -> EventView {
 }
 
 impl FleetState {
+    /// An empty fleet.
     pub fn new(bounds: Bounds) -> Self {
         FleetState { bounds, uavs: BTreeMap::new() }
     }
@@ -222,6 +297,9 @@ impl FleetState {
         self.uavs.get_mut(uav)
     }
 
+    /// Folds telemetry into the UAV's summary and path. A new episode clears the old one's
+    /// decisions and path; the telemetry that reports the round trip of the last decision
+    /// also re-sends that decision with its `network_ms`.
     pub fn apply_telemetry(&mut self, t: Telemetry, now: Instant) -> Vec<Frame> {
         let max_path = self.bounds.path_points;
         let Some(u) = self.entry(&t.uav) else { return Vec::new() };
@@ -263,6 +341,7 @@ impl FleetState {
         frames
     }
 
+    /// Folds a decision: the summary's p_stop, the bounded history, the slots' crops.
     pub fn apply_event(&mut self, e: DecisionEvent, now: Instant) -> Vec<Frame> {
         let history = self.bounds.history;
         let Some(u) = self.entry(&e.uav) else { return Vec::new() };
@@ -280,6 +359,7 @@ impl FleetState {
         vec![u.summary.summary_frame(), Frame::Event { uav: e.uav, event: view }]
     }
 
+    /// Keeps the frame as the UAV's latest and announces it.
     pub fn apply_camera(&mut self, c: CameraFrame, now: Instant) -> Vec<Frame> {
         let Some(u) = self.entry(&c.uav) else { return Vec::new() };
         u.seen(now);
@@ -302,10 +382,12 @@ impl FleetState {
         frames
     }
 
+    /// Every UAV's summary, sorted by name.
     pub fn summaries(&self) -> Vec<UavSummary> {
         self.uavs.values().map(|u| u.summary.clone()).collect()
     }
 
+    /// The UAV page's state; `None` for a UAV never heard from.
     pub fn detail(&self, uav: &str) -> Option<UavDetail> {
         self.uavs.get(uav).map(|u| UavDetail {
             summary: u.summary.clone(),
@@ -315,14 +397,17 @@ impl FleetState {
         })
     }
 
+    /// The UAV's latest camera frame, if any arrived.
     pub fn camera(&self, uav: &str) -> Option<&ImagePayload> {
         self.uavs.get(uav)?.camera.as_ref()
     }
 
+    /// The anchor crop of slot `index` in the UAV's latest decision, if it has one.
     pub fn crop(&self, uav: &str, index: usize) -> Option<&ImagePayload> {
         self.uavs.get(uav)?.crops.get(index)?.as_ref()
     }
 
+    /// Whether the console has heard from this UAV (commands go only to those).
     pub fn contains(&self, uav: &str) -> bool {
         self.uavs.contains_key(uav)
     }

@@ -5,30 +5,42 @@
 //! — hover at once, publish HOVER_FALLBACK with the reason, and retry with a fresh
 //! observation. After `max_misses` misses in a row the configured failsafe runs. Between
 //! decisions the loop obeys operator commands from its [`Link`] (hover, resume, land) and
-//! acknowledges each in the next telemetry. The loop is written against `Planner`, `Vehicle`
-//! and `Link` only, so evaluation and flight share it.
+//! acknowledges each in the next telemetry.
+//!
+//! What to do when is decided by the pure state machine in [`state`]; [`fly`] only carries
+//! its effects out (vehicle calls, plan requests, waits) and turns their results into events,
+//! so every status the protocol names is published from one place. The loop is written
+//! against `Planner`, `Vehicle` and `Link` only, so evaluation and flight share it.
+
+pub mod state;
 
 use crate::vehicle::{Vehicle, VehicleError};
 use dreamfly_proto::codec::Validate;
 use dreamfly_proto::now_us;
 use dreamfly_proto::planner::check_reply;
 use dreamfly_proto::{
-    Action, CameraFrame, CommandAck, CommandKind, FlightStatus, OperatorCommand, PROTOCOL_VERSION, PlanError,
-    PlanReply, PlanRequest, Planner, Pose, Telemetry, Termination,
+    Action, CameraFrame, CommandAck, FlightStatus, ImagePayload, OperatorCommand, PROTOCOL_VERSION, PlanError,
+    PlanReply, PlanRequest, Planner, Pose, Telemetry,
 };
 use dreamfly_sim::metrics::{EndReason, Trajectory};
 use serde::{Deserialize, Serialize};
+use state::{Decision, Effect, Event, FlightState, Machine, Outcome, Output};
 use std::time::{Duration, Instant};
 
+/// What the loop does after `max_misses` plan misses in a row.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Failsafe {
     /// Keep hovering and keep asking (until the request budget runs out).
     Hover,
+    /// Land where it is; the flight ends LANDED.
     Land,
+    /// Hand the vehicle to its return mode (back to where the episode started); ends STOPPED.
     ReturnToStart,
 }
 
+/// How one flight is flown: the deadline, the miss budget and failsafe, the episode's limits.
+/// Read from `[flight]` in the edge config; unknown keys are refused.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FlightConfig {
@@ -36,6 +48,7 @@ pub struct FlightConfig {
     pub deadline_ms: u32,
     /// Consecutive misses before the failsafe.
     pub max_misses: u32,
+    /// What happens after `max_misses` misses in a row.
     pub failsafe: Failsafe,
     /// Executed decisions per episode (OpenFly's MAX_STEP).
     pub max_steps: u32,
@@ -67,8 +80,11 @@ impl Default for FlightConfig {
 /// What to fly.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Mission {
+    /// The UAV's name, as in its Zenoh keys.
     pub uav: String,
+    /// The episode id every request and telemetry of this flight carries.
     pub episode: String,
+    /// The natural-language instruction the planner follows.
     pub instruction: String,
     /// Where the mission should end, when known (benchmark routes): shown on the console's map.
     pub goal: Option<[f64; 3]>,
@@ -101,7 +117,9 @@ impl Mission {
 /// What the loop tells the world and hears from it: telemetry out, camera frames out,
 /// operator commands in. A closure over `Telemetry` is a link that ignores the rest.
 pub trait Link: Send {
+    /// Sends one telemetry message; must not block (the loop may be about to hover).
     fn telemetry(&mut self, t: Telemetry);
+    /// Sends one camera frame (the observation just taken); a link may thin them out.
     fn camera(&mut self, _frame: CameraFrame) {}
     /// The next operator command, if one is waiting; never blocks.
     fn command(&mut self) -> Option<OperatorCommand> {
@@ -115,32 +133,40 @@ impl<F: FnMut(Telemetry) + Send> Link for F {
     }
 }
 
-/// How often a holding vehicle checks for the operator's next command.
-const HOLD_POLL: Duration = Duration::from_millis(20);
-
 /// One hover fallback.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Fallback {
+    /// The step that had no plan.
     pub step: u32,
+    /// The miss, as published in HOVER_FALLBACK's reason.
     pub reason: String,
     /// From sending the request to issuing the hover command.
     pub hover_issued_after: Duration,
 }
 
+/// What one flight did: its path, how it ended and how the planner kept up. Enough for
+/// OpenFly's metrics ([`FlightReport::trajectory`]) and the latency benchmarks.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FlightReport {
+    /// The pose the flight started from.
     pub start: Pose,
     /// Pose after each executed decision.
     pub poses: Vec<Pose>,
     /// The action of each executed decision (`actions[i]` led to `poses[i]`).
     pub actions: Vec<Action>,
+    /// Metres actually travelled.
     pub path_length: f64,
+    /// Moves blocked by an obstacle.
     pub collisions: u32,
+    /// How the episode ended.
     pub end: EndReason,
+    /// Plan requests sent, retries included.
     pub requests: u32,
+    /// Every hover fallback, in order.
     pub fallbacks: Vec<Fallback>,
     /// Round trip of each answered request.
     pub latencies: Vec<Duration>,
+    /// The last reply that answered its request.
     pub last_reply: Option<PlanReply>,
 }
 
@@ -158,16 +184,23 @@ impl FlightReport {
     }
 }
 
+/// Why a flight could not be flown to its end (the telemetry said so first).
 #[derive(Debug, thiserror::Error)]
 pub enum FlightError {
+    /// The vehicle refused or failed where the loop cannot fly on.
     #[error(transparent)]
     Vehicle(#[from] VehicleError),
+    /// The vehicle's link stayed lost past the grace.
     #[error("vehicle link lost for {seconds:.1} s (grace {grace_s} s): {why}")]
-    LinkLost { seconds: f64, grace_s: f64, why: String },
+    LinkLost {
+        /// How long it had been lost.
+        seconds: f64,
+        /// The configured grace, seconds.
+        grace_s: f64,
+        /// The vehicle's link error.
+        why: String,
+    },
 }
-
-/// How often a lost vehicle link is retried.
-const LINK_RETRY: Duration = Duration::from_millis(250);
 
 /// Asks the planner for one decision within the deadline and checks the reply answers it.
 async fn ask<P: Planner>(planner: &P, req: &PlanRequest, deadline: Duration) -> Result<PlanReply, PlanError> {
@@ -179,8 +212,10 @@ async fn ask<P: Planner>(planner: &P, req: &PlanRequest, deadline: Duration) -> 
     Ok(reply)
 }
 
-/// Flies one episode. `link` receives telemetry after every request and every command, and a
-/// camera frame per observation.
+/// Flies one episode: IDLE, TAKING_OFF (the vehicle's [`Vehicle::take_off`]), then decisions
+/// until the episode ends, each state published. `link` receives telemetry on every change of
+/// state, after every request and every command, and a camera frame per observation. An
+/// `Err` comes after the telemetry that says what went wrong.
 pub async fn fly<P: Planner, V: Vehicle>(
     planner: &P,
     vehicle: &mut V,
@@ -189,9 +224,9 @@ pub async fn fly<P: Planner, V: Vehicle>(
     link: &mut dyn Link,
 ) -> Result<FlightReport, FlightError> {
     let deadline = Duration::from_millis(cfg.deadline_ms as u64);
-    let start = vehicle.pose();
+    let clock = Instant::now();
     let mut report = FlightReport {
-        start,
+        start: vehicle.pose(),
         poses: Vec::new(),
         actions: Vec::new(),
         path_length: 0.0,
@@ -202,135 +237,121 @@ pub async fn fly<P: Planner, V: Vehicle>(
         latencies: Vec::new(),
         last_reply: None,
     };
-    let (mut step, mut misses) = (0u32, 0u32);
     let mut out = Emitter { link, mission, seq: 0, ack: None };
+    // What the loop holds between effects: the observation to send, the memory the cloud
+    // keeps for this flight, and when the last request went out.
+    let mut image: Option<ImagePayload> = None;
     let mut snapshot = None;
-    let mut lost: Option<Instant> = None;
+    let mut proposed = None;
+    let mut sent = clock;
+    let mut hover_issued = Duration::ZERO;
+    let mut machine = Machine::new();
+    let mut event = Event::Start;
     loop {
-        if let Some(cmd) = out.link.command()
-            && let Some(end) = obey(cmd, vehicle, &mut out, step, &report).await?
-        {
-            report.end = end;
-            break;
+        let outputs;
+        (machine, outputs) = machine.on(event, clock.elapsed(), cfg);
+        for o in outputs {
+            out.carry(o, vehicle, &mut report, hover_issued);
         }
-        if step >= cfg.max_steps {
-            report.end = EndReason::StepLimit;
-            break;
-        }
-        if report.requests >= cfg.max_requests {
-            report.end = EndReason::Failsafe;
-            break;
-        }
-        let image = match vehicle.observe().await {
-            Ok(image) => image,
-            Err(VehicleError::Link(why)) => {
-                out.link_lost(vehicle, step, why, &mut lost, cfg, &report).await?;
-                continue;
-            }
-            Err(e) => return Err(e.into()),
-        };
-        lost = None;
-        out.link.camera(CameraFrame {
-            version: PROTOCOL_VERSION,
-            uav: mission.uav.clone(),
-            time_us: now_us(),
-            step,
-            pose: vehicle.pose(),
-            image: image.clone(),
-        });
-        let req = PlanRequest {
-            version: PROTOCOL_VERSION,
-            uav: mission.uav.clone(),
-            episode: mission.episode.clone(),
-            step,
-            instruction: mission.instruction.clone(),
-            image,
-            pose: vehicle.pose(),
-            deadline_ms: cfg.deadline_ms,
-            sent_at_us: now_us(),
-            memory_snapshot: snapshot.clone(),
-        };
-        let sent = Instant::now();
-        report.requests += 1;
-        let (status, reason) = match ask(planner, &req, deadline).await {
-            Ok(reply) => {
-                misses = 0;
-                report.latencies.push(sent.elapsed());
-                let before = std::mem::replace(&mut snapshot, reply.memory_snapshot.clone());
-                let end = match reply.termination {
-                    Termination::LiteStop => Some(EndReason::LiteStop),
-                    Termination::ActionStop => Some(EndReason::ActionStop),
-                    Termination::StepLimit => Some(EndReason::StepLimit),
-                    Termination::None if reply.action == Action::Stop => Some(EndReason::ActionStop),
-                    Termination::None => None,
+        event = match &machine.effect {
+            Effect::Start => Event::Start,
+            Effect::TakeOff => Event::Vehicle(vehicle.take_off().await),
+            Effect::PollCommand => Event::Command(out.link.command()),
+            Effect::Observe => match vehicle.observe().await {
+                Ok(frame) => {
+                    out.link.camera(CameraFrame {
+                        version: PROTOCOL_VERSION,
+                        uav: mission.uav.clone(),
+                        time_us: now_us(),
+                        step: machine.step,
+                        pose: vehicle.pose(),
+                        image: frame.clone(),
+                    });
+                    image = Some(frame);
+                    Event::Vehicle(Ok(()))
+                }
+                Err(e) => Event::Vehicle(Err(e)),
+            },
+            Effect::Plan => {
+                let Some(image) = image.take() else {
+                    // The machine plans only after an observation; without one this is a miss
+                    // (hover, then a fresh observation), never a request without an image.
+                    event = Event::Planned(Err(PlanError::Transport("no observation to plan from".into())));
+                    continue;
                 };
-                let action = reply.action;
-                report.last_reply = Some(reply);
-                if let Some(end) = end {
-                    match vehicle.hover().await {
-                        Ok(()) => {}
-                        // Nothing can reach the vehicle; it holds its last target by itself.
-                        Err(VehicleError::Link(why)) => tracing::warn!(uav = %mission.uav, "ended, link lost: {why}"),
-                        Err(e) => return Err(e.into()),
-                    }
-                    report.end = end;
-                    out.emit(vehicle, step, FlightStatus::Stopped, None, misses, &report);
-                    break;
-                }
-                let ex = match vehicle.execute(action).await {
-                    Ok(ex) => ex,
-                    Err(VehicleError::Link(why)) => {
-                        // Not known to be executed: plan this step again, from the memory before it.
-                        snapshot = before;
-                        out.link_lost(vehicle, step, why, &mut lost, cfg, &report).await?;
-                        continue;
-                    }
-                    Err(e) => return Err(e.into()),
+                let req = PlanRequest {
+                    version: PROTOCOL_VERSION,
+                    uav: mission.uav.clone(),
+                    episode: mission.episode.clone(),
+                    step: machine.step,
+                    instruction: mission.instruction.clone(),
+                    image,
+                    pose: vehicle.pose(),
+                    deadline_ms: cfg.deadline_ms,
+                    sent_at_us: now_us(),
+                    memory_snapshot: snapshot.clone(),
                 };
-                report.collisions += ex.collided as u32;
-                report.path_length += ex.travelled;
-                report.poses.push(ex.pose);
-                report.actions.push(action);
-                step += 1;
-                (FlightStatus::Flying, None)
+                sent = Instant::now();
+                report.requests += 1;
+                match ask(planner, &req, deadline).await {
+                    Ok(reply) => {
+                        report.latencies.push(sent.elapsed());
+                        // The cloud's memory after this step counts once the step is flown.
+                        proposed = reply.memory_snapshot.clone();
+                        let decision = Decision::of(&reply);
+                        report.last_reply = Some(reply);
+                        Event::Planned(Ok(decision))
+                    }
+                    Err(e) => Event::Planned(Err(e)),
+                }
             }
-            Err(e) => {
-                match vehicle.hover().await {
-                    Ok(()) => {}
-                    Err(VehicleError::Link(why)) => {
-                        out.link_lost(vehicle, step, why, &mut lost, cfg, &report).await?;
-                        continue;
+            Effect::Execute(action) => {
+                let action = *action;
+                match vehicle.execute(action).await {
+                    Ok(ex) => {
+                        report.collisions += ex.collided as u32;
+                        report.path_length += ex.travelled;
+                        report.poses.push(ex.pose);
+                        report.actions.push(action);
+                        snapshot = proposed.take();
+                        Event::Vehicle(Ok(()))
                     }
-                    Err(e) => return Err(e.into()),
+                    // Not known to be executed: the step is planned again from the memory before it.
+                    Err(e) => Event::Vehicle(Err(e)),
                 }
-                let issued = sent.elapsed();
-                misses += 1;
-                let reason = format!("{e} (miss {misses} of {})", cfg.max_misses);
-                tracing::warn!(uav = %mission.uav, step, ?issued, "hover fallback: {reason}");
-                report.fallbacks.push(Fallback { step, reason: reason.clone(), hover_issued_after: issued });
-                if misses >= cfg.max_misses && cfg.failsafe != Failsafe::Hover {
-                    match cfg.failsafe {
-                        Failsafe::Land => vehicle.land().await?,
-                        _ => vehicle.return_to_start().await?,
-                    }
-                    report.end = EndReason::Failsafe;
-                    let status =
-                        if cfg.failsafe == Failsafe::Land { FlightStatus::Landed } else { FlightStatus::Holding };
-                    let why = format!("failsafe {:?} after {misses} misses", cfg.failsafe);
-                    out.emit(vehicle, step, status, Some(why), misses, &report);
-                    break;
-                }
-                // An early failure (no cloud reachable, a refusal) must not turn into a
-                // request storm: retry no sooner than one deadline after the last request.
+            }
+            Effect::Hover(_) => {
+                let done = vehicle.hover().await;
+                hover_issued = sent.elapsed();
+                Event::Vehicle(done)
+            }
+            Effect::Land(_) => Event::Vehicle(vehicle.land().await),
+            Effect::ReturnToStart { .. } => Event::Vehicle(vehicle.return_to_start().await),
+            Effect::Pace => {
                 if let Some(rest) = deadline.checked_sub(sent.elapsed()) {
                     tokio::time::sleep(rest).await;
                 }
-                (FlightStatus::HoverFallback, Some(reason))
+                Event::Waited
             }
+            Effect::Wait(d) => {
+                tokio::time::sleep(*d).await;
+                Event::Waited
+            }
+            Effect::Finish => break,
         };
-        out.emit(vehicle, step, status, reason, misses, &report);
     }
-    Ok(report)
+    match machine.state {
+        FlightState::Ended { outcome: Outcome::Finished(end), .. } => {
+            report.end = end;
+            Ok(report)
+        }
+        FlightState::Ended { outcome: Outcome::Vehicle(e), .. } => Err(e.into()),
+        FlightState::Ended { outcome: Outcome::LinkLost { seconds, grace_s, why }, .. } => {
+            Err(FlightError::LinkLost { seconds, grace_s, why })
+        }
+        // `Finish` is the effect of an ended machine only.
+        _ => Ok(report),
+    }
 }
 
 /// Carries one episode's telemetry out: numbering, and the ack of the last command.
@@ -342,6 +363,33 @@ struct Emitter<'a> {
 }
 
 impl Emitter<'_> {
+    /// Does what the machine's output says: telemetry, an ack for the next telemetry, or
+    /// recording a fallback (with when its hover was issued).
+    fn carry<V: Vehicle>(&mut self, o: Output, vehicle: &V, report: &mut FlightReport, hover_issued: Duration) {
+        match o {
+            Output::Publish { status, reason, step, misses } => {
+                match status {
+                    FlightStatus::LinkLost => {
+                        tracing::warn!(uav = %self.mission.uav, step, "vehicle link lost: {}", reason.as_deref().unwrap_or(""))
+                    }
+                    FlightStatus::HoverFallback | FlightStatus::Flying => {}
+                    _ => {
+                        tracing::info!(uav = %self.mission.uav, step, ?status, reason = reason.as_deref().unwrap_or(""))
+                    }
+                }
+                self.emit(vehicle, step, status, reason, misses, report);
+            }
+            Output::Ack { command, accepted, message } => {
+                tracing::info!(uav = %self.mission.uav, operator = %command.operator, accepted, "command {:?}: {message}", command.command);
+                self.ack = Some(CommandAck { command_id: command.id, accepted, message });
+            }
+            Output::Fallback { reason, step } => {
+                tracing::warn!(uav = %self.mission.uav, step, issued = ?hover_issued, "hover fallback: {reason}");
+                report.fallbacks.push(Fallback { step, reason, hover_issued_after: hover_issued });
+            }
+        }
+    }
+
     fn emit<V: Vehicle>(
         &mut self,
         vehicle: &V,
@@ -363,89 +411,4 @@ impl Emitter<'_> {
             ..self.mission.telemetry(vehicle, status)
         });
     }
-
-    /// Reports LINK_LOST and waits a little before the caller retries; gives up after the grace.
-    async fn link_lost<V: Vehicle>(
-        &mut self,
-        vehicle: &V,
-        step: u32,
-        why: String,
-        lost: &mut Option<Instant>,
-        cfg: &FlightConfig,
-        report: &FlightReport,
-    ) -> Result<(), FlightError> {
-        let seconds = lost.get_or_insert_with(Instant::now).elapsed().as_secs_f64();
-        tracing::warn!(uav = %self.mission.uav, step, "vehicle link lost for {seconds:.1} s: {why}");
-        self.emit(vehicle, step, FlightStatus::LinkLost, Some(why.clone()), 0, report);
-        if seconds > cfg.link_grace_s {
-            return Err(FlightError::LinkLost { seconds, grace_s: cfg.link_grace_s, why });
-        }
-        tokio::time::sleep(LINK_RETRY).await;
-        Ok(())
-    }
-
-    fn acknowledge(&mut self, cmd: &OperatorCommand, accepted: bool, message: impl Into<String>) {
-        let message = message.into();
-        tracing::info!(uav = %self.mission.uav, operator = %cmd.operator, accepted, "command {:?}: {message}", cmd.command);
-        self.ack = Some(CommandAck { command_id: cmd.id.clone(), accepted, message });
-    }
-}
-
-/// Carries out an operator command between decisions. Hover holds here until the operator
-/// resumes or lands; returns how the episode ends, if it does.
-async fn obey<V: Vehicle>(
-    cmd: OperatorCommand,
-    vehicle: &mut V,
-    out: &mut Emitter<'_>,
-    step: u32,
-    report: &FlightReport,
-) -> Result<Option<EndReason>, FlightError> {
-    match cmd.command {
-        CommandKind::Hover => {
-            vehicle.hover().await?;
-            out.acknowledge(&cmd, true, "holding position");
-            let by = format!("operator {}", cmd.operator);
-            out.emit(vehicle, step, FlightStatus::Holding, Some(by.clone()), 0, report);
-            loop {
-                let Some(next) = out.link.command() else {
-                    tokio::time::sleep(HOLD_POLL).await;
-                    continue;
-                };
-                match next.command {
-                    CommandKind::Resume => {
-                        out.acknowledge(&next, true, "resuming the mission");
-                        return Ok(None);
-                    }
-                    CommandKind::Land => return land(next, vehicle, out, step, report).await.map(Some),
-                    CommandKind::Hover => out.acknowledge(&next, true, "already holding"),
-                    CommandKind::StartMission { .. } => {
-                        out.acknowledge(&next, false, "a mission is in progress: land first")
-                    }
-                }
-                out.emit(vehicle, step, FlightStatus::Holding, Some(by.clone()), 0, report);
-            }
-        }
-        CommandKind::Land => land(cmd, vehicle, out, step, report).await.map(Some),
-        CommandKind::Resume => {
-            out.acknowledge(&cmd, false, "not holding: nothing to resume");
-            Ok(None)
-        }
-        CommandKind::StartMission { .. } => {
-            out.acknowledge(&cmd, false, "a mission is in progress: land first");
-            Ok(None)
-        }
-    }
-}
-
-async fn land<V: Vehicle>(
-    cmd: OperatorCommand,
-    vehicle: &mut V,
-    out: &mut Emitter<'_>,
-    step: u32,
-    report: &FlightReport,
-) -> Result<EndReason, FlightError> {
-    vehicle.land().await?;
-    out.acknowledge(&cmd, true, "landed");
-    out.emit(vehicle, step, FlightStatus::Landed, Some(format!("operator {}", cmd.operator)), 0, report);
-    Ok(EndReason::Operator)
 }

@@ -3,12 +3,18 @@
 //! [`flight`] is the control loop (observe → plan with a deadline → execute, or hover),
 //! written once against `dreamfly_proto::Planner` and [`vehicle::Vehicle`], so the same loop
 //! flies in evaluation (in-process planner, simulator) and in deployment (Zenoh planner, a
-//! real or SITL vehicle). [`sim_vehicle`] is the simulator backend, [`mavlink`] the MAVLink
-//! autopilot backend (and a MAVLink test vehicle); [`replay`] a planner that
-//! replays recorded actions (the expert's), for checking the loop end to end.
+//! real or SITL vehicle); its decisions are the pure state machine [`flight::state`], which
+//! publishes every status the protocol names. [`sim_vehicle`] is the simulator backend,
+//! [`mavlink`] the MAVLink autopilot backend (and a MAVLink test vehicle); [`replay`] a
+//! planner that replays recorded actions (the expert's), for checking the loop end to end.
+//! [`zenoh_edge`] puts one UAV on Zenoh ([`zenoh_planner`] asks the cloud, [`outbox`] queues
+//! what goes out without ever blocking the loop).
+
+#![warn(missing_docs)]
 
 pub mod flight;
 pub mod mavlink;
+pub mod outbox;
 pub mod replay;
 pub mod sim_vehicle;
 pub mod vehicle;

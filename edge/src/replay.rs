@@ -14,14 +14,19 @@ pub fn replay_chunk(actions: &[Action], step: u32, k: usize) -> Vec<Action> {
     (i..i + k.max(1)).map(|j| actions.get(j).copied().unwrap_or(Action::Stop)).collect()
 }
 
+/// A [`Planner`] that answers step `i` with the recorded actions from `i` on (Stop past the
+/// end), optionally late. Owns the recording; the delay list sits behind a mutex because
+/// `plan` takes `&self`.
 pub struct ReplayPlanner {
     actions: Vec<Action>,
     /// Per call: how long to wait before answering (the last value repeats).
     delays: Mutex<Vec<Duration>>,
+    /// What its replies name as their model ("replay").
     pub model_id: String,
 }
 
 impl ReplayPlanner {
+    /// Replays `actions`, answering at once.
     pub fn new(actions: Vec<Action>) -> Self {
         ReplayPlanner { actions, delays: Mutex::new(Vec::new()), model_id: "replay".into() }
     }

@@ -28,6 +28,8 @@ pub struct SimVehicle {
 }
 
 impl SimVehicle {
+    /// A vehicle at `start` in `city`, its camera pitched `pitch_deg` and rendering
+    /// `resolution`² JPEG frames; it acts instantly, as evaluation wants.
     pub fn new(city: Arc<City>, start: Pose, pitch_deg: f64, resolution: u32) -> Self {
         SimVehicle {
             city,
@@ -44,6 +46,7 @@ impl SimVehicle {
         }
     }
 
+    /// Frames in this encoding instead of JPEG (raw RGB for bit-exact checks).
     pub fn with_encoding(mut self, encoding: ImageEncoding) -> Self {
         self.encoding = encoding;
         self
@@ -104,6 +107,15 @@ impl Vehicle for SimVehicle {
     async fn return_to_start(&mut self) -> Result<(), VehicleError> {
         // Simulated return-to-launch: the sim teleports, as OpenFly's evaluation does.
         self.pose = self.start;
+        Ok(())
+    }
+
+    /// Airborne from the start; landed (an operator's land between missions), it climbs back
+    /// to the start's altitude where it is.
+    async fn take_off(&mut self) -> Result<(), VehicleError> {
+        if self.pose.z <= 0.0 {
+            self.pose.z = self.start.z;
+        }
         Ok(())
     }
 }

@@ -3,12 +3,22 @@
 use dreamfly_proto::{Action, ImagePayload, Pose};
 use std::future::Future;
 
+/// Why a vehicle call failed. The loop tells them apart: a `Link` error is waited out (the
+/// vehicle holds its last target by itself; LINK_LOST), anything else ends the flight.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum VehicleError {
+    /// Nothing reaches the vehicle (no heartbeat, a send failed, no ack in time); nothing was sent blind.
     #[error("vehicle link: {0}")]
     Link(String),
+    /// The vehicle answered and said no.
     #[error("vehicle refused {what}: {why}")]
-    Refused { what: String, why: String },
+    Refused {
+        /// What was asked (a command, a mode, a setting).
+        what: String,
+        /// The vehicle's answer, or why it cannot do it.
+        why: String,
+    },
+    /// The observation could not be taken or encoded.
     #[error("camera: {0}")]
     Camera(String),
 }
@@ -16,6 +26,7 @@ pub enum VehicleError {
 /// The result of executing one action.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Executed {
+    /// Where the vehicle is after the move.
     pub pose: Pose,
     /// The move was blocked (collision) and the vehicle stayed where it was.
     pub collided: bool,
@@ -28,13 +39,23 @@ pub struct Executed {
 pub trait Vehicle: Send {
     /// The backend's mode name for telemetry ("sim", "GUIDED", ...).
     fn mode(&self) -> String;
+    /// The vehicle's pose in the world (ENU, the city's frame), as last known.
     fn pose(&self) -> Pose;
     /// The egocentric observation at the current pose, encoded for the wire.
     fn observe(&mut self) -> impl Future<Output = Result<ImagePayload, VehicleError>> + Send;
+    /// Flies one action and returns once it is done (or blocked).
     fn execute(&mut self, action: Action) -> impl Future<Output = Result<Executed, VehicleError>> + Send;
     /// Hold position now.
     fn hover(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send;
+    /// Land where it is.
     fn land(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send;
     /// Go back to where the episode started.
     fn return_to_start(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send;
+    /// Get airborne and ready to be steered: from the ground, or, already flying, take it over
+    /// where it is. The flight loop calls it once per flight (TAKING_OFF), so it must be cheap
+    /// for a vehicle already in the air. The default does nothing: a vehicle that starts in
+    /// the air.
+    fn take_off(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send {
+        async { Ok(()) }
+    }
 }

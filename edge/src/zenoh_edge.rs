@@ -2,11 +2,14 @@
 //! `dreamfly/<fleet>/<uav>/telemetry` after every request and at a fixed rate, camera frames on
 //! `.../camera` at a low rate, operator commands from `.../command`.
 //!
-//! Outgoing messages go through an unbounded channel to a publisher task, so a slow network
-//! never delays a hover command. Which publishers may send commands is Zenoh's access control
-//! (config/zenoh/); a command that does not decode is logged and dropped here.
+//! Outgoing messages go through a bounded, drop-oldest [`outbox`](crate::outbox) to a
+//! publisher task, so a slow network never delays a hover command and a cut one never grows
+//! memory: the newest messages are kept, the dropped ones counted and logged. Which
+//! publishers may send commands is Zenoh's access control (config/zenoh/); a command that
+//! does not decode is logged and dropped here.
 
 use crate::flight::{FlightConfig, FlightError, FlightReport, Link, Mission, fly};
+use crate::outbox::{self, Outbox, OutboxReader};
 use crate::vehicle::Vehicle;
 use crate::zenoh_planner::ZenohPlanner;
 use dreamfly_proto::keys::{KeyError, Topic, UavKey};
@@ -16,16 +19,19 @@ use dreamfly_proto::{
 use serde::{Deserialize, Serialize};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
-use tokio::sync::mpsc as tokio_mpsc;
 use zenoh::Session;
 use zenoh::pubsub::Subscriber;
 
+/// Why an edge on Zenoh stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum EdgeError {
+    /// The fleet or UAV name cannot be a key-expression chunk.
     #[error("fleet/uav name: {0}")]
     Key(#[from] KeyError),
+    /// Zenoh refused to declare what the edge needs (the command subscriber).
     #[error("zenoh: {0}")]
     Zenoh(String),
+    /// The flight itself failed (see [`FlightError`]).
     #[error(transparent)]
     Flight(#[from] FlightError),
 }
@@ -39,22 +45,32 @@ pub struct LinkConfig {
     pub telemetry_hz: f64,
     /// Camera frames per second at most; 0 sends none.
     pub camera_hz: f64,
+    /// Messages (telemetry and camera frames) waiting to be published at most; when the
+    /// network falls behind, the oldest are dropped and counted.
+    #[serde(default = "default_outbox")]
+    pub outbox: usize,
+}
+
+fn default_outbox() -> usize {
+    outbox::DEFAULT_CAPACITY
 }
 
 impl Default for LinkConfig {
     fn default() -> Self {
-        LinkConfig { telemetry_hz: 2.0, camera_hz: 2.0 }
+        LinkConfig { telemetry_hz: 2.0, camera_hz: 2.0, outbox: default_outbox() }
     }
 }
 
+/// One message waiting in the outbox.
 enum Out {
     Telemetry(Telemetry),
     Camera(CameraFrame),
 }
 
-/// The flight loop's [`Link`] over Zenoh. Dropping it stops the publisher after it drains.
+/// The flight loop's [`Link`] over Zenoh: owns the command subscriber and the outbox the
+/// publisher task reads. Dropping it stops the publisher after it drains.
 pub struct ZenohLink {
-    tx: tokio_mpsc::UnboundedSender<Out>,
+    tx: Outbox<Out>,
     commands: mpsc::Receiver<OperatorCommand>,
     camera_every: Option<Duration>,
     last_camera: Option<Instant>,
@@ -63,8 +79,10 @@ pub struct ZenohLink {
 }
 
 impl ZenohLink {
+    /// Subscribes to `uav`'s commands and starts its publisher (telemetry heartbeat at
+    /// `cfg.telemetry_hz`, camera frames thinned to `cfg.camera_hz`).
     pub async fn open(session: &Session, uav: &UavKey, cfg: LinkConfig) -> Result<Self, EdgeError> {
-        let (tx, rx) = tokio_mpsc::unbounded_channel();
+        let (tx, rx) = outbox::channel("edge telemetry", cfg.outbox);
         let (cmd_tx, commands) = mpsc::channel();
         let command_key = uav.key(Topic::Command);
         let subscriber = session
@@ -87,6 +105,11 @@ impl ZenohLink {
         })
     }
 
+    /// Messages the outbox has dropped so far because the network was behind.
+    pub fn dropped(&self) -> u64 {
+        self.tx.dropped()
+    }
+
     /// Closes the outgoing channel and waits until everything queued is published.
     pub async fn close(self) {
         let ZenohLink { tx, publisher, .. } = self;
@@ -97,14 +120,14 @@ impl ZenohLink {
 
 impl Link for ZenohLink {
     fn telemetry(&mut self, t: Telemetry) {
-        let _ = self.tx.send(Out::Telemetry(t));
+        self.tx.push(Out::Telemetry(t));
     }
 
     fn camera(&mut self, frame: CameraFrame) {
         let Some(every) = self.camera_every else { return };
         if self.last_camera.is_none_or(|t| t.elapsed() >= every) {
             self.last_camera = Some(Instant::now());
-            let _ = self.tx.send(Out::Camera(frame));
+            self.tx.push(Out::Camera(frame));
         }
     }
 
@@ -115,12 +138,7 @@ impl Link for ZenohLink {
 
 /// Publishes what the loop sends, numbering telemetry, and re-sends the latest telemetry
 /// (without its ack) whenever `heartbeat` passes without one.
-async fn publish(
-    session: Session,
-    uav: UavKey,
-    mut rx: tokio_mpsc::UnboundedReceiver<Out>,
-    heartbeat: Option<Duration>,
-) {
+async fn publish(session: Session, uav: UavKey, mut rx: OutboxReader<Out>, heartbeat: Option<Duration>) {
     let (tkey, ckey) = (uav.key(Topic::Telemetry), uav.key(Topic::Camera));
     let mut last: Option<Telemetry> = None;
     let mut seq = 0u64;

@@ -9,8 +9,12 @@ use std::time::Duration;
 use zenoh::Session;
 use zenoh::query::QueryTarget;
 
+/// The edge's [`Planner`] over Zenoh: one query per decision to whichever cloud serves
+/// `fleet`. Holds only a session handle (cloning a Zenoh session is shallow).
 pub struct ZenohPlanner {
+    /// The Zenoh session the queries go out on.
     pub session: Session,
+    /// The fleet whose plan service answers (the `<fleet>` in the key).
     pub fleet: String,
 }
 

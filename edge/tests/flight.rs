@@ -51,7 +51,46 @@ async fn expert_replay_flies_the_route_through_the_loop() {
     assert!(m.success && m.ne < 1e-6, "{m:?}");
     assert_eq!((r.end, r.collisions, r.fallbacks.len()), (EndReason::ActionStop, 0, 0));
     assert_eq!(r.poses.len(), e.actions.len() - 1);
+    // Every state the flight went through, published: on the ground, up, flying, stopped.
+    assert_eq!(statuses[..3], [FlightStatus::Idle, FlightStatus::TakingOff, FlightStatus::Flying]);
     assert_eq!(statuses.last(), Some(&FlightStatus::Stopped));
+    assert_eq!(statuses.len(), 3 + r.poses.len() + 1, "{statuses:?}");
+}
+
+#[tokio::test]
+async fn a_flight_at_its_step_limit_ends_stopped_and_says_why() {
+    let (city, e) = route();
+    let planner = ReplayPlanner::new(e.actions.clone());
+    let mut v = vehicle(&city, &e);
+    let cfg = FlightConfig { max_steps: 2, ..FlightConfig::default() };
+    let mut tel = Vec::new();
+    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |t: Telemetry| tel.push(t)).await.unwrap();
+    assert_eq!((r.end, r.poses.len()), (EndReason::StepLimit, 2));
+    let last = tel.last().unwrap();
+    assert_eq!(
+        (last.status, last.reason.as_deref(), last.step),
+        (FlightStatus::Stopped, Some("step limit: 2 decisions"), 2)
+    );
+    let seqs: Vec<u64> = tel.iter().map(|t| t.seq).collect();
+    assert_eq!(seqs, (1..=tel.len() as u64).collect::<Vec<_>>(), "numbered in order");
+}
+
+/// A vehicle landed between missions takes off again on the next one.
+#[tokio::test]
+async fn a_landed_sim_vehicle_takes_off_for_the_next_flight() {
+    let (city, e) = route();
+    let planner = ReplayPlanner::new(e.actions.clone());
+    let mut v = vehicle(&city, &e);
+    v.land().await.unwrap();
+    let cfg = FlightConfig { max_steps: 1, ..FlightConfig::default() };
+    let mut tel = Vec::new();
+    fly(&planner, &mut v, &mission(&e), &cfg, &mut |t: Telemetry| tel.push(t)).await.unwrap();
+    assert_eq!(tel[..2].iter().map(|t| t.status).collect::<Vec<_>>(), [FlightStatus::Idle, FlightStatus::TakingOff]);
+    assert_eq!(
+        (tel[0].pose.z, tel[2].pose.z),
+        (0.0, e.start().z),
+        "IDLE on the ground, FLYING at the start's altitude"
+    );
 }
 
 #[tokio::test]
@@ -93,11 +132,13 @@ async fn dead_planner_triggers_the_failsafe() {
     let planner = ReplayPlanner::new(e.actions.clone()).with_delays(vec![Duration::from_secs(10)]);
     let mut v = vehicle(&city, &e);
     let cfg = FlightConfig { deadline_ms: 50, max_misses: 3, failsafe: Failsafe::Land, ..FlightConfig::default() };
-    let mut last = None;
-    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |t: Telemetry| last = Some(t)).await.unwrap();
+    let mut tel = Vec::new();
+    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |t: Telemetry| tel.push(t)).await.unwrap();
     assert_eq!((r.end, r.fallbacks.len(), r.requests), (EndReason::Failsafe, 3, 3));
     assert_eq!(v.pose().z, 0.0, "landed");
-    assert_eq!(last.map(|t| t.status), Some(FlightStatus::Landed));
+    let statuses: Vec<FlightStatus> = tel.iter().map(|t| t.status).collect();
+    assert_eq!(statuses[statuses.len() - 2..], [FlightStatus::Landing, FlightStatus::Landed]);
+    assert!(tel.last().unwrap().reason.as_deref().is_some_and(|r| r.contains("failsafe Land after 3 misses")));
     // With the hover failsafe it keeps trying until the request budget is spent.
     let mut v = vehicle(&city, &e);
     let cfg = FlightConfig {
@@ -107,9 +148,15 @@ async fn dead_planner_triggers_the_failsafe() {
         max_requests: 8,
         ..FlightConfig::default()
     };
-    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |_: Telemetry| {}).await.unwrap();
+    let mut last = None;
+    let r = fly(&planner, &mut v, &mission(&e), &cfg, &mut |t: Telemetry| last = Some(t)).await.unwrap();
     assert_eq!((r.end, r.fallbacks.len()), (EndReason::Failsafe, 8));
     assert_eq!(v.pose(), e.start(), "never moved without a plan");
+    let last = last.unwrap();
+    assert_eq!(
+        (last.status, last.reason.as_deref()),
+        (FlightStatus::Stopped, Some("failsafe: all 8 plan requests spent"))
+    );
 }
 
 /// Answers for the wrong step: a late reply to an earlier request must never be executed.
@@ -165,13 +212,14 @@ async fn operator_hover_holds_until_resume_and_land_ends_the_episode() {
     let (city, e) = route();
     let planner = ReplayPlanner::new(e.actions.clone());
     let mut v = vehicle(&city, &e);
+    // Telemetry 0–2: IDLE, TAKING_OFF, FLYING; then one FLYING per decision.
     let mut link = ScriptedLink {
         script: vec![
-            (2, order("c1", CommandKind::Hover)),
-            (3, order("c2", CommandKind::StartMission { instruction: "elsewhere".into() })),
-            (4, order("c3", CommandKind::Resume)),
-            (6, order("c4", CommandKind::Resume)),
-            (8, order("c5", CommandKind::Land)),
+            (5, order("c1", CommandKind::Hover)),
+            (6, order("c2", CommandKind::StartMission { instruction: "elsewhere".into() })),
+            (7, order("c3", CommandKind::Resume)),
+            (9, order("c4", CommandKind::Resume)),
+            (11, order("c5", CommandKind::Land)),
         ],
         telemetry: Vec::new(),
         frames: 0,
@@ -185,10 +233,20 @@ async fn operator_hover_holds_until_resume_and_land_ends_the_episode() {
     assert_eq!(acks, expected.map(|(id, ok)| (id.to_string(), ok)));
     let statuses: Vec<FlightStatus> = link.telemetry.iter().map(|t| t.status).collect();
     // Two decisions flown, held (while a start_mission was refused), resumed, flown, landed.
-    assert_eq!(&statuses[2..4], &[FlightStatus::Holding, FlightStatus::Holding]);
-    assert_eq!(statuses.last(), Some(&FlightStatus::Landed));
-    let held_at = link.telemetry[2].pose;
-    assert_eq!(link.telemetry[3].pose, held_at, "nothing moved while holding");
+    assert_eq!(
+        &statuses[3..8],
+        &[
+            FlightStatus::Flying,
+            FlightStatus::Flying,
+            FlightStatus::Holding,
+            FlightStatus::Holding,
+            FlightStatus::Flying
+        ]
+    );
+    assert_eq!(statuses[statuses.len() - 2..], [FlightStatus::Landing, FlightStatus::Landed]);
+    let held_at = link.telemetry[5].pose;
+    assert_eq!(link.telemetry[6].pose, held_at, "nothing moved while holding");
+    assert_eq!(link.telemetry[7].pose, held_at, "resumed from where it held");
     assert!(v.hovers >= 1 && r.poses.len() >= 4);
     assert_eq!(link.frames as u32, r.requests, "one camera frame per observation");
     assert!(link.telemetry.iter().all(|t| t.goal == Some(e.goal())));

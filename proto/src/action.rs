@@ -16,23 +16,35 @@ use std::fmt;
 #[serde(try_from = "u8", into = "u8")]
 #[repr(u8)]
 pub enum Action {
+    /// End the episode where the UAV is; no motion.
     Stop = 0,
+    /// 3 m along the heading.
     Forward3 = 1,
+    /// Yaw +30° (counter-clockwise), in place.
     TurnLeft = 2,
+    /// Yaw −30° (clockwise), in place.
     TurnRight = 3,
+    /// 3 m up (+z).
     Up = 4,
+    /// 3 m down (−z).
     Down = 5,
+    /// 3 m sideways to the left of the heading, yaw unchanged.
     Left = 6,
+    /// 3 m sideways to the right of the heading, yaw unchanged.
     Right = 7,
+    /// 6 m along the heading (two steps in one decision).
     Forward6 = 8,
+    /// 9 m along the heading (three steps in one decision).
     Forward9 = 9,
 }
 
 /// Why a value is not an action.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ActionError {
+    /// An id outside 0..=9 (signed, so a negative id from a dataset is reported as read).
     #[error("action id {0} is outside OpenFly's 0..=9")]
     UnknownId(i64),
+    /// A label vector with no positive component, more than one, or a negative or non-finite one.
     #[error("label vector {0:?} has no single canonical action")]
     BadLabelVector([f32; 8]),
 }
@@ -60,10 +72,13 @@ impl Action {
     /// Number of actions, |A|.
     pub const COUNT: usize = 10;
 
+    /// OpenFly's id, 0..=9: what the wire and the datasets carry.
     pub fn id(self) -> u8 {
         self as u8
     }
 
+    /// The action with OpenFly id `id`; [`ActionError::UnknownId`] outside 0..=9. Takes `i64`
+    /// so that ids read from JSON or Python data need no lossy cast first.
     pub fn from_id(id: i64) -> Result<Action, ActionError> {
         usize::try_from(id).ok().and_then(|i| Action::ALL.get(i).copied()).ok_or(ActionError::UnknownId(id))
     }
@@ -84,6 +99,7 @@ impl Action {
         }
     }
 
+    /// The action whose [`Action::name`] is `name`, or `None`.
     pub fn from_name(name: &str) -> Option<Action> {
         Action::ALL.into_iter().find(|a| a.name() == name)
     }

@@ -14,27 +14,52 @@ pub const MAX_PAYLOAD_BYTES: usize = 16 * 1024 * 1024;
 
 /// Field-level checks a message runs after it decodes. The error names the field.
 pub trait Validate {
+    /// `Ok` when every field is within the protocol's limits; otherwise `"field: why"`.
     fn validate(&self) -> Result<(), String>;
 }
 
+/// Why bytes from the wire are not a message, one variant per gate of [`decode`]. A receiver
+/// counts and skips such a payload; none of these is a reason to stop.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DecodeError {
+    /// Zero bytes.
     #[error("empty payload")]
     Empty,
+    /// More than [`MAX_PAYLOAD_BYTES`]; carries the length.
     #[error("payload of {0} bytes exceeds {MAX_PAYLOAD_BYTES}")]
     TooLarge(usize),
+    /// A well-formed map whose `version` is not [`PROTOCOL_VERSION`]: a peer from another build.
     #[error("protocol version {got}, this build speaks {PROTOCOL_VERSION}")]
-    WrongVersion { got: u64 },
+    WrongVersion {
+        /// The version the payload declared.
+        got: u64,
+    },
+    /// Not MessagePack, or not the shape of the expected message.
     #[error("malformed {message}: {reason}")]
-    Malformed { message: &'static str, reason: String },
+    Malformed {
+        /// The expected message's type name, e.g. `PlanRequest`.
+        message: &'static str,
+        /// serde's description of the first mismatch.
+        reason: String,
+    },
+    /// The right shape, but a field broke [`Validate`] (a bad name, a limit, a non-finite pose).
     #[error("invalid {message}: {reason}")]
-    Invalid { message: &'static str, reason: String },
+    Invalid {
+        /// The message's type name.
+        message: &'static str,
+        /// `"field: why"`, from [`Validate::validate`].
+        reason: String,
+    },
 }
 
+/// A message that serde could not write. With this crate's types it cannot happen in
+/// practice; it is a value rather than a panic so that a sender's loop can log and carry on.
 #[derive(Debug, thiserror::Error)]
 #[error("cannot encode {message}: {reason}")]
 pub struct EncodeError {
+    /// The message's type name.
     pub message: &'static str,
+    /// The encoder's reason.
     pub reason: String,
 }
 
@@ -50,7 +75,8 @@ struct VersionProbe {
     version: u64,
 }
 
-/// Decodes and validates one message.
+/// Decodes and validates one message: size, then version, then shape, then [`Validate`],
+/// each failure its own [`DecodeError`]. Never panics on peer input.
 pub fn decode<T: DeserializeOwned + Validate>(bytes: &[u8]) -> Result<T, DecodeError> {
     let message = short_name::<T>();
     if bytes.is_empty() {

@@ -12,35 +12,71 @@ pub const MAX_SIDE: u32 = 4096;
 /// Largest encoded image accepted from the wire, in bytes.
 pub const MAX_IMAGE_BYTES: usize = 8 * 1024 * 1024;
 
+/// How an [`ImagePayload`]'s bytes are compressed; `"jpeg"` or `"png"` on the wire.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ImageEncoding {
+    /// Lossy, small: observations and camera frames.
     Jpeg,
+    /// Lossless: memory-slot crops and tests that compare pixels exactly.
     Png,
 }
 
 /// An encoded RGB image.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ImagePayload {
+    /// What `data` claims to be; [`ImagePayload::decode`] holds it to that.
     pub encoding: ImageEncoding,
+    /// Declared width in pixels, 1..=[`MAX_SIDE`].
     pub width: u32,
+    /// Declared height in pixels, 1..=[`MAX_SIDE`].
     pub height: u32,
+    /// The encoded file bytes (MessagePack `bin` on the wire), at most [`MAX_IMAGE_BYTES`].
     #[serde(with = "serde_bytes")]
     pub data: Vec<u8>,
 }
 
+/// Why an image was refused or could not be made.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ImageError {
+    /// A declared side of 0 or over [`MAX_SIDE`].
     #[error("image size {width}x{height} is outside 1..={MAX_SIDE} per side")]
-    BadSize { width: u32, height: u32 },
+    BadSize {
+        /// Declared width in pixels.
+        width: u32,
+        /// Declared height in pixels.
+        height: u32,
+    },
+    /// More than [`MAX_IMAGE_BYTES`] of encoded data; carries the length.
     #[error("image payload of {0} bytes exceeds {MAX_IMAGE_BYTES}")]
     TooLarge(usize),
+    /// The bytes do not decode as the declared encoding (garbage, truncated, mislabelled).
     #[error("image bytes are not a valid {encoding:?}: {reason}")]
-    NotAnImage { encoding: ImageEncoding, reason: String },
+    NotAnImage {
+        /// The encoding the payload declared.
+        encoding: ImageEncoding,
+        /// The decoder's reason.
+        reason: String,
+    },
+    /// The image's header gives another size than the payload declared.
     #[error("image declares {declared:?} but decodes as {actual:?}")]
-    SizeMismatch { declared: (u32, u32), actual: (u32, u32) },
+    SizeMismatch {
+        /// `(width, height)` the payload declared.
+        declared: (u32, u32),
+        /// `(width, height)` in the image header.
+        actual: (u32, u32),
+    },
+    /// [`ImagePayload::encode`] was given a pixel buffer that is not `width × height × 3` bytes.
     #[error("raw RGB buffer of {len} bytes does not match {width}x{height}x3")]
-    BadRawLength { len: usize, width: u32, height: u32 },
+    BadRawLength {
+        /// Bytes given.
+        len: usize,
+        /// Width asked for.
+        width: u32,
+        /// Height asked for.
+        height: u32,
+    },
+    /// The JPEG or PNG encoder failed; carries its reason.
     #[error("encoding failed: {0}")]
     Encode(String),
 }
@@ -48,8 +84,11 @@ pub enum ImageError {
 /// A decoded RGB8 image, row-major, 3 bytes per pixel.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Rgb8 {
+    /// Width in pixels.
     pub width: u32,
+    /// Height in pixels.
     pub height: u32,
+    /// `width × height × 3` bytes, R G B per pixel, top row first.
     pub pixels: Vec<u8>,
 }
 

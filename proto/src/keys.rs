@@ -6,7 +6,9 @@
 use std::fmt;
 use std::str::FromStr;
 
+/// First chunk of every DreamFly key, so the protocol can share a Zenoh network with others.
 pub const ROOT: &str = "dreamfly";
+/// Longest fleet, UAV, episode or instance name, in bytes.
 pub const MAX_NAME_LEN: usize = 64;
 
 /// The five per-UAV topics.
@@ -25,8 +27,10 @@ pub enum Topic {
 }
 
 impl Topic {
+    /// Every topic, for parsing and tests.
     pub const ALL: [Topic; 5] = [Topic::Plan, Topic::Event, Topic::Telemetry, Topic::Camera, Topic::Command];
 
+    /// The key chunk, e.g. `"telemetry"`.
     pub fn as_str(self) -> &'static str {
         match self {
             Topic::Plan => "plan",
@@ -51,16 +55,22 @@ impl FromStr for Topic {
     }
 }
 
+/// Why a name or key is refused: it would not be one plain chunk, or is not a DreamFly key.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum KeyError {
+    /// An empty name (it would make an empty chunk, `a//b`).
     #[error("name is empty")]
     Empty,
+    /// Longer than [`MAX_NAME_LEN`]; carries the length.
     #[error("name of {0} bytes exceeds {MAX_NAME_LEN}")]
     TooLong(usize),
+    /// A byte outside `[A-Za-z0-9_.-]`, which could split the chunk or act as a wildcard.
     #[error("name {0:?} may only use ASCII letters, digits, '-', '_' and '.'")]
     BadChar(String),
+    /// A last chunk that is none of the five [`Topic`]s.
     #[error("unknown topic {0:?}")]
     UnknownTopic(String),
+    /// A key not of the form `dreamfly/<fleet>/<uav>/<topic>` (wrong root or chunk count, bad name).
     #[error("key {0:?} is not dreamfly/<fleet>/<uav>/<topic>")]
     NotDreamfly(String),
 }
@@ -82,11 +92,15 @@ pub fn validate_name(name: &str) -> Result<(), KeyError> {
 /// One UAV's place in the key space.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct UavKey {
+    /// The fleet name, a valid chunk.
     pub fleet: String,
+    /// The UAV name, a valid chunk.
     pub uav: String,
 }
 
 impl UavKey {
+    /// Checks both names with [`validate_name`]; the fields are public, but only a key built
+    /// here or by [`UavKey::parse`] is known to be valid.
     pub fn new(fleet: &str, uav: &str) -> Result<Self, KeyError> {
         validate_name(fleet)?;
         validate_name(uav)?;

@@ -6,6 +6,8 @@
 //! expressions ([`keys`]) and the [`Planner`] trait that lets one edge loop run against an
 //! in-process planner or a remote one.
 
+#![warn(missing_docs)]
+
 pub mod action;
 pub mod codec;
 pub mod image;

@@ -34,12 +34,15 @@ pub const MAX_TEXT_BYTES: usize = 1024;
 /// Edge → cloud, as the payload of a `get` on `dreamfly/<fleet>/<uav>/plan`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlanRequest {
+    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
     pub version: u16,
+    /// The asking UAV's name; must match the key's `<uav>` chunk.
     pub uav: String,
     /// Episode id chosen by the edge; a new id starts a new memory.
     pub episode: String,
     /// Decision step t within the episode, from 0.
     pub step: u32,
+    /// The whole natural-language instruction, sent every step so the cloud keeps no session.
     pub instruction: String,
     /// The egocentric observation O_t.
     pub image: ImagePayload,
@@ -74,10 +77,13 @@ pub enum Termination {
 pub struct Timing {
     /// Waiting for a batch slot in the cloud.
     pub queue_ms: f32,
+    /// The router: instruction relevance and region proposals on O_t.
     pub router_ms: f32,
+    /// Reading and writing the causal memory, sampler excluded.
     pub memory_ms: f32,
     /// All denoising steps of the origin sampler.
     pub sampler_ms: f32,
+    /// The LiteStop head's p_stop.
     pub litestop_ms: f32,
     /// From request arrival to reply, in the cloud.
     pub total_ms: f32,
@@ -88,7 +94,9 @@ pub struct Timing {
 /// Operator-facing view of one memory slot (the console draws these).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SlotSummary {
+    /// Position in the slot bank, 0-based.
     pub index: u8,
+    /// False for an empty slot; its other fields are then zero.
     pub valid: bool,
     /// True when the slot has a prototype besides its anchor (ρ = 1).
     pub has_prototype: bool,
@@ -98,6 +106,8 @@ pub struct SlotSummary {
     pub source_step: u32,
     /// Anchor box in that observation, normalised [x0, y0, x1, y1] in 0..=1.
     pub bbox: [f32; 4],
+    /// The anchor's write utility (detection score weighted by support and novelty); higher
+    /// is kept longer.
     pub utility: f32,
     /// A small crop of the anchor instance.
     #[serde(default)]
@@ -107,9 +117,13 @@ pub struct SlotSummary {
 /// Cloud → edge, the reply to a [`PlanRequest`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlanReply {
+    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
     pub version: u16,
+    /// Echoes the request; see [`crate::planner::check_reply`].
     pub uav: String,
+    /// Echoes the request.
     pub episode: String,
+    /// Echoes the request.
     pub step: u32,
     /// The K planned actions (â⁰ … â^{K-1}); only the first is ever executed.
     pub chunk: Vec<Action>,
@@ -119,7 +133,9 @@ pub struct PlanReply {
     pub p_stop: f32,
     /// The threshold η it was compared with.
     pub threshold: f32,
+    /// Whether this decision ends the episode, and why.
     pub termination: Termination,
+    /// Where the cloud's time went.
     pub timing: Timing,
     /// The memory M_<t the decision read.
     pub memory: Vec<SlotSummary>,
@@ -128,17 +144,22 @@ pub struct PlanReply {
     pub memory_snapshot: Option<ByteBuf>,
     /// Which checkpoint produced the plan.
     pub model_id: String,
+    /// When the cloud sent the reply, microseconds since the Unix epoch.
     pub replied_at_us: u64,
 }
 
 /// Cloud → edge when a request cannot be planned (sent as a Zenoh error reply).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ErrorReply {
+    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
     pub version: u16,
+    /// What kind of refusal; every kind makes the edge hover and retry.
     pub code: ErrorCode,
+    /// For logs and the operator, at most [`MAX_TEXT_BYTES`].
     pub message: String,
 }
 
+/// Why the cloud refused a plan request (`"bad_request"`, ... on the wire).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ErrorCode {
@@ -148,15 +169,19 @@ pub enum ErrorCode {
     OutOfOrder,
     /// The cloud is shedding load.
     Overloaded,
+    /// The cloud's own failure (e.g. the policy errored); not the request's fault.
     Internal,
 }
 
 /// What an edge is doing, as the console shows it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "SCREAMING_SNAKE_CASE")]
 pub enum FlightStatus {
+    /// No flight under way: a mission is awaited, or loaded and nothing flown yet.
     Idle,
+    /// Getting airborne (arming, climbing) before the first decision.
     TakingOff,
+    /// Executing planned actions.
     Flying,
     /// No usable plan arrived in time; the vehicle holds position. See `reason`.
     HoverFallback,
@@ -164,7 +189,9 @@ pub enum FlightStatus {
     Holding,
     /// The episode ended (Stop); the vehicle holds where it stopped.
     Stopped,
+    /// Descending, on an operator's land or the land failsafe; ends in `Landed`.
     Landing,
+    /// On the ground; the flight is over.
     Landed,
     /// The vehicle's own link (MAVLink) is silent; nothing is sent blind.
     LinkLost,
@@ -173,29 +200,40 @@ pub enum FlightStatus {
 /// The edge's reply to an operator command, carried in telemetry.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CommandAck {
+    /// The [`OperatorCommand::id`] answered.
     pub command_id: String,
+    /// False when the edge refused it (e.g. a `resume` while not holding).
     pub accepted: bool,
+    /// What the edge did or why it refused, for the operator.
     pub message: String,
 }
 
 /// Edge → console, on `dreamfly/<fleet>/<uav>/telemetry`, at a fixed rate and on every step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Telemetry {
+    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
     pub version: u16,
+    /// The reporting UAV; must match the key's `<uav>` chunk.
     pub uav: String,
+    /// When the edge sent it, microseconds since the Unix epoch.
     pub time_us: u64,
     /// Increases by one per message from this edge process.
     pub seq: u64,
+    /// What the edge is doing now.
     pub status: FlightStatus,
     /// Why the status is what it is (the fallback's cause, the failsafe taken...).
     #[serde(default)]
     pub reason: Option<String>,
+    /// The vehicle's last known pose, world frame.
     pub pose: Pose,
     /// The backend's own mode name (e.g. "GUIDED", "sim").
     pub mode: String,
+    /// The current or last episode's id; absent before the first mission.
     #[serde(default)]
     pub episode: Option<String>,
+    /// The decision step the edge is at within that episode.
     pub step: u32,
+    /// The mission's instruction; absent before the first mission.
     #[serde(default)]
     pub instruction: Option<String>,
     /// Round trip of the last plan request, edge-measured, in milliseconds.
@@ -203,7 +241,9 @@ pub struct Telemetry {
     pub last_latency_ms: Option<f32>,
     /// Plan misses in a row (timeouts, errors, malformed replies).
     pub consecutive_misses: u32,
+    /// Moves blocked by an obstacle so far in the episode.
     pub collisions: u32,
+    /// The answer to the latest operator command, when there is one to report.
     #[serde(default)]
     pub ack: Option<CommandAck>,
     /// The mission's goal position when the edge knows it (benchmark routes), for the
@@ -212,56 +252,90 @@ pub struct Telemetry {
     pub goal: Option<[f64; 3]>,
 }
 
-/// Cloud → console, on `dreamfly/<fleet>/<uav>/event`, one per decision.
+/// Cloud → console, on `dreamfly/<fleet>/<uav>/event`, one per decision: the request's
+/// context and the reply's plan in one message, so the console needs no join. Fields mean what
+/// they mean in [`PlanRequest`] and [`PlanReply`]; the memory snapshot is left out.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DecisionEvent {
+    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
     pub version: u16,
+    /// The UAV decided for; must match the key's `<uav>` chunk.
     pub uav: String,
+    /// The request's episode.
     pub episode: String,
+    /// The request's decision step.
     pub step: u32,
+    /// When the cloud replied, microseconds since the Unix epoch.
     pub time_us: u64,
+    /// The request's instruction.
     pub instruction: String,
+    /// The request's pose (where O_t was taken).
     pub pose: Pose,
+    /// The K planned actions; only the first is executed.
     pub chunk: Vec<Action>,
+    /// What the edge executes: â⁰, or Stop on a termination.
     pub action: Action,
+    /// LiteStop's stop probability.
     pub p_stop: f32,
+    /// The threshold η it was compared with.
     pub threshold: f32,
+    /// Whether and why the episode ends here.
     pub termination: Termination,
+    /// The memory M_<t the decision read, with crops for the console.
     pub memory: Vec<SlotSummary>,
+    /// Where the cloud's time went.
     pub timing: Timing,
+    /// Which checkpoint decided.
     pub model_id: String,
 }
 
 /// Edge → console, on `dreamfly/<fleet>/<uav>/camera`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraFrame {
+    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
     pub version: u16,
+    /// The UAV whose camera this is; must match the key's `<uav>` chunk.
     pub uav: String,
+    /// When the frame was taken, microseconds since the Unix epoch.
     pub time_us: u64,
+    /// The decision step it was taken at.
     pub step: u32,
+    /// The pose it was taken from, world frame.
     pub pose: Pose,
+    /// The frame itself (the edge sends its observation JPEG).
     pub image: ImagePayload,
 }
 
-/// What an operator asks of one UAV.
+/// What an operator asks of one UAV; `{"kind": "hover"}` etc. on the wire and in the
+/// console's command API.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum CommandKind {
-    StartMission { instruction: String },
+    /// Fly a new episode from where the UAV is; refused while a mission is flying.
+    StartMission {
+        /// The natural-language instruction, non-empty, at most [`MAX_INSTRUCTION_BYTES`].
+        instruction: String,
+    },
+    /// Hold position at the next decision boundary and ask for no plans ([`FlightStatus::Holding`]).
     Hover,
+    /// Continue the mission after a [`CommandKind::Hover`]; refused when not holding.
     Resume,
+    /// End the episode and land.
     Land,
 }
 
 /// Console → edge, on `dreamfly/<fleet>/<uav>/command`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct OperatorCommand {
+    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
     pub version: u16,
     /// Unique per command; echoed in the edge's [`CommandAck`].
     pub id: String,
     /// The authenticated operator who sent it.
     pub operator: String,
+    /// When the console sent it, microseconds since the Unix epoch.
     pub time_us: u64,
+    /// What is asked.
     pub command: CommandKind,
 }
 

@@ -10,20 +10,36 @@ use std::future::Future;
 /// Why a plan did not arrive. Every variant makes the edge hover; none is fatal.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PlanError {
+    /// Nothing usable arrived before the request's deadline.
     #[error("no plan within {after_ms} ms")]
-    Timeout { after_ms: u32 },
+    Timeout {
+        /// The deadline that passed, in milliseconds.
+        after_ms: u32,
+    },
+    /// The request could not be sent or the reply not received (Zenoh's or the channel's error).
     #[error("transport: {0}")]
     Transport(String),
+    /// The planner answered with an [`crate::messages::ErrorReply`].
     #[error("planner refused the request ({code:?}): {message}")]
-    Rejected { code: ErrorCode, message: String },
+    Rejected {
+        /// The planner's reason, as a code.
+        code: ErrorCode,
+        /// The planner's words.
+        message: String,
+    },
+    /// The reply's bytes are not a valid [`PlanReply`].
     #[error("reply did not decode: {0}")]
     Decode(#[from] DecodeError),
+    /// A valid reply for another UAV, episode or step (see [`check_reply`]).
     #[error("reply does not answer the request: {0}")]
     Mismatch(String),
 }
 
 /// Plans one decision: observation in, K-step chunk out.
 pub trait Planner: Send + Sync {
+    /// Plans the decision `request` describes. The edge loop bounds the wait by
+    /// `request.deadline_ms` itself, so an implementation need not; one that knows sooner that
+    /// the deadline is lost (a Zenoh query timeout) may answer [`PlanError::Timeout`].
     fn plan(&self, request: PlanRequest) -> impl Future<Output = Result<PlanReply, PlanError>> + Send;
 }
 

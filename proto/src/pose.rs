@@ -9,18 +9,24 @@ use std::f64::consts::PI;
 /// Position and heading of a UAV. Yaw is kept wrapped to [-π, π).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 pub struct Pose {
+    /// Metres east (the world frame is ENU; the edge alone maps it to MAVLink's NED).
     pub x: f64,
+    /// Metres north.
     pub y: f64,
+    /// Metres up.
     pub z: f64,
     /// Heading in radians, counter-clockwise (a left turn is positive).
     pub yaw: f64,
 }
 
 impl Pose {
+    /// A pose at (x, y, z) metres with `yaw` radians, wrapped to [-π, π). Prefer it to a struct
+    /// literal, which keeps yaw as given.
     pub fn new(x: f64, y: f64, z: f64, yaw: f64) -> Self {
         Pose { x, y, z, yaw: wrap_yaw(yaw) }
     }
 
+    /// `[x, y, z]` in metres.
     pub fn position(&self) -> [f64; 3] {
         [self.x, self.y, self.z]
     }
@@ -36,7 +42,7 @@ impl Pose {
     }
 }
 
-/// 3-D Euclidean distance.
+/// 3-D Euclidean distance between two world-frame points, in metres.
 pub fn distance(a: [f64; 3], b: [f64; 3]) -> f64 {
     let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
     (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()

@@ -5,6 +5,8 @@
 
 use serde::{Deserialize, Serialize};
 
+/// The `[zenoh]` table of a process's config file. Unknown keys are refused so that a typo
+/// fails at start rather than silently falling back to a default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ZenohSettings {
@@ -18,6 +20,7 @@ pub struct ZenohSettings {
     /// Endpoints to connect to (a router, or a peer).
     #[serde(default)]
     pub connect: Vec<String>,
+    /// Discover peers by UDP multicast. Off by default (see the module comment).
     #[serde(default)]
     pub multicast_scouting: bool,
     /// A zenoh JSON5 config file applied first (auth, ACL, TLS); the fields above override it.
@@ -41,14 +44,19 @@ impl Default for ZenohSettings {
     }
 }
 
+/// Settings that do not make a Zenoh config, naming what was wrong.
 #[derive(Debug, thiserror::Error)]
 #[error("zenoh config {what}: {reason}")]
 pub struct SettingsError {
+    /// The setting (`mode`, `listen`, ...) or the config file's path.
     pub what: String,
+    /// Why it was refused.
     pub reason: String,
 }
 
 impl ZenohSettings {
+    /// The Zenoh config these settings describe: `config_file` first, then each field set here
+    /// over it. Errors on an unknown mode, an unreadable config file, or a value Zenoh refuses.
     pub fn to_config(&self) -> Result<zenoh::Config, SettingsError> {
         let err = |what: &str, e: &dyn std::fmt::Display| SettingsError { what: what.into(), reason: e.to_string() };
         if !["peer", "client", "router"].contains(&self.mode.as_str()) {

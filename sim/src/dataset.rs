@@ -192,6 +192,14 @@ pub fn load_envs(file: &Path) -> Result<Envs, DatasetError> {
     })
 }
 
+/// A split of a simulator dataset folder (`<data>/<name>.json` and `<data>/envs.json`, as
+/// `dreamfly datagen` writes them) and where its frames come from.
+pub fn open_split(data: &Path, name: &str) -> Result<(Vec<Episode>, FrameSource), DatasetError> {
+    let episodes = load_split(&data.join(format!("{name}.json")))?;
+    let envs = load_envs(&data.join("envs.json"))?;
+    Ok((episodes, FrameSource::render(&envs)))
+}
+
 /// Every city of a simulator dataset, by environment name.
 pub fn cities(envs: &Envs) -> BTreeMap<String, City> {
     envs.iter().map(|(k, spec)| (k.clone(), City::generate(*spec))).collect()

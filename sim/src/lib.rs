@@ -4,7 +4,7 @@
 //! A seeded procedural [`city`] of buildings and landmarks, a software [`render`]er (RGB,
 //! depth, instance ids), OpenFly's [`dynamics`] with a swept collision check, a hybrid-A*
 //! [`expert`], an [`instructions`] generator, OpenFly's [`metrics`], and OpenFly-format
-//! [`dataset`]s with the benchmark's [`splits`].
+//! [`dataset`]s with the benchmark's [`splits`]; [`progress`] bars for the long jobs over them.
 
 pub mod city;
 pub mod dataset;
@@ -18,6 +18,7 @@ pub mod legs;
 pub mod map;
 pub mod metrics;
 pub mod palette;
+pub mod progress;
 pub mod render;
 pub mod route;
 pub mod splits;

@@ -61,6 +61,27 @@ pub struct MemoryConfig {
     pub slots: SlotConfig,
 }
 
+/// The shipped thresholds, `config/memory.toml`, embedded so that every process runs without it.
+pub const MEMORY_TOML: &str = include_str!("../../../config/memory.toml");
+
+impl MemoryConfig {
+    /// The shipped thresholds ([`MEMORY_TOML`]).
+    pub fn shipped() -> Result<Self, String> {
+        Self::parse(MEMORY_TOML, "config/memory.toml (embedded)")
+    }
+
+    /// Thresholds from a TOML file (unknown keys rejected); the error names the file, the key
+    /// and the reason.
+    pub fn load(path: &std::path::Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    fn parse(text: &str, origin: &str) -> Result<Self, String> {
+        toml::from_str(text).map_err(|e| format!("{origin}: {e}"))
+    }
+}
+
 /// One observation as the memory needs it: the router's output and the pixels (for crops).
 pub struct Observation<'a> {
     pub routed: &'a RouterOutput,

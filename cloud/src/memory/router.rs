@@ -99,6 +99,9 @@ pub struct RouterMeta {
     pub region_threshold: f32,
     /// Retrieval quality measured on held-out cities when it was trained.
     pub eval: serde_json::Value,
+    /// The recipe file that built this router (`dreamfly lab train --recipe`), if one did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recipe: Option<String>,
 }
 
 pub const ROUTER_FORMAT: u32 = 1;

@@ -13,7 +13,9 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
-pub const POLICY_FORMAT: u32 = 1;
+pub const POLICY_FORMAT: u32 = 2;
+/// The format of `litestop.json` this build reads and writes.
+pub const LITESTOP_FORMAT: u32 = 1;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicyMeta {
@@ -28,10 +30,13 @@ pub struct PolicyMeta {
     /// (step, mean L_act over the logging window).
     pub losses: Vec<(usize, f32)>,
     pub seconds: f64,
-    /// The checkpoint whose weights this one started from (`train policy --init`); `step`,
+    /// The checkpoint whose weights this one started from (`lab train policy --init`); `step`,
     /// `losses` and `seconds` above count this run only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub parent: Option<Parent>,
+    /// The recipe file that built this checkpoint (`dreamfly lab train --recipe`), if one did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recipe: Option<String>,
 }
 
 /// A fine-tuned checkpoint's lineage: what its starting weights had been trained with.
@@ -60,6 +65,9 @@ pub struct LiteStopMeta {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
     pub calibration: serde_json::Value,
+    /// The recipe file that built this head (`dreamfly lab train --recipe`), if one did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recipe: Option<String>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -74,7 +82,7 @@ pub enum CheckpointError {
     VocabMismatch { file: PathBuf, trained: u64, given: u64 },
 }
 
-pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(file: &Path) -> Result<T, CheckpointError> {
+pub fn read_json<T: for<'de> Deserialize<'de>>(file: &Path) -> Result<T, CheckpointError> {
     let text = std::fs::read_to_string(file)
         .map_err(|e| CheckpointError::File { file: file.to_path_buf(), reason: e.to_string() })?;
     serde_json::from_str(&text)
@@ -88,7 +96,7 @@ pub fn write_json<T: Serialize>(file: &Path, value: &T) -> Result<(), Checkpoint
 }
 
 /// Weights for `build` from a safetensors file, with a missing tensor or a wrong shape named.
-pub(crate) fn load_weights<T>(
+pub fn load_weights<T>(
     file: &Path,
     build: impl FnOnce(VarBuilder) -> candle_core::Result<T>,
 ) -> Result<T, CheckpointError> {
@@ -99,15 +107,28 @@ pub(crate) fn load_weights<T>(
     build(vb).map_err(|e| CheckpointError::Invalid { file: file.to_path_buf(), reason: e.to_string() })
 }
 
+/// Just the format field of a checkpoint's JSON.
+#[derive(Deserialize)]
+struct FormatOnly {
+    format: u32,
+}
+
+/// The policy in `dir` (`policy.json` + `policy.safetensors`), checked against the router's
+/// vocabulary.
 pub fn load_policy(dir: &Path, vocab_fingerprint: u64) -> Result<(DreamFlyPolicy, PolicyMeta), CheckpointError> {
     let js = dir.join("policy.json");
-    let meta: PolicyMeta = read_json(&js)?;
-    if meta.format != POLICY_FORMAT {
+    // The format first: another format's fields would only be reported as unknown keys.
+    let format: FormatOnly = read_json(&js)?;
+    if format.format != POLICY_FORMAT {
         return Err(CheckpointError::Invalid {
             file: js,
-            reason: format!("format {} (this build reads {POLICY_FORMAT})", meta.format),
+            reason: format!(
+                "format {} (this build reads {POLICY_FORMAT}; retrain it with `dreamfly lab train --recipe`)",
+                format.format
+            ),
         });
     }
+    let meta: PolicyMeta = read_json(&js)?;
     meta.model.validate().map_err(|reason| CheckpointError::Invalid { file: js.clone(), reason })?;
     meta.sampler.validate().map_err(|reason| CheckpointError::Invalid { file: js.clone(), reason })?;
     if meta.vocab_fingerprint != vocab_fingerprint {
@@ -128,6 +149,12 @@ pub fn load_litestop(dir: &Path, k: usize) -> Result<Option<(LiteStop, LiteStopM
         return Ok(None);
     }
     let meta: LiteStopMeta = read_json(&js)?;
+    if meta.format != LITESTOP_FORMAT {
+        return Err(CheckpointError::Invalid {
+            file: js,
+            reason: format!("format {} (this build reads {LITESTOP_FORMAT})", meta.format),
+        });
+    }
     let want = k * dreamfly_proto::Action::COUNT;
     if meta.config.input != want {
         return Err(CheckpointError::Invalid {

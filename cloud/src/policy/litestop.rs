@@ -1,5 +1,5 @@
 //! LiteStop (paper §3.5): ℓ = W₂ SiLU(W₁ LN(vec H^(0)) + b₁) + b₂ on the frozen policy's
-//! all-mask action logits, trained alone with a λ₊-weighted BCE.
+//! all-mask action logits (the lab trains it alone with a λ₊-weighted BCE).
 
 use crate::kernels::{LayerNorm, layer_norm, silu};
 use candle_core::{Module, Result, Tensor};
@@ -40,15 +40,6 @@ impl LiteStop {
     }
 }
 
-/// −mean[λ₊ y log σ(ℓ) + (1 − y) log(1 − σ(ℓ))], computed with softplus for stability.
-pub fn stop_loss(logits: &Tensor, labels: &Tensor, lambda_pos: f64) -> Result<Tensor> {
-    // −log σ(ℓ) = softplus(−ℓ), −log(1 − σ(ℓ)) = softplus(ℓ).
-    let softplus = |x: &Tensor| -> Result<Tensor> { x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()? };
-    let pos = (softplus(&logits.neg()?)? * labels)?;
-    let neg = (softplus(logits)? * (1.0 - labels)?)?;
-    ((pos * lambda_pos)? + neg)?.mean_all()
-}
-
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
@@ -56,16 +47,10 @@ pub fn sigmoid(x: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
 
     #[test]
-    fn stop_loss_weights_positives() {
-        let dev = Device::Cpu;
-        let l = Tensor::new(&[0f32, 0.0], &dev).unwrap();
-        let y = Tensor::new(&[1f32, 0.0], &dev).unwrap();
-        let got = stop_loss(&l, &y, 4.0).unwrap().to_scalar::<f32>().unwrap();
-        let want = (4.0 * 2f32.ln() + 2f32.ln()) / 2.0;
-        assert!((got - want).abs() < 1e-5);
+    fn sigmoid_is_the_logistic() {
         assert!((sigmoid(0.0) - 0.5).abs() < 1e-7);
+        assert!((sigmoid(4.0) + sigmoid(-4.0) - 1.0).abs() < 1e-6);
     }
 }

@@ -6,16 +6,17 @@
 //! Memory: slot encoder φ (MLP) on r = [e_anc; e_pro; ρ; log(1+δ)], masked multi-head
 //! cross-attention with Z_t as queries, and the gated residual
 //! Z̃ = Z + M_img ⊙ (1 + tanh(Z W_G + b_G)) ⊙ (C W_O), with W_O, W_G, b_G zero-initialised
-//! so the adapter starts as the identity. Backbone: a bidirectional pre-LN transformer over
-//! [Z̃; BOS words ASSIST action slots], then full-vocabulary logits read at the shifted
-//! positions q_h.
+//! so the adapter starts as the identity. Backbone: a pre-LN transformer over
+//! [Z̃; BOS words ASSIST executed actions; action slots], then full-vocabulary logits read at
+//! the shifted positions q_h.
 //!
-//! The prefix-cached variant ([`DreamFlyPolicy::encode_prefix`], [`DreamFlyPolicy::forward_slots`]):
-//! when the context (image tokens, instruction, [ASSIST]) does not attend to the action slots,
-//! its keys and values in every layer are the same for all denoising steps of a decision, so
-//! they are computed once and each step runs only the K slots through the layers. That is
-//! exact for a model trained with `context_attends_slots = false`, and an approximation of the
-//! paper's fully bidirectional model otherwise.
+//! The sequence is the reader's layout (tokens.rs): [BOS] words [ASSIST], then the latest
+//! executed actions read causally, then the K slots; the text attends only to the text, and
+//! each executed action and word carries learned marks of its place in its leg, its leg and
+//! its clause. The context never attends to the action slots, so the prefix-cached pass
+//! ([`DreamFlyPolicy::encode_prefix`], [`DreamFlyPolicy::forward_slots`]) is exact: the
+//! context's keys and values in every layer are the same for all denoising steps of a
+//! decision, computed once, and each step runs only the K slots through the layers.
 
 use super::tokens::{MAX_LEG, MAX_PLACE, PolicyVocab};
 use crate::kernels::{LayerNorm, layer_norm, masked_softmax, silu};
@@ -45,96 +46,25 @@ pub struct Config {
     pub memory_heads: usize,
     /// Action-chunk length K.
     pub k: usize,
-    /// false = the "w/o memory" ablation: no adapter, Z̃ = Z.
-    pub memory: bool,
-    /// Decision steps with their own learned embedding, added at [ASSIST] (later steps share
-    /// the last); 0 = none, as in the paper. See docs/policy.md for why the shipped model
-    /// has one.
-    #[serde(default)]
-    pub step_buckets: usize,
-    /// true (the paper): every position attends to every other. false: the context never
-    /// attends to the action slots (trained so, the prefix cache is exact for this model).
-    #[serde(default = "yes")]
-    pub context_attends_slots: bool,
-    /// How many of the latest executed actions follow the instruction as χ tokens (0 = none,
-    /// as in the paper and the shipped model; docs/policy.md has what reading them did).
-    #[serde(default)]
+    /// How many of the latest executed actions the policy reads after [ASSIST] (at most the
+    /// `EXECUTED_KEPT` a memory keeps).
     pub history: usize,
-    /// Also add the last executed action's token embedding at [ASSIST], as the step is: a
-    /// direct path for what attention over the history block was slow to find (docs/policy.md).
-    #[serde(default)]
-    pub last_action_at_assist: bool,
-    /// Position ids counted back from [ASSIST] for the token part, so [ASSIST], the action
-    /// slots and the history block just before [ASSIST] always have the same ids whatever the
-    /// instruction's length (false: ids in sequence order, the paper's layout read literally).
-    #[serde(default)]
-    pub slot_anchored_positions: bool,
-    /// With `slot_anchored_positions`: [BOS] and the words keep ids counted from the start
-    /// (the first clause is always at the same ids), and only the history block, [ASSIST] and
-    /// the slots are anchored. false: the words are anchored too, so where the instruction
-    /// begins moves with its length (docs/policy.md, "Where the instruction begins").
-    #[serde(default)]
-    pub words_from_bos: bool,
-    /// The reader's layout (tokens.rs): the latest `history` executed actions follow [ASSIST]
-    /// in sequence order and are read causally, the text attends only to the text, and slot 0
-    /// is read at the last executed action, where `dreamfly train reader` teaches a_t.
-    #[serde(default)]
-    pub actions_after_assist: bool,
-    /// How the linear layers' weights are drawn before training (docs/results.md, "PyTorch's
-    /// linear init in candle": the reader learns faster from PyTorch's smaller draw).
-    #[serde(default)]
-    pub linear_init: LinearInit,
-    /// In the reader's layout: each executed action's token also gets a learned embedding of
-    /// its place in its leg and one of its leg's index (tokens.rs, `run_marks`), so that how far
-    /// a leg has gone need not be counted by attention (docs/results.md, "Where a leg ends").
-    #[serde(default)]
-    pub run_marks: bool,
-    /// In the reader's layout: each word also gets a learned embedding of its clause, the
-    /// piece of the text between punctuation it is in (text.rs, `clauses`), so that which clause
-    /// goes with which leg can be matched rather than counted (docs/results.md, "Where a leg ends").
-    #[serde(default)]
-    pub clause_marks: bool,
+    /// How the image tokens read the memory slots.
+    pub memory: MemoryReading,
 }
 
-fn yes() -> bool {
-    true
-}
-
-/// The starting draw of every linear layer (the zero-initialised memory gate excepted).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+/// How the image tokens read the memory slots (the paper's "w/o memory" ablation is `None`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum LinearInit {
-    /// candle_nn's `linear`: weights Kaiming normal with gain √2 (std √(2/fan_in)), biases
-    /// U(±1/√fan_in). Every checkpoint before this option was drawn so.
-    #[default]
-    Candle,
-    /// PyTorch's `nn.Linear`: weights and biases U(±1/√fan_in), std 1/√(3·fan_in), about
-    /// 2.4 times smaller than candle's.
-    Torch,
-}
-
-impl std::fmt::Display for LinearInit {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            LinearInit::Candle => "candle",
-            LinearInit::Torch => "torch",
-        })
-    }
-}
-
-impl std::str::FromStr for LinearInit {
-    type Err = String;
-
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "candle" => Ok(LinearInit::Candle),
-            "torch" => Ok(LinearInit::Torch),
-            _ => Err(format!("{s:?}: expected candle or torch")),
-        }
-    }
+pub enum MemoryReading {
+    /// The gated cross-attention adapter of §3.3, zero-initialised to the identity.
+    GatedCrossAttention,
+    /// No adapter: Z̃ = Z.
+    None,
 }
 
 impl Config {
+    /// The shipped sizes for a vocabulary of `word_vocab` words.
     pub fn default_for_vocab(word_vocab: usize) -> Self {
         Config {
             word_vocab,
@@ -149,18 +79,14 @@ impl Config {
             slots: 16,
             memory_heads: 4,
             k: 4,
-            memory: true,
-            step_buckets: 101,
-            context_attends_slots: true,
-            history: 0,
-            last_action_at_assist: false,
-            slot_anchored_positions: false,
-            words_from_bos: false,
-            actions_after_assist: false,
-            linear_init: LinearInit::Candle,
-            run_marks: false,
-            clause_marks: false,
+            history: 64,
+            memory: MemoryReading::GatedCrossAttention,
         }
+    }
+
+    /// The tiny sizes of tests and of the lab's tiny preset: seconds to train.
+    pub fn tiny(word_vocab: usize) -> Self {
+        Config { hidden: 32, heads: 2, layers: 1, ffn: 64, memory_heads: 2, ..Config::default_for_vocab(word_vocab) }
     }
 
     pub fn image_tokens(&self) -> usize {
@@ -176,20 +102,21 @@ impl Config {
         PolicyVocab::from_word_count(self.word_vocab)
     }
 
+    /// The longest sequence: image tokens, [BOS], the words, [ASSIST], the history, the slots.
     pub fn max_len(&self) -> usize {
         self.image_tokens() + self.max_text + self.history + 2 + self.k
     }
 
-    /// Whether this model can start from `other`'s weights (`train policy --init`): the same
-    /// config up to the position layout, which changes what the position rows mean but no
-    /// tensor's shape, and up to the paper's ablations of it, so that they start from the same
-    /// weights as the full model: another chunk length K (the slots' position rows are cut or
-    /// added) and no memory adapter (`other`'s is not read). Adding an adapter is not one.
+    /// Whether this model can start from `other`'s weights (`lab train policy --init`): the
+    /// same config up to the paper's ablations of it, so that they start from the same weights
+    /// as the full model: another chunk length K (the slots' position rows are cut or added)
+    /// and no memory adapter (`other`'s is not read). Adding an adapter is not one.
     pub fn can_start_from(&self, other: &Config) -> bool {
-        let memory = self.memory || other.memory;
-        Config { words_from_bos: other.words_from_bos, k: other.k, memory, ..self.clone() } == *other
+        let memory = if self.memory == MemoryReading::None { other.memory } else { self.memory };
+        Config { k: other.k, memory, ..self.clone() } == *other
     }
 
+    /// Checks the sizes fit together; the error says which do not.
     pub fn validate(&self) -> std::result::Result<(), String> {
         if self.k == 0 {
             return Err("k (the action-chunk length) must be at least 1".into());
@@ -206,24 +133,8 @@ impl Config {
         if self.layers == 0 || self.ffn == 0 || self.max_text == 0 || self.slots == 0 || self.router_dim == 0 {
             return Err("layers, ffn, max_text, slots and router_dim must be positive".into());
         }
-        if self.last_action_at_assist && self.history == 0 {
-            return Err("last_action_at_assist needs a history (history ≥ 1)".into());
-        }
-        if self.actions_after_assist
-            && (self.history == 0
-                || self.slot_anchored_positions
-                || self.last_action_at_assist
-                || self.step_buckets > 0)
-        {
-            // The reader it starts from (`forward_routes`) has none of these.
-            return Err(
-                "actions_after_assist reads a history (history ≥ 1) in sequence order: no slot_anchored_positions, \
-                 last_action_at_assist or step_buckets"
-                    .into(),
-            );
-        }
-        if (self.run_marks || self.clause_marks) && !self.actions_after_assist {
-            return Err("run_marks and clause_marks mark the reader's layout (actions_after_assist)".into());
+        if self.history == 0 {
+            return Err("history must be at least 1: slot 0 is read at the last executed action".into());
         }
         if self.history > EXECUTED_KEPT {
             return Err(format!("history {} is longer than the {EXECUTED_KEPT} actions a memory keeps", self.history));
@@ -251,16 +162,18 @@ pub struct Inputs {
 /// step (b) with a one-hot of its [ASSIST] position (b, L, 1). `structure` is the additive
 /// bias (b, 1, T, T) of who may attend to whom beyond the key mask (features.rs), if any.
 pub struct Tokens {
+    /// Token ids (b, L).
     pub ids: Tensor,
+    /// 1 for a real position, 0 for batch padding (b, P + L).
     pub key_mask: Tensor,
+    /// The flat indices b·T + q_h of the positions that predict the K slots (b·K).
     pub queries: Tensor,
-    pub steps: Tensor,
-    pub assist: Tensor,
-    pub structure: Option<Tensor>,
+    /// Who may attend to whom beyond the key mask, additive (b, 1, T, T).
+    pub structure: Tensor,
     /// Position ids (b, P + L).
     pub positions: Tensor,
-    /// With `Config::run_marks` or `clause_marks`: the token part's marks.
-    pub marks: Option<Marks>,
+    /// The token part's marks.
+    pub marks: Marks,
 }
 
 /// Each token's place in its leg and its leg's index, 0 where it is no executed action, and
@@ -275,18 +188,20 @@ pub struct Marks {
 /// mask (b, P + Lc), decision steps (b), the [ASSIST] one-hot (b, Lc, 1), the flat index
 /// b·Tc + q_0 (b) of the position that predicts slot 0, and each sample's slot positions (b, K).
 pub struct ContextTokens {
+    /// Token ids (b, Lc).
     pub ids: Tensor,
+    /// 1 for a real position, 0 for batch padding (b, P + Lc).
     pub key_mask: Tensor,
-    pub steps: Tensor,
-    pub assist: Tensor,
+    /// The flat index b·Tc + q_0 of the position that predicts slot 0 (b).
     pub assist_index: Tensor,
-    /// The context's own attention structure (b, 1, Tc, Tc), if any.
-    pub structure: Option<Tensor>,
+    /// The context's own attention structure (b, 1, Tc, Tc).
+    pub structure: Tensor,
+    /// The K slots' position ids (b, K).
     pub slot_positions: Tensor,
     /// Position ids (b, P + Lc).
     pub positions: Tensor,
-    /// With `Config::run_marks` or `clause_marks`: the context's marks (b, Lc).
-    pub marks: Option<Marks>,
+    /// The context's marks (b, Lc).
+    pub marks: Marks,
 }
 
 /// What a decision keeps from its context pass: per layer the context's keys and values
@@ -369,18 +284,15 @@ fn key_bias(mask: &Tensor) -> Result<Tensor> {
     ((mask - 1.0)? * 1e9)?.unsqueeze(1)?.unsqueeze(1)
 }
 
-/// A linear layer (in → out) drawn as `cfg.linear_init` says.
-fn dense(in_dim: usize, out_dim: usize, bias: bool, cfg: &Config, vb: VarBuilder) -> Result<Linear> {
-    match cfg.linear_init {
-        LinearInit::Candle => candle_nn::linear_b(in_dim, out_dim, bias, vb),
-        LinearInit::Torch => {
-            let bound = 1.0 / (in_dim as f64).sqrt();
-            let draw = candle_nn::Init::Uniform { lo: -bound, up: bound };
-            let weight = vb.get_with_hints((out_dim, in_dim), "weight", draw)?;
-            let bias = if bias { Some(vb.get_with_hints(out_dim, "bias", draw)?) } else { None };
-            Ok(Linear::new(weight, bias))
-        }
-    }
+/// A linear layer (in → out) drawn as PyTorch's `nn.Linear` draws it: weights and biases
+/// U(±1/√fan_in). candle_nn's own `linear` draws Kaiming normal weights about 2.4 times wider,
+/// from which the reader learned more slowly (docs/policy.md, "Training").
+fn dense(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
+    let bound = 1.0 / (in_dim as f64).sqrt();
+    let draw = candle_nn::Init::Uniform { lo: -bound, up: bound };
+    let weight = vb.get_with_hints((out_dim, in_dim), "weight", draw)?;
+    let bias = if bias { Some(vb.get_with_hints(out_dim, "bias", draw)?) } else { None };
+    Ok(Linear::new(weight, bias))
 }
 
 struct Block {
@@ -398,11 +310,11 @@ impl Block {
         let d = cfg.hidden;
         Ok(Block {
             ln1: layer_norm(d, 1e-5, vb.pp("ln1"))?,
-            qkv: dense(d, 3 * d, true, cfg, vb.pp("qkv"))?,
-            out: dense(d, d, true, cfg, vb.pp("out"))?,
+            qkv: dense(d, 3 * d, true, vb.pp("qkv"))?,
+            out: dense(d, d, true, vb.pp("out"))?,
             ln2: layer_norm(d, 1e-5, vb.pp("ln2"))?,
-            up: dense(d, cfg.ffn, true, cfg, vb.pp("up"))?,
-            down: dense(cfg.ffn, d, true, cfg, vb.pp("down"))?,
+            up: dense(d, cfg.ffn, true, vb.pp("up"))?,
+            down: dense(cfg.ffn, d, true, vb.pp("down"))?,
             heads: cfg.heads,
         })
     }
@@ -459,11 +371,11 @@ impl MemoryAdapter {
         let d = cfg.hidden;
         let zero = candle_nn::Init::Const(0.0);
         Ok(MemoryAdapter {
-            phi1: dense(cfg.slot_width(), d, true, cfg, vb.pp("phi1"))?,
-            phi2: dense(d, d, true, cfg, vb.pp("phi2"))?,
-            wq: dense(d, d, false, cfg, vb.pp("wq"))?,
-            wk: dense(d, d, false, cfg, vb.pp("wk"))?,
-            wv: dense(d, d, false, cfg, vb.pp("wv"))?,
+            phi1: dense(cfg.slot_width(), d, true, vb.pp("phi1"))?,
+            phi2: dense(d, d, true, vb.pp("phi2"))?,
+            wq: dense(d, d, false, vb.pp("wq"))?,
+            wk: dense(d, d, false, vb.pp("wk"))?,
+            wv: dense(d, d, false, vb.pp("wv"))?,
             wo: Linear::new(vb.pp("wo").get_with_hints((d, d), "weight", zero)?, None),
             wg: Linear::new(
                 vb.pp("wg").get_with_hints((d, d), "weight", zero)?,
@@ -494,11 +406,11 @@ pub struct DreamFlyPolicy {
     adapter: Option<MemoryAdapter>,
     tokens: Embedding,
     positions: Embedding,
-    steps: Option<Embedding>,
-    /// With `Config::run_marks`: (place in leg, leg index) tables.
-    runs: Option<(Embedding, Embedding)>,
-    /// With `Config::clause_marks`: the clause table.
-    clauses: Option<Embedding>,
+    /// Each executed action's place in its leg, and its leg's index (`tokens::run_marks`).
+    run_place: Embedding,
+    run_leg: Embedding,
+    /// Each word's clause (`text::clauses`).
+    clauses: Embedding,
     blocks: Vec<Block>,
     ln_f: LayerNorm,
     lm_head: Linear,
@@ -512,21 +424,20 @@ impl DreamFlyPolicy {
         let v = cfg.vocab().len();
         let blocks = (0..cfg.layers).map(|i| Block::new(vb.pp(format!("blocks.{i}")), cfg)).collect::<Result<_>>()?;
         Ok(DreamFlyPolicy {
-            patch_embed: dense(3 * cfg.patch * cfg.patch, d, true, cfg, vb.pp("patch_embed"))?,
-            project: dense(d + cfg.router_dim + 1, d, true, cfg, vb.pp("project"))?,
-            adapter: if cfg.memory { Some(MemoryAdapter::new(vb.pp("memory"), cfg)?) } else { None },
+            patch_embed: dense(3 * cfg.patch * cfg.patch, d, true, vb.pp("patch_embed"))?,
+            project: dense(d + cfg.router_dim + 1, d, true, vb.pp("project"))?,
+            adapter: match cfg.memory {
+                MemoryReading::GatedCrossAttention => Some(MemoryAdapter::new(vb.pp("memory"), cfg)?),
+                MemoryReading::None => None,
+            },
             tokens: embedding(v, d, vb.pp("tokens"))?,
             positions: embedding(cfg.max_len(), d, vb.pp("positions"))?,
-            steps: if cfg.step_buckets > 0 { Some(embedding(cfg.step_buckets, d, vb.pp("steps"))?) } else { None },
-            runs: if cfg.run_marks {
-                Some((embedding(MAX_PLACE + 1, d, vb.pp("run_place"))?, embedding(MAX_LEG + 1, d, vb.pp("run_leg"))?))
-            } else {
-                None
-            },
-            clauses: if cfg.clause_marks { Some(embedding(MAX_CLAUSE + 1, d, vb.pp("clause"))?) } else { None },
+            run_place: embedding(MAX_PLACE + 1, d, vb.pp("run_place"))?,
+            run_leg: embedding(MAX_LEG + 1, d, vb.pp("run_leg"))?,
+            clauses: embedding(MAX_CLAUSE + 1, d, vb.pp("clause"))?,
             blocks,
             ln_f: layer_norm(d, 1e-5, vb.pp("ln_f"))?,
-            lm_head: dense(d, v, true, cfg, vb.pp("lm_head"))?,
+            lm_head: dense(d, v, true, vb.pp("lm_head"))?,
             cfg: cfg.clone(),
         })
     }
@@ -546,43 +457,12 @@ impl DreamFlyPolicy {
         }
     }
 
-    fn reads_marks(&self) -> bool {
-        self.runs.is_some() || self.clauses.is_some()
-    }
-
-    /// Token embeddings (b, L, d), with the marks' embeddings the model has.
-    fn embed(&self, ids: &Tensor, marks: Option<&Marks>) -> Result<Tensor> {
-        let mut x = self.tokens.forward(ids)?;
-        let m = match marks {
-            Some(m) if self.reads_marks() => m,
-            None if !self.reads_marks() => return Ok(x),
-            _ => candle_core::bail!("marks given to a model without them, or missing for one with them"),
-        };
-        if let Some((place, leg)) = &self.runs {
-            x = (x + place.forward(&m.place)? + leg.forward(&m.leg)?)?;
-        }
-        if let Some(clause) = &self.clauses {
-            x = (x + clause.forward(&m.clause)?)?;
-        }
-        Ok(x)
-    }
-
-    /// Token embeddings (b, L, d), with the decision step's embedding (and the last action's)
-    /// added at [ASSIST].
-    fn embed_words(&self, ids: &Tensor, marks: Option<&Marks>, steps: &Tensor, assist: &Tensor) -> Result<Tensor> {
-        let mut words = self.embed(ids, marks)?;
-        if let Some(table) = &self.steps {
-            words = (words + assist.broadcast_mul(&table.forward(steps)?.unsqueeze(1)?)?)?;
-        }
-        if self.cfg.last_action_at_assist {
-            // The history block ends right before [ASSIST]: shift the one-hot back by one.
-            let (b, l, _) = assist.dims3()?;
-            let zero = Tensor::zeros((b, 1, 1), assist.dtype(), assist.device())?;
-            let before = Tensor::cat(&[&assist.narrow(1, 1, l - 1)?, &zero], 1)?; // (b, L, 1)
-            let last = before.transpose(1, 2)?.matmul(&words)?; // (b, 1, d)
-            words = (words + assist.broadcast_mul(&last)?)?;
-        }
-        Ok(words)
+    /// Token embeddings (b, L, d) with their marks' embeddings added.
+    fn embed(&self, ids: &Tensor, marks: &Marks) -> Result<Tensor> {
+        // The same order of additions as the checkpoints were trained with (bit-identity).
+        let x = ((self.tokens.forward(ids)? + self.run_place.forward(&marks.place)?)?
+            + self.run_leg.forward(&marks.leg)?)?;
+        x + self.clauses.forward(&marks.clause)?
     }
 
     /// Context and tokens concatenated, with position embeddings: (b, T, d).
@@ -597,10 +477,10 @@ impl DreamFlyPolicy {
     /// Full-vocabulary logits at the K query positions: (b, K, |V|).
     pub fn forward(&self, context: &Tensor, t: &Tokens) -> Result<Tensor> {
         let (b, _, d) = context.dims3()?;
-        let words = self.embed_words(&t.ids, t.marks.as_ref(), &t.steps, &t.assist)?; // (b, L, d)
+        let words = self.embed(&t.ids, &t.marks)?; // (b, L, d)
         let mut x = self.sequence(context, &words, &t.positions)?;
         let total = x.dim(1)?;
-        let bias = with_structure(key_bias(&t.key_mask)?, &t.structure)?;
+        let bias = key_bias(&t.key_mask)?.broadcast_add(&t.structure)?;
         for blk in &self.blocks {
             x = blk.forward(&x, &bias)?.0;
         }
@@ -612,11 +492,11 @@ impl DreamFlyPolicy {
     /// The context pass of the prefix-cached variant: once per decision.
     pub fn encode_prefix(&self, context: &Tensor, t: &ContextTokens) -> Result<PrefixCache> {
         let (b, _, d) = context.dims3()?;
-        let words = self.embed_words(&t.ids, t.marks.as_ref(), &t.steps, &t.assist)?; // (b, Lc, d)
+        let words = self.embed(&t.ids, &t.marks)?; // (b, Lc, d)
         let mut x = self.sequence(context, &words, &t.positions)?; // (b, Tc, d)
         let total = x.dim(1)?;
         let bias = key_bias(&t.key_mask)?;
-        let structured = with_structure(bias.clone(), &t.structure)?;
+        let structured = bias.broadcast_add(&t.structure)?;
         let (mut keys, mut values) = (Vec::new(), Vec::new());
         for blk in &self.blocks {
             let (out, k, v) = blk.forward(&x, &structured)?;
@@ -632,13 +512,9 @@ impl DreamFlyPolicy {
     pub fn forward_slots(&self, cache: &PrefixCache, slot_ids: &Tensor) -> Result<Tensor> {
         let (b, k) = slot_ids.dims2()?;
         // The slots are no executed actions and no words: their marks are 0.
-        let none = if self.reads_marks() {
-            let zero = Tensor::zeros((b, k), DType::U32, slot_ids.device())?;
-            Some(Marks { place: zero.clone(), leg: zero.clone(), clause: zero })
-        } else {
-            None
-        };
-        let mut x = (self.embed(slot_ids, none.as_ref())? + self.positions.forward(&cache.slot_positions)?)?; // (b, K, d)
+        let zero = Tensor::zeros((b, k), DType::U32, slot_ids.device())?;
+        let none = Marks { place: zero.clone(), leg: zero.clone(), clause: zero };
+        let mut x = (self.embed(slot_ids, &none)? + self.positions.forward(&cache.slot_positions)?)?; // (b, K, d)
         // Slots see every valid context key and each other.
         let open = Tensor::zeros((b, 1, 1, k), cache.bias.dtype(), cache.bias.device())?;
         let bias = Tensor::cat(&[&cache.bias, &open], 3)?;
@@ -653,13 +529,13 @@ impl DreamFlyPolicy {
 }
 
 impl DreamFlyPolicy {
-    /// The text-only reader's pass (`dreamfly train reader`): token rows without a frame,
+    /// The text-only reader's pass (`dreamfly lab train reader`): token rows without a frame,
     /// ids, marks and position ids (b, L), key mask (b, L), structure (b, 1, L, L), and the
     /// flat indices b·L + i of the positions to read (n) → full-vocabulary logits (n, |V|).
     pub fn forward_routes(
         &self,
         ids: &Tensor,
-        marks: Option<&Marks>,
+        marks: &Marks,
         positions: &Tensor,
         key_mask: &Tensor,
         structure: &Tensor,
@@ -673,14 +549,6 @@ impl DreamFlyPolicy {
         }
         let picked = x.reshape((b * l, self.cfg.hidden))?.index_select(reads, 0)?; // (n, d)
         self.lm_head.forward(&self.ln_f.forward(&picked)?)
-    }
-}
-
-/// The key bias plus a structure bias, if any.
-fn with_structure(bias: Tensor, structure: &Option<Tensor>) -> Result<Tensor> {
-    match structure {
-        Some(s) => bias.broadcast_add(s),
-        None => Ok(bias),
     }
 }
 
@@ -743,7 +611,7 @@ mod tests {
             slots: 3,
             memory_heads: 2,
             k: 2,
-            step_buckets: 4,
+            history: 2,
             ..Config::default_for_vocab(12)
         }
     }
@@ -767,30 +635,23 @@ mod tests {
         assert_eq!(diff, 0.0);
     }
 
-    /// Each init's weight scale on a layer wide enough to measure (ffn → hidden, fan-in 256),
-    /// the bound of the uniform draw, and the zero gate that either init keeps.
+    /// The weight scale on a layer wide enough to measure (ffn → hidden, fan-in 256), the
+    /// bound of PyTorch's uniform draw, and the zero gate.
     #[test]
-    fn linear_init_draws_as_named() {
-        let wide = Config { hidden: 32, heads: 2, memory_heads: 2, ffn: 256, ..tiny() };
-        let drawn = |init: LinearInit| {
-            let varmap = VarMap::new();
-            let cfg = Config { linear_init: init, ..wide.clone() };
-            DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu), &cfg).unwrap();
-            let data = varmap.data().lock().unwrap();
-            let values = |name: &str| data[name].as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            let down = values("blocks.0.down.weight");
-            let std = (down.iter().map(|w| w * w).sum::<f32>() / down.len() as f32).sqrt();
-            let widest = down.iter().fold(0f32, |m, w| m.max(w.abs()));
-            let gate = values("memory.wo.weight").iter().fold(0f32, |m, w| m.max(w.abs()));
-            (std, widest, gate)
-        };
-        let (candle_std, candle_widest, candle_gate) = drawn(LinearInit::Candle);
-        let (torch_std, torch_widest, torch_gate) = drawn(LinearInit::Torch);
+    fn linear_layers_are_drawn_as_pytorch_draws_them() {
+        let cfg = Config { hidden: 32, heads: 2, memory_heads: 2, ffn: 256, ..tiny() };
+        let varmap = VarMap::new();
+        DreamFlyPolicy::new(VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu), &cfg).unwrap();
+        let data = varmap.data().lock().unwrap();
+        let values = |name: &str| data[name].as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let down = values("blocks.0.down.weight");
+        let std = (down.iter().map(|w| w * w).sum::<f32>() / down.len() as f32).sqrt();
+        let widest = down.iter().fold(0f32, |m, w| m.max(w.abs()));
+        let gate = values("memory.wo.weight").iter().fold(0f32, |m, w| m.max(w.abs()));
         // 32 × 256 draws: the sample std is within a few per cent of the true one.
-        assert!((candle_std / (2.0f32 / 256.0).sqrt() - 1.0).abs() < 0.05, "candle std {candle_std}");
-        assert!((torch_std / (1.0f32 / (3.0 * 256.0)).sqrt() - 1.0).abs() < 0.05, "torch std {torch_std}");
-        assert!(torch_widest <= 1.0 / 16.0 && candle_widest > 1.0 / 16.0);
-        assert_eq!((candle_gate, torch_gate), (0.0, 0.0));
+        assert!((std / (1.0f32 / (3.0 * 256.0)).sqrt() - 1.0).abs() < 0.05, "std {std}");
+        assert!(widest <= 1.0 / 16.0);
+        assert_eq!(gate, 0.0);
     }
 
     /// A model of `cfg` whose memory adapter has random weights: the zero-initialised adapter
@@ -819,57 +680,33 @@ mod tests {
     }
 
     #[test]
-    fn the_prefix_cache_equals_the_full_pass_of_a_context_blind_model() {
+    fn the_prefix_cache_is_exact_and_each_kind_of_mark_is_read() {
         use crate::policy::features::tokens;
-        let cfg = Config { context_attends_slots: false, k: 3, layers: 2, history: 2, ..tiny() };
-        let (model, words, steps, state) = prefix_cache_matches_the_full_pass(&cfg);
-        // The paper's bidirectional model is a different function of the same weights.
-        let dev = Device::Cpu;
-        let paper = DreamFlyPolicy { cfg: Config { context_attends_slots: true, ..cfg.clone() }, ..model };
-        let ctx = paper.encode_context(&random_inputs(&[[1., 0., 1.], [0., 1., 0.]])).unwrap();
-        let words: Vec<&Context> = words.iter().collect();
-        let bidirectional = paper.forward(&ctx, &tokens(&paper.cfg, &words, &steps, &state, &dev).unwrap()).unwrap();
-        let blind = DreamFlyPolicy { cfg: cfg.clone(), ..paper }
-            .forward(&ctx, &tokens(&cfg, &words, &steps, &state, &dev).unwrap())
-            .unwrap();
-        assert!(max_diff(&bidirectional, &blind) > 1e-4, "the blind mask changed nothing");
-    }
-
-    #[test]
-    fn the_prefix_cache_is_exact_for_the_reader_layout() {
-        let cfg = Config { actions_after_assist: true, k: 3, layers: 2, history: 2, step_buckets: 0, ..tiny() };
-        prefix_cache_matches_the_full_pass(&cfg);
-    }
-
-    #[test]
-    fn the_prefix_cache_is_exact_with_marks_and_each_kind_of_mark_is_read() {
-        use crate::policy::features::tokens;
-        let cfg = Config { actions_after_assist: true, k: 3, layers: 2, history: 2, step_buckets: 0, ..tiny() };
-        let marked = Config { run_marks: true, clause_marks: true, ..cfg.clone() };
-        let (model, words, steps, state) = prefix_cache_matches_the_full_pass(&marked);
+        let cfg = Config { k: 3, layers: 2, ..tiny() };
+        let (model, words, state) = prefix_cache_matches_the_full_pass(&cfg);
         let dev = Device::Cpu;
         let ctx = model.encode_context(&random_inputs(&[[1., 0., 1.], [0., 1., 0.]])).unwrap();
         let words: Vec<&Context> = words.iter().collect();
-        let t = tokens(&marked, &words, &steps, &state, &dev).unwrap();
+        let t = tokens(&cfg, &words, &state, &dev).unwrap();
         let with = model.forward(&ctx, &t).unwrap();
-        let unmarked = tokens(&cfg, &words, &steps, &state, &dev).unwrap();
-        assert!(unmarked.marks.is_none());
-        assert!(model.forward(&ctx, &unmarked).is_err(), "a marked model refuses rows without marks");
-        let clauses = model.clauses.clone();
-        let no_clauses = DreamFlyPolicy { clauses: None, ..model };
-        assert!(max_diff(&with, &no_clauses.forward(&ctx, &t).unwrap()) > 1e-4, "the clause marks changed nothing");
-        let no_runs = DreamFlyPolicy { runs: None, clauses, ..no_clauses };
-        assert!(max_diff(&with, &no_runs.forward(&ctx, &t).unwrap()) > 1e-4, "the run marks changed nothing");
-        let plain = DreamFlyPolicy { runs: None, clauses: None, cfg: cfg.clone(), ..no_runs };
-        assert!(max_diff(&with, &plain.forward(&ctx, &unmarked).unwrap()) > 1e-4);
-        let err = Config { actions_after_assist: false, step_buckets: 0, clause_marks: true, ..tiny() }.validate();
-        assert!(err.unwrap_err().contains("clause_marks"));
+        let zero = t.marks.clause.zeros_like().unwrap();
+        let without = |place: bool, clause: bool| {
+            let marks = Marks {
+                place: if place { t.marks.place.clone() } else { zero.clone() },
+                leg: if place { t.marks.leg.clone() } else { zero.clone() },
+                clause: if clause { t.marks.clause.clone() } else { zero.clone() },
+            };
+            let unmarked = Tokens { marks, ..tokens(&cfg, &words, &state, &dev).unwrap() };
+            max_diff(&with, &model.forward(&ctx, &unmarked).unwrap())
+        };
+        assert!(without(true, false) > 1e-4, "the clause marks changed nothing");
+        assert!(without(false, true) > 1e-4, "the run marks changed nothing");
     }
 
-    type Decisions = (DreamFlyPolicy, Vec<Context>, [usize; 2], Vec<Vec<Option<dreamfly_proto::Action>>>);
+    type Decisions = (DreamFlyPolicy, Vec<Context>, Vec<Vec<Option<dreamfly_proto::Action>>>);
 
-    /// Checks the prefix-cached pass against the full one on two decisions of `cfg` (which must
-    /// keep the context off the slots); returns the model and the decisions' token inputs.
+    /// Checks the prefix-cached pass against the full one on two decisions of `cfg`; returns the
+    /// model and the decisions' token inputs.
     fn prefix_cache_matches_the_full_pass(cfg: &Config) -> Decisions {
         use crate::policy::features::{context_tokens, context_words, slot_ids, tokens};
         use dreamfly_proto::Action;
@@ -885,13 +722,12 @@ mod tests {
         let clauses: [&[u32]; 2] = [&[1, 1, 2, 2, 2], &[1, 1]];
         let owned: Vec<Context> = (0..2).map(|i| context_words(&cfg, raw[i], clauses[i], acted[i]).unwrap()).collect();
         let words: Vec<&Context> = owned.iter().collect();
-        let steps = [3, 0];
         let state = vec![
             vec![None, Some(dreamfly_proto::Action::TurnLeft), None],
             vec![Some(dreamfly_proto::Action::Up), None, None],
         ];
-        let full = model.forward(&ctx, &tokens(&cfg, &words, &steps, &state, &dev).unwrap()).unwrap();
-        let cache = model.encode_prefix(&ctx, &context_tokens(&cfg, &words, &steps, &dev).unwrap()).unwrap();
+        let full = model.forward(&ctx, &tokens(&cfg, &words, &state, &dev).unwrap()).unwrap();
+        let cache = model.encode_prefix(&ctx, &context_tokens(&cfg, &words, &dev).unwrap()).unwrap();
         let cached = model.forward_slots(&cache, &slot_ids(&cfg, &state, &dev).unwrap()).unwrap();
         let diff = max_diff(&full, &cached);
         assert!(diff < 1e-4, "prefix cache vs full pass: {diff}");
@@ -903,7 +739,7 @@ mod tests {
         // Each row encoded alone at its own length, then stacked: the same logits.
         let alone: Vec<PrefixCache> = (0..2)
             .map(|i| {
-                let t = context_tokens(&cfg, &words[i..i + 1], &steps[i..i + 1], &dev).unwrap();
+                let t = context_tokens(&cfg, &words[i..i + 1], &dev).unwrap();
                 model.encode_prefix(&ctx.narrow(0, i, 1).unwrap(), &t).unwrap()
             })
             .collect();
@@ -911,7 +747,7 @@ mod tests {
         let per_row = model.forward_slots(&stacked, &slot_ids(&cfg, &state, &dev).unwrap()).unwrap();
         let diff = max_diff(&per_row, &cached);
         assert!(diff < 1e-4, "stacked per-row caches: {diff}");
-        (model, owned, steps, state)
+        (model, owned, state)
     }
 
     #[test]
@@ -921,8 +757,8 @@ mod tests {
         let dev = Device::Cpu;
         let (varmap, model) = live_adapter_model(&cfg);
         let x = random_inputs(&[[1., 1., 0.]]);
-        let words = context_words(&cfg, &[4, 5, 6], &[], &[]).unwrap();
-        let t = tokens(&cfg, &[&words], &[1], &[vec![None; cfg.k]], &dev).unwrap();
+        let words = context_words(&cfg, &[4, 5, 6], &[1, 1, 2], &[dreamfly_proto::Action::Up]).unwrap();
+        let t = tokens(&cfg, &[&words], &[vec![None; cfg.k]], &dev).unwrap();
         let logits = model.forward(&model.encode_context(&x).unwrap(), &t).unwrap();
         let grads = logits.sqr().unwrap().sum_all().unwrap().backward().unwrap();
         let data = varmap.data().lock().unwrap();
@@ -950,11 +786,9 @@ mod tests {
         let mut cfg = tiny();
         cfg.heads = 3;
         assert!(cfg.validate().is_err());
-        let reader = Config { actions_after_assist: true, history: 2, step_buckets: 0, ..tiny() };
-        assert!(reader.validate().is_ok());
-        let err = Config { step_buckets: 4, ..reader.clone() }.validate().unwrap_err();
-        assert!(err.contains("step_buckets"), "{err}");
-        assert!(Config { history: 0, ..reader }.validate().is_err());
+        assert!(tiny().validate().is_ok());
+        assert!(Config { history: 0, ..tiny() }.validate().unwrap_err().contains("history"));
+        assert!(Config { history: 65, ..tiny() }.validate().unwrap_err().contains("history"));
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
         assert!(DreamFlyPolicy::new(vb, &Config { k: 0, ..tiny() }).is_err());

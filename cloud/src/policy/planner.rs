@@ -2,7 +2,7 @@
 //! shared forwards, LiteStop on H^(0), termination = LiteStop ∨ â⁰ = Stop.
 
 use super::checkpoint::{CheckpointError, load_litestop, load_policy};
-use super::features::{Context, OwnedRows, Rows, context_tokens, context_words, inputs, slot_ids, tokens};
+use super::features::{Context, OwnedRows, Rows, context_tokens, context_words, inputs, slot_ids};
 use super::litestop::{LiteStop, sigmoid};
 use super::model::{DreamFlyPolicy, PrefixCache};
 use super::sampler::{ActionLogits, SamplerConfig, sample};
@@ -86,7 +86,6 @@ impl DreamFlyPlanner {
         &self,
         rows: &[Rows<'_>],
         words: &[&Context],
-        steps: &[usize],
         rngs: &mut [rand_chacha::ChaCha8Rng],
     ) -> candle_core::Result<(Vec<Planned>, f32)> {
         let cfg = &self.model.cfg;
@@ -107,39 +106,25 @@ impl DreamFlyPlanner {
                 })
                 .collect())
         };
-        let sampled = if self.sampler.cached_context || !cfg.context_attends_slots {
-            // Row by row, at each instruction's own length: padding every row to the longest
-            // would cost more than the batch saves.
-            let caches = (0..all)
-                .map(|i| {
-                    let t = context_tokens(cfg, &words[i..i + 1], &steps[i..i + 1], &dev)?;
-                    self.model.encode_prefix(&ctx.narrow(0, i, 1)?, &t)
-                })
-                .collect::<candle_core::Result<Vec<_>>>()?;
-            let cache = PrefixCache::stack(&caches)?;
-            sample(&self.sampler, cfg.k, rngs, |which, states| -> candle_core::Result<ActionLogits> {
-                let ids = slot_ids(cfg, states, &dev)?;
-                let logits = if which.len() == all {
-                    self.model.forward_slots(&cache, &ids)?
-                } else {
-                    self.model.forward_slots(&cache.select(&subset(which)?)?, &ids)?
-                };
-                action_slice(logits)
-            })?
-        } else {
-            sample(&self.sampler, cfg.k, rngs, |which, states| -> candle_core::Result<ActionLogits> {
-                let (ctx, w, st): (Tensor, Vec<&Context>, Vec<usize>) = if which.len() == all {
-                    (ctx.clone(), words.to_vec(), steps.to_vec())
-                } else {
-                    (
-                        ctx.index_select(&subset(which)?, 0)?,
-                        which.iter().map(|&i| words[i]).collect(),
-                        which.iter().map(|&i| steps[i]).collect(),
-                    )
-                };
-                action_slice(self.model.forward(&ctx, &tokens(cfg, &w, &st, states, &dev)?)?) // (rows, K, |V|)
-            })?
-        };
+        // The context never attends to the slots, so its keys and values are computed once
+        // (row by row, at each instruction's own length: padding every row to the longest
+        // would cost more than the batch saves) and each denoising step runs only the slots.
+        let caches = (0..all)
+            .map(|i| {
+                let t = context_tokens(cfg, &words[i..i + 1], &dev)?;
+                self.model.encode_prefix(&ctx.narrow(0, i, 1)?, &t)
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let cache = PrefixCache::stack(&caches)?;
+        let sampled = sample(&self.sampler, cfg.k, rngs, |which, states| -> candle_core::Result<ActionLogits> {
+            let ids = slot_ids(cfg, states, &dev)?;
+            let logits = if which.len() == all {
+                self.model.forward_slots(&cache, &ids)?
+            } else {
+                self.model.forward_slots(&cache.select(&subset(which)?)?, &ids)?
+            };
+            action_slice(logits)
+        })?;
         self.forwards.fetch_add(sampled.forwards as u64, Ordering::Relaxed);
         self.decisions.fetch_add(rows.len() as u64, Ordering::Relaxed);
         self.calls.fetch_add(1, Ordering::Relaxed);
@@ -189,8 +174,7 @@ impl DecisionPolicy for DreamFlyPlanner {
         let rows: Vec<Rows> = owned.iter().map(OwnedRows::as_rows).collect();
         let word_refs: Vec<&Context> = words.iter().collect();
         let mut rngs: Vec<_> = batch.iter().map(|b| decision_rng(self.seed, b.request)).collect();
-        let steps: Vec<usize> = batch.iter().map(|b| b.request.step as usize).collect();
-        let (planned, litestop_ms) = self.plan(&rows, &word_refs, &steps, &mut rngs).map_err(|e| e.to_string())?;
+        let (planned, litestop_ms) = self.plan(&rows, &word_refs, &mut rngs).map_err(|e| e.to_string())?;
         let threshold = self.litestop.as_ref().map_or(1.0, |(_, eta)| *eta);
         Ok(planned
             .into_iter()
@@ -252,12 +236,11 @@ mod tests {
         let p = planner();
         let cfg = p.model.cfg.clone();
         let (a, b) = (observation(1, &cfg), observation(2, &cfg));
-        let words_a = context_words(&cfg, &[4, 5, 6], &[], &[Action::Up, Action::TurnRight]).unwrap();
-        let words_b = context_words(&cfg, &[4, 7, 8, 9, 2, 3], &[], &[]).unwrap();
+        let words_a = context_words(&cfg, &[4, 5, 6], &[1, 1, 2], &[Action::Up, Action::TurnRight]).unwrap();
+        let words_b = context_words(&cfg, &[4, 7, 8, 9, 2, 3], &[1, 1, 1, 1, 1, 1], &[]).unwrap();
         let run = |rows: &[Rows], words: &[&Context], seeds: &[u64]| {
             let mut rngs: Vec<ChaCha8Rng> = seeds.iter().map(|&s| ChaCha8Rng::seed_from_u64(s)).collect();
-            let steps: Vec<usize> = (0..rows.len()).map(|i| i + 1).rev().collect();
-            p.plan(rows, words, &steps, &mut rngs).unwrap().0
+            p.plan(rows, words, &mut rngs).unwrap().0
         };
         let alone = run(&[a.as_rows()], &[&words_a], &[9]);
         assert_eq!(alone, run(&[a.as_rows()], &[&words_a], &[9]), "same seed, same chunk");

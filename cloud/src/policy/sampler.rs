@@ -22,16 +22,11 @@ pub struct SamplerConfig {
     pub temperature: f64,
     /// Skip forwards for steps that changed nothing (exact; false runs all S forwards).
     pub reuse_unchanged: bool,
-    /// Prefix-cached attention: the context's keys/values once per decision, then only the
-    /// slots per step (see `model`). Exact for a model trained with `context_attends_slots =
-    /// false` (used for it whatever this says); an approximation of the paper's model.
-    #[serde(default)]
-    pub cached_context: bool,
 }
 
 impl Default for SamplerConfig {
     fn default() -> Self {
-        SamplerConfig { steps: 12, eps: 1e-3, temperature: 1.0, reuse_unchanged: true, cached_context: false }
+        SamplerConfig { steps: 12, eps: 1e-3, temperature: 1.0, reuse_unchanged: true }
     }
 }
 

@@ -4,7 +4,6 @@
 use super::checkpoint::{POLICY_FORMAT, PolicyMeta, write_json};
 use super::model::{Config, DreamFlyPolicy};
 use super::sampler::SamplerConfig;
-use super::train::tiny_model;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use rand::{Rng, SeedableRng};
@@ -25,7 +24,7 @@ pub fn seeded(varmap: &VarMap, seed: u64) {
 }
 
 pub fn config(words: usize) -> Config {
-    Config { max_text: 64, ..tiny_model(words) }
+    Config { max_text: 64, ..Config::tiny(words) }
 }
 
 /// Writes `policy.safetensors` + `policy.json` for a seeded tiny model into `dir`.
@@ -46,6 +45,7 @@ pub fn write_checkpoint(dir: &Path, cfg: &Config, vocab_fingerprint: u64, seed: 
         losses: vec![],
         seconds: 0.0,
         parent: None,
+        recipe: None,
     };
     write_json(&dir.join("policy.json"), &meta).unwrap();
 }

@@ -2,13 +2,13 @@
 //!
 //! [`service::PlanService`] turns a request into a reply and a console event (decode, memory
 //! restore, router, decision, memory write, snapshot); [`zenoh_server`] puts it on a Zenoh
-//! queryable; [`metrics`] counts and times every answer for Prometheus. [`baseline::SamplingBaseline`] gives the paper's stochastic baselines behind the same
-//! [`service::DecisionPolicy`] seam the trained policy uses, and [`text_follower::TextFollower`]
-//! the benchmark's text-only ceiling.
+//! queryable; [`metrics`] counts and times every answer for Prometheus;
+//! [`batcher`] lets requests of several UAVs share a forward. [`baseline::SamplingBaseline`]
+//! gives the paper's stochastic baselines behind the same [`service::DecisionPolicy`] seam the
+//! trained policy uses.
 
 pub mod baseline;
 pub mod batcher;
 pub mod metrics;
 pub mod service;
-pub mod text_follower;
 pub mod zenoh_server;

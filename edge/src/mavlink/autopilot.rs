@@ -28,6 +28,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::broadcast;
 
+/// How to reach and fly one autopilot: its URL and firmware, where its home is in the city,
+/// and the tolerances and timeouts of every wait. `[mavlink]` in the edge config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AutopilotConfig {
@@ -40,7 +42,9 @@ pub struct AutopilotConfig {
     pub takeoff_alt_m: f64,
     /// World position (city frame) of the autopilot's home / LOCAL_NED origin.
     pub city_origin: [f64; 3],
+    /// A move is done when the vehicle is this close to its target, metres.
     pub position_tolerance_m: f64,
+    /// A turn is done when the heading is this close to its target, degrees.
     pub yaw_tolerance_deg: f64,
     /// A move or turn not completed in this time hovers and fails.
     pub move_timeout_s: f64,
@@ -85,6 +89,9 @@ impl Default for AutopilotConfig {
 /// PX4 wants setpoints already flowing when OFFBOARD is requested; this many go out first.
 const SETPOINTS_BEFORE_OFFBOARD: u64 = 5;
 
+/// A vehicle flown over MAVLink. Owns the link and its background tasks (reader, GCS
+/// heartbeat, PX4 setpoint stream), which stop when it is dropped; what the reader last saw
+/// is shared with them behind a std mutex (never held across an await).
 pub struct MavlinkVehicle {
     link: Arc<Link>,
     seen: Arc<Mutex<Seen>>,
@@ -174,6 +181,7 @@ impl MavlinkVehicle {
         }
     }
 
+    /// The firmware flown (from the HEARTBEAT, checked against the config).
     pub fn firmware(&self) -> Firmware {
         self.firmware
     }
@@ -467,6 +475,11 @@ impl Vehicle for MavlinkVehicle {
 
     async fn return_to_start(&mut self) -> Result<(), VehicleError> {
         self.hand_over(self.firmware.return_mode()).await
+    }
+
+    /// [`MavlinkVehicle::take_off`]: a vehicle already airborne is taken over where it is.
+    async fn take_off(&mut self) -> Result<(), VehicleError> {
+        MavlinkVehicle::take_off(self).await
     }
 }
 

@@ -29,16 +29,22 @@ use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
 
+/// How the simulated vehicle listens and moves (`dreamfly sim-vehicle`'s config).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CopterSimConfig {
     /// Where to listen, e.g. `udpin:0.0.0.0:14550` or `tcpin:0.0.0.0:5760`.
     pub url: String,
+    /// Whose semantics to imitate.
     #[serde(default)]
     pub firmware: Firmware,
+    /// Horizontal speed, m/s.
     pub speed_m_s: f64,
+    /// Climb and descent rate, m/s.
     pub climb_m_s: f64,
+    /// Turn rate, degrees per second.
     pub yaw_rate_deg_s: f64,
+    /// The MAVLink system id it sends as.
     pub system_id: u8,
 }
 
@@ -64,12 +70,19 @@ const OFFBOARD_READY_S: f64 = 0.5;
 /// The vehicle's state, in LOCAL_NED (home at the origin, on the ground).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Copter {
+    /// Whose semantics it follows.
     pub firmware: Firmware,
+    /// The current custom mode.
     pub mode: u32,
+    /// Whether the motors are armed.
     pub armed: bool,
+    /// Position, LOCAL_NED metres.
     pub pos: [f64; 3],
+    /// Heading, radians clockwise from north.
     pub yaw: f64,
+    /// Where it is flying to, LOCAL_NED metres.
     pub target: [f64; 3],
+    /// The heading it is turning to.
     pub target_yaw: f64,
     /// Simulated seconds since start, and when the last setpoint came (PX4's OFFBOARD needs them).
     clock: f64,
@@ -79,6 +92,7 @@ pub struct Copter {
 const TICK: Duration = Duration::from_millis(20);
 
 impl Copter {
+    /// On the ground at home, disarmed, in the firmware's start mode.
     pub fn new(firmware: Firmware) -> Copter {
         let mode = match firmware {
             Firmware::ArduPilot => mode::STABILIZE,
@@ -110,6 +124,7 @@ impl Copter {
         self.setpoint_at.is_some_and(|t| self.clock - t <= within_s)
     }
 
+    /// What EXTENDED_SYS_STATE reports: on the ground, taking off, in the air or landing.
     pub fn landed_state(&self) -> MavLandedState {
         use MavLandedState::*;
         match (self.airborne(), self.mode == self.firmware.land_mode()) {

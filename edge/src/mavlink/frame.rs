@@ -9,17 +9,23 @@ use std::f64::consts::FRAC_PI_2;
 /// A MAVLink LOCAL_NED position and heading (radians, clockwise from north).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Ned {
+    /// North of the origin, metres.
     pub n: f64,
+    /// East of the origin, metres.
     pub e: f64,
+    /// Below the origin, metres (negative in the air).
     pub d: f64,
+    /// Heading, radians clockwise from north.
     pub yaw: f64,
 }
 
-/// `origin` is the world position of the autopilot's local origin (its home).
+/// A world pose in the autopilot's LOCAL_NED; `origin` is the world position of the
+/// autopilot's local origin (its home).
 pub fn to_ned(p: &Pose, origin: [f64; 3]) -> Ned {
     Ned { n: p.y - origin[1], e: p.x - origin[0], d: -(p.z - origin[2]), yaw: wrap_yaw(FRAC_PI_2 - p.yaw) }
 }
 
+/// The inverse of [`to_ned`]: a LOCAL_NED position and heading as a world pose.
 pub fn from_ned(n: &Ned, origin: [f64; 3]) -> Pose {
     Pose::new(n.e + origin[0], n.n + origin[1], -n.d + origin[2], FRAC_PI_2 - n.yaw)
 }

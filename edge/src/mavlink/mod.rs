@@ -16,27 +16,41 @@ use serde::{Deserialize, Serialize};
 
 /// ArduCopter custom modes used here.
 pub mod mode {
+    /// Manual flight; where a copter starts.
     pub const STABILIZE: u32 = 0;
+    /// The mode the edge steers in (position targets, yaw commands).
     pub const GUIDED: u32 = 4;
+    /// Position hold under the autopilot's own control.
     pub const LOITER: u32 = 5;
+    /// Return to launch: the return failsafe.
     pub const RTL: u32 = 6;
+    /// Land where it is.
     pub const LAND: u32 = 9;
+    /// Stop now and hold: the edge's hover.
     pub const BRAKE: u32 = 17;
 }
 
 /// PX4 custom modes: the main mode in byte 2 and the sub mode in byte 3 of `custom_mode`
 /// (PX4's `px4_custom_mode` union).
 pub mod px4 {
+    /// The `custom_mode` of a main mode and a sub mode.
     pub const fn custom_mode(main: u8, sub: u8) -> u32 {
         ((main as u32) << 16) | ((sub as u32) << 24)
     }
+    /// Manual flight.
     pub const MANUAL: u32 = custom_mode(1, 0);
+    /// Position control (the pilot's stick, position held).
     pub const POSCTL: u32 = custom_mode(3, 0);
+    /// Hold where it is; where PX4 goes when the OFFBOARD stream stops.
     pub const AUTO_LOITER: u32 = custom_mode(4, 3);
+    /// Return to launch: the return failsafe.
     pub const AUTO_RTL: u32 = custom_mode(4, 5);
+    /// Land where it is.
     pub const AUTO_LAND: u32 = custom_mode(4, 6);
+    /// Follow the streamed setpoints: the mode the edge steers in.
     pub const OFFBOARD: u32 = custom_mode(6, 0);
 
+    /// The (main, sub) modes of a `custom_mode`.
     pub fn main_sub(mode: u32) -> (u8, u8) {
         (((mode >> 16) & 0xff) as u8, ((mode >> 24) & 0xff) as u8)
     }
@@ -63,6 +77,7 @@ impl Firmware {
         }
     }
 
+    /// The HEARTBEAT `autopilot` value this firmware sends.
     pub fn autopilot(self) -> MavAutopilot {
         match self {
             Firmware::ArduPilot => MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
@@ -87,6 +102,7 @@ impl Firmware {
         }
     }
 
+    /// The mode that lands where the vehicle is.
     pub fn land_mode(self) -> u32 {
         match self {
             Firmware::ArduPilot => mode::LAND,
@@ -94,6 +110,7 @@ impl Firmware {
         }
     }
 
+    /// The mode that flies back to launch (the return failsafe).
     pub fn return_mode(self) -> u32 {
         match self {
             Firmware::ArduPilot => mode::RTL,
@@ -121,6 +138,7 @@ impl Firmware {
         }
     }
 
+    /// The firmware's own name for a mode ("GUIDED", "AUTO.LOITER"), or `MODE_0x..` if unknown.
     pub fn mode_name(self, custom_mode: u32) -> String {
         let known = match (self, custom_mode) {
             (Firmware::ArduPilot, mode::STABILIZE) => "STABILIZE",

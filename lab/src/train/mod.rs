@@ -1,0 +1,14 @@
+//! Every training stage of the shipped models.
+//!
+//! [`router`] trains the memory's dual-encoder router on simulator renders; [`reader`]
+//! pretrains the policy's text path on whole expert routes; [`policy`] trains the policy with
+//! L_act ([`loss`]) on cached prefix memories ([`data`], built by [`prefix`]) and LiteStop on
+//! the frozen policy; [`init`] draws fresh weights from the run's seed.
+
+pub mod data;
+pub mod init;
+pub mod loss;
+pub mod policy;
+pub mod prefix;
+pub mod reader;
+pub mod router;
