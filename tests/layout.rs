@@ -20,7 +20,7 @@ fn dependencies(manifest: &Path) -> BTreeSet<String> {
         if line.starts_with('[') {
             inside = line == "[dependencies]";
         } else if inside && let Some((name, _)) = line.split_once('=') {
-            deps.insert(name.trim().to_string());
+            deps.insert(name.trim().split('.').next().unwrap_or("").to_string());
         }
     }
     deps
@@ -65,7 +65,9 @@ fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
 
 /// The file's code before its `#[cfg(test)]` module (tests close every file), comments removed.
 fn without_tests_and_comments(text: &str) -> String {
-    let code = text.split("#[cfg(test)]\nmod tests").next().unwrap_or(text);
+    let code = ["#[cfg(test)]\nmod tests", "#[cfg(test)]\npub(crate) mod tests"]
+        .iter()
+        .fold(text, |code, start| code.split(start).next().unwrap_or(code));
     code.lines().map(|l| l.split("//").next().unwrap_or("")).collect::<Vec<_>>().join("\n")
 }
 

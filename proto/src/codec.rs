@@ -5,9 +5,11 @@
 //! Decoding borrows the input slice, so a header that claims a 4 GB string fails on the
 //! missing bytes instead of allocating them.
 
-use crate::messages::PROTOCOL_VERSION;
 use serde::Serialize;
 use serde::de::DeserializeOwned;
+
+/// Bumped on any incompatible change; a receiver refuses other versions.
+pub const PROTOCOL_VERSION: u16 = 1;
 
 /// Largest payload accepted from the wire (a 128×128 JPEG is ~5 KB; a snapshot ~100 KB).
 pub const MAX_PAYLOAD_BYTES: usize = 16 * 1024 * 1024;

@@ -19,7 +19,7 @@ pub mod pose;
 pub mod transport;
 
 pub use action::{Action, ActionError};
-pub use codec::{DecodeError, Validate, decode, encode};
+pub use codec::{DecodeError, PROTOCOL_VERSION, Validate, decode, encode};
 pub use image::{ImageEncoding, ImageError, ImagePayload};
 pub use messages::*;
 pub use planner::{PlanError, Planner};

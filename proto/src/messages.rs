@@ -1,6 +1,6 @@
 //! Every message that crosses Zenoh, with its field-level checks.
 //!
-//! Each message carries `version` (= [`PROTOCOL_VERSION`]) first and a timestamp; all are
+//! Each message carries `version` (= [`PROTOCOL_VERSION`](crate::PROTOCOL_VERSION)) first and a timestamp; all are
 //! MessagePack maps with the field names below (see `docs/protocol.md`). Enums travel as
 //! snake_case strings, actions as their OpenFly id, bytes as MessagePack `bin`.
 
@@ -11,9 +11,6 @@ use crate::keys;
 use crate::pose::Pose;
 use serde::{Deserialize, Serialize};
 use serde_bytes::ByteBuf;
-
-/// Bumped on any incompatible change; a receiver refuses other versions.
-pub const PROTOCOL_VERSION: u16 = 1;
 
 /// Now, in microseconds since the Unix epoch: the unit of every `*_us` field.
 pub fn now_us() -> u64 {
@@ -34,7 +31,7 @@ pub const MAX_TEXT_BYTES: usize = 1024;
 /// Edge → cloud, as the payload of a `get` on `dreamfly/<fleet>/<uav>/plan`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlanRequest {
-    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
+    /// [`PROTOCOL_VERSION`](crate::PROTOCOL_VERSION); read first by [`crate::codec::decode`].
     pub version: u16,
     /// The asking UAV's name; must match the key's `<uav>` chunk.
     pub uav: String,
@@ -117,7 +114,7 @@ pub struct SlotSummary {
 /// Cloud → edge, the reply to a [`PlanRequest`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlanReply {
-    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
+    /// [`PROTOCOL_VERSION`](crate::PROTOCOL_VERSION); read first by [`crate::codec::decode`].
     pub version: u16,
     /// Echoes the request; see [`crate::planner::check_reply`].
     pub uav: String,
@@ -151,7 +148,7 @@ pub struct PlanReply {
 /// Cloud → edge when a request cannot be planned (sent as a Zenoh error reply).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ErrorReply {
-    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
+    /// [`PROTOCOL_VERSION`](crate::PROTOCOL_VERSION); read first by [`crate::codec::decode`].
     pub version: u16,
     /// What kind of refusal; every kind makes the edge hover and retry.
     pub code: ErrorCode,
@@ -211,7 +208,7 @@ pub struct CommandAck {
 /// Edge → console, on `dreamfly/<fleet>/<uav>/telemetry`, at a fixed rate and on every step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Telemetry {
-    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
+    /// [`PROTOCOL_VERSION`](crate::PROTOCOL_VERSION); read first by [`crate::codec::decode`].
     pub version: u16,
     /// The reporting UAV; must match the key's `<uav>` chunk.
     pub uav: String,
@@ -257,7 +254,7 @@ pub struct Telemetry {
 /// they mean in [`PlanRequest`] and [`PlanReply`]; the memory snapshot is left out.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DecisionEvent {
-    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
+    /// [`PROTOCOL_VERSION`](crate::PROTOCOL_VERSION); read first by [`crate::codec::decode`].
     pub version: u16,
     /// The UAV decided for; must match the key's `<uav>` chunk.
     pub uav: String,
@@ -292,7 +289,7 @@ pub struct DecisionEvent {
 /// Edge → console, on `dreamfly/<fleet>/<uav>/camera`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CameraFrame {
-    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
+    /// [`PROTOCOL_VERSION`](crate::PROTOCOL_VERSION); read first by [`crate::codec::decode`].
     pub version: u16,
     /// The UAV whose camera this is; must match the key's `<uav>` chunk.
     pub uav: String,
@@ -327,7 +324,7 @@ pub enum CommandKind {
 /// Console → edge, on `dreamfly/<fleet>/<uav>/command`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct OperatorCommand {
-    /// [`PROTOCOL_VERSION`]; read first by [`crate::codec::decode`].
+    /// [`PROTOCOL_VERSION`](crate::PROTOCOL_VERSION); read first by [`crate::codec::decode`].
     pub version: u16,
     /// Unique per command; echoed in the edge's [`CommandAck`].
     pub id: String,

@@ -478,7 +478,8 @@ impl Builder {
             }
         }
         let max_xy = p.half_extent + p.block_pitch;
-        let grid = Grid::build(&self.primitives, max_xy, 24.0);
+        let shapes: Vec<Shape> = self.primitives.iter().map(|p| p.shape).collect();
+        let grid = Grid::build(&shapes, max_xy, 24.0);
         let az: f32 = self.rng.random_range(0.0..std::f32::consts::TAU);
         let el: f32 = 50f32.to_radians();
         City {

@@ -5,7 +5,6 @@
 //! crosses (Amanatides–Woo) and skips every column whose top it passes above. Cells store
 //! primitive indices in one flat array (CSR), which keeps the walk cache-friendly.
 
-use crate::city::Primitive;
 use crate::geometry::Shape;
 
 #[derive(Debug, Clone)]
@@ -26,15 +25,16 @@ pub struct Grid {
 }
 
 impl Grid {
-    /// Builds a grid covering [-half, half]² with square cells of `cell` metres.
-    pub fn build(primitives: &[Primitive], half: f32, cell: f32) -> Grid {
+    /// Builds a grid covering [-half, half]² with square cells of `cell` metres over the
+    /// primitives' shapes (`shapes[i]` is primitive `i`'s).
+    pub fn build(shapes: &[Shape], half: f32, cell: f32) -> Grid {
         let n = (2.0 * half / cell).ceil() as usize;
         let origin = -half;
         let mut buckets: Vec<Vec<u32>> = vec![Vec::new(); n * n];
         let mut top = vec![0.0f32; n * n];
         let clamp = |v: f32| (((v - origin) / cell).floor().max(0.0) as usize).min(n - 1);
-        for (i, p) in primitives.iter().enumerate() {
-            let (b, h) = p.shape.bounds();
+        for (i, shape) in shapes.iter().enumerate() {
+            let (b, h) = shape.bounds();
             for cy in clamp(b[1])..=clamp(b[3]) {
                 for cx in clamp(b[0])..=clamp(b[2]) {
                     buckets[cy * n + cx].push(i as u32);
@@ -49,7 +49,7 @@ impl Grid {
             items.extend_from_slice(b);
             offsets.push(items.len() as u32);
         }
-        let shapes = items.iter().map(|&i| primitives[i as usize].shape).collect();
+        let shapes = items.iter().map(|&i| shapes[i as usize]).collect();
         let max_top = top.iter().copied().fold(0.0, f32::max);
         Grid { origin, cell, n, offsets, items, shapes, top, max_top }
     }

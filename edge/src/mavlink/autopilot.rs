@@ -12,12 +12,12 @@
 //! call fails with a link error until the heartbeat returns.
 
 use super::Firmware;
-use super::frame::{Ned, body_offset, body_to_ned, from_ned, to_ned, yaw_command};
+use super::frame::{BODY_OFFSET_NED, Ned, POSITION_ONLY, body_offset, body_to_ned, from_ned, to_ned, yaw_command};
 use super::streams::{Link, OUR_HEADER, Seen, announce, lock, read, stream_setpoints};
 use crate::vehicle::{Executed, Vehicle, VehicleError};
 use ::mavlink::AsyncMavConnection;
 use ::mavlink::dialects::ardupilotmega::{
-    COMMAND_LONG_DATA, MavCmd, MavFrame, MavLandedState, MavMessage, MavResult, PositionTargetTypemask,
+    COMMAND_LONG_DATA, MavCmd, MavLandedState, MavMessage, MavResult, PositionTargetTypemask,
     SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
 use dreamfly_proto::{Action, ImageEncoding, ImagePayload, Pose};
@@ -482,14 +482,3 @@ impl Vehicle for MavlinkVehicle {
         MavlinkVehicle::take_off(self).await
     }
 }
-
-/// ArduPilot's frame 9 for body-relative moves. MAVLink deprecated the name in favour of
-/// BODY_FRD, but ArduCopter's GUIDED mode documents and accepts 9.
-#[allow(deprecated)]
-pub const BODY_OFFSET_NED: MavFrame = MavFrame::MAV_FRAME_BODY_OFFSET_NED;
-
-/// ArduPilot's "position only" type mask (ignore velocity, acceleration, yaw and yaw rate).
-pub const POSITION_ONLY: u16 = 3576;
-
-/// PX4's offboard position + yaw mask (ignore velocity, acceleration and yaw rate).
-pub const POSITION_AND_YAW: u16 = 2552;

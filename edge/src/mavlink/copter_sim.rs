@@ -14,8 +14,8 @@
 //! 10 Hz. It talks to whoever last sent it something.
 
 use super::Firmware;
-use super::autopilot::{BODY_OFFSET_NED, POSITION_AND_YAW, POSITION_ONLY};
 use super::frame::body_to_ned;
+use super::frame::{BODY_OFFSET_NED, POSITION_AND_YAW, POSITION_ONLY};
 use super::{mode, px4};
 use ::mavlink::dialects::ardupilotmega::{
     ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA,

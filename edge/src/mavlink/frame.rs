@@ -2,9 +2,21 @@
 //! simulator) ↔ MAVLink local NED (x north, y east, z down, yaw clockwise from north), and the
 //! OpenFly actions as ArduPilot body-frame offsets. Nothing else converts frames.
 
+use ::mavlink::dialects::ardupilotmega::MavFrame;
 use dreamfly_proto::pose::wrap_yaw;
 use dreamfly_proto::{Action, Pose};
 use std::f64::consts::FRAC_PI_2;
+
+/// ArduPilot's frame 9 for body-relative moves. MAVLink deprecated the name in favour of
+/// BODY_FRD, but ArduCopter's GUIDED mode documents and accepts 9.
+#[allow(deprecated)]
+pub const BODY_OFFSET_NED: MavFrame = MavFrame::MAV_FRAME_BODY_OFFSET_NED;
+
+/// ArduPilot's "position only" type mask (ignore velocity, acceleration, yaw and yaw rate).
+pub const POSITION_ONLY: u16 = 3576;
+
+/// PX4's offboard position + yaw mask (ignore velocity, acceleration and yaw rate).
+pub const POSITION_AND_YAW: u16 = 2552;
 
 /// A MAVLink LOCAL_NED position and heading (radians, clockwise from north).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -2,8 +2,7 @@
 //! vehicle state ([`Seen`]) and forwarding COMMAND_ACKs, our 1 Hz GCS heartbeat, and PX4's
 //! setpoint stream (which, like every command, stops while the vehicle's heartbeat is stale).
 
-use super::autopilot::POSITION_AND_YAW;
-use super::frame::Ned;
+use super::frame::{Ned, POSITION_AND_YAW};
 use ::mavlink::dialects::ardupilotmega::{
     HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavState,
     MavType, PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA,

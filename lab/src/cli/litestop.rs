@@ -2,6 +2,7 @@
 //! chosen on the calibration split by closed-loop flights, best SR, then SPL, then the smaller
 //! OSR − SR gap.
 
+use super::preset::Preset;
 use crate::flying::{cities, fly_episodes, scored, summary};
 use crate::sets;
 use crate::train::policy::{LiteStopTrainConfig, train_litestop};
@@ -18,8 +19,8 @@ use std::sync::Arc;
 /// The frozen policy, what the head learns from and the thresholds it is calibrated on.
 #[derive(Args)]
 pub struct LiteStopArgs {
-    #[arg(long, value_enum, default_value_t = super::train::Preset::Default)]
-    preset: super::train::Preset,
+    #[arg(long, value_enum, default_value_t = Preset::Default)]
+    preset: Preset,
     /// The frozen policy; LiteStop is written next to it.
     #[arg(long, default_value = "models/policy")]
     model: PathBuf,
@@ -58,8 +59,8 @@ pub fn run(a: LiteStopArgs) -> Result<()> {
     let vocab = router.vocab().clone();
     let (policy, meta) = load_policy(&a.model, vocab.fingerprint()).map_err(|e| anyhow!("{e}"))?;
     let mut tc = match a.preset {
-        super::train::Preset::Default => LiteStopTrainConfig::default_preset(),
-        super::train::Preset::Tiny => LiteStopTrainConfig::tiny_preset(),
+        Preset::Default => LiteStopTrainConfig::default_preset(),
+        Preset::Tiny => LiteStopTrainConfig::tiny_preset(),
     };
     if let Some(seed) = a.seed {
         tc.seed = seed;

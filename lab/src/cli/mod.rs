@@ -5,6 +5,7 @@ pub mod eval;
 pub mod fit;
 pub mod litestop;
 pub mod memory;
+pub mod preset;
 pub mod sampler;
 pub mod train;
 

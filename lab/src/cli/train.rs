@@ -1,13 +1,15 @@
 //! `dreamfly lab train ...`: the project's own training jobs, one stage at a time or a whole
 //! recipe (`--recipe FILE`, [`crate::recipe`]), each reproducing a checkpoint in models/.
 
+use super::preset::Preset;
 use crate::seq2seq::Seq2SeqConfig;
 use crate::seq2seq::train::{Seq2SeqTrainConfig, train_seq2seq};
 use crate::train::policy::{PolicyTrainConfig, Progress, Start, train_policy};
-use crate::train::reader::{Route, reader_fit, train_reader};
+use crate::train::reader::train_reader;
 use crate::train::router::{self as router_train, TrainConfig};
+use crate::train::routes::{Route, reader_fit};
 use anyhow::{Result, anyhow};
-use clap::{Args, Subcommand, ValueEnum};
+use clap::{Args, Subcommand};
 use dreamfly_cloud::policy::Config;
 use dreamfly_cloud::policy::checkpoint::load_policy;
 use dreamfly_cloud::policy::model::MemoryReading;
@@ -78,16 +80,6 @@ pub struct Seq2SeqArgs {
     on: StepArgs,
     #[arg(long, default_value = "models/seq2seq")]
     out: PathBuf,
-}
-
-/// The model sizes and optimiser defaults a stage starts from; a recipe's settings go on top.
-#[derive(Clone, Copy, ValueEnum)]
-pub enum Preset {
-    /// The shipped sizes and settings (the shipped checkpoints' whole recipes are in
-    /// config/recipes/).
-    Default,
-    /// Seconds; for tests.
-    Tiny,
 }
 
 #[derive(Args)]

@@ -1,7 +1,7 @@
 //! Every training stage of the shipped models.
 //!
 //! [`router`] trains the memory's dual-encoder router on simulator renders; [`reader`]
-//! pretrains the policy's text path on whole expert routes; [`policy`] trains the policy with
+//! pretrains the policy's text path on whole expert routes ([`routes`]); [`policy`] trains the policy with
 //! L_act ([`loss`]) on cached prefix memories ([`data`], built by [`prefix`]) and LiteStop on
 //! the frozen policy; [`init`] draws fresh weights from the run's seed.
 
@@ -12,3 +12,4 @@ pub mod policy;
 pub mod prefix;
 pub mod reader;
 pub mod router;
+pub mod routes;

@@ -4,7 +4,7 @@
 use super::data::StepCache;
 use super::loss::stop_loss;
 use super::loss::{l_act, slot_weights};
-use super::reader::{Route, check_routes, route_loss};
+use super::routes::{Route, check_routes, route_loss};
 use crate::train::init::SeededVarMap;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarMap};
@@ -182,7 +182,7 @@ pub fn train_policy(
         return Err(TrainError::Invalid("no training steps (empty cache or batch 0)".into()));
     }
     if tc.rehearse > 0 {
-        check_routes(model_cfg, routes)?;
+        check_routes(model_cfg, routes).map_err(TrainError::Invalid)?;
     }
     let (varmap, model, mut meta) = prepare(model_cfg, tc, vocab_fingerprint, cache.key(), out, start)?;
     let lengths: Vec<usize> = (0..cache.len()).map(|i| cache.step(i).0.words.len()).collect();
