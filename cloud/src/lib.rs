@@ -6,6 +6,8 @@
 //! is the shared tokenizer and [`rng`] the per-decision seeding. Training and evaluation live
 //! in the `dreamfly-lab` crate, which depends on this one and never the other way round.
 
+#![warn(missing_docs)]
+
 pub mod kernels;
 pub mod memory;
 pub mod policy;

@@ -9,14 +9,24 @@ use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
+/// Id of `[PAD]`, the padding of token rows and windows.
 pub const PAD: u32 = 0;
+/// Id of `[UNK]`, every word the vocabulary does not hold.
 pub const UNK: u32 = 1;
 const SPECIALS: [&str; 2] = ["[PAD]", "[UNK]"];
 
+/// Why a vocabulary file could not be read or written.
 #[derive(Debug, thiserror::Error)]
 pub enum VocabError {
+    /// The file could not be read, written or parsed.
     #[error("{file}: {reason}")]
-    File { file: String, reason: String },
+    File {
+        /// The file.
+        file: String,
+        /// What went wrong.
+        reason: String,
+    },
+    /// The list does not begin with `[PAD]` and `[UNK]`.
     #[error("vocabulary does not start with the special tokens {SPECIALS:?}")]
     BadSpecials,
 }
@@ -41,6 +51,8 @@ pub fn words(text: &str) -> impl Iterator<Item = String> + '_ {
         .map(|w| w.to_lowercase())
 }
 
+/// The word vocabulary: `[PAD]`, `[UNK]`, then words; a word's id is its index, saved as
+/// `vocab.json` (a JSON list).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Vocab {
     words: Vec<String>,
@@ -69,18 +81,22 @@ impl Vocab {
         Vocab { words, index }
     }
 
+    /// Ids, the specials included.
     pub fn len(&self) -> usize {
         self.words.len()
     }
 
+    /// Whether it holds no word beyond the specials.
     pub fn is_empty(&self) -> bool {
         self.words.len() <= SPECIALS.len()
     }
 
+    /// The ids of `text`'s [`words`], `[UNK]` for a word it does not hold.
     pub fn encode(&self, text: &str) -> Vec<u32> {
         words(text).map(|w| self.index.get(&w).copied().unwrap_or(UNK)).collect()
     }
 
+    /// The word (or special) of `id`, if it is in range.
     pub fn word(&self, id: u32) -> Option<&str> {
         self.words.get(id as usize).map(String::as_str)
     }
@@ -98,12 +114,14 @@ impl Vocab {
         h
     }
 
+    /// Writes the word list as pretty-printed JSON.
     pub fn save(&self, file: &Path) -> Result<(), VocabError> {
         let err = |reason: String| VocabError::File { file: file.display().to_string(), reason };
         let text = serde_json::to_string_pretty(&self.words).map_err(|e| err(e.to_string()))?;
         std::fs::write(file, text).map_err(|e| err(e.to_string()))
     }
 
+    /// Reads a word list written by `save`; it must start with the specials.
     pub fn load(file: &Path) -> Result<Vocab, VocabError> {
         let err = |reason: String| VocabError::File { file: file.display().to_string(), reason };
         let text = std::fs::read_to_string(file).map_err(|e| err(e.to_string()))?;

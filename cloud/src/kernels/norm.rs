@@ -11,6 +11,8 @@
 use candle_core::{D, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
+/// Layer norm over the last dimension with a learned scale and shift (built by [`layer_norm`]):
+/// the fused kernel when no gradient is needed, differentiable ops when one is.
 pub struct LayerNorm {
     weight: Tensor,
     bias: Tensor,

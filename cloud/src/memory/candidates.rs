@@ -9,6 +9,7 @@
 use super::router::RouterOutput;
 use serde::{Deserialize, Serialize};
 
+/// What becomes a candidate and when two are consolidated (`[candidates]` in `config/memory.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CandidateConfig {
@@ -28,26 +29,35 @@ impl Default for CandidateConfig {
     }
 }
 
+/// Where a candidate came from; at equal score a region is consolidated before a cell.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Source {
+    /// One grid cell whose relevance passed `dense_threshold`.
     Dense,
+    /// One of the router's region proposals, pooled into the grid feature space.
     Region,
 }
 
+/// Something in one observation that may be relevant to the instruction: the input to track
+/// association and promotion.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Candidate {
     /// Unit-norm feature in the router's grid space.
     pub feature: Vec<f32>,
     /// Normalised `[x0, y0, x1, y1]`.
     pub bbox: [f32; 4],
+    /// Relevance in 0..1: the cell's, or the region's peak; the highest of those consolidated.
     pub score: f32,
+    /// Dense cell or region (the first one kept, when several were consolidated).
     pub source: Source,
 }
 
+/// The dot product of two equal-length vectors (the cosine, for unit-norm ones).
 pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
+/// Scales `v` to unit L2 norm in place; a (near-)zero vector is left as it is.
 pub fn normalize(v: &mut [f32]) {
     let n = dot(v, v).sqrt();
     if n > 1e-12 {
@@ -55,10 +65,12 @@ pub fn normalize(v: &mut [f32]) {
     }
 }
 
+/// Area of a normalised `[x0, y0, x1, y1]` box; 0 for an empty or inverted one.
 pub fn area(b: &[f32; 4]) -> f32 {
     (b[2] - b[0]).max(0.0) * (b[3] - b[1]).max(0.0)
 }
 
+/// Area of the intersection of two boxes (0 when they do not meet).
 pub fn intersection(a: &[f32; 4], b: &[f32; 4]) -> f32 {
     area(&[a[0].max(b[0]), a[1].max(b[1]), a[2].min(b[2]), a[3].min(b[3])])
 }

@@ -24,16 +24,26 @@ use super::tracks::{TrackConfig, Tracker};
 use dreamfly_proto::{Action, SlotSummary};
 use serde::{Deserialize, Serialize};
 
+/// When a track is written into the slots (`[promotion]` in `config/memory.toml`; the module doc
+/// says how each threshold is used).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PromotionConfig {
+    /// Observations in the FIFO window a track needs for persistent promotion.
     pub persistent_support: usize,
+    /// Mean association similarity (`Track::stability`) a track needs for persistent promotion.
     pub stable_similarity: f32,
+    /// Single-observation promotion: the lowest candidate score.
     pub confidence: f32,
+    /// Single-observation promotion: the smallest box area, as a fraction of the image.
     pub min_area: f32,
+    /// Single-observation promotion: the largest box area, as a fraction of the image.
     pub max_area: f32,
+    /// Single-observation promotion: the margin by which the score must beat the runner-up.
     pub separation: f32,
+    /// Single-observation promotion: the candidate's similarity to every valid slot stays below this.
     pub novelty_similarity: f32,
+    /// At most this many slot writes per observation, the highest write utility first.
     pub max_writes: usize,
 }
 
@@ -52,12 +62,18 @@ impl Default for PromotionConfig {
     }
 }
 
+/// Every threshold of the memory: `config/memory.toml`, one table per stage. A snapshot only
+/// restores under the config it was made with.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MemoryConfig {
+    /// Candidates from one router output.
     pub candidates: CandidateConfig,
+    /// Association of candidates with tracks, and their expiry.
     pub tracks: TrackConfig,
+    /// Which tracks are written into slots.
     pub promotion: PromotionConfig,
+    /// The slot bank: capacity, compatibility, retention.
     pub slots: SlotConfig,
 }
 
@@ -84,9 +100,13 @@ impl MemoryConfig {
 
 /// One observation as the memory needs it: the router's output and the pixels (for crops).
 pub struct Observation<'a> {
+    /// The router's output for this observation.
     pub routed: &'a RouterOutput,
+    /// Row-major RGB8 of `width`×`height`, for the crops of slots it writes.
     pub rgb: &'a [u8],
+    /// Width of `rgb` in pixels.
     pub width: u32,
+    /// Height of `rgb` in pixels.
     pub height: u32,
 }
 
@@ -95,7 +115,9 @@ pub struct Observation<'a> {
 pub struct MemoryState {
     /// t: the number of observations written so far, and the step of the next decision.
     pub step: u32,
+    /// The long-term slots the policy reads.
     pub bank: SlotBank,
+    /// The live tracks: evidence not yet (or not only) in slots.
     pub tracker: Tracker,
     /// Writes made by each observation so far (for the write-limit invariant and the console).
     pub writes_last_step: usize,
@@ -110,6 +132,7 @@ pub const EXECUTED_KEPT: usize = 64;
 /// The policy-facing memory M_<t: per slot r = [e_anc; e_pro; ρ; log(1+δ)] and validity μ.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SlotTensor {
+    /// Rows: the slot capacity, valid or not.
     pub slots: usize,
     /// 2·dim + 2.
     pub width: usize,
@@ -127,6 +150,7 @@ pub struct MemoryView<'a> {
 }
 
 impl<'a> MemoryView<'a> {
+    /// t: the observations already written, and so the step this view is read at.
     pub fn step(&self) -> u32 {
         self.state.step
     }
@@ -136,10 +160,12 @@ impl<'a> MemoryView<'a> {
         &self.state.executed
     }
 
+    /// The valid slots with their indices in the bank.
     pub fn slots(&self) -> impl Iterator<Item = (usize, &'a Slot)> {
         self.state.bank.slots.iter().enumerate().filter_map(|(j, s)| s.as_ref().map(|s| (j, s)))
     }
 
+    /// M_<t as the policy reads it: one row per slot of the bank, zero for an empty one.
     pub fn tensor(&self) -> SlotTensor {
         let width = 2 * self.dim + 2;
         let n = self.state.bank.slots.len();
@@ -205,16 +231,31 @@ pub struct CausalMemory {
     dim: usize,
 }
 
+/// Why a memory snapshot was refused on restore.
 #[derive(Debug, thiserror::Error)]
 pub enum SnapshotError {
+    /// The bytes are not a MessagePack snapshot.
     #[error("memory snapshot does not decode: {0}")]
     Decode(String),
+    /// Written by a build with another `SNAPSHOT_FORMAT`.
     #[error("memory snapshot format {got}, this build reads {SNAPSHOT_FORMAT}")]
-    Format { got: u32 },
+    Format {
+        /// The snapshot's format.
+        got: u32,
+    },
+    /// Made with another memory config or feature size, or its slots have the wrong shapes.
     #[error("memory snapshot was made with a different memory config or feature size")]
     ConfigMismatch,
+    /// The record of executed actions does not match the step (one action per decision).
     #[error("memory snapshot at step {step} records {got} executed actions, expected {expected}")]
-    Executed { step: u32, got: usize, expected: usize },
+    Executed {
+        /// The snapshot's step t.
+        step: u32,
+        /// Actions it records.
+        got: usize,
+        /// Actions a memory at step t holds: min(t, `EXECUTED_KEPT`).
+        expected: usize,
+    },
 }
 
 /// 2: the executed actions joined the state.
@@ -270,6 +311,7 @@ impl CausalMemory {
         MemoryView { state: &self.state, dim: self.dim }
     }
 
+    /// t: the observations written so far, and the step of the next decision.
     pub fn step(&self) -> u32 {
         self.state.step
     }
@@ -279,6 +321,7 @@ impl CausalMemory {
         self.state.writes_last_step
     }
 
+    /// The thresholds this memory runs with.
     pub fn config(&self) -> &MemoryConfig {
         &self.cfg
     }

@@ -11,6 +11,7 @@ use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Embedding, Linear, VarBuilder, conv2d, embedding, linear};
 use serde::{Deserialize, Serialize};
 
+/// The dual encoder's sizes, saved in `router.json`; `validate` checks they fit together.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
@@ -20,20 +21,25 @@ pub struct Config {
     pub patch: usize,
     /// Side of the output grid (cells = grid²).
     pub grid: usize,
+    /// Width of the image encoder's hidden layers.
     pub hidden: usize,
     /// Feature dimension shared by cells and text windows.
     pub dim: usize,
+    /// Words in the vocabulary, padding included.
     pub vocab_size: usize,
     /// Tokens per text window, and the stride between windows.
     pub window: usize,
+    /// Tokens between the starts of consecutive windows (0 < stride ≤ window).
     pub stride: usize,
 }
 
 impl Config {
+    /// The shipped sizes (128 px input, 8×8 grid, 64-dim features) for a vocabulary of `vocab_size`.
     pub fn default_for_vocab(vocab_size: usize) -> Self {
         Config { image_size: 128, patch: 8, grid: 8, hidden: 64, dim: 64, vocab_size, window: 12, stride: 6 }
     }
 
+    /// Grid cells per image: grid².
     pub fn cells(&self) -> usize {
         self.grid * self.grid
     }
@@ -73,6 +79,7 @@ pub struct ImageEncoder {
 }
 
 impl ImageEncoder {
+    /// The image side's layers, named under `vb`.
     pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
         let down_cfg = Conv2dConfig { stride: 2, ..Default::default() };
         let mix_cfg = Conv2dConfig { padding: 1, ..Default::default() };
@@ -111,6 +118,7 @@ pub struct TextEncoder {
 }
 
 impl TextEncoder {
+    /// The text side's layers, named under `vb`.
     pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
         Ok(TextEncoder {
             tokens: embedding(cfg.vocab_size, cfg.dim, vb.pp("tokens"))?,
@@ -133,14 +141,19 @@ impl TextEncoder {
 
 /// Both encoders and the learned logit scale and bias.
 pub struct DualEncoder {
+    /// Observation → one feature per grid cell.
     pub image: ImageEncoder,
+    /// Token window → one embedding.
     pub text: TextEncoder,
     logit_scale: Tensor,
     logit_bias: Tensor,
+    /// The sizes it was built with.
     pub cfg: Config,
 }
 
 impl DualEncoder {
+    /// Both encoders and the logit scale and bias, named under `vb`; fresh tensors start at SigLIP's
+    /// initialisation.
     pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
         // SigLIP's initialisation: scale log(10), bias −10, so that the loss starts sane.
         let logit_scale = vb.get_with_hints(1, "logit_scale", candle_nn::Init::Const(10f64.ln()))?;

@@ -23,15 +23,18 @@ use std::path::Path;
 pub struct RouterOutput {
     /// Cells per side; cell (r, c) covers rows r/grid..(r+1)/grid of the image.
     pub grid: usize,
+    /// Feature dimension of a cell.
     pub dim: usize,
     /// (grid², dim), row-major by cell, each cell unit-norm.
     pub features: Vec<f32>,
     /// (grid²) relevance in 0..1.
     pub relevance: Vec<f32>,
+    /// Region proposals, highest score first.
     pub regions: Vec<Region>,
 }
 
 impl RouterOutput {
+    /// The unit-norm feature of cell `cell` (row-major index).
     pub fn cell_feature(&self, cell: usize) -> &[f32] {
         &self.features[cell * self.dim..(cell + 1) * self.dim]
     }
@@ -47,35 +50,56 @@ impl RouterOutput {
 /// A proposed region: normalised box and score.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Region {
+    /// Normalised `[x0, y0, x1, y1]`.
     pub bbox: [f32; 4],
+    /// Peak relevance of the region's cells.
     pub score: f32,
 }
 
 /// The instruction as the router needs it: one unit embedding per token window.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EncodedInstruction {
+    /// Number of token windows the instruction was cut into.
     pub windows: usize,
+    /// Embedding dimension, the router's feature dimension.
     pub dim: usize,
     /// (windows, dim).
     pub embeddings: Vec<f32>,
 }
 
+/// Why the router could not load or route.
 #[derive(Debug, thiserror::Error)]
 pub enum RouterError {
+    /// The instruction has no words (an unknown word still counts: it encodes as `UNK`).
     #[error("instruction is empty")]
     EmptyInstruction,
+    /// The observation is not the router's square size.
     #[error(
         "observation is {got:?} but the router takes {want}x{want} RGB (resize it at the edge: the policy was trained at this size)"
     )]
-    WrongSize { got: (u32, u32), want: u32 },
+    WrongSize {
+        /// (width, height) of the observation given.
+        got: (u32, u32),
+        /// The side of the square image the router takes.
+        want: u32,
+    },
+    /// A router file is missing, unreadable or does not match the others.
     #[error("router checkpoint {file}: {reason}")]
-    Checkpoint { file: String, reason: String },
+    Checkpoint {
+        /// The file at fault.
+        file: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A tensor operation failed.
     #[error("router tensor op: {0}")]
     Tensor(#[from] candle_core::Error),
 }
 
 /// Finds what is relevant to the instruction in an observation.
 pub trait Router: Send + Sync {
+    /// The instruction as one unit embedding per token window; encoded once, it serves every
+    /// observation routed against it.
     fn encode_instruction(&self, instruction: &str) -> Result<EncodedInstruction, RouterError>;
     /// `rgb`: row-major RGB8 of `width`×`height`.
     fn route(
@@ -93,9 +117,13 @@ pub trait Router: Send + Sync {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RouterMeta {
+    /// Always `ROUTER_FORMAT` for files this build reads.
     pub format: u32,
+    /// The dual encoder's sizes.
     pub model: Config,
+    /// Fingerprint of the `vocab.json` it was trained with; checked on load.
     pub vocab_fingerprint: u64,
+    /// Relevance a cell needs to join a region proposal.
     pub region_threshold: f32,
     /// Retrieval quality measured on held-out cities when it was trained.
     pub eval: serde_json::Value,
@@ -104,6 +132,7 @@ pub struct RouterMeta {
     pub recipe: Option<String>,
 }
 
+/// The format of `router.json` this build reads and writes.
 pub const ROUTER_FORMAT: u32 = 1;
 
 /// The default router: the frozen dual encoder.
@@ -117,6 +146,8 @@ pub struct DualEncoderRouter {
 }
 
 impl DualEncoderRouter {
+    /// A router over a loaded model and its vocabulary; fails only if the logit scale and bias
+    /// cannot be read.
     pub fn new(model: DualEncoder, vocab: Vocab, region_threshold: f32) -> Result<Self, RouterError> {
         let (scale, bias) = model.scale_and_bias()?;
         Ok(DualEncoderRouter { model, vocab, scale, bias, region_threshold, device: Device::Cpu })
@@ -152,10 +183,12 @@ impl DualEncoderRouter {
         DualEncoderRouter::new(model, vocab, meta.region_threshold)
     }
 
+    /// The vocabulary instructions are tokenized with.
     pub fn vocab(&self) -> &Vocab {
         &self.vocab
     }
 
+    /// The dual encoder behind it.
     pub fn model(&self) -> &DualEncoder {
         &self.model
     }

@@ -15,9 +15,11 @@ use serde::{Deserialize, Serialize};
 /// Side of the anchor crop kept for the console, in pixels.
 pub const CROP: usize = 16;
 
+/// The slot bank's size, compatibility and retention (`[slots]` in `config/memory.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SlotConfig {
+    /// Number of slots: the rows of the policy's memory tensor.
     pub capacity: usize,
     /// A slot is compatible with a write when its anchor or prototype has at least this cosine.
     pub compatible_similarity: f32,
@@ -34,20 +36,33 @@ impl Default for SlotConfig {
 /// A promoted candidate on its way into a slot.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Write {
+    /// Unit-norm feature of the candidate.
     pub feature: Vec<f32>,
+    /// Normalised `[x0, y0, x1, y1]` of the candidate.
     pub bbox: [f32; 4],
+    /// The candidate's relevance score.
     pub score: f32,
+    /// Write utility (module doc of `causal`): decides anchors and replacements.
     pub utility: f32,
+    /// Made by persistent promotion: only such writes feed a prototype.
     pub persistent: bool,
+    /// Step of the observation the candidate came from.
     pub step: u32,
+    /// CROP×CROP RGB8 of the candidate's box.
     pub crop: Vec<u8>,
 }
 
+/// One long-term memory slot: an anchor instance and, once persistent evidence matched it,
+/// a prototype.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Slot {
+    /// Unit-norm feature of the anchor: the instance with the highest write utility so far.
     pub anchor: Vec<f32>,
+    /// Write utility of the anchor; a write must beat it to replace the anchor.
     pub anchor_utility: f32,
+    /// Normalised box of the anchor in its observation.
     pub bbox: [f32; 4],
+    /// Step of the observation the anchor came from.
     pub source_step: u32,
     /// CROP×CROP RGB8 of the anchor instance.
     #[serde(with = "serde_bytes")]
@@ -89,24 +104,33 @@ impl Slot {
     }
 }
 
+/// What one write did to the bank; the index is the slot's.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum WriteOutcome {
+    /// Merged into the most compatible slot.
     Updated(usize),
+    /// Filled an empty slot.
     Created(usize),
+    /// Evicted the slot with the lowest retention, which the write's utility beat.
     Replaced(usize),
+    /// Nothing written: the bank is full and no slot's retention is below the write's utility.
     Dropped,
 }
 
+/// The fixed-size bank of slots, M in the paper.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SlotBank {
+    /// `capacity` entries; `None` is an empty slot (μ = 0).
     pub slots: Vec<Option<Slot>>,
 }
 
 impl SlotBank {
+    /// A bank of `capacity` empty slots.
     pub fn new(capacity: usize) -> Self {
         SlotBank { slots: vec![None; capacity] }
     }
 
+    /// The filled slots, in bank order.
     pub fn valid(&self) -> impl Iterator<Item = &Slot> {
         self.slots.iter().flatten()
     }

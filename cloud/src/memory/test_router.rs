@@ -3,6 +3,8 @@
 
 use crate::memory::router::{EncodedInstruction, Router, RouterError, RouterOutput, propose_regions};
 
+/// Takes 4×4 images only: a cell's relevance is its red channel, its feature `[1, 0]` when its
+/// green channel is above 128 and `[0, 1]` otherwise; every instruction but a blank one encodes the same.
 pub struct PixelRouter;
 
 impl Router for PixelRouter {

@@ -11,6 +11,7 @@ use super::candidates::{Candidate, dot, normalize};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
+/// Association and expiry of tracks (`[tracks]` in `config/memory.toml`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrackConfig {
@@ -31,19 +32,24 @@ impl Default for TrackConfig {
 /// One observation of a track.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Support {
+    /// Step of the observation.
     pub step: u32,
+    /// The associated candidate's score.
     pub score: f32,
     /// Similarity to the track's mean when it was associated (1 for the first).
     pub similarity: f32,
 }
 
+/// One thing seen over recent observations, with its evidence.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Track {
+    /// Unique within its tracker, in order of creation.
     pub id: u64,
     /// Unit-norm running mean of the associated features.
     pub mean: Vec<f32>,
     /// The latest candidate.
     pub last: Candidate,
+    /// One entry per observation the track was seen in within the FIFO window, oldest first.
     pub support: VecDeque<Support>,
     /// Written to memory by single-observation promotion already: later writes must come
     /// from persistent promotion.
@@ -57,8 +63,10 @@ impl Track {
     }
 }
 
+/// The live tracks of one episode, and the next id to give.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Tracker {
+    /// Live tracks, oldest first; indices change when `expire` drops one.
     pub tracks: Vec<Track>,
     next_id: u64,
 }

@@ -13,22 +13,31 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+/// The format of `policy.json` this build reads and writes; another is refused on load.
 pub const POLICY_FORMAT: u32 = 2;
 /// The format of `litestop.json` this build reads and writes.
 pub const LITESTOP_FORMAT: u32 = 1;
 
+/// `policy.json`: what a policy checkpoint was built from and how its training went.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicyMeta {
+    /// `POLICY_FORMAT` when written by this build.
     pub format: u32,
+    /// The network's sizes; the weights are built from it.
     pub model: Config,
+    /// The origin sampler the planner runs with.
     pub sampler: SamplerConfig,
+    /// `Vocab::fingerprint` of the word vocabulary it was trained with; checked against the router's.
     pub vocab_fingerprint: u64,
     /// Key of the training cache (hash of dataset, router and memory config).
     pub data_key: String,
+    /// Optimiser steps taken.
     pub step: usize,
+    /// The lab's training config, as it wrote it.
     pub train: serde_json::Value,
     /// (step, mean L_act over the logging window).
     pub losses: Vec<(usize, f32)>,
+    /// Wall-clock training time, in seconds (resumed runs add up).
     pub seconds: f64,
     /// The checkpoint whose weights this one started from (`lab train policy --init`); `step`,
     /// `losses` and `seconds` above count this run only.
@@ -44,44 +53,77 @@ pub struct PolicyMeta {
 pub struct Parent {
     /// The folder it was read from, as given.
     pub dir: String,
+    /// Its `PolicyMeta::data_key`.
     pub data_key: String,
+    /// Its `PolicyMeta::step`.
     pub step: usize,
+    /// Its `PolicyMeta::seconds`.
     pub seconds: f64,
+    /// Its `PolicyMeta::train`.
     pub train: serde_json::Value,
     /// Its own parent, when it was fine-tuned too.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub parent: Option<Box<Parent>>,
 }
 
+/// `litestop.json`: the head's config, its threshold η and how it was trained and calibrated.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LiteStopMeta {
+    /// `LITESTOP_FORMAT` when written by this build.
     pub format: u32,
+    /// The head's sizes; its input must be the policy's K·|A|.
     pub config: LiteStopConfig,
     /// η, chosen on the calibration split.
     pub threshold: f32,
+    /// Optimiser steps taken.
     pub step: usize,
+    /// λ₊, the weight of the positive (Stop) term of its BCE.
     pub lambda_pos: f64,
     /// The seed of the head's init and its draws; heads written before it was recorded lack it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub seed: Option<u64>,
+    /// The calibration table η was chosen from (one row per η tried); null until calibrated.
     pub calibration: serde_json::Value,
     /// The recipe file that built this head (`dreamfly lab train --recipe`), if one did.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recipe: Option<String>,
 }
 
+/// Why a checkpoint could not be read or written; each names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
+    /// The file could not be read or written.
     #[error("{file}: {reason}")]
-    File { file: PathBuf, reason: String },
+    File {
+        /// The file.
+        file: PathBuf,
+        /// The error.
+        reason: String,
+    },
+    /// The file was read but its contents are wrong: not JSON or safetensors, another format,
+    /// sizes that do not fit, a missing tensor.
     #[error("{file}: {reason}")]
-    Invalid { file: PathBuf, reason: String },
+    Invalid {
+        /// The file.
+        file: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// The policy was trained with another word vocabulary than the router's.
     #[error(
         "{file}: trained with vocabulary {trained:#x}, the router ships {given:#x}; retrain the policy or use the matching router"
     )]
-    VocabMismatch { file: PathBuf, trained: u64, given: u64 },
+    VocabMismatch {
+        /// The policy's `policy.json`.
+        file: PathBuf,
+        /// The fingerprint it was trained with.
+        trained: u64,
+        /// The router's vocabulary fingerprint.
+        given: u64,
+    },
 }
 
+/// Reads and parses a JSON file (an unreadable file is `File`, bad JSON `Invalid`).
 pub fn read_json<T: for<'de> Deserialize<'de>>(file: &Path) -> Result<T, CheckpointError> {
     let text = std::fs::read_to_string(file)
         .map_err(|e| CheckpointError::File { file: file.to_path_buf(), reason: e.to_string() })?;
@@ -89,6 +131,7 @@ pub fn read_json<T: for<'de> Deserialize<'de>>(file: &Path) -> Result<T, Checkpo
         .map_err(|e| CheckpointError::Invalid { file: file.to_path_buf(), reason: e.to_string() })
 }
 
+/// Writes `value` as pretty-printed JSON.
 pub fn write_json<T: Serialize>(file: &Path, value: &T) -> Result<(), CheckpointError> {
     let err = |e: &dyn std::fmt::Display| CheckpointError::File { file: file.to_path_buf(), reason: e.to_string() };
     let text = serde_json::to_string_pretty(value).map_err(|e| err(&e))?;

@@ -18,19 +18,26 @@ pub struct Rows<'a> {
     pub cells: &'a [f32],
     /// slots × slot_width, and μ.
     pub slots: &'a [f32],
+    /// μ per slot: 1 for a valid one.
     pub valid: &'a [f32],
 }
 
 /// Owned rows, as the planner builds them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OwnedRows {
+    /// The frame downsampled to the policy's `image_size`, RGB8.
     pub pixels: Vec<u8>,
+    /// P × (router_dim + 1): cell feature then relevance.
     pub cells: Vec<f32>,
+    /// slots × slot_width, the memory's rows.
     pub slots: Vec<f32>,
+    /// μ per slot: 1 for a valid one.
     pub valid: Vec<f32>,
 }
 
 impl OwnedRows {
+    /// One decision's rows from its observation, the router's output and M_<t; the error says
+    /// which size does not match the policy's config.
     pub fn build(
         cfg: &Config,
         rgb: &[u8],
@@ -65,6 +72,7 @@ impl OwnedRows {
         })
     }
 
+    /// The same rows, borrowed.
     pub fn as_rows(&self) -> Rows<'_> {
         Rows { pixels: &self.pixels, cells: &self.cells, slots: &self.slots, valid: &self.valid }
     }
@@ -80,6 +88,7 @@ pub fn cell_rows(routed: &RouterOutput) -> Vec<f32> {
     cells
 }
 
+/// A batch of rows as the network's tensors.
 pub fn inputs(cfg: &Config, batch: &[Rows<'_>], device: &Device) -> Result<Inputs> {
     let b = batch.len();
     let pixels: Vec<u8> = batch.iter().flat_map(|r| r.pixels.iter().copied()).collect();
@@ -99,7 +108,9 @@ pub fn inputs(cfg: &Config, batch: &[Rows<'_>], device: &Device) -> Result<Input
 /// [`context_words`] and each word's clause (`text::clauses`; empty when not given).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Context {
+    /// The instruction's word ids, then the χ tokens of the executed actions.
     pub tokens: Vec<u32>,
+    /// One clause per word (none for the actions).
     pub clauses: Vec<u32>,
 }
 

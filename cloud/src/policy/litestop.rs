@@ -6,22 +6,27 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 use serde::{Deserialize, Serialize};
 
+/// LiteStop's sizes, saved in `litestop.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LiteStopConfig {
     /// K · |A|.
     pub input: usize,
+    /// Width of the hidden layer.
     pub hidden: usize,
 }
 
+/// The termination head: all-mask action logits H^(0) → one stop logit per decision.
 pub struct LiteStop {
     ln: LayerNorm,
     fc1: Linear,
     fc2: Linear,
+    /// The sizes it was built with.
     pub cfg: LiteStopConfig,
 }
 
 impl LiteStop {
+    /// The head's layers (`ln`, `fc1`, `fc2`) under `vb`; zero sizes are refused.
     pub fn new(vb: VarBuilder, cfg: &LiteStopConfig) -> Result<Self> {
         if cfg.input == 0 || cfg.hidden == 0 {
             candle_core::bail!("LiteStop input and hidden must be positive");
@@ -40,6 +45,7 @@ impl LiteStop {
     }
 }
 
+/// σ(x) = 1 / (1 + e^−x): a stop logit to the stop probability compared with η.
 pub fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }

@@ -26,6 +26,7 @@ use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Embedding, Linear, VarBuilder, embedding};
 use serde::{Deserialize, Serialize};
 
+/// The policy network's sizes, saved in `policy.json`; `validate` checks they fit together.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
@@ -33,16 +34,23 @@ pub struct Config {
     pub word_vocab: usize,
     /// Longest instruction in tokens; longer ones are refused, not cut (the goal is at the end).
     pub max_text: usize,
+    /// Width d of the token stream.
     pub hidden: usize,
+    /// Attention heads per backbone layer; divides `hidden`.
     pub heads: usize,
+    /// Transformer layers of the backbone.
     pub layers: usize,
+    /// Hidden width of each layer's feed-forward block.
     pub ffn: usize,
     /// Side of the frame the patch stem sees, and its patch side.
     pub image_size: usize,
+    /// Side of the patches the stem embeds; divides `image_size`.
     pub patch: usize,
     /// The router's cell feature size; each cell brings `router_dim + 1` numbers (+ relevance).
     pub router_dim: usize,
+    /// Memory slots read: the memory's capacity.
     pub slots: usize,
+    /// Heads of the memory adapter's cross-attention; divides `hidden`.
     pub memory_heads: usize,
     /// Action-chunk length K.
     pub k: usize,
@@ -89,15 +97,18 @@ impl Config {
         Config { hidden: 32, heads: 2, layers: 1, ffn: 64, memory_heads: 2, ..Config::default_for_vocab(word_vocab) }
     }
 
+    /// P, the image tokens: (image_size / patch)², one per router cell.
     pub fn image_tokens(&self) -> usize {
         let side = self.image_size / self.patch.max(1);
         side * side
     }
 
+    /// Width of a memory row r = [e_anc; e_pro; ρ; log(1+δ)]: 2·router_dim + 2.
     pub fn slot_width(&self) -> usize {
         2 * self.router_dim + 2
     }
 
+    /// The policy's vocabulary V over `word_vocab` words.
     pub fn vocab(&self) -> PolicyVocab {
         PolicyVocab::from_word_count(self.word_vocab)
     }
@@ -154,6 +165,7 @@ pub struct Inputs {
     pub cells: Tensor,
     /// (b, slots, 2·router_dim + 2) and (b, slots) validity μ.
     pub slots: Tensor,
+    /// (b, slots) validity μ.
     pub slot_valid: Tensor,
 }
 
@@ -179,8 +191,11 @@ pub struct Tokens {
 /// Each token's place in its leg and its leg's index, 0 where it is no executed action, and
 /// its clause, 0 where it is no word (each (b, L)).
 pub struct Marks {
+    /// Place of an executed action in its leg, from 1; 0 elsewhere.
     pub place: Tensor,
+    /// Index of an executed action's leg in the route, from 1; 0 elsewhere.
     pub leg: Tensor,
+    /// Clause of a word, from 1; 0 elsewhere.
     pub clause: Tensor,
 }
 
@@ -400,6 +415,8 @@ impl MemoryAdapter {
     }
 }
 
+/// The policy network of the module doc: patch stem and projection, memory adapter, token,
+/// position and mark embeddings, pre-LN blocks and the LM head.
 pub struct DreamFlyPolicy {
     patch_embed: Linear,
     project: Linear,
@@ -414,10 +431,12 @@ pub struct DreamFlyPolicy {
     blocks: Vec<Block>,
     ln_f: LayerNorm,
     lm_head: Linear,
+    /// The sizes it was built with.
     pub cfg: Config,
 }
 
 impl DreamFlyPolicy {
+    /// The network for `cfg` under `vb`, which is validated first.
     pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
         let d = cfg.hidden;

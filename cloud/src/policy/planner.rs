@@ -15,13 +15,19 @@ use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
+/// The trained policy behind `DecisionPolicy`: model, LiteStop, sampler and vocabulary, with
+/// counters of the work it has done.
 pub struct DreamFlyPlanner {
+    /// The policy network.
     pub model: DreamFlyPolicy,
     /// LiteStop and its η; `None` runs the policy's own Stop only ("w/o LiteStop").
     pub litestop: Option<(LiteStop, f32)>,
+    /// The origin sampler's settings (from `policy.json` when loaded).
     pub sampler: SamplerConfig,
     vocab: Vocab,
+    /// Seed of every decision's generator (`decision_rng`); 0 unless set.
     pub seed: u64,
+    /// The model id replies carry (`dreamfly@<step>` when loaded).
     pub name: String,
     forwards: AtomicU64,
     decisions: AtomicU64,
@@ -31,17 +37,22 @@ pub struct DreamFlyPlanner {
 /// Work done since load: network forwards, decisions, and policy calls (batches).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Counters {
+    /// Network forwards run (a batched forward counts once).
     pub forwards: u64,
+    /// Decisions planned.
     pub decisions: u64,
+    /// Policy calls, one per batch.
     pub calls: u64,
 }
 
 /// One decision's raw output.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Planned {
+    /// The K sampled actions.
     pub chunk: Vec<Action>,
     /// H^(0), K × |A|.
     pub h0: Vec<f32>,
+    /// LiteStop's stop probability σ(ℓ); `None` without LiteStop.
     pub p_stop: Option<f32>,
 }
 
@@ -53,6 +64,7 @@ impl DreamFlyPlanner {
         Ok(DreamFlyPlanner::new(model, litestop, meta.sampler, vocab, format!("dreamfly@{}", meta.step)))
     }
 
+    /// A planner over a built model; seed 0 and zeroed counters.
     pub fn new(
         model: DreamFlyPolicy,
         litestop: Option<(LiteStop, f32)>,
@@ -73,6 +85,7 @@ impl DreamFlyPlanner {
         }
     }
 
+    /// The counters now.
     pub fn counters(&self) -> Counters {
         Counters {
             forwards: self.forwards.load(Ordering::Relaxed),

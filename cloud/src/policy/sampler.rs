@@ -12,11 +12,13 @@ use dreamfly_proto::Action;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
+/// The origin sampler's settings, saved in `policy.json`.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SamplerConfig {
     /// S, the number of denoising steps.
     pub steps: usize,
+    /// ε, the last of the ξ schedule 1 … ε; in (0, 1).
     pub eps: f64,
     /// Softmax temperature for the revealed token; 0 takes the most likely action.
     pub temperature: f64,
@@ -31,6 +33,7 @@ impl Default for SamplerConfig {
 }
 
 impl SamplerConfig {
+    /// Checks S ≥ 1, ε in (0, 1) and a non-negative temperature.
     pub fn validate(&self) -> Result<(), String> {
         if self.steps == 0 {
             return Err("sampler steps must be at least 1".into());
@@ -52,8 +55,10 @@ impl SamplerConfig {
 /// Action logits χ(A)-slices, per sample and slot: `[b][h][a]`.
 pub type ActionLogits = Vec<Vec<[f32; Action::COUNT]>>;
 
+/// The sampler's output for a batch.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sampled {
+    /// The K-action chunk of each sample.
     pub chunks: Vec<Vec<Action>>,
     /// H^(0) per sample, (K × |A|) row-major.
     pub h0: Vec<Vec<f32>>,

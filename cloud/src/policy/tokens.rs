@@ -29,22 +29,27 @@ use dreamfly_sim::legs::legs;
 
 /// The last place in a leg and the last leg index [`run_marks`] tells apart.
 pub const MAX_PLACE: usize = 15;
+/// The last leg index [`run_marks`] tells apart; later legs share it.
 pub const MAX_LEG: usize = 31;
 
+/// The policy's vocabulary V: the word ids, then χ(A), then `[MASK]`, `[BOS]` and `[ASSIST]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PolicyVocab {
     words: usize,
 }
 
 impl PolicyVocab {
+    /// V over the word vocabulary `words`.
     pub fn new(words: &Vocab) -> Self {
         PolicyVocab { words: words.len() }
     }
 
+    /// V over a word vocabulary of `words` ids (the model config keeps only the count).
     pub fn from_word_count(words: usize) -> Self {
         PolicyVocab { words }
     }
 
+    /// Word ids, specials `[PAD]` and `[UNK]` included: the first action token's id.
     pub fn word_count(&self) -> usize {
         self.words
     }
@@ -54,6 +59,7 @@ impl PolicyVocab {
         (self.words + a.id() as usize) as u32
     }
 
+    /// The ids of χ(A), in action-id order.
     pub fn action_range(&self) -> std::ops::Range<usize> {
         self.words..self.words + Action::COUNT
     }
@@ -71,22 +77,27 @@ impl PolicyVocab {
         a.map_or(self.mask(), |a| self.action(a))
     }
 
+    /// `[MASK]`: an action slot not yet revealed.
     pub fn mask(&self) -> u32 {
         (self.words + Action::COUNT) as u32
     }
 
+    /// `[BOS]`: the start of the text.
     pub fn bos(&self) -> u32 {
         self.mask() + 1
     }
 
+    /// `[ASSIST]`: the end of the text; its logits predict slot 0 when no action was executed.
     pub fn assist(&self) -> u32 {
         self.mask() + 2
     }
 
+    /// |V|: the LM head's width.
     pub fn len(&self) -> usize {
         self.words + Action::COUNT + 3
     }
 
+    /// Never: V always holds the action tokens and specials.
     pub fn is_empty(&self) -> bool {
         false
     }
@@ -95,10 +106,13 @@ impl PolicyVocab {
 /// Where things sit in one sample's sequence.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Layout {
+    /// P, the image tokens before `[BOS]`.
     pub image_tokens: usize,
+    /// Words between `[BOS]` and `[ASSIST]`.
     pub text_tokens: usize,
     /// Executed actions between [ASSIST] and the slots (the reader's layout; 0 otherwise).
     pub executed: usize,
+    /// Action slots K at the end.
     pub k: usize,
 }
 
@@ -118,6 +132,7 @@ impl Layout {
         self.first_slot() + self.k
     }
 
+    /// Never: a layout has at least `[BOS]` and `[ASSIST]`.
     pub fn is_empty(&self) -> bool {
         false
     }

@@ -8,14 +8,18 @@ use rand::Rng;
 
 /// Draws each chunk slot from `weights` (uniform for Random).
 pub struct SamplingBaseline {
+    /// The model id its replies carry.
     pub name: String,
+    /// Chunk length (at least 1 is drawn).
     pub k: usize,
+    /// Seed of every decision's generator (`decision_rng`).
     pub seed: u64,
     /// Unnormalised probability of each action id.
     pub weights: [f64; Action::COUNT],
 }
 
 impl SamplingBaseline {
+    /// Random: every action equally likely.
     pub fn random(k: usize, seed: u64) -> Self {
         SamplingBaseline { name: "baseline-random".into(), k, seed, weights: [1.0; Action::COUNT] }
     }

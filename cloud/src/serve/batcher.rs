@@ -29,10 +29,14 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender, channel};
 use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
 
+/// How requests are batched and how many batches are planned at once.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BatchConfig {
+    /// Requests per policy call at most; 1 turns batching off.
     pub max_batch: usize,
+    /// How long, in ms, a batch waits at most for more requests after its first; 0 takes only
+    /// those already queued.
     pub max_wait_ms: f64,
     /// Batches planned at once (threads calling the policy).
     #[serde(default = "one")]
@@ -65,6 +69,7 @@ pub struct Batcher {
 }
 
 impl Batcher {
+    /// Starts the dispatcher thread, and through it the workers, over `service`.
     pub fn spawn(service: Arc<PlanService>, cfg: BatchConfig) -> Batcher {
         let (tx, rx) = channel();
         std::thread::Builder::new()

@@ -17,6 +17,8 @@ struct Outcome {
     outcome: &'static str,
 }
 
+/// The plan service's counters and histograms in one Prometheus registry (prefix
+/// `dreamfly_cloud`), shared through an `Arc` by the batcher and the queryable.
 pub struct ServeMetrics {
     registry: Registry,
     answers: Family<Outcome, Counter>,
@@ -51,6 +53,7 @@ impl Default for ServeMetrics {
 }
 
 impl ServeMetrics {
+    /// Counts one answer by outcome; a reply also adds its total and queue times and batch size.
     pub fn record(&self, answer: &Answer) {
         match answer {
             Ok((reply, _)) => {
@@ -64,6 +67,7 @@ impl ServeMetrics {
         }
     }
 
+    /// Counts one refusal with `code`, including those that never became a request.
     pub fn refused(&self, code: ErrorCode) {
         self.answers.get_or_create(&Outcome { outcome: code_name(code) }).inc();
     }

@@ -20,9 +20,13 @@ use std::time::Instant;
 /// What a policy decides at step t from M_<t (and the request's observation and instruction).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decision {
+    /// The planned K actions; the first is executed unless the episode ends here.
     pub chunk: Vec<Action>,
+    /// LiteStop's stop probability; 0 for policies without it.
     pub p_stop: f32,
+    /// LiteStop's η; 1 for policies without it.
     pub threshold: f32,
+    /// Why the episode ends at this decision, or `Termination::None`.
     pub termination: Termination,
     /// Time in LiteStop, ms (0 for policies without it).
     pub litestop_ms: f32,
@@ -40,22 +44,32 @@ impl Decision {
 
 /// One decision's inputs: M_<t, the router's view of O_t, and the request.
 pub struct PolicyInput<'a> {
+    /// M_<t, read-only.
     pub memory: MemoryView<'a>,
+    /// The router's output for O_t.
     pub routed: &'a RouterOutput,
+    /// O_t's decoded pixels.
     pub image: &'a Rgb8,
+    /// The request: instruction, UAV, episode, step.
     pub request: &'a PlanRequest,
 }
 
 /// The seam between serving and the model. A batch holds different UAVs' decisions; a
 /// policy must answer each from its own input only.
 pub trait DecisionPolicy: Send + Sync {
+    /// The id replies and events carry, e.g. `dreamfly@<step>`.
     fn model_id(&self) -> String;
+    /// One decision per input, in order; an error fails the whole batch with `internal`.
     fn decide_batch(&self, inputs: &[PolicyInput<'_>]) -> Result<Vec<Decision>, String>;
 }
 
+/// Answers plan requests: router, memory config and policy, shared by every batch worker.
 pub struct PlanService {
+    /// Routes each observation against the request's instruction.
     pub router: Arc<dyn Router>,
+    /// The memory's thresholds; a snapshot made under others is refused.
     pub memory: MemoryConfig,
+    /// Decides each batch.
     pub policy: Arc<dyn DecisionPolicy>,
     /// Router feature size (the memory's slot width).
     pub dim: usize,
@@ -69,6 +83,7 @@ fn refuse(code: ErrorCode, message: impl Into<String>) -> ErrorReply {
     ErrorReply { version: PROTOCOL_VERSION, code, message }
 }
 
+/// A request's outcome: the reply and its console event, or the error reply to send.
 pub type Answer = Result<(PlanReply, DecisionEvent), ErrorReply>;
 
 /// Every slot answered; one left empty (a bug) becomes an `internal` error, not a panic.
@@ -93,6 +108,7 @@ impl PlanService {
         self.handle(&req)
     }
 
+    /// Answers one request on its own, a batch of one.
     pub fn handle(&self, req: &PlanRequest) -> Answer {
         self.handle_batch(std::slice::from_ref(req), &[0.0])
             .pop()

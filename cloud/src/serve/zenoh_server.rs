@@ -12,10 +12,13 @@ use dreamfly_proto::{ErrorCode, ErrorReply, PROTOCOL_VERSION, PlanRequest, decod
 use zenoh::Session;
 use zenoh::query::Query;
 
+/// Why serving could not start.
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
+    /// The fleet name does not make a valid key expression.
     #[error("bad fleet name: {0}")]
     Fleet(#[from] keys::KeyError),
+    /// Zenoh refused to declare the queryable or the liveliness token.
     #[error("zenoh: {0}")]
     Zenoh(String),
 }
