@@ -101,8 +101,9 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
         routes_per_env: 16,
         route_seed: 9,
         envs: vec![EnvGroup { style: Style::BigCity, seeds: vec![0] }],
+        ..Default::default()
     };
-    let episodes = splits::generate(&spec, &|| {}).episodes;
+    let episodes = splits::generate(&spec, &|| {}).remove(0).episodes;
     let city = Arc::new(City::generate(CitySpec::new(0, Style::BigCity)));
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     let nice = a.edge_nice;

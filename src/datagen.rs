@@ -2,17 +2,18 @@
 //! replays its expert actions through the dynamics.
 
 use crate::config;
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use dreamfly_proto::Action;
 use dreamfly_sim::city::City;
 use dreamfly_sim::dataset::{self, Envs};
 use dreamfly_sim::dynamics::Limits;
+use dreamfly_sim::human;
 use dreamfly_sim::metrics::Summary;
 use dreamfly_sim::progress;
 use dreamfly_sim::route;
 use dreamfly_sim::splits::{self, DatagenConfig, SplitData};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -91,17 +92,22 @@ pub fn run(a: DatagenArgs) -> Result<()> {
     let chosen: Vec<_> = cfg.split.iter().filter(|s| a.only.is_empty() || a.only.contains(&s.name)).collect();
     let mut envs: Envs =
         if a.out.join("envs.json").exists() { dataset::load_envs(&a.out.join("envs.json"))? } else { Envs::new() };
+    // The route-style split of each spec (the others share its routes), and every split written.
     let mut done: Vec<SplitData> = Vec::new();
+    let mut all: Vec<SplitData> = Vec::new();
     for spec in &chosen {
         let t = Instant::now();
         let bar = progress::bar((spec.cities().len() * spec.routes_per_env) as u64, &spec.name);
-        let data = splits::generate(spec, &|| bar.inc(1));
+        let versions = splits::generate(spec, &|| bar.inc(1));
         bar.finish();
         for c in spec.cities() {
             envs.insert(splits::env_name(&c), c);
         }
-        let records: Vec<_> = data.episodes.iter().map(dataset::to_record).collect();
-        write_json(&a.out.join(format!("{}.json", spec.name)), &records)?;
+        for data in &versions {
+            let records: Vec<_> = data.episodes.iter().map(dataset::to_record).collect();
+            write_json(&a.out.join(format!("{}.json", data.name)), &records)?;
+        }
+        let Some(data) = versions.first().cloned() else { continue };
         let cities: BTreeMap<String, City> =
             spec.cities().into_iter().map(|c| (splits::env_name(&c), City::generate(c))).collect();
         let summary = replay(&cities, &data.episodes)?;
@@ -119,6 +125,10 @@ pub fn run(a: DatagenArgs) -> Result<()> {
         );
         println!("  expert replay: {}", summary.row());
         println!("  actions: {}", action_histogram(&data.episodes));
+        if versions.len() > 1 {
+            let names: Vec<&str> = versions.iter().map(|v| v.name.as_str()).collect();
+            println!("  the same routes, worded as: {}", names.join(", "));
+        }
         if a.png {
             let bar = progress::bar(data.episodes.len() as u64, "png");
             let mut frames = 0;
@@ -130,9 +140,10 @@ pub fn run(a: DatagenArgs) -> Result<()> {
             println!("  wrote {frames} PNG frames under {}", a.out.display());
         }
         done.push(data);
+        all.extend(versions);
     }
     write_json(&a.out.join("envs.json"), &envs)?;
-    // No two splits share a route: what chooses (calibration, validation) never saw training or
+    // No two specs share a route: what chooses (calibration, validation) never saw training or
     // test routes, tests are new routes, and a further training split adds only new ones.
     for (i, x) in done.iter().enumerate() {
         for y in &done[i + 1..] {
@@ -143,8 +154,61 @@ pub fn run(a: DatagenArgs) -> Result<()> {
             println!("{} ∩ {}: 0 shared routes", x.name, y.name);
         }
     }
+    let people = human::written().map_err(|e| anyhow!(e))?;
+    let needs = human::needs(&people);
+    if !people.is_empty() && needs.iter().all(|n| all.iter().any(|s| &s.name == n)) {
+        let split = human::split(&people, &all).map_err(|e| anyhow!(e))?;
+        let records: Vec<_> = split.episodes.iter().map(dataset::to_record).collect();
+        write_json(&a.out.join(format!("{}.json", split.name)), &records)?;
+        println!("{}: {} instructions written by hand for routes of {}", split.name, records.len(), needs.join(", "));
+        all.push(split);
+    }
+    print_vocabulary(&all);
     println!("wrote {} ({} environments)", a.out.display(), envs.len());
     Ok(())
+}
+
+/// The words of an instruction, as the vocabulary statistics count them.
+fn words(text: &str) -> impl Iterator<Item = String> + '_ {
+    text.split(|c: char| !(c.is_alphanumeric() || c == '-' || c == '\''))
+        .filter(|w| !w.is_empty())
+        .map(|w| w.to_lowercase())
+}
+
+/// Per split: distinct words, and the words of it that no training split (`train*`) holds.
+fn print_vocabulary(splits: &[SplitData]) {
+    let training: BTreeSet<String> = splits
+        .iter()
+        .filter(|s| s.name.starts_with("train"))
+        .flat_map(|s| s.episodes.iter().flat_map(|e| words(&e.instruction).collect::<Vec<_>>()))
+        .collect();
+    if training.is_empty() {
+        return;
+    }
+    println!("vocabulary ({} distinct words in the training splits):", training.len());
+    for s in splits {
+        let mut tokens = 0usize;
+        let mut unseen_tokens = 0usize;
+        let mut distinct = BTreeSet::new();
+        for w in s.episodes.iter().flat_map(|e| words(&e.instruction).collect::<Vec<_>>()) {
+            tokens += 1;
+            unseen_tokens += !training.contains(&w) as usize;
+            distinct.insert(w);
+        }
+        let unseen: Vec<&String> = distinct.iter().filter(|w| !training.contains(*w)).collect();
+        println!(
+            "  {:<28} {:>5} distinct words, {:>4} not in training ({:.1} % of its words){}",
+            s.name,
+            distinct.len(),
+            unseen.len(),
+            100.0 * unseen_tokens as f64 / tokens.max(1) as f64,
+            if unseen.is_empty() {
+                String::new()
+            } else {
+                format!(": {}", unseen.iter().take(8).map(|w| w.as_str()).collect::<Vec<_>>().join(", "))
+            }
+        );
+    }
 }
 
 pub fn check(a: CheckArgs) -> Result<()> {

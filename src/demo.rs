@@ -86,8 +86,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
             EnvGroup { style: Style::BigCity, seeds: vec![0, 3] },
             EnvGroup { style: Style::SmallCity, seeds: vec![100] },
         ],
+        ..Default::default()
     };
-    let data = splits::generate(&spec, &|| {});
+    let data = splits::generate(&spec, &|| {}).remove(0);
     let picks: Vec<_> = spec
         .cities()
         .into_iter()

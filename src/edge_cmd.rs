@@ -67,8 +67,10 @@ pub fn run(a: EdgeArgs) -> Result<()> {
         routes_per_env: r.index + 1,
         route_seed: r.route_seed,
         envs: vec![EnvGroup { style: r.style, seeds: vec![r.seed] }],
+        ..Default::default()
     };
-    let episode = splits::generate(&spec, &|| {}).episodes.into_iter().nth(r.index).context("no such route")?;
+    let episode =
+        splits::generate(&spec, &|| {}).remove(0).episodes.into_iter().nth(r.index).context("no such route")?;
     let city = Arc::new(City::generate(CitySpec::new(r.seed, r.style)));
     let zcfg = cfg.zenoh.to_config()?;
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;

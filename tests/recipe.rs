@@ -52,7 +52,16 @@ fn a_short_run_of_the_shipped_recipe_trains_the_bits_of_its_commands() {
 
     // The same stages typed by hand, into other folders.
     let on = ["--preset", "tiny", "--data", "data", "--router", "models/router"];
-    let rehearse = ["--rehearse", "8", "--routes", "data/train_more.json", "--routes", "data-reader/train_big.json"];
+    let rehearse = [
+        "--rehearse",
+        "8",
+        "--routes",
+        "data/train_more.json",
+        "--routes",
+        "data-reader/train_big.json",
+        "--lr",
+        "5e-4",
+    ];
     let hand: [Vec<&str>; 7] = [
         [&["lab", "train", "reader"][..], &on, &["--out", "r", "--steps", "20", "--split", "train_more"]].concat(),
         [&["lab", "train", "policy"][..], &on, &["--out", "by-hand", "--steps", "4", "--init", "r"], &rehearse]

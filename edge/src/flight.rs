@@ -372,7 +372,13 @@ impl Emitter<'_> {
                     FlightStatus::LinkLost => {
                         tracing::warn!(uav = %self.mission.uav, step, "vehicle link lost: {}", reason.as_deref().unwrap_or(""))
                     }
-                    FlightStatus::HoverFallback | FlightStatus::Flying => {}
+                    // Every flight passes through these: not worth a line each (evaluation flies thousands).
+                    FlightStatus::HoverFallback
+                    | FlightStatus::Flying
+                    | FlightStatus::Idle
+                    | FlightStatus::TakingOff => {
+                        tracing::debug!(uav = %self.mission.uav, step, ?status)
+                    }
                     _ => {
                         tracing::info!(uav = %self.mission.uav, step, ?status, reason = reason.as_deref().unwrap_or(""))
                     }

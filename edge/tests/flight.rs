@@ -22,8 +22,9 @@ fn route() -> (Arc<City>, Episode) {
         routes_per_env: 1,
         route_seed: 5,
         envs: vec![EnvGroup { style: Style::BigCity, seeds: vec![2] }],
+        ..Default::default()
     };
-    let ep = splits::generate(&spec, &|| {}).episodes.remove(0);
+    let ep = splits::generate(&spec, &|| {}).remove(0).episodes.remove(0);
     (Arc::new(City::generate(CitySpec::new(2, Style::BigCity))), ep)
 }
 

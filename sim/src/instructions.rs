@@ -29,15 +29,19 @@ enum Manoeuvre {
     Shift { left: bool, metres: f64 },
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Side {
+/// Where something is from the UAV: within 20° of its heading is ahead.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// More than 20° to the left.
     Left,
+    /// More than 20° to the right.
     Right,
+    /// Within 20° of the heading.
     Ahead,
 }
 
-/// Per-decision visible instances and their pixel share.
-fn visibility(city: &City, route: &Route) -> Vec<BTreeMap<u32, f64>> {
+/// Per-decision visible instances and their share of the frame (`[i]` from `route.poses[i]`).
+pub fn visibility(city: &City, route: &Route) -> Vec<BTreeMap<u32, f64>> {
     let mut frame = Frame::default();
     route
         .poses
@@ -53,7 +57,8 @@ fn visibility(city: &City, route: &Route) -> Vec<BTreeMap<u32, f64>> {
         .collect()
 }
 
-fn side_of(pose: &Pose, target: [f64; 2]) -> Side {
+/// Which side of `pose` the point `target` (x, y) is on.
+pub fn side_of(pose: &Pose, target: [f64; 2]) -> Side {
     let bearing = wrap_yaw((target[1] - pose.y).atan2(target[0] - pose.x) - pose.yaw);
     if bearing.abs() < 20f64.to_radians() {
         Side::Ahead
@@ -174,7 +179,8 @@ pub fn describe_landmark<R: Rng>(l: &Landmark, rng: &mut R) -> String {
     words.join(" ")
 }
 
-fn describe_building(city: &City, id: u32, rng: &mut impl Rng) -> Option<String> {
+/// "the tall grey block": a building by its height and colour.
+pub fn describe_building(city: &City, id: u32, rng: &mut impl Rng) -> Option<String> {
     let b = city.building_by_instance(id)?;
     let tall = if b.height > 60.0 {
         pick(rng, &["tall ", "towering ", "high-rise "])
@@ -298,8 +304,12 @@ fn capitalise(s: &str) -> String {
 
 /// Writes the instruction for a route. Deterministic given the RNG's state.
 pub fn generate<R: Rng>(city: &City, route: &Route, rng: &mut R) -> String {
-    let vis = visibility(city, route);
-    let steps = manoeuvres(city, route, &vis);
+    generate_seen(city, route, &visibility(city, route), rng)
+}
+
+/// [`generate`] with the route's [`visibility`] already rendered (the other styles share it).
+pub fn generate_seen<R: Rng>(city: &City, route: &Route, vis: &[BTreeMap<u32, f64>], rng: &mut R) -> String {
+    let steps = manoeuvres(city, route, vis);
     let goal = city.landmark_by_instance(route.landmark);
     let final_pose = route.poses[route.poses.len() - 1];
     let mut clauses: Vec<String> = steps.iter().map(|m| say(city, m, rng)).collect();

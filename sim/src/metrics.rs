@@ -84,7 +84,11 @@ pub struct Summary {
     /// Decisions flown per episode, on average (Table 1's "mean steps").
     #[serde(default)]
     pub mean_steps: f64,
+    /// Blocked moves in all episodes; on a real drone each is a crash.
     pub collisions: u64,
+    /// Share of episodes that succeed without a single collision.
+    #[serde(default)]
+    pub collision_free_sr: f64,
     pub ended_by_litestop: usize,
     pub ended_by_action_stop: usize,
     pub ended_by_step_limit: usize,
@@ -108,6 +112,7 @@ impl Summary {
             ne: mean(&|e| e.ne),
             mean_steps: mean(&|e| e.steps as f64),
             collisions: episodes.iter().map(|e| e.collisions as u64).sum(),
+            collision_free_sr: mean(&|e| (e.success && e.collisions == 0) as u8 as f64),
             ended_by_litestop: count(EndReason::LiteStop),
             ended_by_action_stop: count(EndReason::ActionStop),
             ended_by_step_limit: count(EndReason::StepLimit),
@@ -115,16 +120,23 @@ impl Summary {
         }
     }
 
+    /// Collisions per episode, on average.
+    pub fn collisions_per_episode(&self) -> f64 {
+        if self.episodes == 0 { 0.0 } else { self.collisions as f64 / self.episodes as f64 }
+    }
+
     /// A one-line table row: `SR OSR SPL NE collisions ends`.
     pub fn row(&self) -> String {
         format!(
-            "episodes {:>4}  SR {:.3}  OSR {:.3}  SPL {:.3}  NE {:7.2} m  collisions {:>3}  ended by LiteStop/Stop/limit/failsafe {}/{}/{}/{}",
+            "episodes {:>4}  SR {:.3}  OSR {:.3}  SPL {:.3}  NE {:7.2} m  collisions {:>3} ({:.2}/episode)  collision-free SR {:.3}  ended by LiteStop/Stop/limit/failsafe {}/{}/{}/{}",
             self.episodes,
             self.sr,
             self.osr,
             self.spl,
             self.ne,
             self.collisions,
+            self.collisions_per_episode(),
+            self.collision_free_sr,
             self.ended_by_litestop,
             self.ended_by_action_stop,
             self.ended_by_step_limit,

@@ -42,8 +42,9 @@ pub fn route() -> (Arc<City>, Episode) {
         routes_per_env: 2,
         route_seed: 9,
         envs: vec![EnvGroup { style: Style::BigCity, seeds: vec![4] }],
+        ..Default::default()
     };
-    let ep = splits::generate(&spec, &|| {}).episodes.into_iter().max_by_key(|e| e.actions.len()).unwrap();
+    let ep = splits::generate(&spec, &|| {}).remove(0).episodes.into_iter().max_by_key(|e| e.actions.len()).unwrap();
     (Arc::new(City::generate(CitySpec::new(4, Style::BigCity))), ep)
 }
 

@@ -310,8 +310,10 @@ impl MavlinkVehicle {
         };
         let flying = match landed {
             Some(MavLandedState::MAV_LANDED_STATE_IN_AIR) => true,
-            Some(_) => false,
-            None => self.ned()?.d < -1.0,
+            Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND) => false,
+            // Taking off (the last report may predate the climb's end), landing, or not
+            // reported: the altitude decides.
+            _ => self.ned()?.d < -1.0,
         };
         if armed && flying {
             tracing::info!("vehicle already airborne ({landed:?}): taking it over without a take-off");

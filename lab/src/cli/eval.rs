@@ -162,20 +162,21 @@ fn figures(table: &[(String, String, Vec<EpisodeResult>)], dir: &Path) -> Result
 
 fn print_tables(table: &[(String, String, Vec<EpisodeResult>)]) {
     println!(
-        "\n| method | split | episodes | NE (m) | SR | OSR | SPL | mean steps | collisions | ended LiteStop/Stop/limit |"
+        "\n| method | split | episodes | NE (m) | SR | OSR | SPL | collision-free SR | collisions / episode | mean steps | ended LiteStop/Stop/limit |"
     );
-    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---|");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|");
     for (name, split, rows) in table {
         let s = summary(rows);
         println!(
-            "| {name} | {split} | {} | {:.2} | {:.1}% | {:.1}% | {:.1}% | {:.1} | {} | {}/{}/{} |",
+            "| {name} | {split} | {} | {:.2} | {:.1}% | {:.1}% | {:.1}% | {:.1}% | {:.2} | {:.1} | {}/{}/{} |",
             s.episodes,
             s.ne,
             100.0 * s.sr,
             100.0 * s.osr,
             100.0 * s.spl,
+            100.0 * s.collision_free_sr,
+            s.collisions_per_episode(),
             s.mean_steps,
-            s.collisions,
             s.ended_by_litestop,
             s.ended_by_action_stop,
             s.ended_by_step_limit

@@ -74,10 +74,15 @@ fn held_out(routes_per_env: usize, tuning: bool) -> (BTreeMap<String, City>, Vec
             EnvGroup { style: Style::SmallCity, seeds: vec![100, 101] },
         ]
     };
-    let spec =
-        SplitSpec { name: "memory-eval".into(), routes_per_env, route_seed: if tuning { 404 } else { 303 }, envs };
+    let spec = SplitSpec {
+        name: "memory-eval".into(),
+        routes_per_env,
+        route_seed: if tuning { 404 } else { 303 },
+        envs,
+        ..Default::default()
+    };
     let cities = spec.cities().into_iter().map(|c| (splits::env_name(&c), City::generate(c))).collect();
-    (cities, splits::generate(&spec, &|| {}).episodes)
+    (cities, splits::generate(&spec, &|| {}).remove(0).episodes)
 }
 
 fn load_router(path: &std::path::Path) -> Result<DualEncoderRouter> {

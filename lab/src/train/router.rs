@@ -128,9 +128,10 @@ fn episodes(style: Style, seeds: &[u64], routes: usize, route_seed: u64) -> (Vec
         routes_per_env: routes,
         route_seed,
         envs: vec![EnvGroup { style, seeds: seeds.to_vec() }],
+        ..Default::default()
     };
     let cities = spec.cities().into_iter().map(City::generate).collect();
-    (cities, splits::generate(&spec, &|| {}).episodes)
+    (cities, splits::generate(&spec, &|| {}).remove(0).episodes)
 }
 
 /// True when the window's words name `l`: every word of one of its type nouns is there and,
