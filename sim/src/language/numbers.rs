@@ -28,11 +28,11 @@ const TENS: [&str; 10] = ["", "", "twenty", "thirty", "forty", "fifty", "sixty",
 pub fn in_words(n: u32) -> String {
     match n {
         0..=19 => ONES[n as usize].to_string(),
-        20..=99 if n % 10 == 0 => TENS[(n / 10) as usize].to_string(),
+        20..=99 if n.is_multiple_of(10) => TENS[(n / 10) as usize].to_string(),
         20..=99 => format!("{}-{}", TENS[(n / 10) as usize], ONES[(n % 10) as usize]),
         100..=999 => {
             let hundreds = format!("{} hundred", ONES[(n / 100) as usize]);
-            if n % 100 == 0 { hundreds } else { format!("{hundreds} and {}", in_words(n % 100)) }
+            if n.is_multiple_of(100) { hundreds } else { format!("{hundreds} and {}", in_words(n % 100)) }
         }
         _ => n.to_string(),
     }

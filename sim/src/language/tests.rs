@@ -7,8 +7,11 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeSet;
 
+/// A route with what is seen from each of its poses.
+type Seen = (Route, Vec<BTreeMap<u32, f64>>);
+
 /// Routes in a seen-style and an unseen-style city, with their visibility.
-fn routes() -> Vec<(City, Vec<(Route, Vec<BTreeMap<u32, f64>>)>)> {
+fn routes() -> Vec<(City, Vec<Seen>)> {
     [(1, CityStyle::BigCity), (100, CityStyle::SmallCity)]
         .into_iter()
         .map(|(seed, style)| {
