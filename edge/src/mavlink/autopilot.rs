@@ -315,7 +315,10 @@ impl MavlinkVehicle {
             // reported: the altitude decides.
             _ => self.ned()?.d < -1.0,
         };
-        if armed && flying {
+        // Reported in the air, it is armed whatever the last HEARTBEAT (1 Hz) said: that may
+        // predate the arming this flight's take-off did a moment ago. Judged by altitude alone
+        // (a roof is not the air), it must also say it is armed.
+        if flying && (armed || landed == Some(MavLandedState::MAV_LANDED_STATE_IN_AIR)) {
             tracing::info!("vehicle already airborne ({landed:?}): taking it over without a take-off");
             return self.enter_flight_mode().await;
         }
