@@ -171,6 +171,7 @@ pub fn run(a: DatagenArgs) -> Result<()> {
 /// The words of an instruction, as the vocabulary statistics count them.
 fn words(text: &str) -> impl Iterator<Item = String> + '_ {
     text.split(|c: char| !(c.is_alphanumeric() || c == '-' || c == '\''))
+        .map(|w| w.trim_matches(|c| c == '-' || c == '\''))
         .filter(|w| !w.is_empty())
         .map(|w| w.to_lowercase())
 }

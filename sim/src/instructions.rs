@@ -349,9 +349,6 @@ pub fn generate_seen<R: Rng>(city: &City, route: &Route, vis: &[BTreeMap<u32, f6
 mod tests {
     use super::*;
     use crate::city::{CitySpec, Style};
-    use crate::dynamics::Limits;
-    use crate::expert::ExpertConfig;
-    use crate::route::{AltitudeClass, DistanceClass, sample};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use std::collections::BTreeSet;
@@ -366,17 +363,7 @@ mod tests {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             for i in 0..30 {
                 let l = &city.landmarks[i % city.landmarks.len()];
-                let Ok(route) = sample(
-                    &city,
-                    &Limits::default(),
-                    l,
-                    DistanceClass::ALL[i % 3],
-                    AltitudeClass::ALL[i / 3 % 3],
-                    &mut rng,
-                    &ExpertConfig::default(),
-                ) else {
-                    continue;
-                };
+                let Some(route) = crate::route::cycled(&city, i, &mut rng) else { continue };
                 let t = generate(&city, &route, &mut rng);
                 let lower = t.to_lowercase();
                 let kind_words: &[&str] = match l.kind {

@@ -233,3 +233,12 @@ pub fn fly(
     }
     traj
 }
+
+/// The unit tests' route `i` in `city`: the landmarks in turn, the distance and altitude
+/// classes cycled (`None` when the expert finds no path).
+#[cfg(test)]
+pub(crate) fn cycled<R: Rng>(city: &City, i: usize, rng: &mut R) -> Option<Route> {
+    let l = &city.landmarks[i % city.landmarks.len()];
+    let (distance, altitude) = (DistanceClass::ALL[i % 3], AltitudeClass::ALL[i / 3 % 3]);
+    sample(city, &Limits::default(), l, distance, altitude, rng, &ExpertConfig::default()).ok()
+}

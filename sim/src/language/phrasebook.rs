@@ -5,6 +5,8 @@
 //! nouns, number words, registers and sentence plans it has never read (docs/benchmark.md lists
 //! which). A `{}` in a phrase is where its object goes.
 
+use crate::instructions::phrases::STRAIGHT;
+
 /// Every phrasing one family uses.
 #[derive(Debug)]
 pub struct Phrasebook {
@@ -97,17 +99,8 @@ pub enum Plan {
 
 /// The family the training splits are written in.
 pub const TRAIN: Phrasebook = Phrasebook {
-    forward: &[
-        "fly forward",
-        "go straight",
-        "head forward",
-        "continue ahead",
-        "move forward",
-        "keep flying straight",
-        "proceed forward",
-        "carry on forward",
-        "travel straight on",
-    ],
+    // The route style's own verbs: one list, so both styles' training text agrees.
+    forward: &STRAIGHT,
     follow: &[
         "follow the street",
         "fly along the road",

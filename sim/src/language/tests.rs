@@ -1,8 +1,5 @@
 use super::*;
 use crate::city::{CitySpec, Style as CityStyle};
-use crate::dynamics::Limits;
-use crate::expert::ExpertConfig;
-use crate::route::{AltitudeClass, sample};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use std::collections::BTreeSet;
@@ -18,19 +15,7 @@ fn routes() -> Vec<(City, Vec<Seen>)> {
             let city = City::generate(CitySpec::new(seed, style));
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let routes = (0..18)
-                .filter_map(|i| {
-                    let l = &city.landmarks[i % city.landmarks.len()];
-                    sample(
-                        &city,
-                        &Limits::default(),
-                        l,
-                        DistanceClass::ALL[i % 3],
-                        AltitudeClass::ALL[i / 3 % 3],
-                        &mut rng,
-                        &ExpertConfig::default(),
-                    )
-                    .ok()
-                })
+                .filter_map(|i| crate::route::cycled(&city, i, &mut rng))
                 .map(|r| {
                     let vis = instructions::visibility(&city, &r);
                     (r, vis)
