@@ -69,6 +69,30 @@ pub fn side_of(pose: &Pose, target: [f64; 2]) -> Side {
     }
 }
 
+/// The landmarks seen from the poses in `range` (each ≥ 1 % of the frame) that are not yet
+/// `mentioned`, with their side from where they were seen; each is added to `mentioned`.
+pub fn passed(
+    city: &City,
+    route: &Route,
+    vis: &[BTreeMap<u32, f64>],
+    range: std::ops::Range<usize>,
+    mentioned: &mut Vec<u32>,
+) -> Vec<(u32, Side)> {
+    let mut seen = Vec::new();
+    for i in range {
+        for (&id, &share) in &vis[i] {
+            if share >= SEEN_SHARE
+                && !mentioned.contains(&id)
+                && let Some(l) = city.landmark_by_instance(id)
+            {
+                seen.push((id, side_of(&route.poses[i], l.center)));
+                mentioned.push(id);
+            }
+        }
+    }
+    seen
+}
+
 /// The route's legs with what the UAV sees along them: landmarks passed on a straight run
 /// (each mentioned once, the goal never), the building a turn starts at.
 fn manoeuvres(city: &City, route: &Route, vis: &[BTreeMap<u32, f64>]) -> Vec<Manoeuvre> {
@@ -77,18 +101,7 @@ fn manoeuvres(city: &City, route: &Route, vis: &[BTreeMap<u32, f64>]) -> Vec<Man
         .into_iter()
         .map(|(range, leg)| match leg {
             Leg::Straight { steps } => {
-                let mut seen = Vec::new();
-                for i in range {
-                    for (&id, &share) in &vis[i] {
-                        if share >= SEEN_SHARE
-                            && !mentioned.contains(&id)
-                            && let Some(l) = city.landmark_by_instance(id)
-                        {
-                            seen.push((id, side_of(&route.poses[i], l.center)));
-                            mentioned.push(id);
-                        }
-                    }
-                }
+                let seen = passed(city, route, vis, range, &mut mentioned);
                 Manoeuvre::Straight { metres: f64::from(steps) * STEP_M, seen }
             }
             Leg::Turn { left, turns } => {

@@ -280,7 +280,7 @@ fn reader(a: ReaderArgs) -> Result<()> {
     let bar = progress::bar(tc.steps as u64, "reader");
     let t = Instant::now();
     let meta =
-        train_reader(&routes, &model, &tc, vocab.fingerprint(), &key, &a.out, &start, &mut smoothed_loss(&bar, "CE"))
+        train_reader(&model, &tc, &routes, vocab.fingerprint(), &key, &a.out, &start, &mut smoothed_loss(&bar, "CE"))
             .map_err(|e| anyhow!("training the reader: {e}"))?;
     bar.finish();
     crate::plots::loss_curve(&meta.losses, "cross-entropy", &a.out.join("reader_loss.png"))?;

@@ -12,12 +12,13 @@ use dreamfly_cloud::policy::checkpoint::PolicyMeta;
 use dreamfly_cloud::policy::model::Config;
 use std::path::Path;
 
-/// Trains (or resumes) the reader into `out` on `routes`; `data_key` names the route files.
+/// Trains (or resumes) a reader of `model_cfg` into `out` on `routes`; `data_key` names the
+/// route files.
 #[allow(clippy::too_many_arguments)]
 pub fn train_reader(
-    routes: &[Route],
     model_cfg: &Config,
     tc: &PolicyTrainConfig,
+    routes: &[Route],
     vocab_fingerprint: u64,
     data_key: &str,
     out: &Path,
@@ -59,7 +60,7 @@ mod tests {
         let tc =
             PolicyTrainConfig { steps: 150, batch: 2, warmup: 5, length_window: 0, ..PolicyTrainConfig::tiny_preset() };
         let dir = tempfile::tempdir().unwrap();
-        let meta = train_reader(&routes, &cfg, &tc, 1, "routes", dir.path(), &Start::Fresh, &mut |_| {}).unwrap();
+        let meta = train_reader(&cfg, &tc, &routes, 1, "routes", dir.path(), &Start::Fresh, &mut |_| {}).unwrap();
         let (first, last) = (meta.losses[0].1, meta.losses.last().unwrap().1);
         assert!(last < 0.3 * first, "the reader fits two routes: {first} → {last}");
         let (model, _) = dreamfly_cloud::policy::checkpoint::load_policy(dir.path(), 1).unwrap();

@@ -7,7 +7,7 @@
 //! visibility renders the route style uses.
 
 use crate::city::{City, InstanceRef};
-use crate::instructions::{Side, side_of};
+use crate::instructions::{self, Side, side_of};
 use crate::legs::{Leg, legs};
 use crate::route::Route;
 use dreamfly_proto::Pose;
@@ -143,20 +143,10 @@ impl Scene {
                         (f64::from(steps) * STEP_M, m)
                     }
                 };
-                let mut passed = Vec::new();
-                if matches!(leg, Leg::Straight { .. }) {
-                    for i in range.clone() {
-                        for (&id, &share) in &vis[i] {
-                            if share >= SEEN
-                                && !mentioned.contains(&id)
-                                && let Some(l) = city.landmark_by_instance(id)
-                            {
-                                passed.push((id, side_of(&route.poses[i], l.center)));
-                                mentioned.push(id);
-                            }
-                        }
-                    }
-                }
+                let passed = match leg {
+                    Leg::Straight { .. } => instructions::passed(city, route, vis, range.clone(), &mut mentioned),
+                    _ => Vec::new(),
+                };
                 if let Some(Marker::Beside { instance, .. } | Marker::LevelWith { instance }) = marker {
                     mentioned.push(instance);
                 }
