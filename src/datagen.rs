@@ -9,6 +9,7 @@ use dreamfly_sim::city::City;
 use dreamfly_sim::dataset::{self, Envs};
 use dreamfly_sim::dynamics::Limits;
 use dreamfly_sim::human;
+use dreamfly_sim::language::words;
 use dreamfly_sim::metrics::Summary;
 use dreamfly_sim::progress;
 use dreamfly_sim::route;
@@ -92,9 +93,10 @@ pub fn run(a: DatagenArgs) -> Result<()> {
     let chosen: Vec<_> = cfg.split.iter().filter(|s| a.only.is_empty() || a.only.contains(&s.name)).collect();
     let mut envs: Envs =
         if a.out.join("envs.json").exists() { dataset::load_envs(&a.out.join("envs.json"))? } else { Envs::new() };
-    // The route-style split of each spec (the others share its routes), and every split written.
-    let mut done: Vec<SplitData> = Vec::new();
+    // Every split written, and where in it each spec's route-style split is (the others share
+    // its routes).
     let mut all: Vec<SplitData> = Vec::new();
+    let mut route_splits: Vec<usize> = Vec::new();
     for spec in &chosen {
         let t = Instant::now();
         let bar = progress::bar((spec.cities().len() * spec.routes_per_env) as u64, &spec.name);
@@ -107,7 +109,7 @@ pub fn run(a: DatagenArgs) -> Result<()> {
             let records: Vec<_> = data.episodes.iter().map(dataset::to_record).collect();
             write_json(&a.out.join(format!("{}.json", data.name)), &records)?;
         }
-        let Some(data) = versions.first().cloned() else { continue };
+        let Some(data) = versions.first() else { continue };
         let cities: BTreeMap<String, City> =
             spec.cities().into_iter().map(|c| (splits::env_name(&c), City::generate(c))).collect();
         let summary = replay(&cities, &data.episodes)?;
@@ -139,12 +141,13 @@ pub fn run(a: DatagenArgs) -> Result<()> {
             bar.finish();
             println!("  wrote {frames} PNG frames under {}", a.out.display());
         }
-        done.push(data);
+        route_splits.push(all.len());
         all.extend(versions);
     }
     write_json(&a.out.join("envs.json"), &envs)?;
     // No two specs share a route: what chooses (calibration, validation) never saw training or
     // test routes, tests are new routes, and a further training split adds only new ones.
+    let done: Vec<&SplitData> = route_splits.iter().map(|&i| &all[i]).collect();
     for (i, x) in done.iter().enumerate() {
         for y in &done[i + 1..] {
             let n = splits::overlaps(&x.episodes, &y.episodes);
@@ -166,14 +169,6 @@ pub fn run(a: DatagenArgs) -> Result<()> {
     print_vocabulary(&all);
     println!("wrote {} ({} environments)", a.out.display(), envs.len());
     Ok(())
-}
-
-/// The words of an instruction, as the vocabulary statistics count them.
-fn words(text: &str) -> impl Iterator<Item = String> + '_ {
-    text.split(|c: char| !(c.is_alphanumeric() || c == '-' || c == '\''))
-        .map(|w| w.trim_matches(|c| c == '-' || c == '\''))
-        .filter(|w| !w.is_empty())
-        .map(|w| w.to_lowercase())
 }
 
 /// Per split: distinct words, and the words of it that no training split (`train*`) holds.

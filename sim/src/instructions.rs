@@ -310,9 +310,15 @@ fn goal_sentence<R: Rng>(l: &Landmark, final_pose: &Pose, rng: &mut R) -> String
     }
 }
 
-fn capitalise(s: &str) -> String {
+/// `s` with its first letter upper-case.
+pub(crate) fn capitalise(s: &str) -> String {
     let mut c = s.chars();
     c.next().map(|f| f.to_uppercase().collect::<String>() + c.as_str()).unwrap_or_default()
+}
+
+/// Sentences trimmed, capitalised, the empty ones dropped, joined by ". " and ended with ".".
+pub(crate) fn join_sentences(sentences: &[String]) -> String {
+    sentences.iter().map(|s| capitalise(s.trim())).filter(|s| !s.is_empty()).collect::<Vec<_>>().join(". ") + "."
 }
 
 /// Writes the instruction for a route. Deterministic given the RNG's state.
@@ -355,7 +361,7 @@ pub fn generate_seen<R: Rng>(city: &City, route: &Route, vis: &[BTreeMap<u32, f6
         let g = goal_sentence(l, &final_pose, rng);
         sentences.push(if rng.random_bool(0.5) { format!("{} {g}", pick(rng, &phrases::FINALLY)) } else { g });
     }
-    sentences.iter().map(|s| capitalise(s.trim())).filter(|s| !s.is_empty()).collect::<Vec<_>>().join(". ") + "."
+    join_sentences(&sentences)
 }
 
 #[cfg(test)]

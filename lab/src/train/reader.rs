@@ -41,14 +41,11 @@ pub fn train_reader(
 #[cfg(test)]
 mod tests {
     use super::super::routes::reader_fit;
+    use super::super::routes::tests::reader_cfg;
     use super::*;
     use candle_core::{Device, Tensor};
     use dreamfly_cloud::policy::model::MemoryReading;
     use dreamfly_proto::Action;
-
-    fn reader_cfg() -> Config {
-        Config { history: 3, max_text: 6, ..Config::tiny(12) }
-    }
 
     #[test]
     fn the_reader_learns_a_route_and_its_checkpoint_starts_a_policy() {

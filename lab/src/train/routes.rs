@@ -190,11 +190,12 @@ pub fn reader_fit(model: &DreamFlyPolicy, routes: &[Route]) -> candle_core::Resu
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use dreamfly_cloud::policy::features::{context_words, tokens};
 
-    fn reader_cfg() -> Config {
+    /// A tiny reader: 3 actions of history, 6 words of text.
+    pub(crate) fn reader_cfg() -> Config {
         Config { history: 3, max_text: 6, ..Config::tiny(12) }
     }
 

@@ -17,7 +17,7 @@ pub mod scene;
 pub mod typos;
 
 use crate::city::{City, InstanceRef, Landmark, LandmarkKind};
-use crate::instructions::{self, Side, describe_building, describe_landmark};
+use crate::instructions::{self, Side, capitalise, describe_building, describe_landmark, join_sentences};
 use crate::legs::Leg;
 use crate::route::{DistanceClass, Route};
 use dreamfly_proto::pose::wrap_yaw;
@@ -383,14 +383,13 @@ impl<R: Rng> Say<'_, R> {
     }
 }
 
-fn capitalise(s: &str) -> String {
-    let mut c = s.chars();
-    c.next().map(|f| f.to_uppercase().collect::<String>() + c.as_str()).unwrap_or_default()
-}
-
-fn join_sentences(sentences: &[String]) -> String {
-    let s: Vec<String> = sentences.iter().map(|s| capitalise(s.trim())).filter(|s| !s.is_empty()).collect();
-    s.join(". ") + "."
+/// The words of an instruction as the vocabulary statistics count them: lower-cased runs of
+/// letters, digits, `-` and `'`, trimmed of a leading or trailing `-` or `'`.
+pub fn words(text: &str) -> impl Iterator<Item = String> + '_ {
+    text.split(|c: char| !(c.is_alphanumeric() || c == '-' || c == '\''))
+        .map(|w| w.trim_matches(|c| c == '-' || c == '\''))
+        .filter(|w| !w.is_empty())
+        .map(str::to_lowercase)
 }
 
 /// "fly past the red billboard" → "fly past red billboard": the terse register.

@@ -37,10 +37,6 @@ fn texts(style: InstructionStyle, family: Family) -> Vec<(String, usize)> {
     out
 }
 
-fn words(t: &str) -> impl Iterator<Item = String> + '_ {
-    t.split(|c: char| !(c.is_alphanumeric() || c == '-' || c == '\'')).filter(|w| !w.is_empty()).map(str::to_lowercase)
-}
-
 #[test]
 fn the_route_style_in_the_training_family_is_the_generators_own_text() {
     for (city, routes) in routes().into_iter().take(1) {
