@@ -45,6 +45,9 @@ pub struct BenchFleetArgs {
     model: PathBuf,
     #[arg(long, default_value = "models/router")]
     router: PathBuf,
+    /// Where a policy that reads the text encoder finds it.
+    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
+    text_encoder: PathBuf,
     #[arg(long, default_value_t = 7470)]
     port: u16,
     /// Only this batching mode (`on` or `off`); both when absent.
@@ -86,7 +89,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
     }
     crate::compute::set_kernel_threads(a.workers);
     let router = Arc::new(crate::models::router(&a.router)?);
-    let planner = DreamFlyPlanner::load(&a.model, router.vocab().clone())
+    let planner = DreamFlyPlanner::load(&a.model, router.vocab().clone(), &a.text_encoder)
         .map_err(|e| anyhow!("{e} (train it with `dreamfly lab train --recipe config/recipes/shipped.toml`)"))?;
     let planner = Arc::new(planner);
     let modes: Vec<bool> = match a.batching.as_deref() {

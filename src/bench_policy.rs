@@ -27,6 +27,9 @@ pub struct BenchPolicyArgs {
     model: PathBuf,
     #[arg(long, default_value = "models/router")]
     router: PathBuf,
+    /// Where a policy that reads the text encoder finds it.
+    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
+    text_encoder: PathBuf,
     #[arg(long, default_value = "data")]
     data: PathBuf,
     /// Decisions measured at batch 1.
@@ -68,7 +71,8 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         bail!("--decisions must be at least 20");
     }
     let router = Arc::new(crate::models::router(&a.router)?);
-    let mut planner = DreamFlyPlanner::load(&a.model, router.vocab().clone()).map_err(|e| anyhow!("{e}"))?;
+    let mut planner =
+        DreamFlyPlanner::load(&a.model, router.vocab().clone(), &a.text_encoder).map_err(|e| anyhow!("{e}"))?;
     planner.sampler = SamplerConfig { reuse_unchanged: !a.every_step, ..planner.sampler };
     if planner.litestop.is_none() {
         eprintln!("note: {} has no LiteStop head; timing the policy alone", a.model.display());

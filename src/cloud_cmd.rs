@@ -25,6 +25,8 @@ struct CloudConfig {
     /// "dreamfly" (the checkpoint in `checkpoint`) or "random".
     policy: String,
     checkpoint: PathBuf,
+    /// The text encoder a checkpoint that reads one finds here.
+    text_encoder: PathBuf,
     /// Chunk length of the random baseline (the DreamFly checkpoint has its own K).
     chunk: usize,
     max_steps: u32,
@@ -63,7 +65,7 @@ pub fn run(a: CloudArgs) -> Result<()> {
     let policy: Arc<dyn DecisionPolicy> = match cfg.policy.as_str() {
         "random" => Arc::new(SamplingBaseline::random(cfg.chunk, 0)),
         "dreamfly" => {
-            let p = DreamFlyPlanner::load(&cfg.checkpoint, router.vocab().clone()).map_err(|e| {
+            let p = DreamFlyPlanner::load(&cfg.checkpoint, router.vocab().clone(), &cfg.text_encoder).map_err(|e| {
                 anyhow!("{e} (train it with `dreamfly lab train --recipe config/recipes/shipped.toml`)")
             })?;
             Arc::new(p)

@@ -37,6 +37,9 @@ pub struct DemoArgs {
     model: PathBuf,
     #[arg(long, default_value = "models/router")]
     router: PathBuf,
+    /// Where a policy that reads the text encoder finds it.
+    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
+    text_encoder: PathBuf,
     /// Loopback port of the cloud's Zenoh session.
     #[arg(long, default_value_t = 7460)]
     port: u16,
@@ -58,7 +61,7 @@ const FLEET: &str = "demo";
 
 pub fn run(a: DemoArgs) -> Result<()> {
     let router = Arc::new(crate::models::router(&a.router)?);
-    let planner = DreamFlyPlanner::load(&a.model, router.vocab().clone())
+    let planner = DreamFlyPlanner::load(&a.model, router.vocab().clone(), &a.text_encoder)
         .map_err(|e| anyhow!("{e} (train it with `dreamfly lab train --recipe config/recipes/shipped.toml`)"))?;
     println!(
         "cloud: {} with K = {}, LiteStop {}",

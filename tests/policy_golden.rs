@@ -24,7 +24,9 @@ struct Golden {
 fn service() -> PlanService {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let router = DualEncoderRouter::load(&root.join("models/router")).unwrap();
-    let planner = DreamFlyPlanner::load(&root.join("models/policy"), router.vocab().clone()).unwrap();
+    let planner =
+        DreamFlyPlanner::load(&root.join("models/policy"), router.vocab().clone(), &root.join("models/text-encoder"))
+            .unwrap();
     let dim = router.model().cfg.dim;
     PlanService { router: Arc::new(router), memory: Default::default(), policy: Arc::new(planner), dim, max_steps: 100 }
 }

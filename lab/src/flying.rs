@@ -85,9 +85,12 @@ pub struct EpisodeResult {
     pub actions: Vec<dreamfly_proto::Action>,
 }
 
+/// The policy `spec` names; a DreamFly checkpoint that reads the text encoder finds it in
+/// `text_encoder`.
 pub fn build_policy(
     spec: &MethodSpec,
     router: &DualEncoderRouter,
+    text_encoder: &std::path::Path,
     train: &[Episode],
 ) -> Result<Arc<dyn DecisionPolicy>> {
     Ok(match spec {
@@ -109,7 +112,7 @@ pub fn build_policy(
                 .map_err(|e| anyhow!("{e} (train it with `dreamfly lab train seq2seq`)"))?,
         ),
         MethodSpec::Policy { dir, litestop, temperature } => {
-            let mut p = DreamFlyPlanner::load(dir, router.vocab().clone()).map_err(|e| {
+            let mut p = DreamFlyPlanner::load(dir, router.vocab().clone(), text_encoder).map_err(|e| {
                 anyhow!("{e} (train it with `dreamfly lab train --recipe config/recipes/shipped.toml`)")
             })?;
             if !litestop {

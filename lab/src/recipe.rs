@@ -48,6 +48,10 @@ pub struct Recipe {
     pub data: PathBuf,
     /// The router checkpoint whose vocabulary and cells the stages read.
     pub router: PathBuf,
+    /// The pretrained text encoder the reader and policy stages read instructions through;
+    /// without it they read the router's word vocabulary.
+    #[serde(default)]
+    pub text_encoder: Option<PathBuf>,
     /// The stages, in order.
     pub stage: Vec<Stage>,
 }
@@ -154,6 +158,10 @@ impl Recipe {
             v.extend(["--preset", preset, "--data", &data, "--router", &router].map(String::from));
             v
         };
+        let text: Vec<String> = match &self.text_encoder {
+            Some(dir) => vec!["--text-encoder".into(), path(dir)],
+            None => Vec::new(),
+        };
         let mut all = Vec::with_capacity(self.stage.len());
         for stage in &self.stage {
             let args = match stage {
@@ -171,6 +179,7 @@ impl Recipe {
                     v.extend(["--out".into(), path(out), "--steps".into(), short(*steps)]);
                     repeat(&mut v, "--split", splits.iter().cloned());
                     repeat(&mut v, "--routes", routes.iter().map(|r| path(r)));
+                    v.extend(text.iter().cloned());
                     v
                 }
                 Stage::Policy { init, resume, splits, dagger, rehearse, routes, steps, lr, k, no_memory } => {
@@ -197,6 +206,7 @@ impl Recipe {
                     if *no_memory {
                         v.push("--no-memory".into());
                     }
+                    v.extend(text.iter().cloned());
                     v
                 }
                 Stage::Sampler { temperature } => {
@@ -215,6 +225,7 @@ impl Recipe {
                     if let Some(seed) = seed {
                         v.extend(["--seed".into(), seed.to_string()]);
                     }
+                    v.extend(text.iter().cloned());
                     v
                 }
                 Stage::Dagger { out: file, episodes } => {
@@ -224,6 +235,7 @@ impl Recipe {
                         .map(String::from)
                         .collect();
                     v.extend(["--episodes".into(), short(*episodes), "--out".into(), path(file)]);
+                    v.extend(text.iter().cloned());
                     v
                 }
                 Stage::Seq2seq { steps } => {

@@ -2,6 +2,7 @@
 //! splits and corrected (DAgger) sets.
 
 use crate::train::data::{Sources, StepCache};
+use crate::train::text::TrainingText;
 use anyhow::{Context, Result, anyhow};
 use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
 use dreamfly_cloud::policy::Config;
@@ -104,8 +105,14 @@ pub fn first_repeat<T: PartialEq>(items: &[T]) -> Option<&T> {
 }
 
 /// The train split's cache with every further split, then every corrected set, appended (in
-/// the order given).
-pub fn training_cache(data: &Path, router_dir: &Path, cfg: &Config, sets: &TrainingSets) -> Result<StepCache> {
+/// the order given), its instructions read as `text` reads them.
+pub fn training_cache(
+    data: &Path,
+    router_dir: &Path,
+    cfg: &Config,
+    sets: &TrainingSets,
+    text: &TrainingText,
+) -> Result<StepCache> {
     if let Some(name) = first_repeat(&sets.splits) {
         return Err(anyhow!("--split {name} is given twice: each set is learned from once"));
     }
@@ -128,6 +135,7 @@ pub fn training_cache(data: &Path, router_dir: &Path, cfg: &Config, sets: &Train
     for file in &sets.dagger {
         add(corrected_cache(file, data, router_dir, cfg)?, format!("corrected steps from {}", file.display()))?;
     }
+    cache.read_text(text)?;
     Ok(cache)
 }
 

@@ -6,12 +6,16 @@
 //! calibration table).
 
 use super::litestop::{LiteStop, LiteStopConfig};
-use super::model::{Config, DreamFlyPolicy};
+use super::model::{Config, DreamFlyPolicy, TextInput};
 use super::sampler::SamplerConfig;
+use crate::text::Vocab;
+use crate::text::encoder::{META_FILE, TextEncoder};
+use crate::text::reader::{CACHE_CAPACITY, TextReader};
 use candle_core::{DType, Device};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// The format of `policy.json` this build reads and writes; another is refused on load.
 pub const POLICY_FORMAT: u32 = 2;
@@ -121,6 +125,39 @@ pub enum CheckpointError {
         /// The router's vocabulary fingerprint.
         given: u64,
     },
+    /// The policy reads a text encoder that is missing, unreadable or another one.
+    #[error("the policy reads text encoder {name} (sha256 {sha256}): {reason}")]
+    TextEncoder {
+        /// The encoder the policy names.
+        name: String,
+        /// Its checksum.
+        sha256: String,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// The text path `text` names: the vocabulary, or the encoder in `encoder_dir`, which must be
+/// the one the policy was trained with (same SHA-256).
+pub fn text_reader(text: &TextInput, vocab: Vocab, encoder_dir: &Path) -> Result<TextReader, CheckpointError> {
+    let TextInput::Encoder { name, sha256, width } = text else {
+        return Ok(TextReader::Vocabulary(vocab));
+    };
+    let err = |reason: String| CheckpointError::TextEncoder { name: name.clone(), sha256: sha256.clone(), reason };
+    let encoder = TextEncoder::load(encoder_dir).map_err(|e| {
+        err(format!("{e} (models/README.md says how to build {})", encoder_dir.join(META_FILE).display()))
+    })?;
+    let meta = encoder.meta();
+    if meta.sha256 != *sha256 || meta.width != *width {
+        return Err(err(format!(
+            "{} holds {} (sha256 {}, width {}); give the encoder the policy was trained with",
+            encoder_dir.display(),
+            meta.name,
+            meta.sha256,
+            meta.width
+        )));
+    }
+    Ok(TextReader::encoder(Arc::new(encoder), CACHE_CAPACITY))
 }
 
 /// Reads and parses a JSON file (an unreadable file is `File`, bad JSON `Invalid`).

@@ -6,8 +6,10 @@
 use super::model::{Config, ContextTokens, Inputs, Marks, Tokens, downsample_rgb, pixel_tensor};
 use super::tokens::{Layout, attends, pad_rows};
 use crate::memory::{RouterOutput, SlotTensor};
+use crate::text::reader::Instruction;
 use candle_core::{Device, Result, Tensor};
 use dreamfly_proto::Action;
+use std::sync::Arc;
 
 /// Borrowed rows of one decision.
 #[derive(Debug, Clone, Copy)]
@@ -105,13 +107,39 @@ pub fn inputs(cfg: &Config, batch: &[Rows<'_>], device: &Device) -> Result<Input
 }
 
 /// What the policy reads at step t beside the frame and the memory: the token ids of
-/// [`context_words`] and each word's clause (`text::clauses`; empty when not given).
+/// [`context_words`], each word's clause (`text::clauses`; empty when not given) and, on the
+/// text encoder's path, each piece's features.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Context {
     /// The instruction's word ids, then the χ tokens of the executed actions.
     pub tokens: Vec<u32>,
     /// One clause per word (none for the actions).
     pub clauses: Vec<u32>,
+    /// The text encoder's features, one row per word (shared by an episode's decisions).
+    pub text: Option<Arc<[f32]>>,
+}
+
+impl Context {
+    /// The same context with the text encoder's features of its words.
+    pub fn with_text(self, text: Option<Arc<[f32]>>) -> Self {
+        Context { text, ..self }
+    }
+}
+
+/// The context of `instruction` (as a `TextReader` read it) after `executed`.
+pub fn context_of(
+    cfg: &Config,
+    instruction: &Instruction,
+    executed: &[Action],
+) -> std::result::Result<Context, String> {
+    let c = context_words(cfg, &instruction.ids, &instruction.clauses, executed)?;
+    if instruction.features.is_some() == cfg.text.is_vocabulary() {
+        return Err(match cfg.text.is_vocabulary() {
+            true => "this policy reads word ids, and the instruction was read by the text encoder".into(),
+            false => "this policy reads the text encoder, and the instruction was read as word ids".into(),
+        });
+    }
+    Ok(c.with_text(instruction.features.clone()))
 }
 
 /// The text the policy reads at step t: the instruction's words, then the latest
@@ -132,7 +160,7 @@ pub fn context_words(
     let vocab = cfg.vocab();
     let recent = &executed[executed.len().saturating_sub(cfg.history)..];
     let tokens = words.iter().copied().chain(recent.iter().map(|&a| vocab.action(a))).collect();
-    Ok(Context { tokens, clauses: clauses.to_vec() })
+    Ok(Context { tokens, clauses: clauses.to_vec(), text: None })
 }
 
 /// How many tokens at the end of a context from [`context_words`] are executed actions that
@@ -232,6 +260,35 @@ pub fn mark_tensors(
     })
 }
 
+/// The text encoder's features of padded token rows (b, width, text width): each row's
+/// pieces at their places after [BOS] (token-part index 1 onwards), 0 elsewhere. `None` on
+/// the vocabulary path; an error where a context's features do not fit its words.
+pub fn text_tensor(
+    cfg: &Config,
+    layouts: &[Layout],
+    texts: &[Option<&[f32]>],
+    width: usize,
+    device: &Device,
+) -> Result<Option<Tensor>> {
+    let w = cfg.text.width();
+    if w == 0 {
+        if texts.iter().any(Option::is_some) {
+            candle_core::bail!("this policy reads word ids; text encoder features were given");
+        }
+        return Ok(None);
+    }
+    let mut out = vec![0f32; layouts.len() * width * w];
+    for (i, (l, t)) in layouts.iter().zip(texts).enumerate() {
+        let Some(t) = t else { candle_core::bail!("this policy reads the text encoder's features; row {i} has none") };
+        if t.len() != l.text_tokens * w {
+            candle_core::bail!("row {i}: {} features for {} pieces of width {w}", t.len(), l.text_tokens);
+        }
+        let at = (i * width + 1) * w;
+        out[at..at + t.len()].copy_from_slice(t);
+    }
+    Ok(Some(Tensor::from_vec(out, (layouts.len(), width, w), device)?))
+}
+
 /// The token part for a batch: each sample's context and current slot state.
 pub fn tokens(cfg: &Config, contexts: &[&Context], slots: &[Vec<Option<Action>>], device: &Device) -> Result<Tokens> {
     let p = cfg.image_tokens();
@@ -252,6 +309,7 @@ pub fn tokens(cfg: &Config, contexts: &[&Context], slots: &[Vec<Option<Action>>]
         structure: structure(&layouts, &rows, total, device)?,
         positions: position_ids(cfg, &layouts, &rows, width, device)?,
         marks: mark_tensors(cfg, &layouts, &rows, &clauses, width, device)?,
+        text: text_tensor(cfg, &layouts, &texts(contexts), width, device)?,
     })
 }
 
@@ -277,7 +335,12 @@ pub fn context_tokens(cfg: &Config, contexts: &[&Context], device: &Device) -> R
         slot_positions: Tensor::from_vec(slot_positions, (b, cfg.k), device)?,
         positions: position_ids(cfg, &layouts, &rows, width, device)?,
         marks: mark_tensors(cfg, &layouts, &rows, &clauses, width, device)?,
+        text: text_tensor(cfg, &layouts, &texts(contexts), width, device)?,
     })
+}
+
+fn texts<'a>(contexts: &[&'a Context]) -> Vec<Option<&'a [f32]>> {
+    contexts.iter().map(|c| c.text.as_deref()).collect()
 }
 
 /// The slots' current tokens (b, K): an action's token, or [MASK].

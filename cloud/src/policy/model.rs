@@ -59,6 +59,44 @@ pub struct Config {
     pub history: usize,
     /// How the image tokens read the memory slots.
     pub memory: MemoryReading,
+    /// How the instruction is read: the word vocabulary (older checkpoints) or the
+    /// pretrained text encoder.
+    #[serde(default, skip_serializing_if = "TextInput::is_vocabulary")]
+    pub text: TextInput,
+}
+
+/// How the policy reads the instruction.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TextInput {
+    /// Word ids of the vocabulary, embedded by the token table.
+    #[default]
+    Vocabulary,
+    /// The frozen pretrained encoder's per-piece features, projected to `hidden` and added to
+    /// the piece token's embedding (`text::encoder`).
+    Encoder {
+        /// The encoder's name (`text-encoder.json`).
+        name: String,
+        /// SHA-256 of the encoder's weights; loading checks it.
+        sha256: String,
+        /// Width of a piece's features.
+        width: usize,
+    },
+}
+
+impl TextInput {
+    /// Whether it is the vocabulary path.
+    pub fn is_vocabulary(&self) -> bool {
+        *self == TextInput::Vocabulary
+    }
+
+    /// The width of the features a context must bring (0 on the vocabulary path).
+    pub fn width(&self) -> usize {
+        match self {
+            TextInput::Vocabulary => 0,
+            TextInput::Encoder { width, .. } => *width,
+        }
+    }
 }
 
 /// How the image tokens read the memory slots (the paper's "w/o memory" ablation is `None`).
@@ -89,6 +127,7 @@ impl Config {
             k: 4,
             history: 64,
             memory: MemoryReading::GatedCrossAttention,
+            text: TextInput::Vocabulary,
         }
     }
 
@@ -153,6 +192,9 @@ impl Config {
         if self.word_vocab < 2 {
             return Err("word_vocab must hold at least [PAD] and [UNK]".into());
         }
+        if let TextInput::Encoder { width: 0, .. } = self.text {
+            return Err("the text encoder's width must be positive".into());
+        }
         Ok(())
     }
 }
@@ -186,6 +228,9 @@ pub struct Tokens {
     pub positions: Tensor,
     /// The token part's marks.
     pub marks: Marks,
+    /// The text encoder's features at each piece's place, 0 elsewhere (b, L, width); `None`
+    /// on the vocabulary path.
+    pub text: Option<Tensor>,
 }
 
 /// Each token's place in its leg and its leg's index, 0 where it is no executed action, and
@@ -217,6 +262,8 @@ pub struct ContextTokens {
     pub positions: Tensor,
     /// The context's marks (b, Lc).
     pub marks: Marks,
+    /// The text encoder's features at each piece's place (b, Lc, width), as in [`Tokens`].
+    pub text: Option<Tensor>,
 }
 
 /// What a decision keeps from its context pass: per layer the context's keys and values
@@ -428,6 +475,8 @@ pub struct DreamFlyPolicy {
     run_leg: Embedding,
     /// Each word's clause (`text::clauses`).
     clauses: Embedding,
+    /// The text encoder's features into the token stream (encoder path only).
+    text_in: Option<Linear>,
     blocks: Vec<Block>,
     ln_f: LayerNorm,
     lm_head: Linear,
@@ -454,6 +503,10 @@ impl DreamFlyPolicy {
             run_place: embedding(MAX_PLACE + 1, d, vb.pp("run_place"))?,
             run_leg: embedding(MAX_LEG + 1, d, vb.pp("run_leg"))?,
             clauses: embedding(MAX_CLAUSE + 1, d, vb.pp("clause"))?,
+            text_in: match cfg.text.width() {
+                0 => None,
+                width => Some(dense(width, d, false, vb.pp("text_in"))?),
+            },
             blocks,
             ln_f: layer_norm(d, 1e-5, vb.pp("ln_f"))?,
             lm_head: dense(d, v, true, vb.pp("lm_head"))?,
@@ -476,12 +529,19 @@ impl DreamFlyPolicy {
         }
     }
 
-    /// Token embeddings (b, L, d) with their marks' embeddings added.
-    fn embed(&self, ids: &Tensor, marks: &Marks) -> Result<Tensor> {
+    /// Token embeddings (b, L, d) with their marks' embeddings and, on the encoder path, the
+    /// projected text features added.
+    fn embed(&self, ids: &Tensor, marks: &Marks, text: Option<&Tensor>) -> Result<Tensor> {
         // The same order of additions as the checkpoints were trained with (bit-identity).
         let x = ((self.tokens.forward(ids)? + self.run_place.forward(&marks.place)?)?
             + self.run_leg.forward(&marks.leg)?)?;
-        x + self.clauses.forward(&marks.clause)?
+        let x = (x + self.clauses.forward(&marks.clause)?)?;
+        match (&self.text_in, text) {
+            (Some(project), Some(features)) => x + project.forward(features)?,
+            (None, None) => Ok(x),
+            (Some(_), None) => candle_core::bail!("this policy reads the text encoder's features; none were given"),
+            (None, Some(_)) => candle_core::bail!("this policy reads word ids; text encoder features were given"),
+        }
     }
 
     /// Context and tokens concatenated, with position embeddings: (b, T, d).
@@ -496,7 +556,7 @@ impl DreamFlyPolicy {
     /// Full-vocabulary logits at the K query positions: (b, K, |V|).
     pub fn forward(&self, context: &Tensor, t: &Tokens) -> Result<Tensor> {
         let (b, _, d) = context.dims3()?;
-        let words = self.embed(&t.ids, &t.marks)?; // (b, L, d)
+        let words = self.embed(&t.ids, &t.marks, t.text.as_ref())?; // (b, L, d)
         let mut x = self.sequence(context, &words, &t.positions)?;
         let total = x.dim(1)?;
         let bias = key_bias(&t.key_mask)?.broadcast_add(&t.structure)?;
@@ -511,7 +571,7 @@ impl DreamFlyPolicy {
     /// The context pass of the prefix-cached variant: once per decision.
     pub fn encode_prefix(&self, context: &Tensor, t: &ContextTokens) -> Result<PrefixCache> {
         let (b, _, d) = context.dims3()?;
-        let words = self.embed(&t.ids, &t.marks)?; // (b, Lc, d)
+        let words = self.embed(&t.ids, &t.marks, t.text.as_ref())?; // (b, Lc, d)
         let mut x = self.sequence(context, &words, &t.positions)?; // (b, Tc, d)
         let total = x.dim(1)?;
         let bias = key_bias(&t.key_mask)?;
@@ -533,7 +593,12 @@ impl DreamFlyPolicy {
         // The slots are no executed actions and no words: their marks are 0.
         let zero = Tensor::zeros((b, k), DType::U32, slot_ids.device())?;
         let none = Marks { place: zero.clone(), leg: zero.clone(), clause: zero };
-        let mut x = (self.embed(slot_ids, &none)? + self.positions.forward(&cache.slot_positions)?)?; // (b, K, d)
+        let slots = match &self.text_in {
+            // Zero features: a slot is no piece of the text.
+            Some(_) => Some(Tensor::zeros((b, k, self.cfg.text.width()), DType::F32, slot_ids.device())?),
+            None => None,
+        };
+        let mut x = (self.embed(slot_ids, &none, slots.as_ref())? + self.positions.forward(&cache.slot_positions)?)?; // (b, K, d)
         // Slots see every valid context key and each other.
         let open = Tensor::zeros((b, 1, 1, k), cache.bias.dtype(), cache.bias.device())?;
         let bias = Tensor::cat(&[&cache.bias, &open], 3)?;
@@ -549,19 +614,22 @@ impl DreamFlyPolicy {
 
 impl DreamFlyPolicy {
     /// The text-only reader's pass (`dreamfly lab train reader`): token rows without a frame,
-    /// ids, marks and position ids (b, L), key mask (b, L), structure (b, 1, L, L), and the
-    /// flat indices b·L + i of the positions to read (n) → full-vocabulary logits (n, |V|).
+    /// ids, marks and position ids (b, L), the text features as in [`Tokens`], key mask (b, L),
+    /// structure (b, 1, L, L), and the flat indices b·L + i of the positions to read (n) →
+    /// full-vocabulary logits (n, |V|).
+    #[allow(clippy::too_many_arguments)]
     pub fn forward_routes(
         &self,
         ids: &Tensor,
         marks: &Marks,
+        text: Option<&Tensor>,
         positions: &Tensor,
         key_mask: &Tensor,
         structure: &Tensor,
         reads: &Tensor,
     ) -> Result<Tensor> {
         let (b, l) = ids.dims2()?;
-        let mut x = (self.embed(ids, marks)? + self.positions.forward(positions)?)?; // (b, L, d)
+        let mut x = (self.embed(ids, marks, text)? + self.positions.forward(positions)?)?; // (b, L, d)
         let bias = key_bias(key_mask)?.broadcast_add(structure)?;
         for blk in &self.blocks {
             x = blk.forward(&x, &bias)?.0;

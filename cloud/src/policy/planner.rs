@@ -1,22 +1,23 @@
 //! The DreamFly decision for a batch of UAVs: one context encoding, the origin sampler over
 //! shared forwards, LiteStop on H^(0), termination = LiteStop ∨ â⁰ = Stop.
 
-use super::checkpoint::{CheckpointError, load_litestop, load_policy};
-use super::features::{Context, OwnedRows, Rows, context_tokens, context_words, inputs, slot_ids};
+use super::checkpoint::{CheckpointError, load_litestop, load_policy, text_reader};
+use super::features::{Context, OwnedRows, Rows, context_of, context_tokens, inputs, slot_ids};
 use super::litestop::{LiteStop, sigmoid};
 use super::model::{DreamFlyPolicy, PrefixCache};
 use super::sampler::{ActionLogits, SamplerConfig, sample};
 use crate::rng::decision_rng;
 use crate::serve::service::{Decision, DecisionPolicy, PolicyInput};
-use crate::text::{Vocab, clauses};
+use crate::text::Vocab;
+use crate::text::reader::TextReader;
 use candle_core::{Device, Tensor};
 use dreamfly_proto::{Action, Termination};
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
-/// The trained policy behind `DecisionPolicy`: model, LiteStop, sampler and vocabulary, with
-/// counters of the work it has done.
+/// The trained policy behind `DecisionPolicy`: model, LiteStop, sampler and its text path
+/// (vocabulary or text encoder), with counters of the work it has done.
 pub struct DreamFlyPlanner {
     /// The policy network.
     pub model: DreamFlyPolicy,
@@ -24,7 +25,8 @@ pub struct DreamFlyPlanner {
     pub litestop: Option<(LiteStop, f32)>,
     /// The origin sampler's settings (from `policy.json` when loaded).
     pub sampler: SamplerConfig,
-    vocab: Vocab,
+    /// How instructions are read (the encoder's cache inside).
+    pub text: TextReader,
     /// Seed of every decision's generator (`decision_rng`); 0 unless set.
     pub seed: u64,
     /// The model id replies carry (`dreamfly@<step>` when loaded).
@@ -57,11 +59,13 @@ pub struct Planned {
 }
 
 impl DreamFlyPlanner {
-    /// Loads `dir` (policy + LiteStop if present) for the router's vocabulary.
-    pub fn load(dir: &Path, vocab: Vocab) -> Result<Self, CheckpointError> {
+    /// Loads `dir` (policy + LiteStop if present) for the router's vocabulary; a policy that
+    /// reads the text encoder finds it in `text_encoder` (`text::encoder::DEFAULT_DIR`).
+    pub fn load(dir: &Path, vocab: Vocab, text_encoder: &Path) -> Result<Self, CheckpointError> {
         let (model, meta) = load_policy(dir, vocab.fingerprint())?;
         let litestop = load_litestop(dir, meta.model.k)?.map(|(h, m)| (h, m.threshold));
-        Ok(DreamFlyPlanner::new(model, litestop, meta.sampler, vocab, format!("dreamfly@{}", meta.step)))
+        let text = text_reader(&meta.model.text, vocab, text_encoder)?;
+        Ok(DreamFlyPlanner::new(model, litestop, meta.sampler, text, format!("dreamfly@{}", meta.step)))
     }
 
     /// A planner over a built model; seed 0 and zeroed counters.
@@ -69,14 +73,14 @@ impl DreamFlyPlanner {
         model: DreamFlyPolicy,
         litestop: Option<(LiteStop, f32)>,
         sampler: SamplerConfig,
-        vocab: Vocab,
+        text: TextReader,
         name: String,
     ) -> Self {
         DreamFlyPlanner {
             model,
             litestop,
             sampler,
-            vocab,
+            text,
             seed: 0,
             name,
             forwards: AtomicU64::new(0),
@@ -180,8 +184,8 @@ impl DecisionPolicy for DreamFlyPlanner {
         let words: Vec<Context> = batch
             .iter()
             .map(|b| {
-                let text = &b.request.instruction;
-                context_words(cfg, &self.vocab.encode(text), &clauses(text), b.memory.executed())
+                let read = self.text.read(&b.request.instruction).map_err(|e| e.to_string())?;
+                context_of(cfg, &read, b.memory.executed())
             })
             .collect::<Result<_, _>>()?;
         let rows: Vec<Rows> = owned.iter().map(OwnedRows::as_rows).collect();
@@ -210,6 +214,7 @@ impl DecisionPolicy for DreamFlyPlanner {
 mod tests {
     use super::*;
     use crate::memory::{RouterOutput, SlotTensor};
+    use crate::policy::features::context_words;
     use crate::policy::test_model::{config, write_checkpoint};
     use crate::text::Vocab;
     use rand::{Rng, SeedableRng};
@@ -241,7 +246,7 @@ mod tests {
         let vocab = Vocab::build(["fly to the red tower and stop"], 1);
         let dir = tempfile::tempdir().unwrap();
         write_checkpoint(dir.path(), &config(vocab.len()), vocab.fingerprint(), 5);
-        DreamFlyPlanner::load(dir.path(), vocab).unwrap()
+        DreamFlyPlanner::load(dir.path(), vocab, Path::new("no-encoder")).unwrap()
     }
 
     #[test]

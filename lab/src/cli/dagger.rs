@@ -24,6 +24,9 @@ pub struct DaggerArgs {
     data: PathBuf,
     #[arg(long, default_value = "models/router")]
     router: PathBuf,
+    /// Where a policy that reads the text encoder finds it.
+    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
+    text_encoder: PathBuf,
     /// The split whose episodes are flown (a training split: this is training data).
     #[arg(long, default_value = "train")]
     split: String,
@@ -51,7 +54,7 @@ pub fn run(a: DaggerArgs) -> Result<()> {
     }
     let router = Arc::new(sets::router(&a.router)?);
     let (train, _) = sets::split(&a.data, "train")?;
-    let policy = build_policy(&spec, &router, &train)?;
+    let policy = build_policy(&spec, &router, &a.text_encoder, &train)?;
     drop(train);
     let cities = cities(&a.data)?;
     let (mut eps, _) = sets::split(&a.data, &a.split)?;

@@ -25,6 +25,9 @@ pub struct EvalArgs {
     data: PathBuf,
     #[arg(long, default_value = "models/router")]
     router: PathBuf,
+    /// Where a policy that reads the text encoder finds it.
+    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
+    text_encoder: PathBuf,
     #[arg(long, value_delimiter = ',', default_value = "test_seen,test_unseen")]
     splits: Vec<String>,
     /// Episodes per split (0 = all), taken evenly across the split.
@@ -75,7 +78,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     let mut table = Vec::new();
     for (name, spec) in &methods {
-        let policy = build_policy(spec, &router, &train)?;
+        let policy = build_policy(spec, &router, &a.text_encoder, &train)?;
         for split in &a.splits {
             let (eps, _) = sets::split(&a.data, split)?;
             let eps = subset(eps, a.episodes);

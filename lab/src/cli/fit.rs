@@ -9,6 +9,7 @@ use crate::fit::{Fit, expert_state_fit};
 use crate::flying::subset;
 use crate::sets;
 use crate::train::data::StepCache;
+use crate::train::text::TrainingText;
 use anyhow::{Result, anyhow};
 use clap::Args;
 use dreamfly_cloud::policy::checkpoint::load_policy;
@@ -24,6 +25,9 @@ pub struct FitArgs {
     data: PathBuf,
     #[arg(long, default_value = "models/router")]
     router: PathBuf,
+    /// Where a policy that reads the text encoder finds it.
+    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
+    text_encoder: PathBuf,
     /// Expert splits scored (their step caches are built under <data>/cache when missing).
     #[arg(long, value_delimiter = ',', default_value = "train,calibration")]
     splits: Vec<String>,
@@ -73,10 +77,14 @@ pub fn run(a: FitArgs) -> Result<()> {
         // The train split's cache is gigabytes: load it once for every model that fits it.
         let mut cache: Option<(_, StepCache)> = None;
         for (i, (dir, (model, meta))) in a.policies.iter().zip(&models).enumerate() {
-            let sizes = sets::cache_sizes(&meta.model);
+            let sizes = (sets::cache_sizes(&meta.model), meta.model.text.clone());
             let (_, steps) = match cache.take() {
                 Some((s, c)) if s == sizes => cache.insert((s, c)),
-                _ => cache.insert((sizes, sets::step_cache(&a.data, split, &a.router, &meta.model)?)),
+                _ => {
+                    let mut steps = sets::step_cache(&a.data, split, &a.router, &meta.model)?;
+                    steps.read_text(&TrainingText::new(&meta.model, router.vocab(), &a.text_encoder, &a.data)?)?;
+                    cache.insert((sizes, steps))
+                }
             };
             let picked = subset((0..steps.episodes().len()).collect(), a.episodes);
             let fit = expert_state_fit(model, steps, &picked)

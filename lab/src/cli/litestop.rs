@@ -6,6 +6,7 @@ use super::preset::Preset;
 use crate::flying::{cities, fly_episodes, scored, summary};
 use crate::sets;
 use crate::train::policy::{LiteStopTrainConfig, train_litestop};
+use crate::train::text::TrainingText;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::policy::DreamFlyPlanner;
@@ -28,6 +29,9 @@ pub struct LiteStopArgs {
     data: PathBuf,
     #[arg(long, default_value = "models/router")]
     router: PathBuf,
+    /// Where a policy that reads the text encoder finds it.
+    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
+    text_encoder: PathBuf,
     /// Thresholds η tried on the calibration split.
     #[arg(long, value_delimiter = ',', default_value = "0.5,0.65,0.8")]
     thresholds: Vec<f32>,
@@ -65,7 +69,8 @@ pub fn run(a: LiteStopArgs) -> Result<()> {
     if let Some(seed) = a.seed {
         tc.seed = seed;
     }
-    let cache = sets::training_cache(&a.data, &a.router, &meta.model, &a.sets)?;
+    let text = TrainingText::new(&meta.model, &vocab, &a.text_encoder, &a.data)?;
+    let cache = sets::training_cache(&a.data, &a.router, &meta.model, &a.sets, &text)?;
     let bar = progress::bar(tc.steps as u64, "litestop");
     let (varmap, _head, mut ls_meta) = train_litestop(&policy, &cache, &tc, &mut |p| {
         bar.set_position(p.step as u64);
@@ -73,7 +78,7 @@ pub fn run(a: LiteStopArgs) -> Result<()> {
     })
     .map_err(|e| anyhow!("training LiteStop: {e}"))?;
     bar.finish();
-    drop((cache, policy));
+    drop((cache, policy, text));
     varmap.save(a.model.join("litestop.safetensors")).map_err(|e| anyhow!("saving LiteStop: {e}"))?;
     write_json(&a.model.join("litestop.json"), &ls_meta).map_err(|e| anyhow!("{e}"))?;
     // η on the calibration split: closed-loop episodes per candidate threshold.
@@ -84,7 +89,7 @@ pub fn run(a: LiteStopArgs) -> Result<()> {
         if !(0.0..=1.0).contains(&eta) {
             bail!("threshold {eta} is not in [0, 1]");
         }
-        let mut p = DreamFlyPlanner::load(&a.model, vocab.clone()).map_err(|e| anyhow!("{e}"))?;
+        let mut p = DreamFlyPlanner::load(&a.model, vocab.clone(), &a.text_encoder).map_err(|e| anyhow!("{e}"))?;
         if let Some((_, t)) = p.litestop.as_mut() {
             *t = eta;
         }

@@ -8,12 +8,14 @@ use crate::train::policy::{PolicyTrainConfig, Progress, Start, train_policy};
 use crate::train::reader::train_reader;
 use crate::train::router::{self as router_train, TrainConfig};
 use crate::train::routes::{Route, reader_fit};
+use crate::train::text::{TrainingText, with_encoder};
 use anyhow::{Result, anyhow};
 use clap::{Args, Subcommand};
 use dreamfly_cloud::policy::Config;
 use dreamfly_cloud::policy::checkpoint::load_policy;
 use dreamfly_cloud::policy::model::MemoryReading;
 use dreamfly_cloud::text::Vocab;
+use dreamfly_cloud::text::encoder::{DEFAULT_DIR, TextEncoder};
 use dreamfly_sim::progress;
 use indicatif::ProgressBar;
 use std::path::{Path, PathBuf};
@@ -60,9 +62,25 @@ pub struct StepArgs {
     data: PathBuf,
     #[arg(long, default_value = "models/router")]
     router: PathBuf,
+    /// Read instructions through the pretrained text encoder in this directory (frozen; its
+    /// outputs are computed once per instruction into `<data>/cache/`) instead of the router's
+    /// word vocabulary.
+    #[arg(long)]
+    text_encoder: Option<PathBuf>,
 }
 
 impl StepArgs {
+    /// The preset's model config with this command line's text path, and that text path.
+    fn text(&self, cfg: Config, vocab: &Vocab) -> Result<(Config, TrainingText)> {
+        let cfg = match &self.text_encoder {
+            Some(dir) => with_encoder(cfg, &TextEncoder::load(dir).map_err(|e| anyhow!("{e}"))?),
+            None => cfg,
+        };
+        let dir = self.text_encoder.as_deref().unwrap_or(Path::new(DEFAULT_DIR));
+        let text = TrainingText::new(&cfg, vocab, dir, &self.data)?;
+        Ok((cfg, text))
+    }
+
     /// The command line's --steps and --seed over a preset's.
     fn apply(&self, steps: &mut usize, seed: &mut u64) {
         if let Some(s) = self.steps {
@@ -223,12 +241,13 @@ fn policy(a: PolicyArgs) -> Result<()> {
     if a.no_memory {
         model.memory = MemoryReading::None;
     }
+    let (model, text) = a.on.text(model, router.vocab())?;
     overrides(&mut tc, &a.on, a.lr)?;
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
     tc.rehearse = a.rehearse;
-    let cache = crate::sets::training_cache(&a.on.data, &a.on.router, &model, &a.sets)?;
+    let cache = crate::sets::training_cache(&a.on.data, &a.on.router, &model, &a.sets, &text)?;
     let routes = if a.rehearse > 0 {
-        load_routes(&route_files(&a.on.data, &a.sets.splits, &a.routes)?, router.vocab(), &model)?
+        load_routes(&route_files(&a.on.data, &a.sets.splits, &a.routes)?, &text, &model)?
     } else {
         Vec::new()
     };
@@ -271,10 +290,11 @@ fn reader(a: ReaderArgs) -> Result<()> {
         Preset::Default => (Config::default_for_vocab(vocab.len()), PolicyTrainConfig::reader_preset()),
         Preset::Tiny => (Config::tiny(vocab.len()), PolicyTrainConfig::tiny_preset()),
     };
+    let (model, text) = a.on.text(model, vocab)?;
     overrides(&mut tc, &a.on, a.lr)?;
     model.validate().map_err(|e| anyhow!("policy config: {e}"))?;
     let files = route_files(&a.on.data, &a.splits, &a.routes)?;
-    let routes = load_routes(&files, vocab, &model)?;
+    let routes = load_routes(&files, &text, &model)?;
     let key = crate::sets::files_key(&files)?;
     let start = if a.resume { Start::Resume } else { Start::Fresh };
     let bar = progress::bar(tc.steps as u64, "reader");
@@ -296,7 +316,7 @@ fn reader(a: ReaderArgs) -> Result<()> {
     let held_out = a.on.data.join(format!("{}.json", a.held_out));
     let episodes = dreamfly_sim::dataset::load_split(&held_out).map_err(|e| anyhow!("{e}"))?;
     let routes =
-        Route::from_episodes(&episodes, vocab, &model, &held_out.display().to_string()).map_err(|e| anyhow!(e))?;
+        Route::from_episodes(&episodes, &text, &model, &held_out.display().to_string()).map_err(|e| anyhow!(e))?;
     let fit = reader_fit(&trained, &routes)?;
     println!(
         "{} ({} routes, {} decisions, teacher-forced): next action right {:.1} %, first action right {:.1} %, NLL {:.3}",
@@ -325,11 +345,11 @@ fn route_files(data: &Path, splits: &[String], more: &[PathBuf]) -> Result<Vec<P
     Ok(files)
 }
 
-fn load_routes(files: &[PathBuf], vocab: &Vocab, model: &Config) -> Result<Vec<Route>> {
+fn load_routes(files: &[PathBuf], text: &TrainingText, model: &Config) -> Result<Vec<Route>> {
     let mut routes = Vec::new();
     for f in files {
         let episodes = dreamfly_sim::dataset::load_split(f).map_err(|e| anyhow!("{e}"))?;
-        let more = Route::from_episodes(&episodes, vocab, model, &f.display().to_string()).map_err(|e| anyhow!(e))?;
+        let more = Route::from_episodes(&episodes, text, model, &f.display().to_string()).map_err(|e| anyhow!(e))?;
         eprintln!("  {} routes from {}", more.len(), f.display());
         routes.extend(more);
     }

@@ -11,6 +11,7 @@
 //! it reached. [`CachedEpisode::labels_at`] is the one place a step's supervision is read.
 
 use crate::train::prefix::{RecordedFrame, prefix_memories};
+use crate::train::text::TrainingText;
 use candle_core::{Device, Tensor};
 use dreamfly_cloud::memory::{MemoryConfig, Router};
 use dreamfly_cloud::policy::features::{OwnedRows, Rows};
@@ -23,10 +24,16 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CachedEpisode {
     pub name: String,
+    /// The instruction, which the text encoder path reads its features from
+    /// ([`StepCache::read_text`]); empty in caches built before it was kept.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub instruction: String,
+    /// The router vocabulary's word ids, or after [`StepCache::read_text`] the encoder's pieces.
     pub words: Vec<u32>,
     /// Each word's clause (`text::clauses`); empty in caches built before clause marks, which
     /// [`StepCache::fill_clauses`] completes.
@@ -40,6 +47,9 @@ pub struct CachedEpisode {
     pub labels: Vec<Vec<Action>>,
     /// Index of its first step in the cache.
     pub first: usize,
+    /// The text encoder's features of `words` (encoder path; never saved: the text store has them).
+    #[serde(skip)]
+    pub text: Option<Arc<[f32]>>,
 }
 
 impl CachedEpisode {
@@ -186,6 +196,8 @@ impl StepCache {
             let ei = cache.index.episodes.len() as u32;
             cache.index.episodes.push(CachedEpisode {
                 name: e.image_path.clone(),
+                instruction: e.instruction.clone(),
+                text: None,
                 clauses: clauses(&e.instruction),
                 words,
                 actions: e.actions.clone(),
@@ -229,6 +241,27 @@ impl StepCache {
                 });
             }
             cached.clauses = clauses;
+        }
+        Ok(())
+    }
+
+    /// Reads every episode's instruction as `text` does: on the text encoder's path the
+    /// words, clauses and features become the encoder's (the vocabulary path keeps the cache's).
+    pub fn read_text(&mut self, text: &TrainingText) -> Result<(), CacheError> {
+        if matches!(text, TrainingText::Vocabulary(_)) {
+            return Ok(());
+        }
+        let err = |e: &CachedEpisode, reason: String| CacheError::Episode { episode: e.name.clone(), reason };
+        if let Some(e) = self.index.episodes.iter().find(|e| e.instruction.is_empty()) {
+            return Err(err(e, "the cache was built before instructions were kept; delete it to rebuild".into()));
+        }
+        text.prepare(self.index.episodes.iter().map(|e| e.instruction.as_str()))
+            .map_err(|x| CacheError::Episode { episode: "(all)".into(), reason: format!("{x:#}") })?;
+        for e in &mut self.index.episodes {
+            let read = text.read(&e.instruction).map_err(|r| err(e, r))?;
+            e.words = read.ids.clone();
+            e.clauses = read.clauses.clone();
+            e.text = read.features.clone();
         }
         Ok(())
     }
@@ -388,6 +421,8 @@ mod tests {
             slot_width: 1,
             episodes: vec![CachedEpisode {
                 name: name.into(),
+                instruction: String::new(),
+                text: None,
                 words: vec![1],
                 clauses: vec![1],
                 actions,

@@ -120,7 +120,9 @@ fn batch_tensors(
     for &i in idx {
         let (ep, t, r) = cache.step(i);
         // The executed actions before t (the expert's own on an expert episode).
-        let w = context_words(cfg, &ep.words, &ep.clauses, &ep.actions[..t]).map_err(candle_core::Error::msg)?;
+        let w = context_words(cfg, &ep.words, &ep.clauses, &ep.actions[..t])
+            .map_err(candle_core::Error::msg)?
+            .with_text(ep.text.clone());
         let layout = layout(cfg, &w.tokens);
         let (labels, at) = ep.labels_at(t);
         let (tg, wt) = slot_weights(&layout, &vocab, labels, at, beta, gamma);

@@ -51,8 +51,13 @@ mod tests {
     fn the_reader_learns_a_route_and_its_checkpoint_starts_a_policy() {
         let cfg = reader_cfg();
         let routes = vec![
-            Route { words: vec![4, 5], clauses: vec![1, 1], actions: vec![Action::Up, Action::TurnLeft, Action::Stop] },
-            Route { words: vec![6], clauses: vec![1], actions: vec![Action::Forward9, Action::Stop] },
+            Route {
+                words: vec![4, 5],
+                clauses: vec![1, 1],
+                text: None,
+                actions: vec![Action::Up, Action::TurnLeft, Action::Stop],
+            },
+            Route { words: vec![6], clauses: vec![1], text: None, actions: vec![Action::Forward9, Action::Stop] },
         ];
         let tc =
             PolicyTrainConfig { steps: 150, batch: 2, warmup: 5, length_window: 0, ..PolicyTrainConfig::tiny_preset() };

@@ -5,20 +5,22 @@
 //! policy is at step t. The reader ([`super::reader`]) trains on it alone; the policy
 //! rehearses it beside L_act (`--rehearse`); [`reader_fit`] scores held-out routes with it.
 
+use super::text::TrainingText;
 use candle_core::{Device, Tensor};
-use dreamfly_cloud::policy::features::mark_tensors;
+use dreamfly_cloud::policy::features::{mark_tensors, text_tensor};
 use dreamfly_cloud::policy::model::{Config, DreamFlyPolicy, Marks};
 use dreamfly_cloud::policy::tokens::{Layout, attends, pad_rows};
-use dreamfly_cloud::text::{Vocab, clauses};
 use dreamfly_proto::Action;
 use dreamfly_sim::dataset::Episode;
+use std::sync::Arc;
 
-/// One expert route as the reader learns it: the instruction's tokens, each one's clause, and
-/// every action.
+/// One expert route as the reader learns it: the instruction's tokens, each one's clause, the
+/// text encoder's features of them (encoder path), and every action.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Route {
     pub words: Vec<u32>,
     pub clauses: Vec<u32>,
+    pub text: Option<Arc<[f32]>>,
     pub actions: Vec<Action>,
 }
 
@@ -27,15 +29,17 @@ impl Route {
     /// than `max_text` or a route without actions is refused, not cut.
     pub fn from_episodes(
         episodes: &[Episode],
-        vocab: &Vocab,
+        text: &TrainingText,
         cfg: &Config,
         source: &str,
     ) -> Result<Vec<Route>, String> {
+        text.prepare(episodes.iter().map(|e| e.instruction.as_str())).map_err(|e| format!("{source}: {e:#}"))?;
         episodes
             .iter()
             .enumerate()
             .map(|(i, e)| {
-                let words = vocab.encode(&e.instruction);
+                let read = text.read(&e.instruction).map_err(|r| format!("{source}, episode {i}: {r}"))?;
+                let words = read.ids.clone();
                 if words.len() > cfg.max_text {
                     return Err(format!(
                         "{source}, episode {i} ({}): instruction of {} tokens exceeds max_text {}",
@@ -47,7 +51,12 @@ impl Route {
                 if e.actions.is_empty() {
                     return Err(format!("{source}, episode {i} ({}): no actions", e.image_path));
                 }
-                Ok(Route { words, clauses: clauses(&e.instruction), actions: e.actions.clone() })
+                Ok(Route {
+                    words,
+                    clauses: read.clauses.clone(),
+                    text: read.features.clone(),
+                    actions: e.actions.clone(),
+                })
             })
             .collect()
     }
@@ -64,6 +73,7 @@ impl Route {
 struct RouteBatch {
     ids: Tensor,
     marks: Marks,
+    text: Option<Tensor>,
     positions: Tensor,
     key_mask: Tensor,
     structure: Tensor,
@@ -116,6 +126,7 @@ fn route_batch(cfg: &Config, routes: &[&Route], dev: &Device) -> candle_core::Re
             width,
             dev,
         )?,
+        text: text_tensor(cfg, &layouts, &routes.iter().map(|r| r.text.as_deref()).collect::<Vec<_>>(), width, dev)?,
         ids: Tensor::from_vec(ids, (b, width), dev)?,
         positions: Tensor::from_vec(positions, (b, width), dev)?,
         key_mask: Tensor::from_vec(mask, (b, width), dev)?,
@@ -139,7 +150,8 @@ pub fn check_routes(cfg: &Config, routes: &[Route]) -> Result<(), String> {
 /// The reader's loss on `routes`: the mean cross-entropy of every taught action.
 pub fn route_loss(model: &DreamFlyPolicy, routes: &[&Route]) -> candle_core::Result<Tensor> {
     let x = route_batch(&model.cfg, routes, &Device::Cpu)?;
-    let logits = model.forward_routes(&x.ids, &x.marks, &x.positions, &x.key_mask, &x.structure, &x.reads)?;
+    let logits =
+        model.forward_routes(&x.ids, &x.marks, x.text.as_ref(), &x.positions, &x.key_mask, &x.structure, &x.reads)?;
     candle_nn::loss::cross_entropy(&logits, &x.targets)
 }
 
@@ -163,7 +175,15 @@ pub fn reader_fit(model: &DreamFlyPolicy, routes: &[Route]) -> candle_core::Resu
     for chunk in routes.chunks(32) {
         let picked: Vec<&Route> = chunk.iter().collect();
         let x = route_batch(cfg, &picked, &dev)?;
-        let logits = model.forward_routes(&x.ids, &x.marks, &x.positions, &x.key_mask, &x.structure, &x.reads)?;
+        let logits = model.forward_routes(
+            &x.ids,
+            &x.marks,
+            x.text.as_ref(),
+            &x.positions,
+            &x.key_mask,
+            &x.structure,
+            &x.reads,
+        )?;
         let logp = candle_nn::ops::log_softmax(&logits, candle_core::D::Minus1)?;
         let picked_logp = logp.gather(&x.targets.unsqueeze(1)?, 1)?.squeeze(1)?.to_vec1::<f32>()?;
         let best = logits.narrow(1, actions.start, Action::COUNT)?.argmax(1)?.to_vec1::<u32>()?;
@@ -203,8 +223,12 @@ pub(crate) mod tests {
     fn a_route_row_is_the_policy_row_of_its_last_decision_without_frame_and_slots() {
         let cfg = reader_cfg();
         let v = cfg.vocab();
-        let route =
-            Route { words: vec![4, 5], clauses: vec![1, 2], actions: vec![Action::Up, Action::TurnLeft, Action::Stop] };
+        let route = Route {
+            words: vec![4, 5],
+            clauses: vec![1, 2],
+            text: None,
+            actions: vec![Action::Up, Action::TurnLeft, Action::Stop],
+        };
         let x = route_batch(&cfg, &[&route], &Device::Cpu).unwrap();
         let row = x.ids.to_vec2::<u32>().unwrap().remove(0);
         let (up, left) = (v.action(Action::Up), v.action(Action::TurnLeft));
@@ -241,8 +265,8 @@ pub(crate) mod tests {
     #[test]
     fn decisions_past_the_history_are_not_taught_and_padding_is_masked() {
         let cfg = reader_cfg();
-        let long = Route { words: vec![4], clauses: vec![1], actions: vec![Action::Up; 6] };
-        let short = Route { words: vec![4, 5, 6], clauses: vec![1, 1, 1], actions: vec![Action::Stop] };
+        let long = Route { words: vec![4], clauses: vec![1], text: None, actions: vec![Action::Up; 6] };
+        let short = Route { words: vec![4, 5, 6], clauses: vec![1, 1, 1], text: None, actions: vec![Action::Stop] };
         let x = route_batch(&cfg, &[&long, &short], &Device::Cpu).unwrap();
         // history 3: a_0 … a_3 taught, read at [ASSIST] (2) and e_0 … e_2 (3–5).
         let (b, width) = x.ids.dims2().unwrap();

@@ -1,9 +1,14 @@
-//! Word-level tokenizer and vocabulary shared by the router and the policy.
+//! Reading instructions: the word vocabulary of the router (and of policies trained before the
+//! text encoder), the pretrained text encoder ([`encoder`]) and the reader that picks one per
+//! policy and caches what the encoder read ([`reader`]).
 //!
-//! Instructions here come from the project's own generator (and, for real OpenFly data, from
-//! GPT-written English), so a lower-cased word vocabulary with an unknown token is enough and
-//! keeps the embedding tables small. Hyphenated words ("red-brick", "U-turn") stay one token;
-//! numbers are tokens of their own.
+//! The vocabulary is lower-cased words with an unknown token, built from the generator's
+//! texts: hyphenated words ("red-brick", "U-turn") stay one token and numbers are tokens of
+//! their own. Any word it was not built from is `[UNK]`, which is why policies read through
+//! the encoder.
+
+pub mod encoder;
+pub mod reader;
 
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
