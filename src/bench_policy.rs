@@ -10,10 +10,10 @@ use crate::stats::quantile;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::memory::{CausalMemory, Observation, Router};
-use dreamfly_cloud::policy::features::{OwnedRows, context_tokens, context_words, inputs, slot_ids, tokens};
+use dreamfly_cloud::policy::features::{OwnedRows, context_of, context_tokens, inputs, slot_ids, tokens};
 use dreamfly_cloud::policy::{DreamFlyPlanner, SamplerConfig};
 use dreamfly_cloud::serve::service::PlanService;
-use dreamfly_cloud::text::clauses;
+use dreamfly_cloud::text::reader::TextReader;
 use dreamfly_proto::{ImageEncoding, ImagePayload, PROTOCOL_VERSION, PlanRequest, Pose};
 use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::render::POLICY_RESOLUTION;
@@ -89,7 +89,29 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         dim,
         max_steps: 100,
     };
-    // Batch 1, episodes in order, each request carrying the previous reply's snapshot.
+    // The text encoder reads each episode's instruction once (the cloud caches it): timed on its
+    // own, on a fresh read of every instruction the decisions below fly.
+    if let TextReader::Encoder { encoder, .. } = &planner.text {
+        let mut texts: Vec<&str> = reqs.iter().map(|r| r.instruction.as_str()).collect();
+        texts.dedup();
+        let mut encode_ms = Vec::with_capacity(texts.len());
+        for t in &texts {
+            let start = Instant::now();
+            encoder.encode(t).map_err(|e| anyhow!("{e}"))?;
+            encode_ms.push(start.elapsed().as_secs_f64() * 1e3);
+        }
+        encode_ms.sort_by(f64::total_cmp);
+        let m = quantile(&encode_ms, 0.5);
+        println!(
+            "instruction encoding ({}, once per episode): median {m:.1} ms, max {:.1} ms over {} instructions;              spread over a 40-step episode {:.2} ms per decision",
+            encoder.meta().name,
+            encode_ms.last().copied().unwrap_or(0.0),
+            texts.len(),
+            m / 40.0
+        );
+    }
+    // Batch 1, episodes in order, each request carrying the previous reply's snapshot (the
+    // first decision of an episode also encodes its instruction).
     let mut times = Vec::with_capacity(reqs.len());
     let mut snapshot = None;
     for r in &reqs {
@@ -111,8 +133,8 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     let obs = Observation { routed: &routed, rgb: &img.pixels, width: img.width, height: img.height };
     let rows = mem.decide(&obs, |v| OwnedRows::build(cfg, &img.pixels, img.width, img.height, &routed, &v.tensor())).0;
     let rows = rows.map_err(|e| anyhow!(e))?;
-    let text = &reqs[0].instruction;
-    let words = context_words(cfg, &router.vocab().encode(text), &clauses(text), &[]).map_err(|e| anyhow!(e))?;
+    let read = planner.text.read(&reqs[0].instruction).map_err(|e| anyhow!("{e}"))?;
+    let words = context_of(cfg, &read, &[]).map_err(|e| anyhow!(e))?;
     let dev = candle_core::Device::Cpu;
     let mut fwd = Vec::new();
     for _ in 0..50 {

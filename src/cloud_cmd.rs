@@ -17,6 +17,10 @@ use std::sync::Arc;
 
 pub const CLOUD_DEFAULT: &str = include_str!("../config/cloud.toml");
 
+fn default_text_encoder() -> PathBuf {
+    PathBuf::from(dreamfly_cloud::text::encoder::DEFAULT_DIR)
+}
+
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct CloudConfig {
@@ -26,6 +30,7 @@ struct CloudConfig {
     policy: String,
     checkpoint: PathBuf,
     /// The text encoder a checkpoint that reads one finds here.
+    #[serde(default = "default_text_encoder")]
     text_encoder: PathBuf,
     /// Chunk length of the random baseline (the DreamFly checkpoint has its own K).
     chunk: usize,

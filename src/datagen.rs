@@ -164,6 +164,15 @@ pub fn run(a: DatagenArgs) -> Result<()> {
         let records: Vec<_> = split.episodes.iter().map(dataset::to_record).collect();
         write_json(&a.out.join(format!("{}.json", split.name)), &records)?;
         println!("{}: {} instructions written by hand for routes of {}", split.name, records.len(), needs.join(", "));
+        // The generator's own words for the same episodes, when every style's split is here.
+        match human::generated_twin(&people, &all) {
+            Ok(twin) => {
+                let records: Vec<_> = twin.episodes.iter().map(dataset::to_record).collect();
+                write_json(&a.out.join(format!("{}.json", twin.name)), &records)?;
+                println!("{}: the same {} episodes in the generator's words", twin.name, records.len());
+            }
+            Err(e) => println!("no {}: {e}", human::TWIN_NAME),
+        }
         all.push(split);
     }
     print_vocabulary(&all);

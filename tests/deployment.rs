@@ -130,9 +130,10 @@ fn bridged_sites(router: Router) {
     std::fs::write(
         &cloud_cfg,
         format!(
-            "fleet = \"fleet0\"\nrouter = \"{}\"\npolicy = \"dreamfly\"\ncheckpoint = \"{}\"\nchunk = 4\nmax_steps = 100\n\n[metrics]\nhttp = \"127.0.0.1:{metrics}\"\n\n{}",
+            "fleet = \"fleet0\"\nrouter = \"{}\"\npolicy = \"dreamfly\"\ncheckpoint = \"{}\"\ntext_encoder = \"{}\"\nchunk = 4\nmax_steps = 100\n\n[metrics]\nhttp = \"127.0.0.1:{metrics}\"\n\n{}",
             repo("models/router"),
             repo("models/policy"),
+            repo("models/text-encoder"),
             zenoh_table(port, "cloud")
         ),
     )

@@ -6,7 +6,7 @@
 //! routes as generated, so the episodes are the generator's routes with people's words.
 
 use crate::dataset::Episode;
-use crate::language::InstructionStyle;
+use crate::language::{Family, InstructionStyle, split_name};
 use crate::splits::SplitData;
 use serde::{Deserialize, Serialize};
 
@@ -68,6 +68,33 @@ pub fn split(written: &[Written], generated: &[SplitData]) -> Result<SplitData, 
     Ok(SplitData { name: NAME.to_string(), episodes, failures: 0, attempts: 0 })
 }
 
+/// The name of [`generated_twin`]'s split.
+pub const TWIN_NAME: &str = "test_human_generated";
+
+/// The same episodes as [`split`], in the same order, each with the generator's instruction
+/// for its route in the style the person wrote in (the training phrasing family): what a
+/// person's words are compared against, route for route.
+pub fn generated_twin(written: &[Written], generated: &[SplitData]) -> Result<SplitData, String> {
+    let episodes = written
+        .iter()
+        .enumerate()
+        .map(|(i, w)| {
+            let name = split_name(&w.split, w.style, Family::Train);
+            let split = generated
+                .iter()
+                .find(|s| s.name == name)
+                .ok_or_else(|| format!("test_human.json entry {i}: split {name} was not generated"))?;
+            split
+                .episodes
+                .iter()
+                .find(|e| e.image_path == w.image_path)
+                .cloned()
+                .ok_or_else(|| format!("test_human.json entry {i}: {name} has no route {}", w.image_path))
+        })
+        .collect::<Result<Vec<_>, String>>()?;
+    Ok(SplitData { name: TWIN_NAME.to_string(), episodes, failures: 0, attempts: 0 })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -108,5 +135,29 @@ mod tests {
         let wrong = Written { image_path: "env_sim_smallcity_100/astar_data/x/route_9999".into(), ..people[0].clone() };
         let e = split(&[wrong], &generated).unwrap_err();
         assert!(e.contains("route_9999"), "{e}");
+        // The twin needs every style's split; with the route style alone it names what is missing.
+        let e = generated_twin(&people, &generated).unwrap_err();
+        assert!(e.contains("_landmark") || e.contains("_goal"), "{e}");
+    }
+
+    #[test]
+    fn the_generated_twin_flies_the_same_episodes_in_the_generators_words() {
+        let people = written().unwrap();
+        let cfg: DatagenConfig = toml::from_str(include_str!("../../config/datagen.toml")).unwrap();
+        let generated: Vec<SplitData> = cfg
+            .split
+            .iter()
+            .filter(|s| needs(&people).contains(&s.name))
+            .flat_map(|s| generate(&crate::splits::SplitSpec { held_out_language: false, ..s.clone() }, &|| {}))
+            .collect();
+        let human = split(&people, &generated).unwrap();
+        let twin = generated_twin(&people, &generated).unwrap();
+        assert_eq!(twin.episodes.len(), human.episodes.len());
+        for ((t, h), w) in twin.episodes.iter().zip(&human.episodes).zip(&people) {
+            assert_eq!((&t.image_path, &t.actions), (&h.image_path, &h.actions), "same route, same expert");
+            assert_ne!(t.instruction, h.instruction);
+            let own = &generated.iter().find(|s| s.name == split_name(&w.split, w.style, Family::Train)).unwrap();
+            assert!(own.episodes.iter().any(|e| e.instruction == t.instruction), "the {} style's text", w.style.name());
+        }
     }
 }

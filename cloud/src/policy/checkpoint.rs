@@ -269,6 +269,21 @@ mod tests {
     }
 
     #[test]
+    fn a_text_encoder_that_is_missing_or_another_is_named() {
+        let text = TextInput::Encoder { name: "all-MiniLM-L6-v2".into(), sha256: "ab12".into(), width: 384 };
+        let missing = tempfile::tempdir().unwrap();
+        let e = text_reader(&text, Vocab::build(["a"], 1), missing.path()).err().unwrap().to_string();
+        assert!(e.contains("all-MiniLM-L6-v2") && e.contains("ab12") && e.contains("text-encoder.json"), "{e}");
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/text-encoder");
+        let e = text_reader(&text, Vocab::build(["a"], 1), &shipped).err().unwrap().to_string();
+        assert!(e.contains("ab12") && e.contains("give the encoder the policy was trained with"), "{e}");
+        assert!(matches!(
+            text_reader(&TextInput::Vocabulary, Vocab::build(["a"], 1), missing.path()),
+            Ok(TextReader::Vocabulary(_))
+        ));
+    }
+
+    #[test]
     fn vocabulary_mismatch_is_named() {
         let dir = tempfile::tempdir().unwrap();
         write_checkpoint(dir.path(), &config(20), 42, 1);

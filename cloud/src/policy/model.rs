@@ -865,6 +865,41 @@ mod tests {
         assert!(norm("blocks.0.ln1.weight", 0, d) > 0.0, "a block's norm");
     }
 
+    /// The text encoder's path: features at the pieces' places reach the logits, the prefix
+    /// cache stays exact with them, and a context without them is refused.
+    #[test]
+    fn the_encoder_path_reads_features_and_the_prefix_cache_stays_exact() {
+        use crate::policy::features::{context_tokens, context_words, slot_ids, tokens};
+        use std::sync::Arc;
+        let width = 6;
+        let text = TextInput::Encoder { name: "test".into(), sha256: "00".into(), width };
+        let cfg = Config { word_vocab: 2, k: 3, text, ..tiny() };
+        let dev = Device::Cpu;
+        let (_varmap, model) = live_adapter_model(&cfg);
+        let ctx = model.encode_context(&random_inputs(&[[1., 0., 1.], [0., 1., 0.]])).unwrap();
+        let features =
+            |n: usize, seed: f32| -> Arc<[f32]> { (0..n * width).map(|i| (i as f32 * seed).sin()).collect() };
+        let a = context_words(&cfg, &[1, 1, 1], &[1, 1, 2], &[dreamfly_proto::Action::Up]).unwrap();
+        let b = context_words(&cfg, &[1, 1], &[1, 1], &[]).unwrap();
+        let owned = [a.clone().with_text(Some(features(3, 0.7))), b.with_text(Some(features(2, 1.3)))];
+        let contexts: Vec<&Context> = owned.iter().collect();
+        let state = vec![vec![None; 3], vec![Some(dreamfly_proto::Action::TurnLeft), None, None]];
+        let full = model.forward(&ctx, &tokens(&cfg, &contexts, &state, &dev).unwrap()).unwrap();
+        let cache = model.encode_prefix(&ctx, &context_tokens(&cfg, &contexts, &dev).unwrap()).unwrap();
+        let cached = model.forward_slots(&cache, &slot_ids(&cfg, &state, &dev).unwrap()).unwrap();
+        assert!(max_diff(&full, &cached) < 1e-4, "prefix cache vs full pass: {}", max_diff(&full, &cached));
+        let other = [a.clone().with_text(Some(features(3, 2.9))), owned[1].clone()];
+        let other: Vec<&Context> = other.iter().collect();
+        let changed = model.forward(&ctx, &tokens(&cfg, &other, &state, &dev).unwrap()).unwrap();
+        assert!(max_diff(&full, &changed) > 1e-4, "the features changed nothing");
+        let bare = [a.clone(), owned[1].clone()];
+        let bare: Vec<&Context> = bare.iter().collect();
+        assert!(tokens(&cfg, &bare, &state, &dev).is_err(), "a context without features is refused");
+        let short = [a.with_text(Some(features(2, 0.7))), owned[1].clone()];
+        let short: Vec<&Context> = short.iter().collect();
+        assert!(tokens(&cfg, &short, &state, &dev).is_err(), "features that do not fit the pieces are refused");
+    }
+
     #[test]
     fn bad_configs_are_refused() {
         let mut cfg = tiny();

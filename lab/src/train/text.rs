@@ -177,3 +177,35 @@ fn save_store(stem: &Path, sha256: &str, map: &HashMap<String, Arc<Instruction>>
     std::fs::write(stem.with_extension("json"), serde_json::to_vec(&index)?)?;
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_store_gives_back_what_was_saved_and_ignores_another_encoders() {
+        let dir = tempfile::tempdir().unwrap();
+        let stem = dir.path().join("cache").join("text-abc");
+        let read = |n: usize, at: f32| {
+            Arc::new(Instruction {
+                ids: vec![PIECE; n],
+                clauses: (1..=n as u32).collect(),
+                features: Some((0..n * 3).map(|i| at + i as f32 / 7.0).collect::<Vec<f32>>().into()),
+            })
+        };
+        let map = HashMap::from([("fly up".to_string(), read(2, 0.5)), ("land now.".to_string(), read(3, -1.0))]);
+        save_store(&stem, "abc", &map).unwrap();
+        let back = load_store(&stem, "abc").unwrap();
+        assert_eq!(back, map);
+        assert!(load_store(&stem, "another").unwrap().is_empty(), "another encoder's store is not read");
+        assert!(load_store(&dir.path().join("none"), "abc").unwrap().is_empty());
+    }
+
+    #[test]
+    fn the_vocabulary_path_reads_words() {
+        let text = TrainingText::Vocabulary(Vocab::build(["fly up"], 1));
+        text.prepare(["fly up"]).unwrap();
+        let read = text.read("Fly up, now").unwrap();
+        assert_eq!((read.ids.len(), read.clauses.clone(), read.features.is_none()), (3, vec![1, 1, 2], true));
+    }
+}
