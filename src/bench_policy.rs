@@ -103,7 +103,7 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         encode_ms.sort_by(f64::total_cmp);
         let m = quantile(&encode_ms, 0.5);
         println!(
-            "instruction encoding ({}, once per episode): median {m:.1} ms, max {:.1} ms over {} instructions;              spread over a 40-step episode {:.2} ms per decision",
+            "instruction encoding ({}, once per episode): median {m:.1} ms, max {:.1} ms over {} instructions; spread over a 40-step episode {:.2} ms per decision",
             encoder.meta().name,
             encode_ms.last().copied().unwrap_or(0.0),
             texts.len(),
