@@ -140,8 +140,17 @@ pub enum CheckpointError {
 /// The text path `text` names: the vocabulary, or the encoder in `encoder_dir`, which must be
 /// the one the policy was trained with (same SHA-256).
 pub fn text_reader(text: &TextInput, vocab: Vocab, encoder_dir: &Path) -> Result<TextReader, CheckpointError> {
+    Ok(match text_encoder_for(text, encoder_dir)? {
+        Some(encoder) => TextReader::encoder(Arc::new(encoder), CACHE_CAPACITY),
+        None => TextReader::Vocabulary(vocab),
+    })
+}
+
+/// The encoder in `encoder_dir` if `text` names one; it must be that one (same SHA-256 and
+/// width).
+pub fn text_encoder_for(text: &TextInput, encoder_dir: &Path) -> Result<Option<TextEncoder>, CheckpointError> {
     let TextInput::Encoder { name, sha256, width } = text else {
-        return Ok(TextReader::Vocabulary(vocab));
+        return Ok(None);
     };
     let err = |reason: String| CheckpointError::TextEncoder { name: name.clone(), sha256: sha256.clone(), reason };
     let encoder = TextEncoder::load(encoder_dir).map_err(|e| {
@@ -157,7 +166,7 @@ pub fn text_reader(text: &TextInput, vocab: Vocab, encoder_dir: &Path) -> Result
             meta.width
         )));
     }
-    Ok(TextReader::encoder(Arc::new(encoder), CACHE_CAPACITY))
+    Ok(Some(encoder))
 }
 
 /// Reads and parses a JSON file (an unreadable file is `File`, bad JSON `Invalid`).

@@ -529,13 +529,18 @@ impl DreamFlyPolicy {
         }
     }
 
-    /// Token embeddings (b, L, d) with their marks' embeddings and, on the encoder path, the
-    /// projected text features added.
-    fn embed(&self, ids: &Tensor, marks: &Marks, text: Option<&Tensor>) -> Result<Tensor> {
+    /// Token embeddings (b, L, d) with their marks' embeddings added.
+    fn embed(&self, ids: &Tensor, marks: &Marks) -> Result<Tensor> {
         // The same order of additions as the checkpoints were trained with (bit-identity).
         let x = ((self.tokens.forward(ids)? + self.run_place.forward(&marks.place)?)?
             + self.run_leg.forward(&marks.leg)?)?;
-        let x = (x + self.clauses.forward(&marks.clause)?)?;
+        x + self.clauses.forward(&marks.clause)?
+    }
+
+    /// [`Self::embed`] of a token row with, on the encoder path, the projected text features
+    /// added (the action slots carry none, so their pass does not call this).
+    fn embed_row(&self, ids: &Tensor, marks: &Marks, text: Option<&Tensor>) -> Result<Tensor> {
+        let x = self.embed(ids, marks)?;
         match (&self.text_in, text) {
             (Some(project), Some(features)) => x + project.forward(features)?,
             (None, None) => Ok(x),
@@ -556,7 +561,7 @@ impl DreamFlyPolicy {
     /// Full-vocabulary logits at the K query positions: (b, K, |V|).
     pub fn forward(&self, context: &Tensor, t: &Tokens) -> Result<Tensor> {
         let (b, _, d) = context.dims3()?;
-        let words = self.embed(&t.ids, &t.marks, t.text.as_ref())?; // (b, L, d)
+        let words = self.embed_row(&t.ids, &t.marks, t.text.as_ref())?; // (b, L, d)
         let mut x = self.sequence(context, &words, &t.positions)?;
         let total = x.dim(1)?;
         let bias = key_bias(&t.key_mask)?.broadcast_add(&t.structure)?;
@@ -571,7 +576,7 @@ impl DreamFlyPolicy {
     /// The context pass of the prefix-cached variant: once per decision.
     pub fn encode_prefix(&self, context: &Tensor, t: &ContextTokens) -> Result<PrefixCache> {
         let (b, _, d) = context.dims3()?;
-        let words = self.embed(&t.ids, &t.marks, t.text.as_ref())?; // (b, Lc, d)
+        let words = self.embed_row(&t.ids, &t.marks, t.text.as_ref())?; // (b, Lc, d)
         let mut x = self.sequence(context, &words, &t.positions)?; // (b, Tc, d)
         let total = x.dim(1)?;
         let bias = key_bias(&t.key_mask)?;
@@ -593,12 +598,7 @@ impl DreamFlyPolicy {
         // The slots are no executed actions and no words: their marks are 0.
         let zero = Tensor::zeros((b, k), DType::U32, slot_ids.device())?;
         let none = Marks { place: zero.clone(), leg: zero.clone(), clause: zero };
-        let slots = match &self.text_in {
-            // Zero features: a slot is no piece of the text.
-            Some(_) => Some(Tensor::zeros((b, k, self.cfg.text.width()), DType::F32, slot_ids.device())?),
-            None => None,
-        };
-        let mut x = (self.embed(slot_ids, &none, slots.as_ref())? + self.positions.forward(&cache.slot_positions)?)?; // (b, K, d)
+        let mut x = (self.embed(slot_ids, &none)? + self.positions.forward(&cache.slot_positions)?)?; // (b, K, d)
         // Slots see every valid context key and each other.
         let open = Tensor::zeros((b, 1, 1, k), cache.bias.dtype(), cache.bias.device())?;
         let bias = Tensor::cat(&[&cache.bias, &open], 3)?;
@@ -629,7 +629,7 @@ impl DreamFlyPolicy {
         reads: &Tensor,
     ) -> Result<Tensor> {
         let (b, l) = ids.dims2()?;
-        let mut x = (self.embed(ids, marks, text)? + self.positions.forward(positions)?)?; // (b, L, d)
+        let mut x = (self.embed_row(ids, marks, text)? + self.positions.forward(positions)?)?; // (b, L, d)
         let bias = key_bias(key_mask)?.broadcast_add(structure)?;
         for blk in &self.blocks {
             x = blk.forward(&x, &bias)?.0;

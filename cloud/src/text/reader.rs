@@ -28,6 +28,11 @@ pub struct Instruction {
 }
 
 impl Instruction {
+    /// The instruction as `vocab`'s word ids, with their clauses.
+    pub fn from_words(vocab: &Vocab, text: &str) -> Self {
+        Instruction { ids: vocab.encode(text), clauses: clauses(text), features: None }
+    }
+
     /// The instruction from an encoder's output.
     pub fn from_encoded(encoded: super::encoder::EncodedText) -> Self {
         Instruction {
@@ -134,11 +139,11 @@ impl TextReader {
     pub fn read(&self, text: &str) -> Result<Arc<Instruction>, ReadError> {
         match self {
             TextReader::Vocabulary(vocab) => {
-                let ids = vocab.encode(text);
-                if ids.is_empty() {
+                let read = Instruction::from_words(vocab, text);
+                if read.ids.is_empty() {
                     return Err(ReadError::Empty);
                 }
-                Ok(Arc::new(Instruction { ids, clauses: clauses(text), features: None }))
+                Ok(Arc::new(read))
             }
             TextReader::Encoder { encoder, cache } => {
                 // A poisoned lock only means another decision panicked mid-insert; the map is

@@ -15,7 +15,7 @@ use dreamfly_cloud::policy::Config;
 use dreamfly_cloud::policy::checkpoint::load_policy;
 use dreamfly_cloud::policy::model::MemoryReading;
 use dreamfly_cloud::text::Vocab;
-use dreamfly_cloud::text::encoder::{DEFAULT_DIR, TextEncoder};
+use dreamfly_cloud::text::encoder::TextEncoder;
 use dreamfly_sim::progress;
 use indicatif::ProgressBar;
 use std::path::{Path, PathBuf};
@@ -72,13 +72,9 @@ pub struct StepArgs {
 impl StepArgs {
     /// The preset's model config with this command line's text path, and that text path.
     fn text(&self, cfg: Config, vocab: &Vocab) -> Result<(Config, TrainingText)> {
-        let cfg = match &self.text_encoder {
-            Some(dir) => with_encoder(cfg, &TextEncoder::load(dir).map_err(|e| anyhow!("{e}"))?),
-            None => cfg,
-        };
-        let dir = self.text_encoder.as_deref().unwrap_or(Path::new(DEFAULT_DIR));
-        let text = TrainingText::new(&cfg, vocab, dir, &self.data)?;
-        Ok((cfg, text))
+        let Some(dir) = &self.text_encoder else { return Ok((cfg, TrainingText::Vocabulary(vocab.clone()))) };
+        let encoder = TextEncoder::load(dir).map_err(|e| anyhow!("{e}"))?;
+        Ok((with_encoder(cfg, &encoder), TrainingText::encoder(encoder, &self.data)?))
     }
 
     /// The command line's --steps and --seed over a preset's.

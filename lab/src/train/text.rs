@@ -4,10 +4,11 @@
 
 use anyhow::{Context as _, Result, anyhow};
 use candle_core::{DType, Device, Tensor};
+use dreamfly_cloud::policy::checkpoint::text_encoder_for;
 use dreamfly_cloud::policy::model::{Config, TextInput};
+use dreamfly_cloud::text::Vocab;
 use dreamfly_cloud::text::encoder::TextEncoder;
 use dreamfly_cloud::text::reader::{Instruction, PIECE};
-use dreamfly_cloud::text::{Vocab, clauses};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -55,19 +56,17 @@ impl TrainingText {
     /// The text path `cfg` names, with the encoder loaded from `encoder_dir` and its outputs
     /// stored under `<data>/cache/`.
     pub fn new(cfg: &Config, vocab: &Vocab, encoder_dir: &Path, data: &Path) -> Result<Self> {
-        let TextInput::Encoder { sha256, .. } = &cfg.text else {
-            return Ok(TrainingText::Vocabulary(vocab.clone()));
-        };
-        let encoder = TextEncoder::load(encoder_dir).map_err(|e| anyhow!("{e}"))?;
-        if encoder.meta().sha256 != *sha256 {
-            return Err(anyhow!(
-                "the policy reads text encoder {sha256}; {} holds {}",
-                encoder_dir.display(),
-                encoder.meta().sha256
-            ));
+        match text_encoder_for(&cfg.text, encoder_dir).map_err(|e| anyhow!("{e}"))? {
+            Some(encoder) => TrainingText::encoder(encoder, data),
+            None => Ok(TrainingText::Vocabulary(vocab.clone())),
         }
+    }
+
+    /// The encoder path over `encoder`, its outputs stored under `<data>/cache/`.
+    pub fn encoder(encoder: TextEncoder, data: &Path) -> Result<Self> {
+        let sha256 = encoder.meta().sha256.clone();
         let store = data.join("cache").join(format!("text-{}", &sha256[..sha256.len().min(12)]));
-        let read = load_store(&store, sha256).with_context(|| format!("reading {}", store.display()))?;
+        let read = load_store(&store, &sha256).with_context(|| format!("reading {}", store.display()))?;
         if !read.is_empty() {
             eprintln!("text features of {} instructions from {}", read.len(), store.display());
         }
@@ -103,9 +102,7 @@ impl TrainingText {
     /// `text` as the policy reads it (an encoder-path text not prepared is encoded now).
     pub fn read(&self, text: &str) -> Result<Arc<Instruction>, String> {
         match self {
-            TrainingText::Vocabulary(vocab) => {
-                Ok(Arc::new(Instruction { ids: vocab.encode(text), clauses: clauses(text), features: None }))
-            }
+            TrainingText::Vocabulary(vocab) => Ok(Arc::new(Instruction::from_words(vocab, text))),
             TrainingText::Encoder { encoder, read, .. } => {
                 if let Some(hit) = read.lock().map_err(|_| "text store lock poisoned")?.get(text) {
                     return Ok(hit.clone());
