@@ -1,12 +1,15 @@
-//! `dreamfly mavlink-preflight`: checks a MAVLink autopilot before a mission — connect (firmware
-//! from the heartbeat), GUIDED / OFFBOARD, arm, take off, one short move, one turn, one climb,
-//! hover (BRAKE / hold setpoint), land until on the ground — and prints each step with the pose
-//! it reached. The same code path the edge flies with.
+//! `dreamfly mavlink-preflight`: checks a MAVLink autopilot before a mission with the same code
+//! path the edge flies with — connect (firmware from the heartbeat; waiting, bounded, for the
+//! autopilot's position estimate), flight mode and arming (retried while the autopilot says it
+//! is not ready, with its reasons), take-off, every kind of action, a hover held for
+//! `--hover-s`, land until on the ground — and prints, from the vehicle's own reported poses,
+//! how far each action landed from where the action model says.
 
-use anyhow::{Context, Result, anyhow};
+use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use dreamfly_edge::mavlink::Firmware;
 use dreamfly_edge::mavlink::autopilot::{AutopilotConfig, MavlinkVehicle};
+use dreamfly_edge::mavlink::check::{EVERY_KIND, fly_check};
 use dreamfly_edge::vehicle::Vehicle;
 use dreamfly_proto::Action;
 use dreamfly_sim::city::{City, CitySpec, Style};
@@ -17,12 +20,24 @@ pub struct PreflightArgs {
     /// The vehicle: `udpout:HOST:PORT`, `udpin:HOST:PORT` or `tcpout:HOST:PORT`.
     #[arg(long, default_value = "udpout:127.0.0.1:14550")]
     url: String,
-    /// Take-off altitude, metres above home.
+    /// Take-off altitude, metres above the take-off point.
     #[arg(long, default_value_t = 10.0)]
     alt: f64,
     /// `ardupilot` or `px4`; left out, the vehicle's heartbeat decides.
     #[arg(long, value_parser = parse_firmware)]
     firmware: Option<Firmware>,
+    /// The actions to fly, by name, comma-separated (default: every kind once).
+    #[arg(long, value_delimiter = ',', value_parser = parse_action)]
+    actions: Vec<Action>,
+    /// How long to hold the hover, seconds.
+    #[arg(long, default_value_t = 10.0)]
+    hover_s: f64,
+    /// Fail unless every action ends within this many metres of the action model.
+    #[arg(long, default_value_t = 0.3)]
+    max_error_m: f64,
+    /// Fail unless every action's heading ends within this many degrees of the action model.
+    #[arg(long, default_value_t = 2.0)]
+    max_error_deg: f64,
 }
 
 pub fn parse_firmware(s: &str) -> Result<Firmware, String> {
@@ -33,6 +48,14 @@ pub fn parse_firmware(s: &str) -> Result<Firmware, String> {
     }
 }
 
+fn parse_action(s: &str) -> Result<Action, String> {
+    match Action::from_name(s) {
+        Some(Action::Stop) => Err("stop is not a flight action here".into()),
+        Some(a) => Ok(a),
+        None => Err(format!("{s:?} is not an action (forward_3m, turn_left, up, left, ...)")),
+    }
+}
+
 pub fn run(a: PreflightArgs) -> Result<()> {
     let cfg = AutopilotConfig {
         url: a.url.clone(),
@@ -40,23 +63,26 @@ pub fn run(a: PreflightArgs) -> Result<()> {
         firmware: a.firmware,
         ..AutopilotConfig::default()
     };
+    let actions = if a.actions.is_empty() { EVERY_KIND.to_vec() } else { a.actions.clone() };
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
-    runtime.block_on(async {
+    let report = runtime.block_on(async {
         // The camera is not used here; any city will do.
         let city = Arc::new(City::generate(CitySpec::new(0, Style::SmallCity)));
-        let fail = |what: &'static str| move |e| anyhow!("{what}: {e}");
-        let mut v = MavlinkVehicle::connect(cfg, city, 0.0, 32).await.map_err(fail("connect"))?;
-        println!("connected to {} ({:?}): mode {}, pose {:?}", a.url, v.firmware(), v.mode(), v.pose());
-        v.take_off().await.map_err(fail("take-off"))?;
-        println!("airborne: mode {}, pose {:?}", v.mode(), v.pose());
-        for action in [Action::Forward3, Action::TurnLeft, Action::Up] {
-            let done = v.execute(action).await.map_err(|e| anyhow!("{action}: {e}"))?;
-            println!("{action}: pose {:?}", done.pose);
-        }
-        v.hover().await.map_err(fail("hover"))?;
-        println!("hover: mode {}", v.mode());
-        v.land_and_wait().await.map_err(fail("land"))?;
-        println!("landed ({:?}): mode {}; preflight passed", v.landed_state(), v.mode());
-        Ok(())
-    })
+        println!("connecting to {} (waiting up to {} s for a position estimate)", a.url, cfg.ready_timeout_s);
+        let mut v = MavlinkVehicle::connect(cfg, city, 0.0, 32).await.map_err(|e| anyhow!("connect: {e}"))?;
+        println!("connected ({:?}): mode {}", v.firmware(), v.mode());
+        fly_check(&mut v, &actions, a.hover_s, &mut |line| println!("{line}")).await.map_err(|e| anyhow!("{e}"))
+    })?;
+    println!("\n{}", report.table());
+    let worst = report.flown.iter().map(|f| f.position_error_m()).fold(0.0, f64::max);
+    let worst_deg = report.flown.iter().map(|f| f.heading_error_deg()).fold(0.0, f64::max);
+    if worst > a.max_error_m || worst_deg > a.max_error_deg {
+        bail!(
+            "an action ended {worst:.3} m / {worst_deg:.2}° from the action model (limits {} m, {}°)",
+            a.max_error_m,
+            a.max_error_deg
+        );
+    }
+    println!("preflight passed");
+    Ok(())
 }

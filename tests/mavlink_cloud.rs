@@ -1,7 +1,8 @@
 //! The whole loop on a MAVLink vehicle: the cloud (plan service over Zenoh), the edge (MAVLink
-//! backend) and the project's ArduCopter-style vehicle fly a benchmark route. The cloud is killed mid-flight:
-//! the edge's hover fallback shows up on the vehicle as BRAKE within deadline + 50 ms, and when a
-//! second cloud comes up the flight goes on, back in GUIDED, to the route's end.
+//! backend) and the project's ArduCopter-style vehicle fly a benchmark route. The cloud is killed
+//! mid-flight: the edge's hover fallback is issued within deadline + 50 ms and the vehicle holds
+//! still in GUIDED while no cloud is up; when a second cloud comes up the flight goes on to the
+//! route's end.
 
 mod common;
 mod port;
@@ -18,11 +19,11 @@ use dreamfly_sim::render::POLICY_RESOLUTION;
 use port::free_port;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime};
 use tokio::sync::watch;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn cloud_killed_mid_flight_brakes_the_vehicle_and_a_new_cloud_flies_on() {
+async fn cloud_killed_mid_flight_holds_the_vehicle_and_a_new_cloud_flies_on() {
     let (city, e) = route();
     let cut_at = 6;
     assert!(e.actions.len() > cut_at as usize + 4, "a route long enough to cut");
@@ -38,15 +39,14 @@ async fn cloud_killed_mid_flight_brakes_the_vehicle_and_a_new_cloud_flies_on() {
     };
     let (state_tx, state) = watch::channel(Copter::new(Firmware::ArduPilot));
     let sim = tokio::spawn(copter_sim::serve(sim_cfg, state_tx));
-    let modes = {
+    // The vehicle's mode and position at every tick, stamped like telemetry (µs since the epoch).
+    let samples = {
         let mut state = state.clone();
         tokio::spawn(async move {
-            let mut seen: Vec<(Instant, u32)> = vec![(Instant::now(), state.borrow().mode)];
+            let mut seen: Vec<(u64, u32, [f64; 3])> = Vec::new();
             while state.changed().await.is_ok() {
-                let m = state.borrow().mode;
-                if seen.last().map(|s| s.1) != Some(m) {
-                    seen.push((Instant::now(), m));
-                }
+                let c = state.borrow().clone();
+                seen.push((now_us(), c.mode, c.pos));
             }
             seen
         })
@@ -86,8 +86,9 @@ async fn cloud_killed_mid_flight_brakes_the_vehicle_and_a_new_cloud_flies_on() {
     .await
     .unwrap();
     let (killed, back, serving_b) = outage.await.unwrap();
+    let (killed_ms, back_ms) = (epoch_ms(killed), epoch_ms(back));
     sim.abort();
-    let modes = modes.await.unwrap();
+    let samples = samples.await.unwrap();
 
     // The route flown to its end, every action once.
     assert_eq!(report.end, EndReason::ActionStop);
@@ -109,14 +110,30 @@ async fn cloud_killed_mid_flight_brakes_the_vehicle_and_a_new_cloud_flies_on() {
         assert!(f.step == hovered_at, "fallbacks all at one step ({hovered_at}): {f:?}");
         assert!(f.hover_issued_after <= Duration::from_millis(400 + 50), "hover after {:?}", f.hover_issued_after);
     }
-    assert!(tel.iter().any(|t| t.status == FlightStatus::HoverFallback && t.mode == "BRAKE"));
+    assert!(tel.iter().any(|t| t.status == FlightStatus::HoverFallback && t.mode == "GUIDED"));
 
-    // On the vehicle: GUIDED, BRAKE while the cloud was down, GUIDED again after it returned.
-    let brake = modes.iter().position(|(_, m)| *m == mode::BRAKE).expect("the vehicle braked");
-    let (braked_at, _) = modes[brake];
-    assert!(braked_at > killed && braked_at < back, "braked during the outage");
-    assert_eq!(modes[brake - 1].1, mode::GUIDED);
-    assert!(modes[brake + 1..].iter().any(|(t, m)| *m == mode::GUIDED && *t > back), "{modes:?}");
+    // On the vehicle: from the first fallback until the edge flies again, it holds still (no
+    // creeping, no mode change); GUIDED throughout the flight.
+    let first = tel.iter().position(|t| t.status == FlightStatus::HoverFallback).unwrap();
+    let from = tel[first].time_us;
+    let until = tel[first..].iter().find(|t| t.status == FlightStatus::Flying).map(|t| t.time_us).unwrap();
+    let held: Vec<[f64; 3]> = samples.iter().filter(|s| s.0 >= from && s.0 <= until).map(|s| s.2).collect();
+    assert!(held.len() > 10, "the hold lasted a while: {} ticks", held.len());
+    let drift = held.iter().map(|p| p.iter().zip(&held[0]).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt());
+    let drift = drift.fold(0.0, f64::max);
+    assert!(drift < 0.3, "held still while the cloud was down: drifted {drift:.2} m");
+    let guided = samples.iter().position(|s| s.1 == mode::GUIDED).unwrap();
+    assert!(samples[guided..].iter().all(|s| s.1 == mode::GUIDED), "GUIDED from take-off to the end");
+    assert!(from / 1000 + 5 >= killed_ms && until / 1000 + 5 >= back_ms, "the hold came with the outage");
     serving_b.abort();
     let _ = hub.close().await;
+}
+
+fn now_us() -> u64 {
+    SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map_or(0, |d| d.as_micros() as u64)
+}
+
+/// An `Instant` in the past as milliseconds since the epoch.
+fn epoch_ms(t: Instant) -> u64 {
+    (now_us() / 1000).saturating_sub(t.elapsed().as_millis() as u64)
 }

@@ -1,7 +1,7 @@
 //! The MAVLink backend end to end over UDP loopback against the project's own vehicle, with
 //! ArduCopter (GUIDED) and PX4 (OFFBOARD) semantics: connect (heartbeat, firmware, streams),
 //! arm + take-off, each kind of action flown and landing where the world action model says,
-//! hover = BRAKE / hold setpoint, land until on the ground; the link cut for seconds mid-flight
+//! hover = a held target in GUIDED / OFFBOARD, land until on the ground; the link cut for seconds mid-flight
 //! (LINK_LOST, nothing but heartbeats sent, the flight goes on when it returns); and the bad
 //! cases — an unknown URL scheme, a silent vehicle, a refused command, the wrong firmware —
 //! each a clear error, never a hang.
@@ -115,7 +115,7 @@ async fn fly_every_kind_of_action(firmware: Firmware, flying: &str, hovering: &s
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn flies_every_kind_of_action_through_ardupilot_guided() {
-    fly_every_kind_of_action(Firmware::ArduPilot, "GUIDED", "BRAKE").await;
+    fly_every_kind_of_action(Firmware::ArduPilot, "GUIDED", "GUIDED").await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -164,11 +164,11 @@ async fn bad_urls_silent_vehicles_and_refusals_are_clear_errors() {
 }
 
 /// The flight loop itself on the MAVLink backend: a late plan makes the edge hover, which the
-/// vehicle sees as BRAKE; the next plan puts it back in GUIDED and the flight goes on.
+/// vehicle holds in GUIDED at the pose it had reached (no creeping); the next plan flies on.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_edge_loop_flies_mavlink_and_hovers_as_brake() {
+async fn the_edge_loop_flies_mavlink_and_hovers_in_place() {
     let port = free_port();
-    let (sim, _) = start_vehicle(port, Firmware::ArduPilot);
+    let (sim, state) = start_vehicle(port, Firmware::ArduPilot);
     let mut v = MavlinkVehicle::connect(autopilot(port), city(), -45.0, 64).await.unwrap();
     v.take_off().await.unwrap();
     let actions = vec![Action::Forward3, Action::TurnRight, Action::Forward3, Action::Up, Action::Stop];
@@ -178,10 +178,24 @@ async fn the_edge_loop_flies_mavlink_and_hovers_as_brake() {
     let mission = Mission { uav: "m0".into(), episode: "e0".into(), instruction: "fly".into(), goal: None };
     let start = v.pose();
     let mut modes = Vec::new();
-    let r = fly(&planner, &mut v, &mission, &cfg, &mut |t: Telemetry| modes.push((t.status, t.mode))).await.unwrap();
+    let mut held = Vec::new();
+    let r = fly(&planner, &mut v, &mission, &cfg, &mut |t: Telemetry| {
+        if t.status == FlightStatus::HoverFallback {
+            let c = state.borrow().clone();
+            held.push((c.pos, c.target));
+        }
+        modes.push((t.status, t.mode));
+    })
+    .await
+    .unwrap();
     assert_eq!(r.fallbacks.len(), 1, "{} fallbacks", r.fallbacks.len());
     assert!(r.fallbacks[0].hover_issued_after <= Duration::from_millis(150 + 50), "{:?}", r.fallbacks[0]);
-    assert!(modes.contains(&(FlightStatus::HoverFallback, "BRAKE".to_string())), "{modes:?}");
+    assert!(modes.contains(&(FlightStatus::HoverFallback, "GUIDED".to_string())), "{modes:?}");
+    // On the vehicle: holding a target where it is.
+    for (pos, target) in &held {
+        let off = pos.iter().zip(target).map(|(p, t)| (p - t).powi(2)).sum::<f64>().sqrt();
+        assert!(off < 0.3, "hover holds where it is: at {pos:?}, target {target:?}");
+    }
     let want = actions[..4].iter().fold(start, |p, a| a.apply(&p));
     assert!(near(r.poses.last().unwrap(), &want, 0.8), "{:?} vs {want:?}", r.poses.last());
     sim.abort();

@@ -1,25 +1,36 @@
 //! A [`Vehicle`] over MAVLink: an ArduCopter autopilot in GUIDED or a PX4 one in OFFBOARD.
 //!
 //! A reader task keeps the latest HEARTBEAT (firmware, mode, armed), LOCAL_POSITION_NED,
-//! ATTITUDE and EXTENDED_SYS_STATE (landed state) and forwards COMMAND_ACKs; a heartbeat task
-//! announces us as a GCS at 1 Hz. ArduPilot: moves are SET_POSITION_TARGET_LOCAL_NED body
-//! offsets (frame 9, position only), turns MAV_CMD_CONDITION_YAW (relative), hover = BRAKE.
-//! PX4: a setpoint task streams an absolute LOCAL_NED position + yaw at `setpoint_hz` (OFFBOARD
-//! is entered only after the stream runs, and PX4 leaves it when the stream stops); moves and
-//! turns are new setpoints computed from the current pose, hover holds the current pose. Each
-//! move waits until the pose is within tolerance; one that does not get there in time hovers
-//! and fails. With no heartbeat for `link_timeout_s` nothing is sent, setpoints included: every
-//! call fails with a link error until the heartbeat returns.
+//! ATTITUDE, EXTENDED_SYS_STATE (landed state), HOME_POSITION and the autopilot's STATUSTEXT
+//! lines and forwards COMMAND_ACKs; a heartbeat task announces us as a GCS at 1 Hz.
+//!
+//! Both firmwares are steered the same way: an absolute LOCAL_NED position **and** heading
+//! (SET_POSITION_TARGET_LOCAL_NED, frame 1, type mask 2552). ArduPilot takes it once (GUIDED
+//! holds the last target); PX4 needs it streamed at `setpoint_hz` (OFFBOARD is entered only
+//! after the stream runs, and PX4 leaves it when the stream stops). A target names the heading,
+//! so a sideways move does not turn the copter (ArduCopter faces its direction of travel when
+//! the yaw is ignored) and a turn goes the short way round.
+//!
+//! Every action's target is [`Action::apply`] on the *intended* pose — where the previous
+//! actions should have left the vehicle — never on where it happens to be when the edge moves
+//! on, so errors do not add up along a route. An action is done when the vehicle is within
+//! `position_tolerance_m` and `yaw_tolerance_deg` of its target and slower than
+//! `settle_speed_m_s`; one that does not get there in `move_timeout_s` hovers and fails.
+//! Hover holds a fixed target (the intended pose, or where the vehicle is when it was still
+//! moving) and keeps holding that same target however often it is asked again.
+//!
+//! The city frame is anchored at the take-off point of each mission (the local position where
+//! the vehicle armed), not at the autopilot's local origin, which stays where it booted.
+//! With no heartbeat for `link_timeout_s` nothing is sent, setpoints included: every call fails
+//! with a link error until the heartbeat returns.
 
 use super::Firmware;
-use super::frame::{BODY_OFFSET_NED, Ned, POSITION_ONLY, body_offset, body_to_ned, from_ned, to_ned, yaw_command};
-use super::streams::{Link, OUR_HEADER, Seen, announce, lock, read, stream_setpoints};
+use super::frame::{Ned, from_ned, to_ned};
+use super::streams::{Link, Notice, OUR_HEADER, Seen, announce, lock, position_target, read, stream_setpoints};
 use crate::vehicle::{Executed, Vehicle, VehicleError};
 use ::mavlink::AsyncMavConnection;
-use ::mavlink::dialects::ardupilotmega::{
-    COMMAND_LONG_DATA, MavCmd, MavLandedState, MavMessage, MavResult, PositionTargetTypemask,
-    SET_POSITION_TARGET_LOCAL_NED_DATA,
-};
+use ::mavlink::dialects::ardupilotmega::{COMMAND_LONG_DATA, MavCmd, MavLandedState, MavMessage, MavResult};
+use dreamfly_proto::pose::wrap_yaw;
 use dreamfly_proto::{Action, ImageEncoding, ImagePayload, Pose};
 use dreamfly_sim::city::City;
 use dreamfly_sim::render::{Camera, render};
@@ -28,8 +39,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::broadcast;
 
-/// How to reach and fly one autopilot: its URL and firmware, where its home is in the city,
-/// and the tolerances and timeouts of every wait. `[mavlink]` in the edge config.
+/// How to reach and fly one autopilot: its URL and firmware, where its take-off point is in
+/// the city, and the tolerances and timeouts of every wait. `[mavlink]` in the edge config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AutopilotConfig {
@@ -38,26 +49,43 @@ pub struct AutopilotConfig {
     /// `ardupilot` or `px4`; left out, the vehicle's HEARTBEAT decides. Set, it must agree.
     #[serde(default)]
     pub firmware: Option<Firmware>,
-    /// Take-off altitude above home, metres.
+    /// Take-off altitude above the take-off point, metres.
     pub takeoff_alt_m: f64,
-    /// World position (city frame) of the autopilot's home / LOCAL_NED origin.
+    /// World position (city frame) of the take-off point: where the vehicle is on the ground
+    /// when the mission starts (or, taken over in the air, its home).
     pub city_origin: [f64; 3],
-    /// A move is done when the vehicle is this close to its target, metres.
+    /// An action is done when the vehicle is this close to its target, metres.
     pub position_tolerance_m: f64,
-    /// A turn is done when the heading is this close to its target, degrees.
+    /// ... and its heading this close to the target's, degrees.
     pub yaw_tolerance_deg: f64,
+    /// ... and it moves slower than this, m/s (so the next action starts from a hover).
+    #[serde(default = "default_settle_speed")]
+    pub settle_speed_m_s: f64,
     /// A move or turn not completed in this time hovers and fails.
     pub move_timeout_s: f64,
     /// No vehicle heartbeat for this long: the link is lost, nothing is sent.
     pub link_timeout_s: f64,
     /// How long to wait for a COMMAND_ACK.
     pub ack_timeout_s: f64,
+    /// How long a vehicle that just booted may take to report a position and to accept arming
+    /// (its EKF settling: ~40 s on ArduCopter SITL, ~9 s on PX4 SIH); refusals are retried
+    /// once a second until then.
+    #[serde(default = "default_ready_timeout_s")]
+    pub ready_timeout_s: f64,
     /// PX4 OFFBOARD setpoint rate; PX4 drops out of OFFBOARD when it falls under 2 Hz.
     #[serde(default = "default_setpoint_hz")]
     pub setpoint_hz: f64,
     /// How long a landing may take before [`MavlinkVehicle::land_and_wait`] gives up.
     #[serde(default = "default_land_timeout_s")]
     pub land_timeout_s: f64,
+}
+
+fn default_settle_speed() -> f64 {
+    0.3
+}
+
+fn default_ready_timeout_s() -> f64 {
+    90.0
 }
 
 fn default_setpoint_hz() -> f64 {
@@ -75,11 +103,13 @@ impl Default for AutopilotConfig {
             firmware: None,
             takeoff_alt_m: 10.0,
             city_origin: [0.0, 0.0, 0.0],
-            position_tolerance_m: 0.5,
-            yaw_tolerance_deg: 3.0,
+            position_tolerance_m: 0.2,
+            yaw_tolerance_deg: 1.5,
+            settle_speed_m_s: default_settle_speed(),
             move_timeout_s: 30.0,
             link_timeout_s: 3.0,
             ack_timeout_s: 3.0,
+            ready_timeout_s: default_ready_timeout_s(),
             setpoint_hz: default_setpoint_hz(),
             land_timeout_s: default_land_timeout_s(),
         }
@@ -88,6 +118,9 @@ impl Default for AutopilotConfig {
 
 /// PX4 wants setpoints already flowing when OFFBOARD is requested; this many go out first.
 const SETPOINTS_BEFORE_OFFBOARD: u64 = 5;
+
+/// How long after a refusal the autopilot's STATUSTEXT explaining it may still arrive.
+const REASON_GRACE: Duration = Duration::from_millis(150);
 
 /// A vehicle flown over MAVLink. Owns the link and its background tasks (reader, GCS
 /// heartbeat, PX4 setpoint stream), which stop when it is dropped; what the reader last saw
@@ -101,6 +134,12 @@ pub struct MavlinkVehicle {
     city: Arc<City>,
     pitch_deg: f64,
     resolution: u32,
+    /// The LOCAL_NED position of the city frame's `city_origin`: the take-off point.
+    anchor: [f64; 3],
+    /// Where the action model says the vehicle is (LOCAL_NED): the last target reached.
+    intended: Option<Ned>,
+    /// The target a hover holds, while hovering.
+    holding: Option<Ned>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
 }
 
@@ -116,10 +155,31 @@ fn link_err(what: impl Into<String>) -> VehicleError {
     VehicleError::Link(what.into())
 }
 
+fn distance(a: &Ned, b: &Ned) -> f64 {
+    ((a.n - b.n).powi(2) + (a.e - b.e).powi(2) + (a.d - b.d).powi(2)).sqrt()
+}
+
+fn heading_error_deg(a: &Ned, b: &Ned) -> f64 {
+    wrap_yaw(a.yaw - b.yaw).abs().to_degrees()
+}
+
+/// What [`MavlinkVehicle::wait_for`] checks: position alone (the climb of a take-off, whose
+/// heading is the autopilot's business) or position and heading.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Check {
+    Position,
+    Pose,
+}
+
+/// Further than this from the intended pose when an action starts (an operator or a failsafe
+/// moved it), the vehicle's own pose is the start instead.
+const REANCHOR_M: f64 = 3.0;
+
 impl MavlinkVehicle {
-    /// Connects, waits for the vehicle's first heartbeat (which names its firmware) and asks
-    /// for position and attitude at 10 Hz and the landed state at 1 Hz. Fails with a clear
-    /// error on a bad URL, a silent vehicle or a firmware other than the configured one.
+    /// Connects, waits for the vehicle's first heartbeat (which names its firmware), asks for
+    /// position and attitude at 10 Hz and the landed state at 1 Hz, and waits (up to
+    /// `ready_timeout_s`) for a position. Fails with a clear error on a bad URL, a silent
+    /// vehicle or a firmware other than the configured one.
     pub async fn connect(
         cfg: AutopilotConfig,
         city: Arc<City>,
@@ -143,6 +203,9 @@ impl MavlinkVehicle {
             city,
             pitch_deg,
             resolution,
+            anchor: [0.0; 3],
+            intended: None,
+            holding: None,
             tasks: vec![reader, heartbeat],
         };
         let wait = Duration::from_secs_f64(v.cfg.link_timeout_s);
@@ -162,7 +225,9 @@ impl MavlinkVehicle {
             v.tasks.push(tokio::spawn(stream_setpoints(v.link.clone(), v.seen.clone(), period, v.cfg.link_timeout_s)));
         }
         v.request_streams().await?;
-        v.wait_until(wait, "LOCAL_POSITION_NED", |s| s.ned.is_some()).await?;
+        let ready = Duration::from_secs_f64(v.cfg.ready_timeout_s);
+        v.wait_until(ready, "LOCAL_POSITION_NED (the autopilot's position estimate)", |s| s.ned.is_some()).await?;
+        v.anchor = v.find_anchor().await?;
         Ok(v)
     }
 
@@ -181,6 +246,28 @@ impl MavlinkVehicle {
         }
     }
 
+    /// Where the take-off point is in LOCAL_NED: on the ground (disarmed), where the vehicle
+    /// is; in the air, its home, which both firmwares put where they armed.
+    async fn find_anchor(&self) -> Result<[f64; 3], VehicleError> {
+        let (armed, here) = {
+            let s = lock(&self.seen);
+            (s.armed, s.ned)
+        };
+        let here = here.ok_or_else(|| link_err("no LOCAL_POSITION_NED yet"))?;
+        if !armed {
+            return Ok([here.n, here.e, here.d]);
+        }
+        if let Err(e) = self.command(MavCmd::MAV_CMD_REQUEST_MESSAGE, [242.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).await {
+            tracing::warn!("HOME_POSITION not sent on request: {e}");
+        }
+        let wait = Duration::from_secs_f64(self.cfg.ack_timeout_s);
+        let _ = self.wait_until(wait, "HOME_POSITION", |s| s.home.is_some()).await;
+        Ok(lock(&self.seen).home.unwrap_or_else(|| {
+            tracing::warn!("no HOME_POSITION from the airborne vehicle: the city frame starts at its local origin");
+            [0.0; 3]
+        }))
+    }
+
     /// The firmware flown (from the HEARTBEAT, checked against the config).
     pub fn firmware(&self) -> Firmware {
         self.firmware
@@ -189,6 +276,29 @@ impl MavlinkVehicle {
     /// The vehicle's EXTENDED_SYS_STATE landed state, if it sends one.
     pub fn landed_state(&self) -> Option<MavLandedState> {
         lock(&self.seen).landed
+    }
+
+    /// The autopilot's latest STATUSTEXT lines (at most the last 64), oldest first.
+    pub fn notices(&self) -> Vec<Notice> {
+        lock(&self.seen).notices.iter().cloned().collect()
+    }
+
+    /// The pose the action model says the vehicle is at (world frame): where the actions
+    /// flown since take-off should have put it. `None` before take-off and after a landing.
+    pub fn intended_pose(&self) -> Option<Pose> {
+        self.intended.map(|n| self.to_world(&n))
+    }
+
+    /// A world pose in the autopilot's LOCAL_NED.
+    fn to_local(&self, p: &Pose) -> Ned {
+        let n = to_ned(p, self.cfg.city_origin);
+        Ned { n: n.n + self.anchor[0], e: n.e + self.anchor[1], d: n.d + self.anchor[2], yaw: n.yaw }
+    }
+
+    /// A LOCAL_NED pose in the world (city) frame.
+    fn to_world(&self, n: &Ned) -> Pose {
+        let rel = Ned { n: n.n - self.anchor[0], e: n.e - self.anchor[1], d: n.d - self.anchor[2], yaw: n.yaw };
+        from_ned(&rel, self.cfg.city_origin)
     }
 
     async fn wait_until(&self, wait: Duration, what: &str, ok: impl Fn(&Seen) -> bool) -> Result<(), VehicleError> {
@@ -225,7 +335,8 @@ impl MavlinkVehicle {
         self.link.send(&OUR_HEADER, msg).await.map(|_| ()).map_err(|e| link_err(format!("send failed: {e}")))
     }
 
-    /// Sends a COMMAND_LONG and waits for its COMMAND_ACK (matched by command id).
+    /// Sends a COMMAND_LONG and waits for its COMMAND_ACK (matched by command id). A refusal
+    /// carries the STATUSTEXT lines the autopilot sent about it ("PreArm: ...").
     pub async fn command(&self, command: MavCmd, p: [f32; 7]) -> Result<(), VehicleError> {
         let (sys, comp) = self.check_link()?;
         let mut acks = self.acks.subscribe();
@@ -242,6 +353,7 @@ impl MavlinkVehicle {
             target_component: comp,
             confirmation: 0,
         });
+        let sent = Instant::now();
         self.send(&msg).await?;
         let wait = Duration::from_secs_f64(self.cfg.ack_timeout_s);
         let answer = tokio::time::timeout(wait, async {
@@ -256,7 +368,17 @@ impl MavlinkVehicle {
         .await;
         match answer {
             Ok(Some(MavResult::MAV_RESULT_ACCEPTED)) => Ok(()),
-            Ok(Some(r)) => Err(VehicleError::Refused { what: format!("{command:?}"), why: format!("{r:?}") }),
+            Ok(Some(r)) => {
+                // The reason is a STATUSTEXT, which may trail the ACK by a moment.
+                tokio::time::sleep(REASON_GRACE).await;
+                let said = lock(&self.seen).notices_since(sent);
+                let why = if said.is_empty() {
+                    format!("{r:?}")
+                } else {
+                    format!("{r:?} (the autopilot said: {})", said.join("; "))
+                };
+                Err(VehicleError::Refused { what: format!("{command:?}"), why })
+            }
             Ok(None) | Err(_) => Err(link_err(format!("no COMMAND_ACK for {command:?} within {wait:?}"))),
         }
     }
@@ -269,40 +391,109 @@ impl MavlinkVehicle {
         Ok(())
     }
 
-    /// Into the mode the edge steers in (GUIDED / OFFBOARD), if not there. PX4 refuses
-    /// OFFBOARD unless setpoints are already flowing, so a hold setpoint streams first.
+    /// The mode the edge steers in (GUIDED / OFFBOARD), if not in it. PX4 grants OFFBOARD only
+    /// to a running stream — and may still say OFFBOARD with none running (after a landing) —
+    /// so a hold where the vehicle is streams first.
     async fn enter_flight_mode(&self) -> Result<(), VehicleError> {
         let want = self.firmware.flight_mode();
-        if lock(&self.seen).custom_mode == want {
-            return Ok(());
-        }
-        if self.firmware == Firmware::Px4 {
-            self.hold_here()?;
-            let sent = lock(&self.seen).setpoints_sent;
-            let wait = Duration::from_secs_f64(self.cfg.link_timeout_s);
-            self.wait_until(wait, "setpoint stream", |s| s.setpoints_sent >= sent + SETPOINTS_BEFORE_OFFBOARD).await?;
+        let (mode, streaming) = {
+            let s = lock(&self.seen);
+            (s.custom_mode, s.setpoint.is_some())
+        };
+        match self.firmware {
+            Firmware::ArduPilot if mode == want => return Ok(()),
+            Firmware::ArduPilot => {}
+            Firmware::Px4 if mode == want && streaming => return Ok(()),
+            Firmware::Px4 => {
+                if !streaming {
+                    lock(&self.seen).setpoint = Some(self.ned()?);
+                }
+                let sent = lock(&self.seen).setpoints_sent;
+                let wait = Duration::from_secs_f64(self.cfg.link_timeout_s);
+                self.wait_until(wait, "setpoint stream", |s| s.setpoints_sent >= sent + SETPOINTS_BEFORE_OFFBOARD)
+                    .await?;
+            }
         }
         self.set_mode(want).await
     }
 
-    /// PX4: stream the current pose as the setpoint.
-    fn hold_here(&self) -> Result<Ned, VehicleError> {
-        let here = self.ned()?;
-        lock(&self.seen).setpoint = Some(here);
-        Ok(here)
-    }
-
-    /// Stops where it is: BRAKE (ArduPilot) or a hold setpoint (PX4).
-    async fn hover_now(&self) -> Result<(), VehicleError> {
-        self.check_link()?;
+    /// Sends the vehicle to an absolute LOCAL_NED position and heading: once (ArduPilot GUIDED
+    /// holds its last target) or as the streamed setpoint (PX4).
+    async fn steer(&self, target: Ned) -> Result<(), VehicleError> {
+        let (sys, comp) = self.check_link()?;
         match self.firmware {
-            Firmware::ArduPilot => self.set_mode(self.firmware.hold_mode()).await,
-            Firmware::Px4 => self.hold_here().map(|_| ()),
+            Firmware::ArduPilot => self.send(&position_target(&target, sys, comp, 0)).await,
+            Firmware::Px4 => {
+                lock(&self.seen).setpoint = Some(target);
+                Ok(())
+            }
         }
     }
 
-    /// Into the flight mode, armed and at `takeoff_alt_m`. A vehicle already flying (say, the
-    /// edge restarted mid-flight) is taken over where it is instead.
+    /// Whether `now` is within tolerance of `want` (×`scale`) and settled.
+    fn reached(&self, now: &Ned, want: &Ned, check: Check, scale: f64) -> bool {
+        let speed = lock(&self.seen).speed;
+        distance(now, want) <= self.cfg.position_tolerance_m * scale
+            && (check == Check::Position || heading_error_deg(now, want) <= self.cfg.yaw_tolerance_deg * scale)
+            && speed <= self.cfg.settle_speed_m_s * scale
+    }
+
+    /// Stops where it is and stays there: a fixed target held in the flight mode — the
+    /// intended pose if the vehicle is there, else where it is now. Asked again while holding,
+    /// it keeps the same target (a hover never creeps). ArduPilot falls back to BRAKE if GUIDED
+    /// is refused.
+    async fn hover_now(&mut self) -> Result<(), VehicleError> {
+        self.check_link()?;
+        let mode = lock(&self.seen).custom_mode;
+        if self.holding.is_some() && mode == self.firmware.flight_mode() {
+            return Ok(());
+        }
+        let here = self.ned()?;
+        let hold = match self.intended {
+            Some(i) if self.reached(&here, &i, Check::Pose, 2.0) => i,
+            _ => here,
+        };
+        if let Err(e) = self.enter_flight_mode().await {
+            if self.firmware == Firmware::ArduPilot {
+                tracing::warn!("hover: GUIDED refused ({e}); BRAKE");
+                return self.set_mode(super::mode::BRAKE).await;
+            }
+            return Err(e);
+        }
+        self.steer(hold).await?;
+        self.holding = Some(hold);
+        self.intended = Some(hold);
+        Ok(())
+    }
+
+    /// Into the flight mode and armed, retried once a second while the vehicle refuses (up to
+    /// `ready_timeout_s`: a vehicle that just booted refuses until its EKF has settled).
+    async fn arm_when_ready(&self) -> Result<(), VehicleError> {
+        let limit = Duration::from_secs_f64(self.cfg.ready_timeout_s);
+        let started = Instant::now();
+        let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        loop {
+            let tried = match self.enter_flight_mode().await {
+                Ok(()) => self.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm).await,
+                Err(e) => Err(e),
+            };
+            match tried {
+                Ok(()) => return Ok(()),
+                Err(VehicleError::Refused { what, why }) if started.elapsed() < limit => {
+                    tracing::info!("{what} refused ({why}); retrying while the autopilot gets ready");
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                }
+                Err(VehicleError::Refused { what, why }) => {
+                    return Err(VehicleError::Refused { what, why: format!("{why}, still after {limit:?}") });
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// Into the flight mode, armed and at `takeoff_alt_m` above where it stands, which becomes
+    /// the city frame's take-off point. A vehicle already flying (say, the edge restarted
+    /// mid-flight) is taken over where it is instead, holding there.
     pub async fn take_off(&mut self) -> Result<(), VehicleError> {
         let (armed, landed) = {
             let s = lock(&self.seen);
@@ -312,51 +503,75 @@ impl MavlinkVehicle {
             Some(MavLandedState::MAV_LANDED_STATE_IN_AIR) => true,
             Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND) => false,
             // Taking off (the last report may predate the climb's end), landing, or not
-            // reported: the altitude decides.
-            _ => self.ned()?.d < -1.0,
+            // reported: the altitude above the take-off point decides.
+            _ => self.ned()?.d - self.anchor[2] < -1.0,
         };
         // Reported in the air, it is armed whatever the last HEARTBEAT (1 Hz) said: that may
         // predate the arming this flight's take-off did a moment ago. Judged by altitude alone
         // (a roof is not the air), it must also say it is armed.
         if flying && (armed || landed == Some(MavLandedState::MAV_LANDED_STATE_IN_AIR)) {
             tracing::info!("vehicle already airborne ({landed:?}): taking it over without a take-off");
-            return self.enter_flight_mode().await;
+            self.intended = None;
+            self.holding = None;
+            return self.hover_now().await;
         }
-        let mut want = self.ned()?;
-        want.d = -self.cfg.takeoff_alt_m;
-        let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let here = self.ned()?;
+        self.anchor = [here.n, here.e, here.d];
+        self.intended = None;
+        self.holding = None;
+        let want = Ned { d: here.d - self.cfg.takeoff_alt_m, ..here };
+        if self.firmware == Firmware::Px4 {
+            // PX4's offboard take-off: a hold streams on the ground, OFFBOARD, arm, climb.
+            lock(&self.seen).setpoint = Some(here);
+        }
+        self.arm_when_ready().await?;
         match self.firmware {
             Firmware::ArduPilot => {
-                self.set_mode(self.firmware.flight_mode()).await?;
-                self.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm).await?;
                 let alt = self.cfg.takeoff_alt_m as f32;
                 self.command(MavCmd::MAV_CMD_NAV_TAKEOFF, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, alt]).await?;
+                self.wait_for(want, Check::Position).await?;
+                // Hold the heading it took off with, exactly.
+                self.steer(want).await?;
             }
-            Firmware::Px4 => {
-                // PX4's offboard take-off: stream a hold on the ground, OFFBOARD, arm, climb.
-                self.enter_flight_mode().await?;
-                self.command(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm).await?;
-                lock(&self.seen).setpoint = Some(want);
-            }
+            Firmware::Px4 => self.steer(want).await?,
         }
-        self.wait_for(want, false).await
+        self.wait_for(want, Check::Pose).await?;
+        self.intended = Some(want);
+        Ok(())
     }
 
-    /// Turns to a world heading (ENU yaw, radians) and waits.
-    pub async fn face(&self, enu_yaw: f64) -> Result<(), VehicleError> {
+    /// Flies to a target in the flight mode and waits; on arrival it is the intended pose.
+    async fn fly_to(&mut self, want: Ned) -> Result<(), VehicleError> {
+        self.enter_flight_mode().await?;
+        self.holding = None;
+        self.steer(want).await?;
+        self.wait_for(want, Check::Pose).await?;
+        self.intended = Some(want);
+        Ok(())
+    }
+
+    /// The pose actions start from: the intended one, unless the vehicle is far from it.
+    fn start_pose(&self) -> Result<Ned, VehicleError> {
+        let here = self.ned()?;
+        Ok(match self.intended {
+            Some(i) if distance(&i, &here) <= REANCHOR_M => i,
+            Some(i) => {
+                tracing::warn!(
+                    "vehicle {:.1} m from its intended pose: flying on from where it is",
+                    distance(&i, &here)
+                );
+                here
+            }
+            None => here,
+        })
+    }
+
+    /// Turns to a world heading (ENU yaw, radians) where it is and waits.
+    pub async fn face(&mut self, enu_yaw: f64) -> Result<(), VehicleError> {
         self.check_link()?;
-        let want = Ned { yaw: to_ned(&Pose::new(0.0, 0.0, 0.0, enu_yaw), [0.0; 3]).yaw, ..self.ned()? };
-        match self.firmware {
-            Firmware::ArduPilot => {
-                let deg = want.yaw.to_degrees().rem_euclid(360.0) as f32;
-                self.command(MavCmd::MAV_CMD_CONDITION_YAW, [deg, 30.0, 1.0, 0.0, 0.0, 0.0, 0.0]).await?;
-            }
-            Firmware::Px4 => {
-                self.enter_flight_mode().await?;
-                lock(&self.seen).setpoint = Some(want);
-            }
-        }
-        self.wait_for(want, true).await
+        let start = self.start_pose()?;
+        let want = Ned { yaw: to_ned(&Pose::new(0.0, 0.0, 0.0, enu_yaw), [0.0; 3]).yaw, ..start };
+        self.fly_to(want).await
     }
 
     /// LAND, then waits until the vehicle says it is on the ground (EXTENDED_SYS_STATE) or,
@@ -377,34 +592,32 @@ impl MavlinkVehicle {
         lock(&self.seen).ned.ok_or_else(|| link_err("no LOCAL_POSITION_NED yet"))
     }
 
-    /// Waits until the pose is within tolerance of `want` (position, or yaw when `turning`).
-    async fn wait_for(&self, want: Ned, turning: bool) -> Result<(), VehicleError> {
+    /// Waits until the vehicle is at `want` and settled; not in `move_timeout_s`, it hovers
+    /// and fails, saying how far off it was.
+    async fn wait_for(&mut self, want: Ned, check: Check) -> Result<(), VehicleError> {
         let limit = Duration::from_secs_f64(self.cfg.move_timeout_s);
         let started = Instant::now();
         loop {
             self.check_link()?;
             let now = self.ned()?;
-            let reached = if turning {
-                dreamfly_proto::pose::wrap_yaw(now.yaw - want.yaw).abs().to_degrees() <= self.cfg.yaw_tolerance_deg
-            } else {
-                let (dn, de, dd) = (now.n - want.n, now.e - want.e, now.d - want.d);
-                (dn * dn + de * de + dd * dd).sqrt() <= self.cfg.position_tolerance_m
-            };
-            if reached {
+            if self.reached(&now, &want, check, 1.0) {
                 return Ok(());
             }
             if started.elapsed() > limit {
+                let off = format!("{:.2} m and {:.1}° away", distance(&now, &want), heading_error_deg(&now, &want));
                 let _ = self.hover_now().await;
-                return Err(link_err(format!("target not reached in {limit:?}; hovering")));
+                return Err(link_err(format!("target not reached in {limit:?} ({off}); hovering")));
             }
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
 
     /// Leaves the steered mode for one the autopilot flies by itself; PX4's stream stops.
-    async fn hand_over(&self, custom_mode: u32) -> Result<(), VehicleError> {
+    async fn hand_over(&mut self, custom_mode: u32) -> Result<(), VehicleError> {
         self.set_mode(custom_mode).await?;
         lock(&self.seen).setpoint = None;
+        self.intended = None;
+        self.holding = None;
         Ok(())
     }
 }
@@ -415,7 +628,7 @@ impl Vehicle for MavlinkVehicle {
     }
 
     fn pose(&self) -> Pose {
-        from_ned(&lock(&self.seen).ned.unwrap_or_default(), self.cfg.city_origin)
+        self.to_world(&lock(&self.seen).ned.unwrap_or_default())
     }
 
     async fn observe(&mut self) -> Result<ImagePayload, VehicleError> {
@@ -425,44 +638,16 @@ impl Vehicle for MavlinkVehicle {
             .map_err(|e| VehicleError::Camera(e.to_string()))
     }
 
+    /// Flies `action` from the intended pose to where [`Action::apply`] puts it, heading
+    /// included, and waits until the vehicle is there.
     async fn execute(&mut self, action: Action) -> Result<Executed, VehicleError> {
-        let (sys, comp) = self.check_link()?;
-        self.enter_flight_mode().await?;
+        self.check_link()?;
         let before = self.pose();
-        let start = self.ned()?;
-        let offset = body_offset(action);
-        let turn = yaw_command(action);
-        let want = match (offset, turn) {
-            (Some(o), _) => {
-                let d = body_to_ned(o, start.yaw);
-                Ned { n: start.n + d[0], e: start.e + d[1], d: start.d + d[2], yaw: start.yaw }
-            }
-            // NED yaw grows clockwise: direction 1 (clockwise) adds, −1 subtracts.
-            (None, Some((deg, dir))) => Ned { yaw: start.yaw + dir as f64 * deg.to_radians(), ..start },
-            (None, None) => start,
-        };
-        match (self.firmware, offset, turn) {
-            (Firmware::Px4, ..) => lock(&self.seen).setpoint = Some(want),
-            (Firmware::ArduPilot, Some(o), _) => {
-                self.send(&MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
-                    time_boot_ms: 0,
-                    x: o[0] as f32,
-                    y: o[1] as f32,
-                    z: o[2] as f32,
-                    type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_ONLY),
-                    target_system: sys,
-                    target_component: comp,
-                    coordinate_frame: BODY_OFFSET_NED,
-                    ..Default::default()
-                }))
-                .await?
-            }
-            (Firmware::ArduPilot, None, Some((deg, dir))) => {
-                self.command(MavCmd::MAV_CMD_CONDITION_YAW, [deg as f32, 30.0, dir, 1.0, 0.0, 0.0, 0.0]).await?
-            }
-            (Firmware::ArduPilot, None, None) => {}
+        if action != Action::Stop {
+            let start = self.start_pose()?;
+            let want = self.to_local(&action.apply(&self.to_world(&start)));
+            self.fly_to(want).await?;
         }
-        self.wait_for(want, turn.is_some()).await?;
         let after = self.pose();
         let travelled =
             ((after.x - before.x).powi(2) + (after.y - before.y).powi(2) + (after.z - before.z).powi(2)).sqrt();

@@ -4,8 +4,9 @@
 //!
 //! ArduPilot: modes GUIDED / LOITER / RTL / LAND / BRAKE / STABILIZE by DO_SET_MODE; arming only
 //! in an armable mode; NAV_TAKEOFF only armed, in GUIDED, on the ground; position targets
-//! (BODY_OFFSET_NED, LOCAL_OFFSET_NED, LOCAL_NED; position-only masks) and CONDITION_YAW only in
-//! GUIDED and airborne. PX4: modes OFFBOARD / POSCTL / AUTO.LOITER / AUTO.RTL / AUTO.LAND;
+//! (BODY_OFFSET_NED, LOCAL_OFFSET_NED, LOCAL_NED; position only — then it turns to face its
+//! direction of travel, as ArduCopter does — or position + yaw) and CONDITION_YAW only in GUIDED
+//! and airborne. PX4: modes OFFBOARD / POSCTL / AUTO.LOITER / AUTO.RTL / AUTO.LAND;
 //! OFFBOARD only while LOCAL_NED setpoints (position, or position + yaw) are streaming, and
 //! left for AUTO.LOITER when they stop for [`OFFBOARD_LOSS_S`]; arming in OFFBOARD climbs to
 //! the setpoint; no NAV_TAKEOFF or CONDITION_YAW (PX4 ignores them in OFFBOARD). Both: every
@@ -237,7 +238,8 @@ impl Copter {
             }
             return true;
         }
-        if !(self.mode == mode::GUIDED && self.armed && self.airborne() && mask == POSITION_ONLY) {
+        let with_yaw = mask == POSITION_AND_YAW;
+        if !(self.mode == mode::GUIDED && self.armed && self.airborne() && (mask == POSITION_ONLY || with_yaw)) {
             return false;
         }
         // Offsets are from where the vehicle is now, as ArduPilot takes them.
@@ -250,6 +252,17 @@ impl Copter {
             MavFrame::MAV_FRAME_LOCAL_OFFSET_NED => [base[0] + v[0], base[1] + v[1], base[2] + v[2]],
             MavFrame::MAV_FRAME_LOCAL_NED => v,
             _ => return false,
+        };
+        let (dn, de) = (self.target[0] - base[0], self.target[1] - base[1]);
+        self.target_yaw = if with_yaw {
+            // A body-frame target's yaw is relative to the heading, a local one's absolute.
+            let relative = t.coordinate_frame == BODY_OFFSET_NED;
+            wrap_yaw(if relative { self.yaw + t.yaw as f64 } else { t.yaw as f64 })
+        } else if dn.hypot(de) >= 1.0 {
+            // Yaw ignored: ArduCopter turns to face where it is going (WP_YAW_BEHAVIOR's default).
+            de.atan2(dn)
+        } else {
+            self.target_yaw
         };
         true
     }
@@ -431,8 +444,26 @@ mod tests {
         fly_until_still(&mut c);
         let want = [3.0 * 30f64.to_radians().cos(), 3.0 * 30f64.to_radians().sin()];
         assert!((c.pos[0] - want[0]).abs() < 1e-6 && (c.pos[1] - want[1]).abs() < 1e-6, "{:?}", c.pos);
+        // Sideways with the yaw ignored, ArduCopter turns to face its way (90° right here) ...
+        let right = SET_POSITION_TARGET_LOCAL_NED_DATA { x: 0.0, y: 3.0, ..ahead };
+        assert!(c.position_target(&right));
+        fly_until_still(&mut c);
+        assert!((c.yaw - 120f64.to_radians()).abs() < 1e-6, "faces its direction of travel: {}", c.yaw.to_degrees());
+        // ... and holds the heading it is given with the position + yaw mask, in the local frame.
+        let held = SET_POSITION_TARGET_LOCAL_NED_DATA {
+            x: (c.pos[0] + 3.0) as f32,
+            y: c.pos[1] as f32,
+            z: c.pos[2] as f32,
+            yaw: 120f64.to_radians() as f32,
+            type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_AND_YAW),
+            coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+            ..Default::default()
+        };
+        assert!(c.position_target(&held));
+        fly_until_still(&mut c);
+        assert!((c.yaw - 120f64.to_radians()).abs() < 1e-6 && (c.pos[0] - held.x as f64).abs() < 1e-5);
         let velocity = SET_POSITION_TARGET_LOCAL_NED_DATA { type_mask: PositionTargetTypemask::empty(), ..ahead };
-        assert!(!c.position_target(&velocity), "only position-only targets");
+        assert!(!c.position_target(&velocity), "only position targets");
         assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 0.0, 0.0, 0.0, 0.0)), MAV_RESULT_FAILED);
         assert_eq!(c.command(&cmd(MavCmd::MAV_CMD_DO_SET_MODE, 1.0, 9.0, 0.0, 0.0, 0.0)), MAV_RESULT_ACCEPTED);
         assert!(!c.position_target(&ahead), "targets are ignored outside GUIDED");

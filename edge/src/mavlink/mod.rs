@@ -7,9 +7,12 @@
 //! differ in how modes are numbered and how the vehicle is steered; [`Firmware`] says which.
 
 pub mod autopilot;
+pub mod check;
 pub mod copter_sim;
 pub mod frame;
 mod streams;
+
+pub use streams::Notice;
 
 use ::mavlink::dialects::ardupilotmega::MavAutopilot;
 use serde::{Deserialize, Serialize};

@@ -1,20 +1,42 @@
 //! The MAVLink backend's background tasks and what they share: a reader keeping the latest
-//! vehicle state ([`Seen`]) and forwarding COMMAND_ACKs, our 1 Hz GCS heartbeat, and PX4's
-//! setpoint stream (which, like every command, stops while the vehicle's heartbeat is stale).
+//! vehicle state ([`Seen`]), the autopilot's STATUSTEXT lines ([`Notice`]) and forwarding
+//! COMMAND_ACKs, our 1 Hz GCS heartbeat, and PX4's setpoint stream (which, like every command,
+//! stops while the vehicle's heartbeat is stale).
 
 use super::frame::{Ned, POSITION_AND_YAW};
 use ::mavlink::dialects::ardupilotmega::{
-    HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavState,
-    MavType, PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA,
+    HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity,
+    MavState, MavType, PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA,
 };
 use ::mavlink::{AsyncMavConnection, MavHeader};
+use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::broadcast;
 
+/// One STATUSTEXT line from the autopilot: why it refused an arming, what its EKF is doing,
+/// which failsafe it took.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Notice {
+    /// When it arrived.
+    pub at: Instant,
+    /// RFC-5424 severity (EMERGENCY .. DEBUG).
+    pub severity: MavSeverity,
+    /// The text, as the autopilot wrote it.
+    pub text: String,
+}
+
+/// How many STATUSTEXT lines are kept.
+const NOTICES_KEPT: usize = 64;
+
 #[derive(Debug, Default)]
 pub(super) struct Seen {
     pub(super) ned: Option<Ned>,
+    /// Ground speed from LOCAL_POSITION_NED, m/s (3-D).
+    pub(super) speed: f64,
+    /// HOME_POSITION's local position (NED, metres), once sent.
+    pub(super) home: Option<[f64; 3]>,
+    pub(super) notices: VecDeque<Notice>,
     pub(super) custom_mode: u32,
     pub(super) armed: bool,
     pub(super) autopilot: Option<MavAutopilot>,
@@ -32,6 +54,40 @@ impl Seen {
         let fresh = self.heartbeat.is_some_and(|t| t.elapsed().as_secs_f64() < link_timeout_s);
         self.target.filter(|_| fresh)
     }
+
+    /// The texts of the notices that arrived since `t`.
+    pub(super) fn notices_since(&self, t: Instant) -> Vec<String> {
+        self.notices.iter().filter(|n| n.at >= t).map(|n| n.text.clone()).collect()
+    }
+
+    fn notice(&mut self, severity: MavSeverity, text: String) {
+        if severity as u32 <= MavSeverity::MAV_SEVERITY_WARNING as u32 {
+            tracing::warn!("autopilot: {text}");
+        } else {
+            tracing::info!("autopilot: {text}");
+        }
+        if self.notices.len() == NOTICES_KEPT {
+            self.notices.pop_front();
+        }
+        self.notices.push_back(Notice { at: Instant::now(), severity, text });
+    }
+}
+
+/// SET_POSITION_TARGET_LOCAL_NED to an absolute LOCAL_NED position and heading (frame 1,
+/// position + yaw): how both firmwares are steered.
+pub(super) fn position_target(t: &Ned, sys: u8, comp: u8, time_boot_ms: u32) -> MavMessage {
+    MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
+        time_boot_ms,
+        x: t.n as f32,
+        y: t.e as f32,
+        z: t.d as f32,
+        yaw: t.yaw as f32,
+        type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_AND_YAW),
+        target_system: sys,
+        target_component: comp,
+        coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+        ..Default::default()
+    })
 }
 
 pub(super) type Link = ::mavlink::AsyncConnection<MavMessage>;
@@ -54,18 +110,7 @@ pub(super) async fn stream_setpoints(link: Arc<Link>, seen: Arc<Mutex<Seen>>, pe
             (s.setpoint, s.live_target(link_timeout_s))
         };
         let (Some(sp), Some((sys, comp))) = (setpoint, target) else { continue };
-        let msg = MavMessage::SET_POSITION_TARGET_LOCAL_NED(SET_POSITION_TARGET_LOCAL_NED_DATA {
-            time_boot_ms: started.elapsed().as_millis() as u32,
-            x: sp.n as f32,
-            y: sp.e as f32,
-            z: sp.d as f32,
-            yaw: sp.yaw as f32,
-            type_mask: PositionTargetTypemask::from_bits_truncate(POSITION_AND_YAW),
-            target_system: sys,
-            target_component: comp,
-            coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
-            ..Default::default()
-        });
+        let msg = position_target(&sp, sys, comp, started.elapsed().as_millis() as u32);
         match link.send(&OUR_HEADER, &msg).await {
             Ok(_) => lock(&seen).setpoints_sent += 1,
             Err(e) => tracing::debug!("setpoint not sent: {e}"),
@@ -96,6 +141,7 @@ pub(super) async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcas
             MavMessage::LOCAL_POSITION_NED(p) => {
                 let yaw = s.ned.map_or(0.0, |n| n.yaw);
                 s.ned = Some(Ned { n: p.x as f64, e: p.y as f64, d: p.z as f64, yaw });
+                s.speed = ((p.vx * p.vx + p.vy * p.vy + p.vz * p.vz) as f64).sqrt();
             }
             MavMessage::ATTITUDE(a) => {
                 if let Some(n) = s.ned.as_mut() {
@@ -103,6 +149,14 @@ pub(super) async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcas
                 }
             }
             MavMessage::EXTENDED_SYS_STATE(x) => s.landed = Some(x.landed_state),
+            MavMessage::HOME_POSITION(h) => s.home = Some([h.x as f64, h.y as f64, h.z as f64]),
+            MavMessage::STATUSTEXT(t) => {
+                let text = match t.text.to_str() {
+                    Ok(text) => text.to_string(),
+                    Err(_) => String::from_utf8_lossy(&t.text[..]).trim_end_matches('\0').to_string(),
+                };
+                s.notice(t.severity, text);
+            }
             MavMessage::COMMAND_ACK(a) => {
                 drop(s);
                 let _ = acks.send((a.command, a.result));
