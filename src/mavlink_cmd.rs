@@ -32,12 +32,17 @@ pub struct PreflightArgs {
     /// How long to hold the hover, seconds.
     #[arg(long, default_value_t = 10.0)]
     hover_s: f64,
-    /// Fail unless every action ends within this many metres of the action model.
-    #[arg(long, default_value_t = 0.3)]
-    max_error_m: f64,
-    /// Fail unless every action's heading ends within this many degrees of the action model.
+    /// Fail if a move turns the vehicle more than this, or a turn ends further than this from
+    /// its heading, degrees.
     #[arg(long, default_value_t = 2.0)]
-    max_error_deg: f64,
+    max_heading_error_deg: f64,
+    /// Fail if the hover drifts further than this, metres (left out: 0.3 on ArduPilot, 1.0 on
+    /// PX4, whose SIH wanders 0.5-0.9 m around a fixed setpoint).
+    #[arg(long)]
+    max_drift_m: Option<f64>,
+    /// Fail if the route ends further than this from its dead reckoning, metres.
+    #[arg(long, default_value_t = 3.0)]
+    max_route_error_m: f64,
 }
 
 pub fn parse_firmware(s: &str) -> Result<Firmware, String> {
@@ -71,16 +76,31 @@ pub fn run(a: PreflightArgs) -> Result<()> {
         println!("connecting to {} (waiting up to {} s for a position estimate)", a.url, cfg.ready_timeout_s);
         let mut v = MavlinkVehicle::connect(cfg, city, 0.0, 32).await.map_err(|e| anyhow!("connect: {e}"))?;
         println!("connected ({:?}): mode {}", v.firmware(), v.mode());
-        fly_check(&mut v, &actions, a.hover_s, &mut |line| println!("{line}")).await.map_err(|e| anyhow!("{e}"))
+        let report = fly_check(&mut v, &actions, a.hover_s, &mut |line| println!("{line}")).await;
+        report.map(|r| (r, v.firmware())).map_err(|e| anyhow!("{e}"))
     })?;
+    let (report, firmware) = report;
     println!("\n{}", report.table());
-    let worst = report.flown.iter().map(|f| f.position_error_m()).fold(0.0, f64::max);
-    let worst_deg = report.flown.iter().map(|f| f.heading_error_deg()).fold(0.0, f64::max);
-    if worst > a.max_error_m || worst_deg > a.max_error_deg {
+    let heading = report
+        .flown
+        .iter()
+        .map(|f| if f.action.translates() { f.heading_change_deg() } else { f.heading_error_deg() })
+        .fold(0.0, f64::max);
+    let max_drift = a.max_drift_m.unwrap_or(match firmware {
+        Firmware::ArduPilot => 0.3,
+        Firmware::Px4 => 1.0,
+    });
+    if heading > a.max_heading_error_deg {
+        bail!("a heading was off by {heading:.2}° (limit {}°)", a.max_heading_error_deg);
+    }
+    if report.hover.drift_m > max_drift {
+        bail!("the hover drifted {:.3} m (limit {max_drift} m)", report.hover.drift_m);
+    }
+    if report.route_error_m() > a.max_route_error_m {
         bail!(
-            "an action ended {worst:.3} m / {worst_deg:.2}° from the action model (limits {} m, {}°)",
-            a.max_error_m,
-            a.max_error_deg
+            "the route ended {:.3} m from its dead reckoning (limit {} m)",
+            report.route_error_m(),
+            a.max_route_error_m
         );
     }
     println!("preflight passed");

@@ -54,13 +54,16 @@ pub struct AutopilotConfig {
     /// World position (city frame) of the take-off point: where the vehicle is on the ground
     /// when the mission starts (or, taken over in the air, its home).
     pub city_origin: [f64; 3],
-    /// An action is done when the vehicle is this close to its target, metres.
-    pub position_tolerance_m: f64,
+    /// An action is done when the vehicle is this close to its target, metres; left out, the
+    /// firmware's [`Firmware::position_tolerance_m`].
+    #[serde(default)]
+    pub position_tolerance_m: Option<f64>,
     /// ... and its heading this close to the target's, degrees.
     pub yaw_tolerance_deg: f64,
-    /// ... and it moves slower than this, m/s (so the next action starts from a hover).
-    #[serde(default = "default_settle_speed")]
-    pub settle_speed_m_s: f64,
+    /// ... and it moves slower than this, m/s (so the next action starts from a hover); left
+    /// out, the firmware's [`Firmware::settle_speed_m_s`].
+    #[serde(default)]
+    pub settle_speed_m_s: Option<f64>,
     /// A move or turn not completed in this time hovers and fails.
     pub move_timeout_s: f64,
     /// No vehicle heartbeat for this long: the link is lost, nothing is sent.
@@ -78,10 +81,6 @@ pub struct AutopilotConfig {
     /// How long a landing may take before [`MavlinkVehicle::land_and_wait`] gives up.
     #[serde(default = "default_land_timeout_s")]
     pub land_timeout_s: f64,
-}
-
-fn default_settle_speed() -> f64 {
-    0.3
 }
 
 fn default_ready_timeout_s() -> f64 {
@@ -103,9 +102,9 @@ impl Default for AutopilotConfig {
             firmware: None,
             takeoff_alt_m: 10.0,
             city_origin: [0.0, 0.0, 0.0],
-            position_tolerance_m: 0.2,
+            position_tolerance_m: None,
             yaw_tolerance_deg: 1.5,
-            settle_speed_m_s: default_settle_speed(),
+            settle_speed_m_s: None,
             move_timeout_s: 30.0,
             link_timeout_s: 3.0,
             ack_timeout_s: 3.0,
@@ -433,9 +432,11 @@ impl MavlinkVehicle {
     /// Whether `now` is within tolerance of `want` (×`scale`) and settled.
     fn reached(&self, now: &Ned, want: &Ned, check: Check, scale: f64) -> bool {
         let speed = lock(&self.seen).speed;
-        distance(now, want) <= self.cfg.position_tolerance_m * scale
+        let tolerance = self.cfg.position_tolerance_m.unwrap_or(self.firmware.position_tolerance_m());
+        let settled = self.cfg.settle_speed_m_s.unwrap_or(self.firmware.settle_speed_m_s());
+        distance(now, want) <= tolerance * scale
             && (check == Check::Position || heading_error_deg(now, want) <= self.cfg.yaw_tolerance_deg * scale)
-            && speed <= self.cfg.settle_speed_m_s * scale
+            && speed <= settled * scale
     }
 
     /// Stops where it is and stays there: a fixed target held in the flight mode — the

@@ -12,6 +12,8 @@ pub mod copter_sim;
 pub mod frame;
 mod streams;
 
+/// The landed state [`autopilot::MavlinkVehicle::landed_state`] reports.
+pub use ::mavlink::dialects::ardupilotmega::MavLandedState;
 pub use streams::Notice;
 
 use ::mavlink::dialects::ardupilotmega::MavAutopilot;
@@ -85,6 +87,25 @@ impl Firmware {
         match self {
             Firmware::ArduPilot => MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
             Firmware::Px4 => MavAutopilot::MAV_AUTOPILOT_PX4,
+        }
+    }
+
+    /// How close to its target an action must get before it is done, metres, unless the config
+    /// says otherwise. PX4 (SIH) wanders 0.5-0.9 m around a fixed setpoint (docs/sitl.md), so a
+    /// tighter radius there only waits for a lucky moment.
+    pub fn position_tolerance_m(self) -> f64 {
+        match self {
+            Firmware::ArduPilot => 0.2,
+            Firmware::Px4 => 0.6,
+        }
+    }
+
+    /// How slow the vehicle must be before an action is done, m/s, unless the config says
+    /// otherwise (PX4 SIH's wander alone moves it at 0.3-0.7 m/s).
+    pub fn settle_speed_m_s(self) -> f64 {
+        match self {
+            Firmware::ArduPilot => 0.3,
+            Firmware::Px4 => 0.8,
         }
     }
 
