@@ -132,23 +132,22 @@ async fn fly_through_an_outage(
 /// Each action of the report against the action model chained from `start`: position within
 /// `max_m`, heading within 2°, moves turning the vehicle by ≤ 2°; the route's end ≤ 3 m from
 /// its dead reckoning. Returns the per-action lines.
-fn check_actions(start: Pose, report: &FlightReport, max_m: f64) -> Vec<String> {
+fn check_actions(who: &str, start: Pose, report: &FlightReport, max_m: f64) -> Vec<String> {
     assert_eq!(report.actions.len(), report.poses.len());
     let (mut want, mut before) = (start, start);
-    let mut lines = Vec::new();
+    let (mut lines, mut wrong) = (Vec::new(), Vec::new());
     for (a, got) in report.actions.iter().zip(&report.poses) {
         want = a.apply(&want);
         let (off, head) = (metres(got, &want), degrees(got.yaw, want.yaw));
         let turned = degrees(got.yaw, before.yaw);
         lines.push(format!("{a}: {off:.3} m, {head:.2}° off; heading moved {turned:.2}°"));
-        assert!(off <= max_m, "{a} ended {off:.3} m from the action model: {lines:#?}");
-        assert!(head <= 2.0, "{a} ended {head:.2}° from the action model: {lines:#?}");
-        if a.translates() {
-            assert!(turned <= 2.0, "{a} turned the vehicle by {turned:.2}°: {lines:#?}");
+        if off > max_m || head > 2.0 || (a.translates() && turned > 2.0) {
+            wrong.push(a.to_string());
         }
         before = *got;
     }
-    assert!(metres(report.poses.last().unwrap(), &want) <= 3.0);
+    let end = metres(report.poses.last().unwrap(), &want);
+    assert!(wrong.is_empty() && end <= 3.0, "{who}: {wrong:?} off the action model (limits {max_m} m, 2°): {lines:#?}");
     lines
 }
 
@@ -182,7 +181,7 @@ async fn arducopter_flies_every_action_as_the_action_model_says_and_holds_throug
     let route_s = t.elapsed().as_secs_f64();
     assert_eq!(report.end, EndReason::ActionStop, "resumed after the outage and flew to the end");
     assert_eq!(report.actions, EVERY_KIND[..10].to_vec());
-    let lines = check_actions(start, &report, 0.3);
+    let lines = check_actions("ArduCopter", start, &report, 0.3);
     let drift = check_hold(&tel, 0.3);
     assert!(tel.iter().all(|t| t.mode == "GUIDED"), "GUIDED all along, the hover included");
 
@@ -208,7 +207,7 @@ async fn px4_flies_every_action_survives_its_failsafe_and_flies_a_second_mission
     let (report, tel) = fly_through_an_outage(&mut v, &e, "px0", 4, Duration::from_secs(10)).await;
     assert_eq!(report.end, EndReason::ActionStop, "resumed after the outage and flew to the end");
     // PX4 SIH wanders 0.5-0.9 m around a fixed setpoint; an action is done within 0.6 m.
-    let lines = check_actions(start, &report, 0.8);
+    let lines = check_actions("PX4", start, &report, 0.8);
     let drift = check_hold(&tel, 1.0);
     assert!(tel.iter().all(|t| t.mode == "OFFBOARD"), "OFFBOARD all along, the hover included");
 
@@ -237,4 +236,76 @@ async fn px4_flies_every_action_survives_its_failsafe_and_flies_a_second_mission
     v.land_and_wait().await.unwrap();
     assert_eq!(v.landed_state(), Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND));
     eprintln!("PX4 SIH: hover drift {drift:.3} m\n{}", lines.join("\n"));
+}
+
+/// Three edges per firmware at once, each flying its own autopilot, all planned by one cloud:
+/// every reply reaches the edge that asked (no fallback, no mismatch), every vehicle ends where
+/// its own actions say.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_vehicles_of_each_firmware_fly_at_once_against_one_cloud() {
+    let (Some(_), Some(_)) = (autopilots::folder(), autopilots::folder().filter(|d| d.join("px4").exists())) else {
+        eprintln!("skipped: no ArduCopter and PX4 SITL");
+        return;
+    };
+    let actions = [Action::Forward3, Action::TurnLeft, Action::Right, Action::Up, Action::Stop];
+    let (city, e) = mission_route(&actions);
+    let mut sitls = Vec::new();
+    for i in 5..8 {
+        sitls.push((Firmware::ArduPilot, autopilots::arducopter(i).unwrap()));
+        sitls.push((Firmware::Px4, autopilots::px4(i).unwrap()));
+    }
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let hub = open("router", vec![endpoint.clone()], vec![]).await;
+    let (cloud, serving) = start_cloud(&endpoint, &e).await;
+    let flights = sitls.iter().enumerate().map(|(n, (firmware, sitl))| {
+        let (city, e, endpoint) = (city.clone(), e.clone(), endpoint.clone());
+        let (firmware, url) = (*firmware, sitl.url.clone());
+        async move {
+            let mut v = connect(autopilot(&url, firmware, &e), city, &e).await;
+            v.take_off().await.unwrap_or_else(|err| panic!("{url}: take-off: {err}"));
+            v.face(e.start().yaw).await.unwrap();
+            let start = v.intended_pose().unwrap();
+            let edge = open("client", vec![], vec![endpoint]).await;
+            let planner = ZenohPlanner { session: edge.clone(), fleet: "f".into() };
+            let uav = format!("v{n}");
+            let mission = Mission {
+                uav: uav.clone(),
+                episode: format!("{uav}-e"),
+                instruction: e.instruction.clone(),
+                goal: None,
+            };
+            let cfg = FlightConfig { deadline_ms: 1000, ..FlightConfig::default() };
+            let report = fly(&planner, &mut v, &mission, &cfg, &mut |_| {}).await.unwrap();
+            let _ = edge.close().await;
+            v.land_and_wait().await.unwrap();
+            (firmware, url, start, report)
+        }
+    });
+    let flown = futures_util::future::join_all(flights).await;
+    // Every vehicle checked (and reported) before any failure is.
+    let checked: Vec<std::thread::Result<Vec<String>>> = flown
+        .iter()
+        .map(|(firmware, url, start, report)| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                assert_eq!(report.end, EndReason::ActionStop, "{url}");
+                assert!(
+                    report.fallbacks.is_empty(),
+                    "{url}: every reply on time, for this edge: {:?}",
+                    report.fallbacks
+                );
+                assert_eq!(report.actions, actions[..4].to_vec(), "{url}");
+                let max_m = if *firmware == Firmware::Px4 { 0.8 } else { 0.3 };
+                check_actions(url, *start, report, max_m)
+            }))
+        })
+        .collect();
+    for ((_, url, ..), lines) in flown.iter().zip(&checked) {
+        if let Ok(lines) = lines {
+            eprintln!("{url}:\n{}", lines.join("\n"));
+        }
+    }
+    assert!(checked.iter().all(|c| c.is_ok()), "a vehicle failed (above)");
+    serving.abort();
+    let _ = cloud.close().await;
+    let _ = hub.close().await;
 }

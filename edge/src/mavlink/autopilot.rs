@@ -103,7 +103,7 @@ impl Default for AutopilotConfig {
             takeoff_alt_m: 10.0,
             city_origin: [0.0, 0.0, 0.0],
             position_tolerance_m: None,
-            yaw_tolerance_deg: 1.5,
+            yaw_tolerance_deg: 1.0,
             settle_speed_m_s: None,
             move_timeout_s: 30.0,
             link_timeout_s: 3.0,
@@ -511,9 +511,9 @@ impl MavlinkVehicle {
         // predate the arming this flight's take-off did a moment ago. Judged by altitude alone
         // (a roof is not the air), it must also say it is armed.
         if flying && (armed || landed == Some(MavLandedState::MAV_LANDED_STATE_IN_AIR)) {
+            // Holding where it is — at the intended pose if it is there (this edge flew it up
+            // and turned it), so the action model's chain goes on unbroken.
             tracing::info!("vehicle already airborne ({landed:?}): taking it over without a take-off");
-            self.intended = None;
-            self.holding = None;
             return self.hover_now().await;
         }
         let here = self.ned()?;
