@@ -1,10 +1,10 @@
 """pymavlink as the vehicle, checking what our MAVLink backend sends (`dreamfly mavlink-preflight`,
 the code path the edge flies with). Both firmwares: GCS heartbeats at 1 Hz, stream requests,
-arm once, DO_SET_MODE with the custom-mode flag. `ardupilot` (default): GUIDED, take-off
-altitude, body-offset targets in frame 9 with the position-only mask, relative CONDITION_YAW,
-BRAKE for hover, LAND. `px4`: setpoints in LOCAL_NED (frame 1) with the position + yaw mask,
-streamed above 2 Hz before OFFBOARD (main mode 6) is asked for and all along after it, turns
-as the setpoint's yaw, no CONDITION_YAW, hover as a hold setpoint, AUTO.LAND (main 4, sub 6)."""
+arm once, DO_SET_MODE with the custom-mode flag, every target an absolute LOCAL_NED position
+and heading (frame 1, mask 2552: a move keeps the heading, a turn is the target's yaw), no
+CONDITION_YAW, hover as the same target held. `ardupilot` (default): GUIDED, take-off altitude,
+each target sent once, LAND. `px4`: the setpoint streamed above 2 Hz before OFFBOARD (main
+mode 6) is asked for and all along after it, AUTO.LAND (main 4, sub 6)."""
 import math
 import sys
 import threading
@@ -60,23 +60,17 @@ def serve():
                 state["armed"] = m.param1 == 1
             elif c == ml.MAV_CMD_NAV_TAKEOFF:
                 state["d"] = -m.param7
-            elif c == ml.MAV_CMD_CONDITION_YAW:
-                sign = -1 if m.param3 < 0 else 1
-                state["yaw"] = state["yaw"] + sign * math.radians(m.param1) if m.param4 == 1 else math.radians(m.param1)
             veh.mav.command_ack_send(c, ml.MAV_RESULT_ACCEPTED)
-        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and m.coordinate_frame == ml.MAV_FRAME_BODY_OFFSET_NED:
-            y = state["yaw"]
-            state["n"] += m.x * math.cos(y) - m.y * math.sin(y)
-            state["e"] += m.x * math.sin(y) + m.y * math.cos(y)
-            state["d"] += m.z
-        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and PX4 and state["mode"] == 6 << 16 and state["armed"]:
-            state.update(n=m.x, e=m.y, d=m.z, yaw=m.yaw)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED" and state["mode"] == (6 << 16 if PX4 else 4) and state["armed"]:
+            if m.coordinate_frame == ml.MAV_FRAME_LOCAL_NED:
+                state.update(n=m.x, e=m.y, d=m.z, yaw=m.yaw)
 
 
 threads = [threading.Thread(target=f, daemon=True) for f in (stream, serve)]
 for t in threads:
     t.start()
-edge = start(["mavlink-preflight", "--url", f"udpout:127.0.0.1:{port}", "--alt", "12"])
+edge = start(["mavlink-preflight", "--url", f"udpout:127.0.0.1:{port}", "--alt", "12",
+              "--actions", "forward_3m,turn_left,up", "--hover-s", "1"])
 try:
     out, _ = edge.communicate(timeout=60)
 finally:
@@ -103,24 +97,27 @@ check([m.param1 for m in commands(ml.MAV_CMD_COMPONENT_ARM_DISARM)] == [1], "arm
 check(all(m.target_system == 1 for m in cmds), "commands address the vehicle's system id")
 targets = [m for m in msgs if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
 
+check(all(t.coordinate_frame == 1 and t.type_mask == 2552 for t in targets),
+      "targets are frame 1 (LOCAL_NED) with type mask 2552 (position + yaw)")
+check(not commands(ml.MAV_CMD_CONDITION_YAW), "no CONDITION_YAW: the heading is in every target")
+poses = []
+for t in targets:
+    p = (round(t.x, 2), round(t.y, 2), round(t.z, 2), round(math.degrees(t.yaw)))
+    if not poses or poses[-1] != p:
+        poses.append(p)
 if not PX4:
     modes = [int(m.param2) for m in commands(ml.MAV_CMD_DO_SET_MODE)]
-    check(modes[0] == 4 and modes[-2:] == [17, 9], f"GUIDED first, BRAKE for hover, LAND last (modes {modes})")
+    check(modes == [4, 9], f"GUIDED, the hover held in it, LAND last (modes {modes})")
     check([m.param7 for m in commands(ml.MAV_CMD_NAV_TAKEOFF)] == [12], "takes off to 12 m")
-    check(len(targets) == 2 and all(t.coordinate_frame == 9 and t.type_mask == 3576 for t in targets),
-          "moves are frame 9 (BODY_OFFSET_NED) with type mask 3576")
-    check((round(targets[0].x, 3), targets[0].y, targets[0].z) == (3.0, 0.0, 0.0), "forward 3 m is x = 3 in the body frame")
-    check(targets[1].x == 0 and targets[1].z < 0, "up is a negative body z")
-    yaws = commands(ml.MAV_CMD_CONDITION_YAW)
-    check(len(yaws) == 1 and (yaws[0].param1, yaws[0].param3, yaws[0].param4) == (30, -1, 1),
-          "turn left is CONDITION_YAW 30°, counter-clockwise, relative")
+    check(poses == [(0, 0, -12, 0), (3, 0, -12, 0), (3, 0, -12, -30), (3, 0, -15, -30)],
+          f"holds the take-off heading, forward 3 m north, turn left 30°, up 3 m keeping it (targets {poses})")
+    check(len(targets) == len(poses) + 1, f"each target sent once, the last again as the hover's hold ({len(targets)})")
 else:
     modes = [(int(m.param2), int(m.param3)) for m in commands(ml.MAV_CMD_DO_SET_MODE)]
     check(modes == [(6, 0), (4, 6)], f"OFFBOARD once, then AUTO.LAND (main, sub: {modes})")
-    check(not commands(ml.MAV_CMD_NAV_TAKEOFF) and not commands(ml.MAV_CMD_CONDITION_YAW),
-          "no NAV_TAKEOFF or CONDITION_YAW: PX4 flies on the setpoint")
-    check(all(t.coordinate_frame == 1 and t.type_mask == 2552 for t in targets),
-          "setpoints are frame 1 (LOCAL_NED) with type mask 2552 (position + yaw)")
+    check(not commands(ml.MAV_CMD_NAV_TAKEOFF), "no NAV_TAKEOFF: PX4 flies on the setpoint")
+    check(poses == [(0, 0, 0, 0), (0, 0, -12, 0), (3, 0, -12, 0), (3, 0, -12, -30), (3, 0, -15, -30)],
+          f"holds on the ground, climbs to 12 m, forward 3 m, turn left, up 3 m (setpoints {poses})")
     offboard_at = when(lambda m: m.get_type() == "COMMAND_LONG" and m.command == ml.MAV_CMD_DO_SET_MODE)[0]
     land_at = when(lambda m: m.get_type() == "COMMAND_LONG" and m.command == ml.MAV_CMD_DO_SET_MODE)[1]
     sp = when(lambda m: m.get_type() == "SET_POSITION_TARGET_LOCAL_NED")
