@@ -77,6 +77,7 @@ fn messages(uav: &str, step: u32, pose: Pose, rng: &mut impl Rng) -> (Telemetry,
         consecutive_misses: 0,
         collisions: 0,
         ack: None,
+        notices: Vec::new(),
         goal: Some([0.0, 0.0, 30.0]),
     };
     (telemetry, event)

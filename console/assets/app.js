@@ -526,6 +526,19 @@ function renderUavHead() {
   setText($('uav-episode'), text(s?.episode));
   setText($('uav-step'), text(s?.step));
   if (!latestEvent()) setText($('pstop-value'), fmt(s?.p_stop, 3));
+  renderNotices(s?.notices || []);
+}
+
+// The autopilot's latest lines, newest first, as text (never markup).
+function renderNotices(notices) {
+  const list = $('notices');
+  $('notices-none').hidden = notices.length > 0;
+  const rows = notices.slice().reverse().map((n) => {
+    const item = el('li', 'notice');
+    item.append(el('span', 'muted', new Date(n.time_ms).toLocaleTimeString()), ' ', n.text);
+    return item;
+  });
+  list.replaceChildren(...rows);
 }
 
 function renderCamera() {

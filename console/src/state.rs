@@ -52,6 +52,21 @@ pub struct UavSummary {
     /// Camera frames received, 0 = none yet; the browser appends it to the image URL so a
     /// new frame is a new URL.
     pub camera_seq: u64,
+    /// The autopilot's latest lines (STATUSTEXT, from telemetry), oldest first, at most
+    /// [`NOTICES_SHOWN`]; kept across missions (they are about the vehicle).
+    pub notices: VecDeque<NoticeView>,
+}
+
+/// How many autopilot lines a UAV's summary keeps.
+pub const NOTICES_SHOWN: usize = 20;
+
+/// One autopilot line as the browser shows it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NoticeView {
+    /// When the telemetry carrying it was sent, ms since the Unix epoch.
+    pub time_ms: u64,
+    /// The autopilot's text.
+    pub text: String,
 }
 
 /// One memory slot as the browser draws it; the crop is served separately.
@@ -213,6 +228,7 @@ impl UavState {
                 termination: None,
                 goal: None,
                 ack: None,
+                notices: VecDeque::new(),
                 last_seen_ms: now_ms(),
                 camera_seq: 0,
             },
@@ -326,6 +342,12 @@ impl FleetState {
         s.goal = t.goal;
         if t.ack.is_some() {
             s.ack = t.ack;
+        }
+        for text in t.notices {
+            if s.notices.len() == NOTICES_SHOWN {
+                s.notices.pop_front();
+            }
+            s.notices.push_back(NoticeView { time_ms: t.time_us / 1000, text });
         }
         let summary = s.summary_frame();
         u.push_point(t.pose.position(), max_path);
@@ -480,6 +502,7 @@ pub(crate) fn test_telemetry(uav: &str, step: u32, status: FlightStatus) -> Tele
         consecutive_misses: 0,
         collisions: 0,
         ack: None,
+        notices: Vec::new(),
         goal: Some([100.0, 0.0, 30.0]),
     }
 }
@@ -506,6 +529,24 @@ mod tests {
         // The edge's 42 ms round trip less the cloud's 30 ms is the network's share.
         assert!(matches!(&frames[1], Frame::Event { event, .. } if event.network_ms == Some(12.0)));
         assert!(f.crop("u1", 0).is_some() && f.crop("u1", 5).is_none() && f.crop("u1", 99).is_none());
+    }
+
+    #[test]
+    fn autopilot_lines_are_kept_in_order_bounded_and_across_missions() {
+        let mut f = fleet(10);
+        let t0 = Instant::now();
+        for i in 0..(NOTICES_SHOWN + 5) {
+            let mut t = test_telemetry("u1", 1, FlightStatus::Flying);
+            t.notices = vec![format!("PreArm: check {i}")];
+            if i > NOTICES_SHOWN {
+                t.episode = Some(format!("another-{i}"));
+            }
+            f.apply_telemetry(t, t0);
+        }
+        let s = &f.summaries()[0];
+        assert_eq!(s.notices.len(), NOTICES_SHOWN);
+        assert_eq!(s.notices.front().map(|n| n.text.as_str()), Some("PreArm: check 5"));
+        assert_eq!(s.notices.back().map(|n| n.text.as_str()), Some("PreArm: check 24"));
     }
 
     #[test]

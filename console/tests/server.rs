@@ -47,6 +47,7 @@ fn telemetry(uav: &str, step: u32, status: FlightStatus) -> Telemetry {
         consecutive_misses: 0,
         collisions: 0,
         ack: None,
+        notices: Vec::new(),
         goal: None,
     }
 }

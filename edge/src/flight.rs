@@ -110,6 +110,7 @@ impl Mission {
             collisions: 0,
             ack: None,
             goal: self.goal,
+            notices: Vec::new(),
         }
     }
 }
@@ -414,6 +415,7 @@ impl Emitter<'_> {
             consecutive_misses: misses,
             collisions: report.collisions,
             ack: self.ack.take(),
+            notices: vehicle.notices(),
             ..self.mission.telemetry(vehicle, status)
         });
     }

@@ -51,6 +51,11 @@ pub trait Vehicle: Send {
     fn land(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send;
     /// Go back to where the episode started.
     fn return_to_start(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send;
+    /// What the vehicle's autopilot said since the last call (MAVLink STATUSTEXT), oldest
+    /// first; each line is returned once. The default: nothing (the simulator says nothing).
+    fn notices(&self) -> Vec<String> {
+        Vec::new()
+    }
     /// Get airborne and ready to be steered: from the ground, or, already flying, take it over
     /// where it is. The flight loop calls it once per flight (TAKING_OFF), so it must be cheap
     /// for a vehicle already in the air. The default does nothing: a vehicle that starts in

@@ -137,7 +137,7 @@ impl Link for ZenohLink {
 }
 
 /// Publishes what the loop sends, numbering telemetry, and re-sends the latest telemetry
-/// (without its ack) whenever `heartbeat` passes without one.
+/// (without its ack and notices, which are said once) whenever `heartbeat` passes without one.
 async fn publish(session: Session, uav: UavKey, mut rx: OutboxReader<Out>, heartbeat: Option<Duration>) {
     let (tkey, ckey) = (uav.key(Topic::Telemetry), uav.key(Topic::Camera));
     let mut last: Option<Telemetry> = None;
@@ -152,6 +152,7 @@ async fn publish(session: Session, uav: UavKey, mut rx: OutboxReader<Out>, heart
             _ = tokio::time::sleep(beat), if heartbeat.is_some() && last.is_some() => {
                 let Some(mut t) = last.clone() else { continue };
                 t.ack = None;
+                t.notices.clear();
                 t.time_us = now_us();
                 Out::Telemetry(t)
             }

@@ -148,6 +148,16 @@ async fn bad_urls_silent_vehicles_and_refusals_are_clear_errors() {
     assert!(matches!(&e, VehicleError::Refused { why, .. } if why.contains("FAILED")), "{e}");
     // An unknown mode is refused too.
     assert!(matches!(v.set_mode(99).await, Err(VehicleError::Refused { .. })));
+    // Arming where the vehicle cannot: its STATUSTEXT reason is in the error, kept, and handed
+    // to telemetry once.
+    v.set_mode(dreamfly_edge::mavlink::mode::BRAKE).await.unwrap();
+    let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let e = v.command(mavlink::dialects::ardupilotmega::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, arm).await.unwrap_err();
+    let said = "Arm: Mode not armable (BRAKE)";
+    assert!(matches!(&e, VehicleError::Refused { why, .. } if why.contains(said)), "{e}");
+    assert!(v.notices().iter().any(|n| n.text == said));
+    assert_eq!(Vehicle::notices(&v), vec![said.to_string()]);
+    assert!(Vehicle::notices(&v).is_empty(), "each line once");
     sim.abort();
 
     // A PX4 where the config says ArduPilot: refused at connect, naming both.

@@ -27,6 +27,8 @@ pub const MAX_SLOTS: usize = 64;
 pub const MAX_SNAPSHOT_BYTES: usize = 4 * 1024 * 1024;
 /// Longest free-text field other than the instruction (reasons, messages, model ids).
 pub const MAX_TEXT_BYTES: usize = 1024;
+/// The most autopilot lines one telemetry message carries.
+pub const MAX_NOTICES: usize = 64;
 
 /// Edge → cloud, as the payload of a `get` on `dreamfly/<fleet>/<uav>/plan`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -247,6 +249,10 @@ pub struct Telemetry {
     /// console's map. Never a policy input.
     #[serde(default)]
     pub goal: Option<[f64; 3]>,
+    /// What the autopilot said (MAVLink STATUSTEXT: refusals, failsafes, EKF state) since the
+    /// previous telemetry message, oldest first; each line is sent once.
+    #[serde(default)]
+    pub notices: Vec<String>,
 }
 
 /// Cloud → console, on `dreamfly/<fleet>/<uav>/event`, one per decision: the request's
@@ -435,6 +441,12 @@ impl Validate for Telemetry {
         if let Some(ack) = &self.ack {
             check_text("ack.message", &ack.message, MAX_TEXT_BYTES)?;
             check_text("ack.command_id", &ack.command_id, MAX_TEXT_BYTES)?;
+        }
+        if self.notices.len() > MAX_NOTICES {
+            return Err(invalid("notices", &format!("{} lines, at most {MAX_NOTICES}", self.notices.len())));
+        }
+        for n in &self.notices {
+            check_text("notices", n, MAX_TEXT_BYTES)?;
         }
         Ok(())
     }

@@ -158,6 +158,7 @@ fn telemetry() -> impl Strategy<Value = Telemetry> {
         ),
         prop::option::of((".{1,20}", any::<bool>(), ".{0,20}")),
         prop::option::of(prop::array::uniform3(-1e4..1e4f64)),
+        prop::collection::vec(".{0,50}", 0..4),
     )
         .prop_map(
             |(
@@ -165,6 +166,7 @@ fn telemetry() -> impl Strategy<Value = Telemetry> {
                 (episode, step, instruction, last_latency_ms, consecutive_misses, collisions),
                 ack,
                 goal,
+                notices,
             )| {
                 Telemetry {
                     version: PROTOCOL_VERSION,
@@ -183,6 +185,7 @@ fn telemetry() -> impl Strategy<Value = Telemetry> {
                     collisions,
                     ack: ack.map(|(command_id, accepted, message)| CommandAck { command_id, accepted, message }),
                     goal,
+                    notices,
                 }
             },
         )

@@ -441,8 +441,8 @@ impl MavlinkVehicle {
 
     /// Stops where it is and stays there: a fixed target held in the flight mode — the
     /// intended pose if the vehicle is there, else where it is now. Asked again while holding,
-    /// it keeps the same target (a hover never creeps). ArduPilot falls back to BRAKE if GUIDED
-    /// is refused.
+    /// it keeps the same target (a hover never creeps). If the flight mode is refused, the
+    /// autopilot's own hold mode (BRAKE, AUTO.LOITER) instead.
     async fn hover_now(&mut self) -> Result<(), VehicleError> {
         self.check_link()?;
         let mode = lock(&self.seen).custom_mode;
@@ -455,11 +455,10 @@ impl MavlinkVehicle {
             _ => here,
         };
         if let Err(e) = self.enter_flight_mode().await {
-            if self.firmware == Firmware::ArduPilot {
-                tracing::warn!("hover: GUIDED refused ({e}); BRAKE");
-                return self.set_mode(super::mode::BRAKE).await;
-            }
-            return Err(e);
+            // Refused (say, a failsafe has the vehicle): the autopilot's own hold instead.
+            let fallback = self.firmware.hold_mode();
+            tracing::warn!("hover: {e}; {} instead", self.firmware.mode_name(fallback));
+            return self.set_mode(fallback).await;
         }
         self.steer(hold).await?;
         self.holding = Some(hold);
@@ -666,6 +665,11 @@ impl Vehicle for MavlinkVehicle {
 
     async fn return_to_start(&mut self) -> Result<(), VehicleError> {
         self.hand_over(self.firmware.return_mode()).await
+    }
+
+    /// The autopilot's STATUSTEXT lines not reported yet (at most the last 64).
+    fn notices(&self) -> Vec<String> {
+        lock(&self.seen).unreported.drain(..).collect()
     }
 
     /// [`MavlinkVehicle::take_off`]: a vehicle already airborne is taken over where it is.

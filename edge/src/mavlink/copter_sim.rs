@@ -20,8 +20,8 @@ use super::frame::{BODY_OFFSET_NED, POSITION_AND_YAW, POSITION_ONLY};
 use super::{mode, px4};
 use ::mavlink::dialects::ardupilotmega::{
     ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA,
-    LOCAL_POSITION_NED_DATA, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavState, MavType,
-    MavVtolState, SET_POSITION_TARGET_LOCAL_NED_DATA,
+    LOCAL_POSITION_NED_DATA, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity,
+    MavState, MavType, MavVtolState, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA,
 };
 use ::mavlink::{AsyncMavConnection, MavHeader};
 use dreamfly_proto::pose::wrap_yaw;
@@ -88,6 +88,8 @@ pub struct Copter {
     /// Simulated seconds since start, and when the last setpoint came (PX4's OFFBOARD needs them).
     clock: f64,
     setpoint_at: Option<f64>,
+    /// Why the last command was refused, as the autopilot's STATUSTEXT would say it.
+    said: Option<String>,
 }
 
 const TICK: Duration = Duration::from_millis(20);
@@ -109,6 +111,7 @@ impl Copter {
             target_yaw: 0.0,
             clock: 0.0,
             setpoint_at: None,
+            said: None,
         }
     }
 
@@ -181,6 +184,11 @@ impl Copter {
                     Firmware::Px4 => [px4::OFFBOARD, px4::POSCTL, px4::AUTO_LOITER].contains(&self.mode),
                 };
                 if !armable {
+                    let mode = self.firmware.mode_name(self.mode);
+                    self.said = Some(match self.firmware {
+                        Firmware::ArduPilot => format!("Arm: Mode not armable ({mode})"),
+                        Firmware::Px4 => format!("Arming denied: not in an armable mode ({mode})"),
+                    });
                     return MAV_RESULT_FAILED;
                 }
                 self.armed = true;
@@ -360,7 +368,15 @@ pub async fn serve(cfg: CopterSimConfig, state: watch::Sender<Copter>) -> std::i
                 Some(MavMessage::COMMAND_LONG(c)) => {
                     let result = copter.command(&c);
                     tracing::info!(command = ?c.command, ?result, "sim-vehicle command");
-                    vec![MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result })]
+                    // The reason first, as the autopilots send it.
+                    let reason = copter.said.take().map(|text| {
+                        MavMessage::STATUSTEXT(STATUSTEXT_DATA {
+                            severity: MavSeverity::MAV_SEVERITY_CRITICAL,
+                            text: text.as_str().into(),
+                            ..Default::default()
+                        })
+                    });
+                    reason.into_iter().chain([MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result })]).collect()
                 }
                 Some(MavMessage::SET_POSITION_TARGET_LOCAL_NED(t)) => {
                     let taken = copter.position_target(&t);

@@ -65,7 +65,7 @@ pub mod px4 {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Firmware {
-    /// ArduCopter: GUIDED, body-offset targets, CONDITION_YAW, BRAKE to hover.
+    /// ArduCopter: GUIDED, each position + heading target sent once, NAV_TAKEOFF.
     #[default]
     ArduPilot,
     /// PX4: OFFBOARD with a streamed absolute LOCAL_NED setpoint (position + yaw); hover holds it.
@@ -117,8 +117,8 @@ impl Firmware {
         }
     }
 
-    /// The mode a vehicle holds in when the edge stops steering it (ArduPilot's hover is BRAKE;
-    /// PX4 hovers in OFFBOARD on a hold setpoint, and this is only its way out).
+    /// The autopilot's own hold, for a hover when the flight mode is refused (the edge's hover
+    /// is a held target in GUIDED / OFFBOARD).
     pub fn hold_mode(self) -> u32 {
         match self {
             Firmware::ArduPilot => mode::BRAKE,

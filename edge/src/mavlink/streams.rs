@@ -37,6 +37,8 @@ pub(super) struct Seen {
     /// HOME_POSITION's local position (NED, metres), once sent.
     pub(super) home: Option<[f64; 3]>,
     pub(super) notices: VecDeque<Notice>,
+    /// The lines not yet handed to telemetry ([`crate::vehicle::Vehicle::notices`]).
+    pub(super) unreported: VecDeque<String>,
     pub(super) custom_mode: u32,
     pub(super) armed: bool,
     pub(super) autopilot: Option<MavAutopilot>,
@@ -69,6 +71,10 @@ impl Seen {
         if self.notices.len() == NOTICES_KEPT {
             self.notices.pop_front();
         }
+        if self.unreported.len() == NOTICES_KEPT {
+            self.unreported.pop_front();
+        }
+        self.unreported.push_back(text.clone());
         self.notices.push_back(Notice { at: Instant::now(), severity, text });
     }
 }
