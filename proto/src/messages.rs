@@ -443,7 +443,7 @@ impl Validate for Telemetry {
             check_text("ack.command_id", &ack.command_id, MAX_TEXT_BYTES)?;
         }
         if self.notices.len() > MAX_NOTICES {
-            return Err(invalid("notices", &format!("{} lines, at most {MAX_NOTICES}", self.notices.len())));
+            return Err(invalid("notices", format!("{} lines, at most {MAX_NOTICES}", self.notices.len())));
         }
         for n in &self.notices {
             check_text("notices", n, MAX_TEXT_BYTES)?;

@@ -373,7 +373,6 @@ pub async fn serve(cfg: CopterSimConfig, state: watch::Sender<Copter>) -> std::i
                         MavMessage::STATUSTEXT(STATUSTEXT_DATA {
                             severity: MavSeverity::MAV_SEVERITY_CRITICAL,
                             text: text.as_str().into(),
-                            ..Default::default()
                         })
                     });
                     reason.into_iter().chain([MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result })]).collect()
