@@ -26,6 +26,10 @@ pub struct PreflightArgs {
     /// `ardupilot` or `px4`; left out, the vehicle's heartbeat decides.
     #[arg(long, value_parser = parse_firmware)]
     firmware: Option<Firmware>,
+    /// The MAVLink system id to fly where the link carries several vehicles; left out, the
+    /// first autopilot heard.
+    #[arg(long)]
+    system_id: Option<u8>,
     /// The actions to fly, by name, comma-separated (default: every kind once).
     #[arg(long, value_delimiter = ',', value_parser = parse_action)]
     actions: Vec<Action>,
@@ -66,6 +70,7 @@ pub fn run(a: PreflightArgs) -> Result<()> {
         url: a.url.clone(),
         takeoff_alt_m: a.alt,
         firmware: a.firmware,
+        system_id: a.system_id,
         ..AutopilotConfig::default()
     };
     let actions = if a.actions.is_empty() { EVERY_KIND.to_vec() } else { a.actions.clone() };

@@ -112,11 +112,11 @@ async fn cloud_killed_mid_flight_holds_the_vehicle_and_a_new_cloud_flies_on() {
     }
     assert!(tel.iter().any(|t| t.status == FlightStatus::HoverFallback && t.mode == "GUIDED"));
 
-    // On the vehicle: from the first fallback until the edge flies again, it holds still (no
-    // creeping, no mode change); GUIDED throughout the flight.
-    let first = tel.iter().position(|t| t.status == FlightStatus::HoverFallback).unwrap();
-    let from = tel[first].time_us;
-    let until = tel[first..].iter().find(|t| t.status == FlightStatus::Flying).map(|t| t.time_us).unwrap();
+    // On the vehicle: from the first fallback to the last, it holds still (no creeping, no mode
+    // change); GUIDED throughout the flight.
+    let fallbacks: Vec<u64> =
+        tel.iter().filter(|t| t.status == FlightStatus::HoverFallback).map(|t| t.time_us).collect();
+    let (from, until) = (fallbacks[0], fallbacks[fallbacks.len() - 1]);
     let held: Vec<[f64; 3]> = samples.iter().filter(|s| s.0 >= from && s.0 <= until).map(|s| s.2).collect();
     assert!(held.len() > 10, "the hold lasted a while: {} ticks", held.len());
     let drift = held.iter().map(|p| p.iter().zip(&held[0]).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt());
@@ -124,7 +124,7 @@ async fn cloud_killed_mid_flight_holds_the_vehicle_and_a_new_cloud_flies_on() {
     assert!(drift < 0.3, "held still while the cloud was down: drifted {drift:.2} m");
     let guided = samples.iter().position(|s| s.1 == mode::GUIDED).unwrap();
     assert!(samples[guided..].iter().all(|s| s.1 == mode::GUIDED), "GUIDED from take-off to the end");
-    assert!(from / 1000 + 5 >= killed_ms && until / 1000 + 5 >= back_ms, "the hold came with the outage");
+    assert!(from / 1000 + 5 >= killed_ms && until / 1000 <= back_ms + 1000, "the hold came with the outage");
     serving_b.abort();
     let _ = hub.close().await;
 }

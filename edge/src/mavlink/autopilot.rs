@@ -49,6 +49,11 @@ pub struct AutopilotConfig {
     /// `ardupilot` or `px4`; left out, the vehicle's HEARTBEAT decides. Set, it must agree.
     #[serde(default)]
     pub firmware: Option<Firmware>,
+    /// The MAVLink system id to fly where the link carries several vehicles (MAVProxy,
+    /// mavlink-router, PX4's GCS port shared by every instance); left out, the first autopilot
+    /// heard. Every other system's messages are ignored.
+    #[serde(default)]
+    pub system_id: Option<u8>,
     /// Take-off altitude above the take-off point, metres.
     pub takeoff_alt_m: f64,
     /// World position (city frame) of the take-off point: where the vehicle is on the ground
@@ -100,6 +105,7 @@ impl Default for AutopilotConfig {
         AutopilotConfig {
             url: "udpin:0.0.0.0:14550".into(),
             firmware: None,
+            system_id: None,
             takeoff_alt_m: 10.0,
             city_origin: [0.0, 0.0, 0.0],
             position_tolerance_m: None,
@@ -189,7 +195,7 @@ impl MavlinkVehicle {
             .await
             .map_err(|e| link_err(format!("cannot open {:?}: {e}", cfg.url)))?;
         let link = Arc::new(link);
-        let seen = Arc::new(Mutex::new(Seen::default()));
+        let seen = Arc::new(Mutex::new(Seen { only_system: cfg.system_id, ..Seen::default() }));
         let (acks, _) = broadcast::channel(64);
         let reader = tokio::spawn(read(link.clone(), seen.clone(), acks.clone()));
         let heartbeat = tokio::spawn(announce(link.clone()));

@@ -45,6 +45,11 @@ pub(super) struct Seen {
     pub(super) landed: Option<MavLandedState>,
     pub(super) heartbeat: Option<Instant>,
     pub(super) target: Option<(u8, u8)>,
+    /// Other systems heard on the link (and ignored): a MAVProxy or mavlink-router link can
+    /// carry several vehicles, and only the first autopilot heard is flown.
+    pub(super) others: std::collections::BTreeSet<u8>,
+    /// The system to fly, if the config names one; otherwise the first autopilot heard.
+    pub(super) only_system: Option<u8>,
     /// PX4: what the setpoint task streams; `None` streams nothing.
     pub(super) setpoint: Option<Ned>,
     pub(super) setpoints_sent: u64,
@@ -135,11 +140,31 @@ pub(super) async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcas
             }
         };
         let mut s = lock(&seen);
+        // System ids are one byte on the wire; the crate widens them.
+        let system = u8::try_from(header.system_id).unwrap_or(u8::MAX);
+        let autopilot_beat = matches!(&msg, MavMessage::HEARTBEAT(h)
+            if h.mavtype != MavType::MAV_TYPE_GCS && h.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID);
+        match s.target {
+            // The first autopilot heard (or the one asked for) is the vehicle; until then only
+            // its heartbeat counts.
+            None if !autopilot_beat || s.only_system.is_some_and(|only| only != system) => {
+                if autopilot_beat && s.others.insert(system) {
+                    tracing::warn!("ignoring system {system} on the link: waiting for system {:?}", s.only_system);
+                }
+                continue;
+            }
+            Some((sys, _)) if sys != system => {
+                if s.others.insert(system) {
+                    tracing::warn!("ignoring system {system} on the link: flying system {sys}");
+                }
+                continue;
+            }
+            _ => {}
+        }
         match msg {
-            MavMessage::HEARTBEAT(h) if h.mavtype != MavType::MAV_TYPE_GCS => {
+            MavMessage::HEARTBEAT(h) if autopilot_beat => {
                 s.heartbeat = Some(Instant::now());
-                // System ids are one byte on the wire; the crate widens them.
-                s.target = Some((u8::try_from(header.system_id).unwrap_or(u8::MAX), header.component_id));
+                s.target = Some((system, header.component_id));
                 s.custom_mode = h.custom_mode;
                 s.autopilot = Some(h.autopilot);
                 s.armed = h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
@@ -187,5 +212,78 @@ pub(super) async fn announce(link: Arc<Link>) {
         if let Err(e) = link.send(&OUR_HEADER, &beat).await {
             tracing::debug!("heartbeat not sent: {e}");
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ::mavlink::dialects::ardupilotmega::LOCAL_POSITION_NED_DATA;
+
+    fn beat(autopilot: MavAutopilot, mavtype: MavType) -> MavMessage {
+        MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 4,
+            mavtype,
+            autopilot,
+            base_mode: MavModeFlag::empty(),
+            system_status: MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+        })
+    }
+
+    fn at(x: f32) -> MavMessage {
+        MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA { x, ..Default::default() })
+    }
+
+    #[tokio::test]
+    async fn only_the_first_autopilot_heard_is_read() {
+        // A shared link (MAVProxy, mavlink-router) can carry a ground station and several vehicles.
+        let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let link = Arc::new(::mavlink::connect_async::<MavMessage>(&format!("udpin:127.0.0.1:{port}")).await.unwrap());
+        let seen = Arc::new(Mutex::new(Seen::default()));
+        let (acks, _) = broadcast::channel(4);
+        let reader = tokio::spawn(read(link, seen.clone(), acks));
+        let peer = ::mavlink::connect_async::<MavMessage>(&format!("udpout:127.0.0.1:{port}")).await.unwrap();
+        let from = |system_id| MavHeader { system_id, component_id: 1, sequence: 0 };
+        let sends = [
+            (200, beat(MavAutopilot::MAV_AUTOPILOT_INVALID, MavType::MAV_TYPE_GCS)),
+            (3, at(99.0)),
+            (1, beat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, MavType::MAV_TYPE_QUADROTOR)),
+            (1, at(1.0)),
+            (9, beat(MavAutopilot::MAV_AUTOPILOT_PX4, MavType::MAV_TYPE_QUADROTOR)),
+            (9, at(50.0)),
+        ];
+        for (system, msg) in sends.clone() {
+            peer.send(&from(system), &msg).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        {
+            let s = lock(&seen);
+            assert_eq!(s.target, Some((1, 1)), "the first autopilot's heartbeat");
+            assert_eq!(s.ned.map(|n| n.n), Some(1.0), "its position, not the others'");
+            assert_eq!(s.autopilot, Some(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA));
+            assert_eq!(s.others.iter().copied().collect::<Vec<_>>(), vec![9]);
+        }
+        reader.abort();
+
+        // Asked for system 9, the same traffic gives system 9.
+        let seen = Arc::new(Mutex::new(Seen { only_system: Some(9), ..Seen::default() }));
+        let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let link = Arc::new(::mavlink::connect_async::<MavMessage>(&format!("udpin:127.0.0.1:{port}")).await.unwrap());
+        let (acks, _) = broadcast::channel(4);
+        let reader = tokio::spawn(read(link, seen.clone(), acks));
+        let peer = ::mavlink::connect_async::<MavMessage>(&format!("udpout:127.0.0.1:{port}")).await.unwrap();
+        for (system, msg) in sends {
+            peer.send(&from(system), &msg).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        {
+            let s = lock(&seen);
+            assert_eq!((s.target, s.ned.map(|n| n.n)), (Some((9, 1)), Some(50.0)));
+            assert_eq!(s.others.iter().copied().collect::<Vec<_>>(), vec![1]);
+        }
+        reader.abort();
     }
 }
