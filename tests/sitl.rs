@@ -219,8 +219,12 @@ async fn px4_flies_every_action_survives_its_failsafe_and_flies_a_second_mission
     assert_ne!(v.mode(), "OFFBOARD", "PX4 left OFFBOARD when the setpoints stopped");
     v.take_off().await.unwrap(); // airborne: taken over where it is, holding
     assert_eq!(v.mode(), "OFFBOARD");
+    // Anchored at HOME_POSITION, the new edge places it where the old one left it (the failsafe
+    // may have let it sink a few metres since).
     let here = v.pose();
-    assert!(metres(&here, &last) <= 2.0, "the new edge places it where it was: {here:?} vs {last:?}");
+    let across = ((here.x - last.x).powi(2) + (here.y - last.y).powi(2)).sqrt();
+    let sank = last.z - here.z;
+    assert!(across <= 1.5 && (-1.0..=8.0).contains(&sank), "the new edge places it where it was: {here:?} vs {last:?}");
     let want = Action::Forward3.apply(&v.intended_pose().unwrap());
     let done = v.execute(Action::Forward3).await.unwrap();
     assert!(metres(&done.pose, &want) <= 0.8, "{:?} vs {want:?}", done.pose);
