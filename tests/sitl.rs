@@ -46,6 +46,10 @@ const EVERY_KIND: [Action; 11] = [
     Action::Stop,
 ];
 
+/// One real-autopilot test at a time: each measures flight quality, which a CPU shared with
+/// eight autopilots would spoil.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 /// Take-off height above the take-off point, metres.
 const ALT_M: f64 = 10.0;
 
@@ -152,19 +156,23 @@ fn check_actions(who: &str, start: Pose, report: &FlightReport, max_m: f64) -> V
 }
 
 /// While the cloud was down: the telemetry's poses (the vehicle's reported ones) from the
-/// first hover fallback on stay within `max_drift_m` of where the hover began, for ≥ 8 s.
-fn check_hold(tel: &[Telemetry], max_drift_m: f64) -> f64 {
+/// first hover fallback on stay within `max_drift_m` of the pose the hover holds — where the
+/// actions flown so far put it by the action model — for ≥ 8 s.
+fn check_hold(tel: &[Telemetry], start: Pose, report: &FlightReport, max_drift_m: f64) -> f64 {
     let held: Vec<&Telemetry> = tel.iter().filter(|t| t.status == FlightStatus::HoverFallback).collect();
     assert!(!held.is_empty(), "hovered while no cloud was up");
     let span_s = (held.last().unwrap().time_us - held[0].time_us) as f64 / 1e6;
     assert!(span_s >= 8.0, "the hold was watched for {span_s:.1} s");
-    let drift = held.iter().map(|t| metres(&t.pose, &held[0].pose)).fold(0.0, f64::max);
+    let flown = held[0].step as usize;
+    let target = report.actions[..flown].iter().fold(start, |p, a| a.apply(&p));
+    let drift = held.iter().map(|t| metres(&t.pose, &target)).fold(0.0, f64::max);
     assert!(drift <= max_drift_m, "the hover drifted {drift:.3} m in {span_s:.1} s");
     drift
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn arducopter_flies_every_action_as_the_action_model_says_and_holds_through_a_cloud_outage() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let Some(sitl) = autopilots::arducopter(4) else { return };
     let (city, e) = mission_route(&EVERY_KIND);
     let mut v = connect(autopilot(&sitl.url, Firmware::ArduPilot, &e), city, &e).await;
@@ -182,7 +190,7 @@ async fn arducopter_flies_every_action_as_the_action_model_says_and_holds_throug
     assert_eq!(report.end, EndReason::ActionStop, "resumed after the outage and flew to the end");
     assert_eq!(report.actions, EVERY_KIND[..10].to_vec());
     let lines = check_actions("ArduCopter", start, &report, 0.3);
-    let drift = check_hold(&tel, 0.3);
+    let drift = check_hold(&tel, start, &report, 0.3);
     assert!(tel.iter().all(|t| t.mode == "GUIDED"), "GUIDED all along, the hover included");
 
     let t = Instant::now();
@@ -197,6 +205,7 @@ async fn arducopter_flies_every_action_as_the_action_model_says_and_holds_throug
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn px4_flies_every_action_survives_its_failsafe_and_flies_a_second_mission() {
+    let _alone = ONE_AT_A_TIME.lock().await;
     let Some(sitl) = autopilots::px4(4) else { return };
     let (city, e) = mission_route(&EVERY_KIND);
     let cfg = autopilot(&sitl.url, Firmware::Px4, &e);
@@ -208,7 +217,7 @@ async fn px4_flies_every_action_survives_its_failsafe_and_flies_a_second_mission
     assert_eq!(report.end, EndReason::ActionStop, "resumed after the outage and flew to the end");
     // PX4 SIH wanders 0.5-0.9 m around a fixed setpoint; an action is done within 0.6 m.
     let lines = check_actions("PX4", start, &report, 0.8);
-    let drift = check_hold(&tel, 1.0);
+    let drift = check_hold(&tel, start, &report, 1.0);
     assert!(tel.iter().all(|t| t.mode == "OFFBOARD"), "OFFBOARD all along, the hover included");
 
     // The edge dies in the air: the setpoint stream stops and PX4 takes its failsafe.
@@ -251,6 +260,7 @@ async fn three_vehicles_of_each_firmware_fly_at_once_against_one_cloud() {
         eprintln!("skipped: no ArduCopter and PX4 SITL");
         return;
     };
+    let _alone = ONE_AT_A_TIME.lock().await;
     let actions = [Action::Forward3, Action::TurnLeft, Action::Right, Action::Up, Action::Stop];
     let (city, e) = mission_route(&actions);
     let mut sitls = Vec::new();

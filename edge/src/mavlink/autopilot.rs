@@ -124,6 +124,10 @@ impl Default for AutopilotConfig {
 /// PX4 wants setpoints already flowing when OFFBOARD is requested; this many go out first.
 const SETPOINTS_BEFORE_OFFBOARD: u64 = 5;
 
+/// How long a vehicle that has touched down may take to disarm by itself (PX4's
+/// COM_DISARM_LAND is 2 s; ArduCopter's LAND disarms within a few seconds).
+const AUTO_DISARM: Duration = Duration::from_secs(10);
+
 /// How long after a refusal the autopilot's STATUSTEXT explaining it may still arrive.
 const REASON_GRACE: Duration = Duration::from_millis(150);
 
@@ -413,13 +417,17 @@ impl MavlinkVehicle {
                 if !streaming {
                     lock(&self.seen).setpoint = Some(self.ned()?);
                 }
-                let sent = lock(&self.seen).setpoints_sent;
-                let wait = Duration::from_secs_f64(self.cfg.link_timeout_s);
-                self.wait_until(wait, "setpoint stream", |s| s.setpoints_sent >= sent + SETPOINTS_BEFORE_OFFBOARD)
-                    .await?;
+                self.await_stream().await?;
             }
         }
         self.set_mode(want).await
+    }
+
+    /// PX4: waits until the setpoint stream has sent a few more (OFFBOARD wants one running).
+    async fn await_stream(&self) -> Result<(), VehicleError> {
+        let sent = lock(&self.seen).setpoints_sent;
+        let wait = Duration::from_secs_f64(self.cfg.link_timeout_s);
+        self.wait_until(wait, "setpoint stream", |s| s.setpoints_sent >= sent + SETPOINTS_BEFORE_OFFBOARD).await
     }
 
     /// Sends the vehicle to an absolute LOCAL_NED position and heading: once (ArduPilot GUIDED
@@ -446,7 +454,7 @@ impl MavlinkVehicle {
     }
 
     /// Stops where it is and stays there: a fixed target held in the flight mode — the
-    /// intended pose if the vehicle is there, else where it is now. Asked again while holding,
+    /// intended pose if the vehicle is near it, else where it is now. Asked again while holding,
     /// it keeps the same target (a hover never creeps). If the flight mode is refused, the
     /// autopilot's own hold mode (BRAKE, AUTO.LOITER) instead.
     async fn hover_now(&mut self) -> Result<(), VehicleError> {
@@ -455,9 +463,13 @@ impl MavlinkVehicle {
         if self.holding.is_some() && mode == self.firmware.flight_mode() {
             return Ok(());
         }
+        // Near the intended pose (between actions, or early in one), hold exactly that, so the
+        // action model's chain goes on unbroken whatever the heading's wobble; further (well into
+        // a move), stop where it is.
         let here = self.ned()?;
+        let tolerance = self.cfg.position_tolerance_m.unwrap_or(self.firmware.position_tolerance_m());
         let hold = match self.intended {
-            Some(i) if self.reached(&here, &i, Check::Pose, 2.0) => i,
+            Some(i) if distance(&here, &i) <= 2.0 * tolerance => i,
             _ => here,
         };
         if let Err(e) = self.enter_flight_mode().await {
@@ -521,14 +533,24 @@ impl MavlinkVehicle {
             tracing::info!("vehicle already airborne ({landed:?}): taking it over without a take-off");
             return self.hover_now().await;
         }
+        // Just landed and still armed: the autopilot's own disarm would cut this take-off short.
+        if armed {
+            self.await_disarm().await;
+        }
         let here = self.ned()?;
         self.anchor = [here.n, here.e, here.d];
         self.intended = None;
         self.holding = None;
         let want = Ned { d: here.d - self.cfg.takeoff_alt_m, ..here };
         if self.firmware == Firmware::Px4 {
-            // PX4's offboard take-off: a hold streams on the ground, OFFBOARD, arm, climb.
+            // PX4's offboard take-off: a hold streams on the ground, OFFBOARD — asked for anew
+            // whatever PX4 reports (after a landing it may still say OFFBOARD while its
+            // commander is not following setpoints) — arm, climb.
             lock(&self.seen).setpoint = Some(here);
+            self.await_stream().await?;
+            if let Err(e) = self.set_mode(Firmware::Px4.flight_mode()).await {
+                tracing::info!("OFFBOARD not granted yet ({e}); retried with the arming");
+            }
         }
         self.arm_when_ready().await?;
         match self.firmware {
@@ -581,7 +603,9 @@ impl MavlinkVehicle {
     }
 
     /// LAND, then waits until the vehicle says it is on the ground (EXTENDED_SYS_STATE) or,
-    /// if it sends no landed state, until it disarms.
+    /// if it sends no landed state, until it disarms; then a little longer for the disarm both
+    /// firmwares do by themselves after touching down (a mission started before it would be
+    /// disarmed under it).
     pub async fn land_and_wait(&mut self) -> Result<(), VehicleError> {
         self.land().await?;
         let wait = Duration::from_secs_f64(self.cfg.land_timeout_s);
@@ -591,7 +615,16 @@ impl MavlinkVehicle {
             }
             _ => !s.armed,
         })
-        .await
+        .await?;
+        self.await_disarm().await;
+        Ok(())
+    }
+
+    /// Waits (up to [`AUTO_DISARM`]) for a vehicle on the ground to disarm by itself.
+    async fn await_disarm(&self) {
+        if self.wait_until(AUTO_DISARM, "the disarm after landing", |s| !s.armed).await.is_err() {
+            tracing::info!("still armed {AUTO_DISARM:?} after touching down");
+        }
     }
 
     fn ned(&self) -> Result<Ned, VehicleError> {

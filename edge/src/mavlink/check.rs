@@ -68,7 +68,7 @@ impl Flown {
 pub struct Held {
     /// How long it was watched, seconds.
     pub seconds: f64,
-    /// The furthest the vehicle got from where it was when the hover was commanded, metres.
+    /// The furthest the vehicle got from the pose the hover holds, metres.
     pub drift_m: f64,
     /// The mode it hovered in.
     pub mode: String,
@@ -177,11 +177,11 @@ pub struct KindStats {
     pub mean_seconds: f64,
 }
 
-/// Watches the vehicle hover for `seconds` (10 Hz), returning the furthest it got from where it
-/// was when the hover was commanded.
-pub async fn watch_hover<V: Vehicle>(v: &mut V, seconds: f64) -> Result<Held, VehicleError> {
-    let from = v.pose();
+/// Watches the vehicle hover for `seconds` (10 Hz), returning the furthest it got from the pose
+/// the hover holds (the intended pose, where the actions so far put it by the action model).
+pub async fn watch_hover(v: &mut MavlinkVehicle, seconds: f64) -> Result<Held, VehicleError> {
     v.hover().await?;
+    let from = v.intended_pose().unwrap_or_else(|| v.pose());
     let started = Instant::now();
     let mut drift: f64 = 0.0;
     while started.elapsed().as_secs_f64() < seconds {
