@@ -18,6 +18,7 @@ use dreamfly_edge::flight::{FlightConfig, FlightReport, Mission, fly};
 use dreamfly_edge::mavlink::Firmware;
 use dreamfly_edge::mavlink::MavLandedState;
 use dreamfly_edge::mavlink::autopilot::{AutopilotConfig, MavlinkVehicle};
+use dreamfly_edge::mavlink::check::EVERY_KIND;
 use dreamfly_edge::vehicle::{Vehicle, VehicleError};
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
 use dreamfly_proto::pose::wrap_yaw;
@@ -31,27 +32,17 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
-/// Every kind of move and turn, then Stop.
-const EVERY_KIND: [Action; 11] = [
-    Action::Forward3,
-    Action::TurnLeft,
-    Action::Left,
-    Action::Up,
-    Action::Forward6,
-    Action::TurnRight,
-    Action::Right,
-    Action::Down,
-    Action::Forward9,
-    Action::TurnRight,
-    Action::Stop,
-];
-
 /// One real-autopilot test at a time: each measures flight quality, which a CPU shared with
 /// eight autopilots would spoil.
 static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 /// Take-off height above the take-off point, metres.
 const ALT_M: f64 = 10.0;
+
+/// Every kind of move and turn (the preflight's list), then Stop.
+fn every_kind_then_stop() -> Vec<Action> {
+    EVERY_KIND.iter().copied().chain([Action::Stop]).collect()
+}
 
 /// A benchmark route's city and start, flying `actions` instead of the expert's.
 fn mission_route(actions: &[Action]) -> (Arc<City>, Episode) {
@@ -174,7 +165,7 @@ fn check_hold(tel: &[Telemetry], start: Pose, report: &FlightReport, max_drift_m
 async fn arducopter_flies_every_action_as_the_action_model_says_and_holds_through_a_cloud_outage() {
     let _alone = ONE_AT_A_TIME.lock().await;
     let Some(sitl) = autopilots::arducopter(4) else { return };
-    let (city, e) = mission_route(&EVERY_KIND);
+    let (city, e) = mission_route(&every_kind_then_stop());
     let mut v = connect(autopilot(&sitl.url, Firmware::ArduPilot, &e), city, &e).await;
     let t = Instant::now();
     v.take_off().await.unwrap_or_else(|err| panic!("take-off: {err}\n{}", sitl.log()));
@@ -188,7 +179,7 @@ async fn arducopter_flies_every_action_as_the_action_model_says_and_holds_throug
     let (report, tel) = fly_through_an_outage(&mut v, &e, "ac0", 4, Duration::from_secs(10)).await;
     let route_s = t.elapsed().as_secs_f64();
     assert_eq!(report.end, EndReason::ActionStop, "resumed after the outage and flew to the end");
-    assert_eq!(report.actions, EVERY_KIND[..10].to_vec());
+    assert_eq!(report.actions, EVERY_KIND.to_vec());
     let lines = check_actions("ArduCopter", start, &report, 0.3);
     let drift = check_hold(&tel, start, &report, 0.3);
     assert!(tel.iter().all(|t| t.mode == "GUIDED"), "GUIDED all along, the hover included");
@@ -207,7 +198,7 @@ async fn arducopter_flies_every_action_as_the_action_model_says_and_holds_throug
 async fn px4_flies_every_action_survives_its_failsafe_and_flies_a_second_mission() {
     let _alone = ONE_AT_A_TIME.lock().await;
     let Some(sitl) = autopilots::px4(4) else { return };
-    let (city, e) = mission_route(&EVERY_KIND);
+    let (city, e) = mission_route(&every_kind_then_stop());
     let cfg = autopilot(&sitl.url, Firmware::Px4, &e);
     let mut v = connect(cfg.clone(), city.clone(), &e).await;
     v.take_off().await.unwrap_or_else(|err| panic!("take-off: {err}\n{}", sitl.log()));

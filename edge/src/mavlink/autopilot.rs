@@ -443,10 +443,15 @@ impl MavlinkVehicle {
         }
     }
 
+    /// How close to its target an action must get: the config's, or the firmware's.
+    fn position_tolerance_m(&self) -> f64 {
+        self.cfg.position_tolerance_m.unwrap_or(self.firmware.position_tolerance_m())
+    }
+
     /// Whether `now` is within tolerance of `want` (×`scale`) and settled.
     fn reached(&self, now: &Ned, want: &Ned, check: Check, scale: f64) -> bool {
         let speed = lock(&self.seen).speed;
-        let tolerance = self.cfg.position_tolerance_m.unwrap_or(self.firmware.position_tolerance_m());
+        let tolerance = self.position_tolerance_m();
         let settled = self.cfg.settle_speed_m_s.unwrap_or(self.firmware.settle_speed_m_s());
         distance(now, want) <= tolerance * scale
             && (check == Check::Position || heading_error_deg(now, want) <= self.cfg.yaw_tolerance_deg * scale)
@@ -467,7 +472,7 @@ impl MavlinkVehicle {
         // action model's chain goes on unbroken whatever the heading's wobble; further (well into
         // a move), stop where it is.
         let here = self.ned()?;
-        let tolerance = self.cfg.position_tolerance_m.unwrap_or(self.firmware.position_tolerance_m());
+        let tolerance = self.position_tolerance_m();
         let hold = match self.intended {
             Some(i) if distance(&here, &i) <= 2.0 * tolerance => i,
             _ => here,
