@@ -80,7 +80,7 @@ pub fn run(a: CloudArgs) -> Result<()> {
     let service =
         Arc::new(PlanService { router: Arc::new(router), memory: cfg.memory, policy, dim, max_steps: cfg.max_steps });
     let batcher = Batcher::spawn(service.clone(), cfg.batch);
-    let zcfg = cfg.zenoh.to_config()?;
+    let zcfg = crate::config::zenoh_config("cloud", &cfg.zenoh)?;
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     runtime.block_on(async {
         let session = zenoh::open(zcfg).await.map_err(|e| anyhow!("zenoh: {e}"))?;

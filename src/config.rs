@@ -14,6 +14,21 @@ pub fn parse<T: DeserializeOwned>(text: &str, origin: &str) -> Result<T> {
     toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))
 }
 
+/// The Zenoh config of a process's `[zenoh]` table, with where it listens logged: at `warn`
+/// for every endpoint other hosts can reach, so that exposing a process is never silent.
+pub fn zenoh_config(process: &str, s: &dreamfly_proto::transport::ZenohSettings) -> Result<zenoh::Config> {
+    let config = s.to_config()?;
+    match (s.listen_endpoints(), &s.config_file) {
+        (l, Some(file)) if l.is_empty() => tracing::info!("{process}: zenoh listens where {file} says"),
+        (l, _) if l.is_empty() => tracing::info!("{process}: zenoh {} opens no listener", s.mode),
+        (l, _) => tracing::info!("{process}: zenoh listens on {}", l.join(", ")),
+    }
+    for e in s.exposed_endpoints() {
+        tracing::warn!("{process}: zenoh listens on {e}, reachable from other hosts (set in the config's [zenoh] listen)");
+    }
+    Ok(config)
+}
+
 /// Reads a config file, or the embedded default when `path` is `None`.
 pub fn load<T: DeserializeOwned>(path: Option<&Path>, default: &str, default_name: &str) -> Result<T> {
     match path {

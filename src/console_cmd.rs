@@ -24,7 +24,7 @@ pub fn run(a: ConsoleArgs) -> Result<()> {
         return Ok(());
     }
     let cfg: ConsoleConfig = config::load(a.config.as_deref(), CONSOLE_DEFAULT, "config/console.toml (embedded)")?;
-    let zcfg = cfg.zenoh.to_config()?;
+    let zcfg = crate::config::zenoh_config("console", &cfg.zenoh)?;
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     runtime.block_on(async {
         let session = zenoh::open(zcfg).await.map_err(|e| anyhow!("zenoh: {e}"))?;
@@ -32,6 +32,9 @@ pub fn run(a: ConsoleArgs) -> Result<()> {
         let listener = tokio::net::TcpListener::bind(&cfg.http)
             .await
             .with_context(|| format!("console cannot listen on {}", cfg.http))?;
+        if listener.local_addr().is_ok_and(|a| !a.ip().is_loopback()) {
+            tracing::warn!("console: HTTP on {}, reachable from other hosts (set by `http` in the config)", cfg.http);
+        }
         println!("console for fleet {} on http://{}/ , Ctrl-C to stop", cfg.fleet, cfg.http);
         dreamfly_console::serve(app, listener, async {
             let _ = tokio::signal::ctrl_c().await;

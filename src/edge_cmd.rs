@@ -72,7 +72,7 @@ pub fn run(a: EdgeArgs) -> Result<()> {
     let episode =
         splits::generate(&spec, &|| {}).remove(0).episodes.into_iter().nth(r.index).context("no such route")?;
     let city = Arc::new(City::generate(CitySpec::new(r.seed, r.style)));
-    let zcfg = cfg.zenoh.to_config()?;
+    let zcfg = crate::config::zenoh_config("edge", &cfg.zenoh)?;
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     runtime.block_on(async {
         let session = zenoh::open(zcfg).await.map_err(|e| anyhow!("zenoh: {e}"))?;

@@ -2,6 +2,7 @@
 //! views, images, operator commands onto Zenoh, and the WebSocket push.
 
 use crate::auth::{AuthError, COOKIE, Operator, session_cookie};
+use crate::guard::{self, Peer};
 use crate::hub::bump;
 use crate::ingest::lock;
 use crate::state::{Frame, content_type};
@@ -41,6 +42,7 @@ pub fn router(app: App) -> Router {
         .route("/api/uav/{uav}/slot/{file}", get(slot))
         .route("/api/uav/{uav}/command", post(command).layer(DefaultBodyLimit::max(MAX_COMMAND_BODY)))
         .route("/ws", get(ws))
+        .layer(axum::middleware::from_fn_with_state(app.clone(), guard::protect))
         .with_state(app)
 }
 
@@ -53,16 +55,23 @@ fn error(code: StatusCode, message: impl Into<String>) -> Response {
 }
 
 /// An authenticated operator, from the session cookie or a bearer token; anything else is a
-/// logged, counted 401.
+/// logged, counted 401, and a peer that sent too many wrong credentials gets a 429 first.
 pub struct Authed(pub Operator);
 
 impl FromRequestParts<App> for Authed {
     type Rejection = Response;
 
     async fn from_request_parts(parts: &mut Parts, app: &App) -> Result<Self, Self::Rejection> {
+        let peer = Peer(parts.extensions.get::<axum::extract::ConnectInfo<SocketAddr>>().map(|c| c.0));
+        if let Some(wait) = app.throttle.blocked(peer) {
+            bump(&app.hub.counters.throttled, 1);
+            return Err(guard::too_many(wait));
+        }
         app.auth.from_headers(&parts.headers).map(Authed).map_err(|e| {
-            let peer = parts.extensions.get::<axum::extract::ConnectInfo<SocketAddr>>().map(|c| c.0);
-            tracing::warn!(path = %parts.uri.path(), ?peer, "refused: {e}");
+            tracing::warn!(path = %parts.uri.path(), %peer, "refused: {e}");
+            if matches!(e, AuthError::Rejected) {
+                app.throttle.failed(peer);
+            }
             bump(&app.hub.counters.unauthorized, 1);
             error(StatusCode::UNAUTHORIZED, e.to_string())
         })
@@ -74,13 +83,27 @@ struct Login {
     token: String,
 }
 
-async fn login(State(app): State<App>, body: Json<Login>) -> Response {
+/// The session cookie: as long-lived as the session, and `Secure` when the browser reached
+/// the console over TLS (through a terminating proxy, which says so in `X-Forwarded-Proto`).
+fn cookie(id: &str, ttl: std::time::Duration, headers: &axum::http::HeaderMap) -> String {
+    let tls = headers.get("x-forwarded-proto").is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"https"))
+        || headers.get(header::ORIGIN).is_some_and(|v| v.as_bytes().starts_with(b"https://"));
+    let secure = if tls { "; Secure" } else { "" };
+    format!("{COOKIE}={id}; HttpOnly; SameSite=Strict; Path=/; Max-Age={}{secure}", ttl.as_secs())
+}
+
+async fn login(State(app): State<App>, peer: Peer, headers: axum::http::HeaderMap, body: Json<Login>) -> Response {
+    if let Some(wait) = app.throttle.blocked(peer) {
+        tracing::warn!(%peer, "login refused: too many failures from this address");
+        bump(&app.hub.counters.throttled, 1);
+        return guard::too_many(wait);
+    }
     match app.auth.login(&body.token) {
         Ok((op, id)) => {
-            tracing::info!(operator = %op.name, "logged in");
-            let cookie = format!("{COOKIE}={id}; HttpOnly; SameSite=Strict; Path=/");
+            tracing::info!(operator = %op.name, %peer, "logged in");
+            app.throttle.succeeded(peer);
             let mut r = Json(json!({ "operator": op.name })).into_response();
-            match HeaderValue::from_str(&cookie) {
+            match HeaderValue::from_str(&cookie(&id, app.session_ttl, &headers)) {
                 Ok(v) => drop(r.headers_mut().insert(header::SET_COOKIE, v)),
                 Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
             }
@@ -88,7 +111,8 @@ async fn login(State(app): State<App>, body: Json<Login>) -> Response {
         }
         Err(e @ AuthError::Random(_)) => error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
         Err(e) => {
-            tracing::warn!("login refused: {e}");
+            tracing::warn!(%peer, "login refused: {e}");
+            app.throttle.failed(peer);
             bump(&app.hub.counters.unauthorized, 1);
             error(StatusCode::UNAUTHORIZED, "wrong token")
         }

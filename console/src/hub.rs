@@ -39,6 +39,10 @@ pub struct Counters {
     pub commands_sent: AtomicU64,
     /// Requests and logins refused for want of valid credentials.
     pub unauthorized: AtomicU64,
+    /// State-changing requests and WebSocket upgrades refused as started by another origin.
+    pub forbidden_origin: AtomicU64,
+    /// Requests refused because their address sent too many wrong credentials.
+    pub throttled: AtomicU64,
     /// Decision events ingested.
     pub events: AtomicU64,
 }
@@ -56,6 +60,10 @@ pub struct Stats {
     pub commands_sent: u64,
     /// See [`Counters::unauthorized`].
     pub unauthorized: u64,
+    /// See [`Counters::forbidden_origin`].
+    pub forbidden_origin: u64,
+    /// See [`Counters::throttled`].
+    pub throttled: u64,
     /// See [`Counters::events`].
     pub events: u64,
 }
@@ -101,6 +109,8 @@ impl Counters {
             ws_clients: get(&self.ws_clients),
             commands_sent: get(&self.commands_sent),
             unauthorized: get(&self.unauthorized),
+            forbidden_origin: get(&self.forbidden_origin),
+            throttled: get(&self.throttled),
             events: get(&self.events),
         }
     }

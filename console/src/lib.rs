@@ -3,12 +3,14 @@
 //!
 //! [`ingest`] folds Zenoh messages into [`state`]; [`hub`] fans changes out to browsers with a
 //! bounded, drop-oldest queue each; [`http`] serves the embedded UI, the JSON API and the
-//! WebSocket; [`auth`] decides who is an operator. docs/console.md has the API.
+//! WebSocket; [`auth`] decides who is an operator; [`guard`] keeps other pages and guessers
+//! out. docs/console.md has the API.
 
 #![warn(missing_docs)]
 
 pub mod auth;
 pub mod config;
+pub mod guard;
 pub mod http;
 pub mod hub;
 pub mod ingest;
@@ -36,6 +38,10 @@ pub struct App {
     pub hub: Hub,
     /// Operators and their sessions.
     pub auth: Arc<Auth>,
+    /// Failed credentials per peer address.
+    pub throttle: Arc<guard::Throttle>,
+    /// How long a login lasts (the cookie's Max-Age).
+    pub session_ttl: Duration,
     /// The Zenoh session commands are published on and ingestion subscribes with.
     pub session: Session,
 }
@@ -61,11 +67,14 @@ impl App {
             path_points: cfg.path_points,
             offline_after: Duration::from_secs_f64(cfg.offline_after_s),
         };
+        let session_ttl = Duration::from_secs_f64(cfg.session_hours * 3600.0);
         Ok(App {
             fleet: cfg.fleet.clone(),
             state: Arc::new(Mutex::new(FleetState::new(bounds))),
             hub: Hub::new(cfg.client_queue),
-            auth: Arc::new(Auth::new(cfg.operators.clone(), Duration::from_secs_f64(cfg.session_hours * 3600.0))),
+            auth: Arc::new(Auth::new(cfg.operators.clone(), session_ttl)),
+            throttle: Arc::default(),
+            session_ttl,
             session,
         })
     }

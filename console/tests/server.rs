@@ -136,6 +136,7 @@ async fn every_api_route_needs_an_operator_and_login_sets_a_session() {
     assert_eq!((code, body["operator"].as_str()), (StatusCode::OK, Some("alice")));
     let cookie = headers[header::SET_COOKIE].to_str().unwrap();
     assert!(cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"), "{cookie}");
+    assert!(cookie.contains(&format!("Max-Age={}", 12 * 3600)) && !cookie.contains("Secure"), "{cookie}");
     let session = cookie.split(';').next().unwrap().to_string();
     let (code, _, fleet) = call(&app, get("/api/fleet", Some(("cookie", &session)))).await;
     assert_eq!(code, StatusCode::OK);
@@ -186,6 +187,81 @@ async fn commands_reach_zenoh_with_the_operator_and_bad_bodies_are_refused() {
         "refused ones never sent"
     );
     assert_eq!(app.hub.counters.snapshot().commands_sent, 1);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn another_origins_page_can_neither_command_nor_log_out_nor_open_the_feed() {
+    let app = app(16).await;
+    let sub = app.session.declare_subscriber(key("u1", Topic::Command)).await.unwrap();
+    feed(&app, "u1", Topic::Telemetry, &telemetry("u1", 0, FlightStatus::Flying));
+    let (_, headers, _) = call(&app, post_json("/api/login", None, format!(r#"{{"token":"{TOKEN}"}}"#))).await;
+    let session = headers[header::SET_COOKIE].to_str().unwrap().split(';').next().unwrap().to_string();
+    let from = |origin: Option<&str>, site: Option<&str>, path: &str, body: &str| {
+        let mut b = Request::post(path)
+            .header(header::CONTENT_TYPE, "application/json")
+            .header(header::HOST, "127.0.0.1:8080")
+            .header(header::COOKIE, &session);
+        if let Some(o) = origin {
+            b = b.header(header::ORIGIN, o);
+        }
+        if let Some(s) = site {
+            b = b.header("sec-fetch-site", s);
+        }
+        b.body(Body::from(body.to_string())).unwrap()
+    };
+    let hover = r#"{"kind":"hover"}"#;
+    for (origin, site) in [(Some("http://127.0.0.1:9999"), None), (Some("null"), None), (None, Some("same-site"))] {
+        let (code, headers, body) = call(&app, from(origin, site, "/api/uav/u1/command", hover)).await;
+        assert_eq!(code, StatusCode::FORBIDDEN, "{origin:?} {site:?}: {body}");
+        assert_eq!(headers[header::X_FRAME_OPTIONS], "DENY");
+        assert_eq!(call(&app, from(origin, site, "/api/logout", "")).await.0, StatusCode::FORBIDDEN);
+    }
+    let mut upgrade = get("/ws", Some(("cookie", &session)));
+    for (k, v) in [
+        ("host", "127.0.0.1:8080"),
+        ("origin", "http://127.0.0.1:9999"),
+        ("connection", "upgrade"),
+        ("upgrade", "websocket"),
+        ("sec-websocket-version", "13"),
+        ("sec-websocket-key", "dGhlIHNhbXBsZSBub25jZQ=="),
+    ] {
+        upgrade.headers_mut().insert(k, v.parse().unwrap());
+    }
+    assert_eq!(call(&app, upgrade).await.0, StatusCode::FORBIDDEN, "the live feed from another origin");
+    assert!(tokio::time::timeout(Duration::from_millis(300), sub.recv_async()).await.is_err(), "nothing was sent");
+    assert_eq!(app.hub.counters.snapshot().forbidden_origin, 7);
+    // The console's own page, and a script with no browser headers, still may.
+    let (code, _, _) = call(&app, from(Some("http://127.0.0.1:8080"), Some("same-origin"), "/api/uav/u1/command", hover)).await;
+    assert_eq!(code, StatusCode::ACCEPTED);
+    assert_eq!(call(&app, from(None, None, "/api/uav/u1/command", hover)).await.0, StatusCode::ACCEPTED);
+    assert_eq!(call(&app, get("/api/fleet", Some(("cookie", &session)))).await.0, StatusCode::OK, "still logged in");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_response_forbids_framing_sniffing_and_caching_the_api() {
+    let app = app(16).await;
+    for (path, api) in [("/", false), ("/assets/app.js", false), ("/api/fleet", true), ("/api/login", true)] {
+        let (_, h, _) = call(&app, get(path, bearer())).await;
+        assert!(h[header::CONTENT_SECURITY_POLICY].to_str().unwrap().contains("frame-ancestors 'none'"), "{path}");
+        assert_eq!(h[header::X_CONTENT_TYPE_OPTIONS], "nosniff", "{path}");
+        assert_eq!(h[header::X_FRAME_OPTIONS], "DENY", "{path}");
+        assert_eq!(h.get(header::CACHE_CONTROL).is_some_and(|v| v == "no-store"), api, "{path}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_guesser_is_throttled_even_when_it_finally_guesses_right() {
+    let app = app(16).await;
+    for i in 0..dreamfly_console::guard::MAX_FAILURES {
+        let (code, _, _) = call(&app, post_json("/api/login", None, format!(r#"{{"token":"guess-{i}"}}"#))).await;
+        assert_eq!(code, StatusCode::UNAUTHORIZED);
+    }
+    let (code, headers, body) = call(&app, post_json("/api/login", None, format!(r#"{{"token":"{TOKEN}"}}"#))).await;
+    assert_eq!(code, StatusCode::TOO_MANY_REQUESTS, "{body}");
+    assert!(headers[header::RETRY_AFTER].to_str().unwrap().parse::<u64>().unwrap() >= 55);
+    assert_eq!(call(&app, get("/api/fleet", bearer())).await.0, StatusCode::TOO_MANY_REQUESTS, "bearer tokens too");
+    let s = app.hub.counters.snapshot();
+    assert_eq!((s.unauthorized, s.throttled), (10, 2));
 }
 
 async fn serve(app: &App) -> (String, tokio::sync::oneshot::Sender<()>) {

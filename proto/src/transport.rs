@@ -1,7 +1,9 @@
 //! Zenoh session settings, as every process's config file spells them.
 //!
 //! Multicast scouting is off by default: a fleet should connect where it is told to, not to
-//! whatever answers on the LAN.
+//! whatever answers on the LAN. And a peer or router listens on this host only
+//! ([`DEFAULT_LISTEN`]) unless `listen` or a Zenoh config file says otherwise: Zenoh's own
+//! default, every interface on a random port, would let anyone on the network join the fleet.
 
 use serde::{Deserialize, Serialize};
 
@@ -27,6 +29,10 @@ pub struct ZenohSettings {
     #[serde(default)]
     pub config_file: Option<String>,
 }
+
+/// Where a peer or router listens when neither `listen` nor `config_file` says: loopback, on a
+/// port the OS picks (peers on this host still find each other through it).
+pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:0";
 
 fn peer() -> String {
     "peer".into()
@@ -67,8 +73,9 @@ impl ZenohSettings {
             None => zenoh::Config::default(),
         };
         c.insert_json5("mode", &json(&self.mode)).map_err(|e| err("mode", &e))?;
-        if !self.listen.is_empty() {
-            c.insert_json5("listen/endpoints", &json(&self.listen)).map_err(|e| err("listen", &e))?;
+        let listen = self.listen_endpoints();
+        if !listen.is_empty() {
+            c.insert_json5("listen/endpoints", &json(&listen)).map_err(|e| err("listen", &e))?;
         }
         if !self.connect.is_empty() {
             c.insert_json5("connect/endpoints", &json(&self.connect)).map_err(|e| err("connect", &e))?;
@@ -79,7 +86,68 @@ impl ZenohSettings {
     }
 }
 
+impl ZenohSettings {
+    /// The endpoints this session listens on: `listen`, or [`DEFAULT_LISTEN`] for a peer or
+    /// router whose settings name neither listen endpoints nor a config file (which then
+    /// decides); none for a client.
+    pub fn listen_endpoints(&self) -> Vec<String> {
+        match (&self.listen, &self.config_file, self.mode.as_str()) {
+            (l, _, _) if !l.is_empty() => l.clone(),
+            (_, None, "peer" | "router") => vec![DEFAULT_LISTEN.to_string()],
+            _ => Vec::new(),
+        }
+    }
+
+    /// The listen endpoints reachable from other hosts (not loopback, not a local socket
+    /// file): what a process logs as a warning at start, so that exposure is always a choice.
+    pub fn exposed_endpoints(&self) -> Vec<String> {
+        self.listen_endpoints().into_iter().filter(|e| !is_local(e)).collect()
+    }
+}
+
+/// Whether a Zenoh endpoint (`proto/address[?config]`) is reachable from this host only.
+fn is_local(endpoint: &str) -> bool {
+    let Some((proto, rest)) = endpoint.split_once('/') else { return false };
+    if proto.starts_with("unixsock") || proto == "unixpipe" {
+        return true;
+    }
+    let address = rest.split(['?', '#']).next().unwrap_or_default();
+    let host = address.rsplit_once(':').map_or(address, |(h, _)| h);
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    host.eq_ignore_ascii_case("localhost") || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
 /// JSON text of a value (strings quoted, lists bracketed), as `insert_json5` wants it.
 fn json<T: Serialize>(v: &T) -> String {
     serde_json::to_string(v).unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn settings(mode: &str, listen: &[&str]) -> ZenohSettings {
+        ZenohSettings { mode: mode.into(), listen: listen.iter().map(|s| s.to_string()).collect(), ..Default::default() }
+    }
+
+    #[test]
+    fn peers_and_routers_listen_on_loopback_unless_told() {
+        assert_eq!(settings("peer", &[]).listen_endpoints(), [DEFAULT_LISTEN]);
+        assert_eq!(settings("router", &[]).listen_endpoints(), [DEFAULT_LISTEN]);
+        assert!(settings("client", &[]).listen_endpoints().is_empty());
+        let with_file = ZenohSettings { config_file: Some("z.json5".into()), ..Default::default() };
+        assert!(with_file.listen_endpoints().is_empty(), "the file decides");
+        let c = settings("peer", &[]).to_config().unwrap();
+        assert!(c.get_json("listen/endpoints").unwrap().contains("127.0.0.1:0"));
+    }
+
+    #[test]
+    fn endpoints_reachable_from_elsewhere_are_named() {
+        for local in ["tcp/127.0.0.1:7447", "tcp/[::1]:0", "tls/localhost:7447", "udp/127.0.0.2:1?iface=lo", "unixsock-stream/z.sock"] {
+            assert!(settings("peer", &[local]).exposed_endpoints().is_empty(), "{local}");
+        }
+        for open in ["tcp/0.0.0.0:7447", "tcp/[::]:0", "tcp/192.168.1.4:7447", "tls/fleet.example:7447", "nonsense"] {
+            assert_eq!(settings("peer", &[open]).exposed_endpoints(), [open], "{open}");
+        }
+    }
 }

@@ -5,6 +5,7 @@
 //   DREAMFLY_BIN=target/debug/dreamfly node console/tests/browser/console.test.mjs
 import { chromium } from 'playwright-core';
 import { spawn } from 'node:child_process';
+import { createServer } from 'node:http';
 import { mkdirSync } from 'node:fs';
 import { join } from 'node:path';
 import { startDemo, launch } from './demo.mjs';
@@ -21,7 +22,8 @@ const demo = await startDemo({ spawn, out: join(artifacts, 'demo') });
 let browser;
 try {
   browser = await launch(chromium);
-  const page = await browser.newPage({ viewport: { width: 1400, height: 1000 } });
+  const context = await browser.newContext({ viewport: { width: 1400, height: 1000 } });
+  const page = await context.newPage();
   const errors = [];
   page.on('pageerror', (e) => errors.push(e.message));
 
@@ -77,6 +79,45 @@ try {
   await page.click('#confirm-no');
   await page.waitForTimeout(500);
   check((await page.textContent('#uav-status')) !== 'HOLDING', 'a cancelled confirmation sends nothing');
+
+  // A hostile page on another port of the same host, in the logged-in operator's browser: the
+  // cookie goes with its requests (same site), so only the console's origin check stands between.
+  const consoleUrl = new URL(demo.url);
+  const evil = createServer((_, res) => {
+    res.writeHead(200, { 'content-type': 'text/html' });
+    res.end('<!doctype html><title>evil</title>');
+  });
+  await new Promise((resolve) => evil.listen(0, '127.0.0.1', resolve));
+  try {
+    const before = await page.evaluate(() => fetch('/api/stats').then((r) => r.json()));
+    const hostile = await context.newPage();
+    await hostile.goto(`http://127.0.0.1:${evil.address().port}/`);
+    const got = await hostile.evaluate(async (origin) => {
+      const ws = await new Promise((resolve) => {
+        let frames = 0;
+        const s = new WebSocket(`${origin.replace('http', 'ws')}/ws`);
+        s.onmessage = () => { frames += 1; };
+        s.onclose = () => resolve({ frames, opened: s.readyState });
+        setTimeout(() => { s.close(); resolve({ frames, timeout: true }); }, 5000);
+      });
+      const post = (path, body) => fetch(`${origin}${path}`, { method: 'POST', mode: 'no-cors', credentials: 'include',
+        headers: { 'content-type': 'text/plain' }, body }).then(() => 'sent', (e) => String(e));
+      await post('/api/uav/uav1/command', '{"kind":"land"}');
+      await post('/api/logout', '');
+      let read = 'refused';
+      try { await fetch(`${origin}/api/fleet`, { credentials: 'include' }).then((r) => r.json()); read = 'read'; } catch (_) { }
+      return { ws, read };
+    }, consoleUrl.origin);
+    await hostile.close();
+    const after = await page.evaluate(() => fetch('/api/stats').then((r) => r.json()));
+    check(got.ws.frames === 0, `a foreign page's WebSocket gets no frame (${JSON.stringify(got.ws)})`);
+    check(got.read === 'refused', 'a foreign page cannot read the API');
+    check(after.forbidden_origin - before.forbidden_origin === 3 && after.commands_sent === before.commands_sent,
+      `its WebSocket, command and logout are refused as foreign (${after.forbidden_origin - before.forbidden_origin} refusals, no command sent)`);
+    check(await page.evaluate(() => fetch('/api/me').then((r) => r.ok)), 'the operator is still logged in');
+  } finally {
+    evil.close();
+  }
 
   // 64 UAVs: the 3 flying ones plus 61 synthetic ones at 4 decisions/s each.
   const bin = process.env.DREAMFLY_BIN || 'target/debug/dreamfly';
