@@ -18,6 +18,7 @@ use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::PlanService;
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
@@ -128,6 +129,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 policy: planner.clone(),
                 dim,
                 max_steps: 100,
+                seal: SnapshotSeal::ephemeral("fleet")?,
             });
             let before = planner.counters();
             let cfg =

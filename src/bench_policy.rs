@@ -12,6 +12,7 @@ use clap::Args;
 use dreamfly_cloud::memory::{CausalMemory, Observation, Router};
 use dreamfly_cloud::policy::features::{OwnedRows, context_of, context_tokens, inputs, slot_ids, tokens};
 use dreamfly_cloud::policy::{DreamFlyPlanner, SamplerConfig};
+use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::PlanService;
 use dreamfly_cloud::text::reader::TextReader;
 use dreamfly_proto::{ImageEncoding, ImagePayload, PROTOCOL_VERSION, PlanRequest, Pose};
@@ -88,6 +89,7 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         policy: planner.clone(),
         dim,
         max_steps: 100,
+        seal: SnapshotSeal::ephemeral("bench")?,
     };
     // The text encoder reads each episode's instruction once (the cloud caches it): timed on its
     // own, on a fresh read of every instruction the decisions below fly.

@@ -11,6 +11,7 @@ use clap::Args;
 use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
 use dreamfly_cloud::serve::baseline::SamplingBaseline;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::{LocalPlanner, PlanService};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
@@ -44,6 +45,7 @@ pub fn run(a: BenchZenohArgs) -> Result<()> {
         policy: Arc::new(SamplingBaseline::random(4, 0)),
         dim,
         max_steps: 100,
+        seal: SnapshotSeal::ephemeral("bench")?,
     });
     let city = City::generate(CitySpec::new(0, Style::BigCity));
     let f = render(&city, &Camera::new(dreamfly_proto::Pose::new(0.0, 0.0, 30.0, 0.5), 0.0, 128, 128));

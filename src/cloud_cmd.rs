@@ -8,6 +8,7 @@ use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::serve::baseline::SamplingBaseline;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::metrics;
+use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_proto::transport::ZenohSettings;
@@ -19,6 +20,10 @@ pub const CLOUD_DEFAULT: &str = include_str!("../config/cloud.toml");
 
 fn default_text_encoder() -> PathBuf {
     PathBuf::from(dreamfly_cloud::text::encoder::DEFAULT_DIR)
+}
+
+fn default_snapshot_keys() -> PathBuf {
+    PathBuf::from(".dreamfly/snapshot-keys")
 }
 
 #[derive(Debug, Deserialize)]
@@ -41,6 +46,9 @@ struct CloudConfig {
     memory: MemoryConfig,
     #[serde(default)]
     metrics: MetricsConfig,
+    /// The memory snapshot keys (one per line, the first seals); created if missing.
+    #[serde(default = "default_snapshot_keys")]
+    snapshot_keys: PathBuf,
     zenoh: ZenohSettings,
 }
 
@@ -77,8 +85,22 @@ pub fn run(a: CloudArgs) -> Result<()> {
         }
         other => bail!("policy {other:?}: expected \"dreamfly\" or \"random\""),
     };
-    let service =
-        Arc::new(PlanService { router: Arc::new(router), memory: cfg.memory, policy, dim, max_steps: cfg.max_steps });
+    let (seal, created) = SnapshotSeal::from_file(&cfg.fleet, &cfg.snapshot_keys)?;
+    if created {
+        tracing::info!(
+            "made a memory snapshot key in {} (every cloud instance of fleet {} needs this file)",
+            cfg.snapshot_keys.display(),
+            cfg.fleet
+        );
+    }
+    let service = Arc::new(PlanService {
+        router: Arc::new(router),
+        memory: cfg.memory,
+        policy,
+        dim,
+        max_steps: cfg.max_steps,
+        seal,
+    });
     let batcher = Batcher::spawn(service.clone(), cfg.batch);
     let zcfg = crate::config::zenoh_config("cloud", &cfg.zenoh)?;
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;

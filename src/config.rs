@@ -24,7 +24,9 @@ pub fn zenoh_config(process: &str, s: &dreamfly_proto::transport::ZenohSettings)
         (l, _) => tracing::info!("{process}: zenoh listens on {}", l.join(", ")),
     }
     for e in s.exposed_endpoints() {
-        tracing::warn!("{process}: zenoh listens on {e}, reachable from other hosts (set in the config's [zenoh] listen)");
+        tracing::warn!(
+            "{process}: zenoh listens on {e}, reachable from other hosts (set in the config's [zenoh] listen)"
+        );
     }
     Ok(config)
 }

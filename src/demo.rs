@@ -12,6 +12,7 @@ use anyhow::{Context, Result, anyhow};
 use clap::Args;
 use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_console::config::{ConsoleConfig, OperatorConfig, random_token};
@@ -79,6 +80,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         policy: Arc::new(planner),
         dim,
         max_steps: FlightConfig::default().max_steps,
+        seal: SnapshotSeal::ephemeral(FLEET)?,
     });
     // Three routes in calibration-split cities: two big-city ones and the small-city one.
     let spec = SplitSpec {

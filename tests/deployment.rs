@@ -130,10 +130,11 @@ fn bridged_sites(router: Router) {
     std::fs::write(
         &cloud_cfg,
         format!(
-            "fleet = \"fleet0\"\nrouter = \"{}\"\npolicy = \"dreamfly\"\ncheckpoint = \"{}\"\ntext_encoder = \"{}\"\nchunk = 4\nmax_steps = 100\n\n[metrics]\nhttp = \"127.0.0.1:{metrics}\"\n\n{}",
+            "fleet = \"fleet0\"\nrouter = \"{}\"\npolicy = \"dreamfly\"\ncheckpoint = \"{}\"\ntext_encoder = \"{}\"\nchunk = 4\nmax_steps = 100\nsnapshot_keys = \"{}\"\n\n[metrics]\nhttp = \"127.0.0.1:{metrics}\"\n\n{}",
             repo("models/router"),
             repo("models/policy"),
             repo("models/text-encoder"),
+            dir.path().join("snapshot-keys").display(),
             zenoh_table(port, "cloud")
         ),
     )

@@ -6,6 +6,7 @@
 
 use dreamfly_cloud::memory::DualEncoderRouter;
 use dreamfly_cloud::policy::DreamFlyPlanner;
+use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::PlanService;
 use dreamfly_proto::{Action, ImageEncoding, ImagePayload, PROTOCOL_VERSION, PlanRequest, Pose};
 use dreamfly_sim::city::{City, CitySpec, Style};
@@ -28,7 +29,14 @@ fn service() -> PlanService {
         DreamFlyPlanner::load(&root.join("models/policy"), router.vocab().clone(), &root.join("models/text-encoder"))
             .unwrap();
     let dim = router.model().cfg.dim;
-    PlanService { router: Arc::new(router), memory: Default::default(), policy: Arc::new(planner), dim, max_steps: 100 }
+    PlanService {
+        router: Arc::new(router),
+        memory: Default::default(),
+        policy: Arc::new(planner),
+        dim,
+        max_steps: 100,
+        seal: SnapshotSeal::ephemeral("golden").unwrap(),
+    }
 }
 
 /// Three decisions of one episode along a fixed straight flight, snapshots chained.

@@ -7,6 +7,7 @@ mod common;
 mod port;
 
 use common::{open, replace_cloud_at, route, service, start_cloud};
+use dreamfly_cloud::serve::seal::Binding;
 use dreamfly_cloud::serve::service::LocalPlanner;
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
 use dreamfly_edge::sim_vehicle::SimVehicle;
@@ -107,7 +108,13 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
         assert_eq!(report.poses, reference.poses, "{uav}: same flight");
         let (a, b) = (report.last_reply.unwrap(), reference.last_reply.clone().unwrap());
         assert_eq!(a.memory, b.memory, "{uav}: memory slots after takeover equal the uninterrupted run's");
-        assert_eq!(a.memory_snapshot, b.memory_snapshot);
+        // Each snapshot is sealed for its own UAV and episode; the memories inside are the same.
+        let seal = &service(&e).seal;
+        let body = |r: &dreamfly_proto::PlanReply| {
+            let at = Binding { uav: &r.uav, episode: &r.episode, step: r.step + 1 };
+            seal.open(at, r.memory_snapshot.as_deref().unwrap()).unwrap().to_vec()
+        };
+        assert_eq!(body(&a), body(&b));
         assert!(a.memory.iter().any(|s| s.valid), "the memory did hold something");
         assert!(tel.iter().any(|t| t.status == dreamfly_proto::FlightStatus::HoverFallback));
     }

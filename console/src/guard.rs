@@ -198,7 +198,9 @@ mod tests {
         let host = ("host", "127.0.0.1:8080");
         assert!(check_origin(&headers(&[host, ("origin", "http://127.0.0.1:8080")])).is_ok());
         assert!(check_origin(&headers(&[("host", "console.example"), ("origin", "https://console.example")])).is_ok());
-        for bad in ["http://127.0.0.1:9999", "http://evil.example", "null", "127.0.0.1:8080", "http://127.0.0.1:8080.evil"] {
+        for bad in
+            ["http://127.0.0.1:9999", "http://evil.example", "null", "127.0.0.1:8080", "http://127.0.0.1:8080.evil"]
+        {
             let h = headers(&[host, ("origin", bad)]);
             assert_eq!(check_origin(&h), Err(Foreign::Origin(bad.into())), "{bad}");
         }

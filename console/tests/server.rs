@@ -231,7 +231,8 @@ async fn another_origins_page_can_neither_command_nor_log_out_nor_open_the_feed(
     assert!(tokio::time::timeout(Duration::from_millis(300), sub.recv_async()).await.is_err(), "nothing was sent");
     assert_eq!(app.hub.counters.snapshot().forbidden_origin, 7);
     // The console's own page, and a script with no browser headers, still may.
-    let (code, _, _) = call(&app, from(Some("http://127.0.0.1:8080"), Some("same-origin"), "/api/uav/u1/command", hover)).await;
+    let (code, _, _) =
+        call(&app, from(Some("http://127.0.0.1:8080"), Some("same-origin"), "/api/uav/u1/command", hover)).await;
     assert_eq!(code, StatusCode::ACCEPTED);
     assert_eq!(call(&app, from(None, None, "/api/uav/u1/command", hover)).await.0, StatusCode::ACCEPTED);
     assert_eq!(call(&app, get("/api/fleet", Some(("cookie", &session)))).await.0, StatusCode::OK, "still logged in");

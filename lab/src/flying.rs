@@ -11,6 +11,7 @@ use dreamfly_cloud::memory::DualEncoderRouter;
 use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::serve::baseline::SamplingBaseline;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
 use dreamfly_edge::flight::{Failsafe, FlightConfig, FlightReport, Mission, fly};
 use dreamfly_edge::sim_vehicle::SimVehicle;
@@ -153,6 +154,7 @@ pub fn fly_episodes(
         policy,
         dim,
         max_steps: FlightConfig::default().max_steps,
+        seal: SnapshotSeal::ephemeral("eval")?,
     });
     let batcher = Batcher::spawn(service, BatchConfig { max_batch: parallel.max(1), max_wait_ms: 1.0, workers: 1 });
     // Evaluation measures navigation, not the deadline: a slow CPU must not turn into hovers,

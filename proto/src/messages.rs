@@ -164,8 +164,12 @@ pub struct ErrorReply {
 pub enum ErrorCode {
     /// The request did not decode or failed validation.
     BadRequest,
-    /// The request's step does not follow the episode's state (e.g. a stale snapshot).
+    /// The request's step does not follow the episode's state (a step past 0 without a
+    /// memory snapshot).
     OutOfOrder,
+    /// The memory snapshot is not this UAV's next step of this episode, was altered, was
+    /// sealed with a key this cloud does not hold, or was made under another memory config.
+    SnapshotRejected,
     /// The cloud is shedding load.
     Overloaded,
     /// The cloud's own failure (e.g. the policy errored); not the request's fault.

@@ -127,7 +127,11 @@ mod tests {
     use super::*;
 
     fn settings(mode: &str, listen: &[&str]) -> ZenohSettings {
-        ZenohSettings { mode: mode.into(), listen: listen.iter().map(|s| s.to_string()).collect(), ..Default::default() }
+        ZenohSettings {
+            mode: mode.into(),
+            listen: listen.iter().map(|s| s.to_string()).collect(),
+            ..Default::default()
+        }
     }
 
     #[test]
@@ -143,7 +147,13 @@ mod tests {
 
     #[test]
     fn endpoints_reachable_from_elsewhere_are_named() {
-        for local in ["tcp/127.0.0.1:7447", "tcp/[::1]:0", "tls/localhost:7447", "udp/127.0.0.2:1?iface=lo", "unixsock-stream/z.sock"] {
+        for local in [
+            "tcp/127.0.0.1:7447",
+            "tcp/[::1]:0",
+            "tls/localhost:7447",
+            "udp/127.0.0.2:1?iface=lo",
+            "unixsock-stream/z.sock",
+        ] {
             assert!(settings("peer", &[local]).exposed_endpoints().is_empty(), "{local}");
         }
         for open in ["tcp/0.0.0.0:7447", "tcp/[::]:0", "tcp/192.168.1.4:7447", "tls/fleet.example:7447", "nonsense"] {

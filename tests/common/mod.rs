@@ -3,6 +3,7 @@
 
 use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::{Decision, DecisionPolicy, PlanService, PolicyInput};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::replay::replay_chunk;
@@ -58,6 +59,8 @@ pub fn service(e: &Episode) -> Arc<PlanService> {
         policy: Arc::new(Expert(e.actions.clone())),
         dim,
         max_steps: 100,
+        // Every cloud of a test fleet holds the same key, so one can take over another's episodes.
+        seal: SnapshotSeal::with_key("f", [7; 32]),
     })
 }
 

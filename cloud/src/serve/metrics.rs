@@ -13,7 +13,7 @@ use prometheus_client::registry::Registry;
 
 #[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct Outcome {
-    /// `ok`, or the error code (`bad_request`, `out_of_order`, `overloaded`, `internal`).
+    /// `ok`, or the error code (`bad_request`, `out_of_order`, `snapshot_rejected`, `overloaded`, `internal`).
     outcome: &'static str,
 }
 
@@ -31,6 +31,7 @@ fn code_name(code: ErrorCode) -> &'static str {
     match code {
         ErrorCode::BadRequest => "bad_request",
         ErrorCode::OutOfOrder => "out_of_order",
+        ErrorCode::SnapshotRejected => "snapshot_rejected",
         ErrorCode::Overloaded => "overloaded",
         ErrorCode::Internal => "internal",
     }

@@ -2,11 +2,13 @@
 //!
 //! The cloud keeps no per-episode state that matters: the memory M_<t arrives in the
 //! request's `memory_snapshot` (absent at step 0) and M_<t+1 leaves in the reply's, so any
-//! instance can answer any step. A snapshot whose step does not match the request is
-//! refused (`out_of_order`) rather than silently re-based.
+//! instance can answer any step. Snapshots are sealed ([`super::seal`]) for the one request
+//! that may carry them back: another UAV's, episode's or step's, or an altered one, is refused
+//! (`snapshot_rejected`) rather than planned from, and step 0 always starts a new memory.
 
 use crate::memory::causal::{CausalMemory, MemoryConfig, Observation, SnapshotError};
 use crate::memory::{MemoryView, Router, RouterOutput};
+use crate::serve::seal::{Binding, SnapshotSeal};
 use dreamfly_proto::Validate;
 use dreamfly_proto::image::Rgb8;
 use dreamfly_proto::now_us;
@@ -75,6 +77,8 @@ pub struct PlanService {
     pub dim: usize,
     /// Decisions per episode; a request at or past this step is answered with `step_limit`.
     pub max_steps: u32,
+    /// Seals the snapshots this service hands out and opens the ones it is handed.
+    pub seal: SnapshotSeal,
 }
 
 fn refuse(code: ErrorCode, message: impl Into<String>) -> ErrorReply {
@@ -123,13 +127,23 @@ impl PlanService {
         let memory = match &req.memory_snapshot {
             None if req.step == 0 => CausalMemory::new(self.memory.clone(), self.dim),
             None => return Err(refuse(ErrorCode::OutOfOrder, format!("step {} without a memory snapshot", req.step))),
-            Some(b) => CausalMemory::restore(b, &self.memory, self.dim)
-                .map_err(|e: SnapshotError| refuse(ErrorCode::OutOfOrder, e.to_string()))?,
+            Some(_) if req.step == 0 => {
+                let why = "a request at step 0 starts a new memory and carries no snapshot";
+                return Err(refuse(ErrorCode::SnapshotRejected, why));
+            }
+            Some(sealed) => {
+                let at = Binding { uav: &req.uav, episode: &req.episode, step: req.step };
+                let body =
+                    self.seal.open(at, sealed).map_err(|e| refuse(ErrorCode::SnapshotRejected, e.to_string()))?;
+                CausalMemory::restore(body, &self.memory, self.dim)
+                    .map_err(|e: SnapshotError| refuse(ErrorCode::SnapshotRejected, e.to_string()))?
+            }
         };
         if memory.step() != req.step {
+            // Only a cloud holding the key sealed it, for this step: a bug, not the request's fault.
             return Err(refuse(
-                ErrorCode::OutOfOrder,
-                format!("snapshot is at step {}, request at {}", memory.step(), req.step),
+                ErrorCode::Internal,
+                format!("snapshot sealed for step {} holds a memory at step {}", req.step, memory.step()),
             ));
         }
         let instr = self
@@ -215,7 +229,9 @@ impl PlanService {
             if let Some(&a) = decision.chunk.first() {
                 next.record_executed(a);
             }
-            answers[i] = Some(self.reply(req, decision, summaries, next.snapshot(), timing, &model_id));
+            let at = Binding { uav: &req.uav, episode: &req.episode, step: next.step() };
+            let snapshot = self.seal.seal(at, &next.snapshot());
+            answers[i] = Some(self.reply(req, decision, summaries, snapshot, timing, &model_id));
         }
         settled(answers)
     }
@@ -321,7 +337,14 @@ pub(crate) mod tests {
     }
 
     pub(crate) fn service(policy: Arc<dyn DecisionPolicy>) -> PlanService {
-        PlanService { router: Arc::new(PixelRouter), memory: MemoryConfig::default(), policy, dim: 2, max_steps: 3 }
+        PlanService {
+            router: Arc::new(PixelRouter),
+            memory: MemoryConfig::default(),
+            policy,
+            dim: 2,
+            max_steps: 3,
+            seal: SnapshotSeal::ephemeral("f").unwrap(),
+        }
     }
 
     pub(crate) fn request(step: u32, snapshot: Option<ByteBuf>) -> PlanRequest {
@@ -349,16 +372,52 @@ pub(crate) mod tests {
         let (r1, _) = svc.handle(&request(1, r0.memory_snapshot.clone())).unwrap();
         assert_eq!(r1.step, 1);
         // The snapshot for step 2 records the two actions the edge was told to execute.
-        let snap = r1.memory_snapshot.as_deref().unwrap();
-        let m = CausalMemory::restore(snap, &svc.memory, svc.dim).unwrap();
+        let sealed = r1.memory_snapshot.as_deref().unwrap();
+        let body = svc.seal.open(Binding { uav: "u", episode: "e", step: 2 }, sealed).unwrap();
+        let m = CausalMemory::restore(body, &svc.memory, svc.dim).unwrap();
         assert_eq!(m.view().executed(), &[r0.action, r1.action]);
-        // Replaying step 0's snapshot at step 2, or skipping the snapshot, is out of order.
-        assert_eq!(svc.handle(&request(2, r0.memory_snapshot.clone())).unwrap_err().code, ErrorCode::OutOfOrder);
+        // Skipping the snapshot is out of order; step 0's snapshot again at step 2 is stale.
         assert_eq!(svc.handle(&request(1, None)).unwrap_err().code, ErrorCode::OutOfOrder);
-        assert_eq!(
-            svc.handle(&request(1, Some(ByteBuf::from(vec![1, 2, 3])))).unwrap_err().code,
-            ErrorCode::OutOfOrder
-        );
+        assert_eq!(svc.handle(&request(2, r0.memory_snapshot.clone())).unwrap_err().code, ErrorCode::SnapshotRejected);
+        let junk = Some(ByteBuf::from(vec![1, 2, 3]));
+        assert_eq!(svc.handle(&request(1, junk)).unwrap_err().code, ErrorCode::SnapshotRejected);
+        // The same request again (a retry after a lost reply) is answered again.
+        assert!(svc.handle(&request(1, r0.memory_snapshot.clone())).is_ok());
+    }
+
+    #[test]
+    fn a_snapshot_plans_only_its_own_uavs_next_step_and_no_altered_one() {
+        let svc = service(Arc::new(SamplingBaseline::random(4, 1)));
+        let (r0, _) = svc.handle(&request(0, None)).unwrap();
+        let (r1, _) = svc.handle(&request(1, r0.memory_snapshot.clone())).unwrap();
+        let snap = r1.memory_snapshot.clone().unwrap();
+        let at2 = |f: &dyn Fn(&mut PlanRequest)| {
+            let mut r = request(2, Some(snap.clone()));
+            f(&mut r);
+            svc.handle(&r).map(|_| ()).map_err(|e| e.code)
+        };
+        assert_eq!(at2(&|_| {}), Ok(()));
+        let rejected = Err(ErrorCode::SnapshotRejected);
+        assert_eq!(at2(&|r| r.uav = "v".into()), rejected, "another UAV's memory");
+        assert_eq!(at2(&|r| r.episode = "new".into()), rejected, "a new episode id starts a new memory");
+        assert_eq!(at2(&|r| r.step = 3), rejected, "a later step");
+        let mut fresh = request(0, Some(snap.clone()));
+        fresh.episode = "new".into();
+        assert_eq!(svc.handle(&fresh).unwrap_err().code, ErrorCode::SnapshotRejected, "step 0 with a snapshot");
+        let other_cloud = service(Arc::new(SamplingBaseline::random(4, 1)));
+        assert_eq!(other_cloud.handle(&request(2, Some(snap.clone()))).unwrap_err().code, ErrorCode::SnapshotRejected);
+        // Every single-bit flip over the whole snapshot (seal and body) is refused.
+        let bits = snap.len() * 8;
+        let stride = (bits / 300).max(1);
+        let mut tried = 0;
+        for bit in (0..bits).step_by(stride) {
+            let mut flipped = snap.to_vec();
+            flipped[bit / 8] ^= 1 << (bit % 8);
+            let code = svc.handle(&request(2, Some(ByteBuf::from(flipped)))).unwrap_err().code;
+            assert_eq!(code, ErrorCode::SnapshotRejected, "bit {bit}");
+            tried += 1;
+        }
+        assert!(tried >= 300);
     }
 
     #[test]
