@@ -104,6 +104,9 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
             let bound = Duration::from_millis(400 + 50);
             assert!(f.hover_issued_after <= bound, "{uav}: hover after {:?}", f.hover_issued_after);
         }
+        // With no cloud on the network the query ends at once: the reason says so, not "timeout".
+        let said: Vec<_> = report.fallbacks.iter().map(|f| f.reason.as_str()).collect();
+        assert!(said.iter().any(|r| r.starts_with("no cloud answered dreamfly/f/")), "{uav}: {said:?}");
         assert_eq!(report.end, EndReason::ActionStop);
         assert_eq!(report.poses, reference.poses, "{uav}: same flight");
         let (a, b) = (report.last_reply.unwrap(), reference.last_reply.clone().unwrap());

@@ -1,7 +1,8 @@
 //! The cloud, seen from the edge: a `Planner` that asks over Zenoh.
 //!
 //! One `get` on `dreamfly/<fleet>/<uav>/plan` per decision, with the request's deadline as the
-//! query timeout and the best-matching queryable as target (one cloud answers).
+//! query timeout and the best-matching queryable as target (one cloud answers). A query that
+//! ends early with no reply is [`PlanError::NoPlanner`], not a timeout.
 
 use dreamfly_proto::keys::{Topic, UavKey};
 use dreamfly_proto::{ErrorReply, PlanError, PlanReply, PlanRequest, Planner, decode, encode};
@@ -23,6 +24,7 @@ impl Planner for ZenohPlanner {
         let key = UavKey::new(&self.fleet, &req.uav).map_err(|e| PlanError::Transport(e.to_string()))?.key(Topic::Plan);
         let bytes = encode(&req).map_err(|e| PlanError::Transport(e.to_string()))?;
         let timeout = PlanError::Timeout { after_ms: req.deadline_ms };
+        let asked = std::time::Instant::now();
         let replies = self
             .session
             .get(&key)
@@ -31,7 +33,13 @@ impl Planner for ZenohPlanner {
             .timeout(Duration::from_millis(req.deadline_ms as u64))
             .await
             .map_err(|e| PlanError::Transport(e.to_string()))?;
-        let Ok(reply) = replies.recv_async().await else { return Err(timeout) };
+        let Ok(reply) = replies.recv_async().await else {
+            // The query ends early when no queryable matches (no cloud, or it just died): say
+            // so, rather than blame a deadline that has not passed.
+            let after_ms = asked.elapsed().as_secs_f32() * 1e3;
+            let early = after_ms + 1.0 < req.deadline_ms as f32;
+            return Err(if early { PlanError::NoPlanner { key, after_ms } } else { timeout });
+        };
         match reply.into_result() {
             Ok(sample) => Ok(decode::<PlanReply>(&sample.payload().to_bytes())?),
             Err(err) => {

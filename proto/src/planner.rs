@@ -19,6 +19,14 @@ pub enum PlanError {
     /// The request could not be sent or the reply not received (Zenoh's or the channel's error).
     #[error("transport: {0}")]
     Transport(String),
+    /// The query ended before the deadline without a single reply: no plan service is there.
+    #[error("no cloud answered {key} (the query ended after {after_ms:.1} ms with no reply)")]
+    NoPlanner {
+        /// The key asked.
+        key: String,
+        /// How long the query lived, in milliseconds.
+        after_ms: f32,
+    },
     /// The planner answered with an [`crate::messages::ErrorReply`].
     #[error("planner refused the request ({code:?}): {message}")]
     Rejected {
