@@ -3,7 +3,8 @@
 //! sessions logging in as cloud, console and edge.
 //! - a session without credentials, or with a wrong password, cannot connect at all;
 //! - only the console's commands reach an edge (the cloud's are dropped at the hub);
-//! - only the cloud may answer plan queries (an edge's queryable is refused at the hub);
+//! - only the cloud may answer plan queries (an edge's queryable is refused at the hub), or
+//!   announce itself as a cloud instance (an edge's `_cloud` liveliness token is not seen);
 //! - over TLS (certificates made here by the recipe's steps, with rcgen): the roles work, a
 //!   client that does not trust the hub's CA, or speaks plain TCP to it, gets no session.
 
@@ -116,6 +117,22 @@ async fn only_authenticated_sessions_connect_and_roles_are_enforced() {
     }
     assert!(answers.iter().any(|a| a == "from-cloud"), "the cloud did not answer: {answers:?}");
     assert!(!answers.iter().any(|a| a == "from-edge"), "an edge answered a plan query: {answers:?}");
+
+    // An edge announcing a cloud instance is not counted; the cloud's announcement is.
+    let _fake = edge.liveliness().declare_token("dreamfly/f/_cloud/fake").await.unwrap();
+    let _real = cloud.liveliness().declare_token("dreamfly/f/_cloud/real").await.unwrap();
+    let mut seen = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !seen.iter().any(|k: &String| k.ends_with("/real")) && Instant::now() < deadline {
+        let rx = console.liveliness().get("dreamfly/f/_cloud/*").timeout(Duration::from_millis(500)).await.unwrap();
+        while let Ok(r) = rx.recv_async().await {
+            if let Ok(s) = r.result() {
+                seen.push(s.key_expr().to_string());
+            }
+        }
+    }
+    assert!(seen.iter().any(|k| k.ends_with("/real")), "the cloud's token was not seen: {seen:?}");
+    assert!(!seen.iter().any(|k| k.ends_with("/fake")), "an edge's cloud token was seen: {seen:?}");
 
     for s in [edge, console, cloud, hub] {
         s.close().await.unwrap();
