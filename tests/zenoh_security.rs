@@ -196,3 +196,35 @@ async fn the_secured_hub_over_tls() {
         s.close().await.unwrap();
     }
 }
+
+/// A message over the codec's payload limit is dropped by the receiving transport (it never
+/// reassembles it), while one under it arrives; the session stays up.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn oversize_messages_are_dropped_by_the_transport() {
+    use dreamfly_proto::codec::MAX_PAYLOAD_BYTES;
+    use dreamfly_proto::transport::ZenohSettings;
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let settings = ZenohSettings { listen: vec![endpoint.clone()], ..ZenohSettings::default() };
+    let receiver = zenoh::open(settings.to_config().unwrap()).await.unwrap();
+    // The sender is plain Zenoh (its own 1 GiB limit), as a hostile client would be.
+    let mut c = zenoh::Config::default();
+    c.insert_json5("connect/endpoints", &format!(r#"["{endpoint}"]"#)).unwrap();
+    c.insert_json5("listen/endpoints", "[]").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let sender = zenoh::open(c).await.unwrap();
+    let sub = receiver.declare_subscriber("dreamfly/f/u1/telemetry").await.unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    sender.put("dreamfly/f/u1/telemetry", vec![1u8; MAX_PAYLOAD_BYTES + 1024 * 1024]).await.unwrap();
+    sender.put("dreamfly/f/u1/telemetry", vec![2u8; 1024 * 1024]).await.unwrap();
+    let mut sizes = Vec::new();
+    while let Ok(Ok(s)) = tokio::time::timeout(Duration::from_secs(3), sub.recv_async()).await {
+        sizes.push(s.payload().len());
+        if sizes.contains(&(1024 * 1024)) {
+            break;
+        }
+    }
+    assert_eq!(sizes, [1024 * 1024], "only the message under the limit arrives");
+    for s in [sender, receiver] {
+        s.close().await.unwrap();
+    }
+}

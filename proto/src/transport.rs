@@ -30,6 +30,10 @@ pub struct ZenohSettings {
     pub config_file: Option<String>,
 }
 
+/// The largest Zenoh message a session reassembles: the codec's payload limit plus room for
+/// Zenoh's own headers. A bigger one is dropped by the transport before it is buffered whole.
+pub const MAX_MESSAGE_BYTES: usize = crate::codec::MAX_PAYLOAD_BYTES + 64 * 1024;
+
 /// Where a peer or router listens when neither `listen` nor `config_file` says: loopback, on a
 /// port the OS picks (peers on this host still find each other through it).
 pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:0";
@@ -82,6 +86,13 @@ impl ZenohSettings {
         }
         c.insert_json5("scouting/multicast/enabled", &json(&self.multicast_scouting))
             .map_err(|e| err("multicast_scouting", &e))?;
+        // Zenoh reassembles a message of up to 1 GiB before anyone can look at it; nothing we
+        // send is bigger than the codec's limit, so refuse more at the transport.
+        let rx_limit = "transport/link/rx/max_message_size";
+        let configured = c.get_json(rx_limit).ok().and_then(|v| v.parse::<usize>().ok());
+        if configured.is_none_or(|n| n > MAX_MESSAGE_BYTES) {
+            c.insert_json5(rx_limit, &MAX_MESSAGE_BYTES.to_string()).map_err(|e| err(rx_limit, &e))?;
+        }
         Ok(c)
     }
 }
