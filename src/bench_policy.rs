@@ -58,6 +58,7 @@ fn requests(episodes: &[Episode], frames: &dreamfly_sim::dataset::FrameSource, n
                 deadline_ms: 500,
                 sent_at_us: 0,
                 memory_snapshot: None,
+                vetoed: Vec::new(),
             });
             if out.len() >= n {
                 return Ok(out);

@@ -61,6 +61,7 @@ pub fn run(a: BenchZenohArgs) -> Result<()> {
         deadline_ms: 2000,
         sent_at_us: 0,
         memory_snapshot: None,
+        vetoed: Vec::new(),
     };
     let endpoint = format!("tcp/127.0.0.1:{}", a.port);
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;

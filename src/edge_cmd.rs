@@ -57,6 +57,9 @@ pub struct EdgeArgs {
 
 pub fn run(a: EdgeArgs) -> Result<()> {
     let mut cfg: EdgeConfig = config::load(a.config.as_deref(), EDGE_DEFAULT, "config/edge.toml (embedded)")?;
+    if let Some(envelope) = &cfg.flight.envelope {
+        envelope.validate().map_err(|e| anyhow!("[flight.{e}"))?;
+    }
     if let Some(u) = a.uav {
         cfg.uav = u;
     }

@@ -58,6 +58,7 @@ fn run(svc: &PlanService) -> Golden {
             deadline_ms: 1000,
             sent_at_us: 0,
             memory_snapshot: snapshot.take(),
+            vetoed: Vec::new(),
         };
         let (reply, _) = svc.handle(&req).unwrap();
         out.model_id = reply.model_id.clone();

@@ -14,6 +14,7 @@
 
 pub mod state;
 
+use crate::envelope::{self, EnvelopeConfig};
 use crate::vehicle::{Vehicle, VehicleError};
 use dreamfly_proto::codec::Validate;
 use dreamfly_proto::now_us;
@@ -58,6 +59,15 @@ pub struct FlightConfig {
     /// meanwhile the edge reports LINK_LOST and sends the vehicle nothing.
     #[serde(default = "default_link_grace_s")]
     pub link_grace_s: f64,
+    /// The check every move passes before it is flown ([`crate::envelope`]). Always on in a
+    /// config file (`[flight.envelope]` tunes it); `None` only where evaluation measures what
+    /// flying without it would hit.
+    #[serde(default = "default_envelope")]
+    pub envelope: Option<EnvelopeConfig>,
+}
+
+fn default_envelope() -> Option<EnvelopeConfig> {
+    Some(EnvelopeConfig::default())
 }
 
 fn default_link_grace_s() -> f64 {
@@ -73,6 +83,7 @@ impl Default for FlightConfig {
             max_steps: 100,
             max_requests: 300,
             link_grace_s: default_link_grace_s(),
+            envelope: default_envelope(),
         }
     }
 }
@@ -134,6 +145,17 @@ impl<F: FnMut(Telemetry) + Send> Link for F {
     }
 }
 
+/// One move the envelope refused.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Vetoed {
+    /// The step it was planned for.
+    pub step: u32,
+    /// The move.
+    pub action: Action,
+    /// Why ([`crate::envelope::Veto`]'s words).
+    pub reason: String,
+}
+
 /// One hover fallback.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Fallback {
@@ -159,6 +181,8 @@ pub struct FlightReport {
     pub path_length: f64,
     /// Moves blocked by an obstacle.
     pub collisions: u32,
+    /// Moves the envelope refused (not flown), in order.
+    pub vetoes: Vec<Vetoed>,
     /// How the episode ended.
     pub end: EndReason,
     /// Plan requests sent, retries included.
@@ -232,6 +256,7 @@ pub async fn fly<P: Planner, V: Vehicle>(
         actions: Vec::new(),
         path_length: 0.0,
         collisions: 0,
+        vetoes: Vec::new(),
         end: EndReason::StepLimit,
         requests: 0,
         fallbacks: Vec::new(),
@@ -244,6 +269,8 @@ pub async fn fly<P: Planner, V: Vehicle>(
     let mut image: Option<ImagePayload> = None;
     let mut snapshot = None;
     let mut proposed = None;
+    // Moves the envelope refused at this step, named in its next request.
+    let mut vetoed: Vec<Action> = Vec::new();
     let mut sent = clock;
     let mut hover_issued = Duration::ZERO;
     let mut machine = Machine::new();
@@ -291,6 +318,7 @@ pub async fn fly<P: Planner, V: Vehicle>(
                     deadline_ms: cfg.deadline_ms,
                     sent_at_us: now_us(),
                     memory_snapshot: snapshot.clone(),
+                    vetoed: vetoed.clone(),
                 };
                 sent = Instant::now();
                 report.requests += 1;
@@ -308,6 +336,14 @@ pub async fn fly<P: Planner, V: Vehicle>(
             }
             Effect::Execute(action) => {
                 let action = *action;
+                let checked = cfg.envelope.as_ref().map_or(Ok(()), |env| envelope::check(env, vehicle, action));
+                if let Err(veto) = checked {
+                    if !vetoed.contains(&action) {
+                        vetoed.push(action);
+                    }
+                    event = Event::Vetoed(veto.to_string());
+                    continue;
+                }
                 match vehicle.execute(action).await {
                     Ok(ex) => {
                         report.collisions += ex.collided as u32;
@@ -315,6 +351,7 @@ pub async fn fly<P: Planner, V: Vehicle>(
                         report.poses.push(ex.pose);
                         report.actions.push(action);
                         snapshot = proposed.take();
+                        vetoed.clear();
                         Event::Vehicle(Ok(()))
                     }
                     // Not known to be executed: the step is planned again from the memory before it.
@@ -389,6 +426,10 @@ impl Emitter<'_> {
             Output::Ack { command, accepted, message } => {
                 tracing::info!(uav = %self.mission.uav, operator = %command.operator, accepted, "command {:?}: {message}", command.command);
                 self.ack = Some(CommandAck { command_id: command.id, accepted, message });
+            }
+            Output::Veto { action, reason, step } => {
+                tracing::info!(uav = %self.mission.uav, step, "{reason}");
+                report.vetoes.push(Vetoed { step, action, reason });
             }
             Output::Fallback { reason, step } => {
                 tracing::warn!(uav = %self.mission.uav, step, issued = ?hover_issued, "hover fallback: {reason}");

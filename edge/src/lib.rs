@@ -4,7 +4,8 @@
 //! written once against `dreamfly_proto::Planner` and [`vehicle::Vehicle`], so the same loop
 //! flies in evaluation (in-process planner, simulator) and in deployment (Zenoh planner, a
 //! real or SITL vehicle); its decisions are the pure state machine [`flight::state`], which
-//! publishes every status the protocol names. [`sim_vehicle`] is the simulator backend,
+//! publishes every status the protocol names; [`envelope`] is the check every move passes
+//! before it is flown. [`sim_vehicle`] is the simulator backend,
 //! [`mavlink`] the MAVLink autopilot backend (and a MAVLink test vehicle); [`replay`] a
 //! planner that replays recorded actions (the expert's), for checking the loop end to end.
 //! [`zenoh_edge`] puts one UAV on Zenoh ([`zenoh_planner`] asks the cloud, [`outbox`] queues
@@ -12,6 +13,7 @@
 
 #![warn(missing_docs)]
 
+pub mod envelope;
 pub mod flight;
 pub mod mavlink;
 pub mod outbox;

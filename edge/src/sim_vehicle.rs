@@ -1,5 +1,6 @@
 //! The simulator backend: the built-in city, renderer and dynamics as a vehicle.
 
+use crate::envelope::{Area, sensed_in_city};
 use crate::vehicle::{Executed, Vehicle, VehicleError};
 use dreamfly_proto::{Action, ImageEncoding, ImagePayload, Pose};
 use dreamfly_sim::city::City;
@@ -66,6 +67,15 @@ impl SimVehicle {
 }
 
 impl Vehicle for SimVehicle {
+    fn free_along(&self, from: Pose, to: Pose) -> Option<f64> {
+        sensed_in_city(&self.city, from, to)
+    }
+
+    fn area(&self) -> Option<Area> {
+        let h = self.city.half_extent;
+        Some(Area { x_min: -h, x_max: h, y_min: -h, y_max: h })
+    }
+
     fn mode(&self) -> String {
         "sim".into()
     }

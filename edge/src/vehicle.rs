@@ -56,6 +56,22 @@ pub trait Vehicle: Send {
     fn notices(&self) -> Vec<String> {
         Vec::new()
     }
+    /// The pose the next action is flown from: where the vehicle is, or, for a backend that
+    /// chains its targets (MAVLink), where the previous target put it.
+    fn move_start(&self) -> Pose {
+        self.pose()
+    }
+    /// How far the vehicle's body can move from `from` straight toward `to` before its own
+    /// obstacle sensing sees it touch something, metres (beyond `to` if nothing is near).
+    /// `None` where it has no sensing that way: the envelope then checks the geofence only.
+    fn free_along(&self, from: Pose, to: Pose) -> Option<f64> {
+        let _ = (from, to);
+        None
+    }
+    /// The area it may fly in, in the city frame; `None`: unbounded.
+    fn area(&self) -> Option<crate::envelope::Area> {
+        None
+    }
     /// Get airborne and ready to be steered: from the ground, or, already flying, take it over
     /// where it is. The flight loop calls it once per flight (TAKING_OFF), so it must be cheap
     /// for a vehicle already in the air. The default does nothing: a vehicle that starts in

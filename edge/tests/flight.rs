@@ -336,3 +336,79 @@ async fn a_hover_that_meets_a_lost_link_is_link_lost_not_a_crash() {
     assert_eq!(lost[0].step, 1);
     assert!(r.trajectory(e.goal()).metrics().success, "flew on and reached the goal");
 }
+
+/// Flies 9 m ahead until the envelope vetoes that, then turns left: what a policy that honours
+/// `vetoed` does (the DreamFly sampler never picks a vetoed first action). Stops at step 30.
+struct Straight {
+    requests: std::sync::Mutex<Vec<PlanRequest>>,
+}
+
+impl Planner for Straight {
+    async fn plan(&self, req: PlanRequest) -> Result<PlanReply, PlanError> {
+        use dreamfly_proto::{Action, Termination};
+        self.requests.lock().unwrap().push(req.clone());
+        let action = match req.step {
+            30.. => Action::Stop,
+            _ if req.vetoed.contains(&Action::Forward9) => Action::TurnLeft,
+            _ => Action::Forward9,
+        };
+        let termination = if action == Action::Stop { Termination::ActionStop } else { Termination::None };
+        Ok(PlanReply {
+            version: PROTOCOL_VERSION,
+            uav: req.uav,
+            episode: req.episode,
+            step: req.step,
+            chunk: vec![action],
+            action,
+            p_stop: 0.0,
+            threshold: 1.0,
+            termination,
+            timing: Default::default(),
+            memory: Vec::new(),
+            memory_snapshot: req.memory_snapshot,
+            model_id: "straight".into(),
+            replied_at_us: 0,
+        })
+    }
+}
+
+#[tokio::test]
+async fn the_envelope_refuses_moves_into_buildings_and_the_cloud_hears_which() {
+    use dreamfly_proto::Action;
+    use dreamfly_sim::dynamics::{self, Blocked, Limits};
+    let (city, e) = route();
+    // Without the envelope, straight ahead hits something (a building or the city's edge).
+    let mut p = e.start();
+    let blocked = (0..30).find_map(|_| {
+        let out = dynamics::step(&city, &Limits::default(), &p, Action::Forward9);
+        p = out.pose;
+        out.blocked
+    });
+    assert!(blocked.is_some(), "this route's heading must run into something within 270 m");
+
+    let straight = Straight { requests: Default::default() };
+    let mut v = vehicle(&city, &e);
+    let mut tel = Vec::new();
+    let cfg = FlightConfig::default();
+    let r = fly(&straight, &mut v, &mission(&e), &cfg, &mut |t: Telemetry| tel.push(t)).await.unwrap();
+    assert_eq!(r.collisions, 0, "nothing was hit: {:?}", r.vetoes);
+    assert!(!r.vetoes.is_empty(), "something was vetoed");
+    assert!(r.vetoes.iter().all(|v| v.action == Action::Forward9 && v.reason.starts_with("envelope: ")));
+    assert_eq!(r.end, EndReason::ActionStop);
+    assert_eq!(v.hovers as usize, r.vetoes.len() + 1, "each veto hovered (and the Stop)");
+    // The request after each veto names it, for the same step; the next step starts clean.
+    let requests = straight.requests.lock().unwrap();
+    for veto in &r.vetoes {
+        let asked: Vec<_> = requests.iter().filter(|q| q.step == veto.step).collect();
+        assert_eq!(asked.len(), 2, "step {} asked twice", veto.step);
+        assert_eq!((asked[0].vetoed.as_slice(), asked[1].vetoed.as_slice()), (&[][..], &[Action::Forward9][..]));
+    }
+    // The console is told why, with the UAV still flying.
+    let told: Vec<_> =
+        tel.iter().filter(|t| t.reason.as_deref().is_some_and(|r| r.starts_with("envelope: "))).collect();
+    assert_eq!(told.len(), r.vetoes.len());
+    assert!(told.iter().all(|t| t.status == FlightStatus::Flying));
+    if blocked == Some(Blocked::Collision) {
+        assert!(r.vetoes.iter().any(|v| v.reason.contains("senses")), "a building was sensed: {:?}", r.vetoes);
+    }
+}

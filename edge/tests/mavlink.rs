@@ -184,7 +184,9 @@ async fn the_edge_loop_flies_mavlink_and_hovers_in_place() {
     let actions = vec![Action::Forward3, Action::TurnRight, Action::Forward3, Action::Up, Action::Stop];
     let late = Duration::from_millis(400);
     let planner = ReplayPlanner::new(actions.clone()).with_delays(vec![Duration::ZERO, late, Duration::ZERO]);
-    let cfg = FlightConfig { deadline_ms: 150, ..FlightConfig::default() };
+    // Fixed action lists through a city not chosen for clearance: the envelope (tests/flight.rs)
+    // would veto some of them, and a replay cannot plan around a veto.
+    let cfg = FlightConfig { deadline_ms: 150, envelope: None, ..FlightConfig::default() };
     let mission = Mission { uav: "m0".into(), episode: "e0".into(), instruction: "fly".into(), goal: None };
     let start = v.pose();
     let mut modes = Vec::new();
@@ -296,7 +298,7 @@ async fn survive_a_link_outage(firmware: Firmware) {
     let outage = Duration::from_secs(3);
     let planner =
         CutAtStep { inner: ReplayPlanner::new(actions.clone()), at: 2, outage, cut: r.cut.clone(), done: false.into() };
-    let flight = FlightConfig { deadline_ms: 300, link_grace_s: 20.0, ..FlightConfig::default() };
+    let flight = FlightConfig { deadline_ms: 300, link_grace_s: 20.0, envelope: None, ..FlightConfig::default() };
     let mission = Mission { uav: "m1".into(), episode: "e1".into(), instruction: "fly".into(), goal: None };
     let start = v.pose();
     let modes = {

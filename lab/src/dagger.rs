@@ -125,6 +125,7 @@ mod tests {
             actions: vec![Action::TurnLeft, Action::Up],
             path_length: 3.0,
             collisions: 0,
+            vetoes: vec![],
             end: dreamfly_sim::metrics::EndReason::StepLimit,
             requests: 3,
             fallbacks: vec![],

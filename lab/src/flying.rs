@@ -84,6 +84,9 @@ pub struct EpisodeResult {
     pub legs: LegAgreement,
     /// The executed actions, as OpenFly's ids.
     pub actions: Vec<dreamfly_proto::Action>,
+    /// Moves the edge's flight envelope refused (not flown; 0 when flown without it).
+    #[serde(default)]
+    pub vetoes: u32,
 }
 
 /// The policy `spec` names; a DreamFly checkpoint that reads the text encoder finds it in
@@ -137,6 +140,16 @@ pub fn subset<T: Clone>(episodes: Vec<T>, n: usize) -> Vec<T> {
     (0..n).map(|i| episodes[(i as f64 * stride) as usize].clone()).collect()
 }
 
+/// Whether evaluation flies with the edge's flight envelope, as the product does, or without
+/// it, to measure what the policy alone would hit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Envelope {
+    /// Every move checked before it is flown (the edge's default).
+    On,
+    /// Moves flown as planned; the simulator refuses the ones that collide.
+    Off,
+}
+
 /// Flies `episodes` closed-loop with `policy`, `parallel` at a time: each episode with its
 /// flight report, in the order given.
 pub fn fly_episodes(
@@ -145,6 +158,7 @@ pub fn fly_episodes(
     cities: &BTreeMap<String, Arc<City>>,
     episodes: &[Episode],
     parallel: usize,
+    envelope: Envelope,
     label: &str,
 ) -> Result<Vec<(Episode, FlightReport)>> {
     let dim = router.model().cfg.dim;
@@ -159,8 +173,11 @@ pub fn fly_episodes(
     let batcher = Batcher::spawn(service, BatchConfig { max_batch: parallel.max(1), max_wait_ms: 1.0, workers: 1 });
     // Evaluation measures navigation, not the deadline: a slow CPU must not turn into hovers,
     // and a planner error ends the episode at once (and the run, below) instead of retrying.
-    let flight =
+    let mut flight =
         FlightConfig { deadline_ms: 120_000, max_misses: 1, failsafe: Failsafe::Land, ..FlightConfig::default() };
+    if envelope == Envelope::Off {
+        flight.envelope = None;
+    }
     let bar = progress::bar(episodes.len() as u64, label);
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     let results = runtime.block_on(async {
@@ -222,6 +239,7 @@ pub fn scored(flown: Vec<(Episode, FlightReport)>) -> Vec<EpisodeResult> {
             start_distance: dreamfly_proto::pose::distance(e.start().position(), e.goal()),
             metrics: m,
             legs: agreement(&report.actions, &e.actions),
+            vetoes: report.vetoes.len() as u32,
             actions: report.actions,
         });
     }

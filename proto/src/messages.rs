@@ -55,6 +55,10 @@ pub struct PlanRequest {
     /// that any cloud instance can continue the episode. Absent on step 0.
     #[serde(default)]
     pub memory_snapshot: Option<ByteBuf>,
+    /// Moves the edge's flight envelope refused at this step (they would have hit something or
+    /// left the geofence); the plan's first action is none of them. Empty until a veto.
+    #[serde(default)]
+    pub vetoed: Vec<Action>,
 }
 
 /// Why an episode ends at this decision, if it does.
@@ -412,6 +416,12 @@ impl Validate for PlanRequest {
         check_text("instruction", &self.instruction, MAX_INSTRUCTION_BYTES)?;
         check_pose("pose", &self.pose)?;
         self.image.validate().map_err(|e| invalid("image", e))?;
+        if let Some(a) = self.vetoed.iter().find(|a| !a.translates()) {
+            return Err(invalid("vetoed", format!("{a:?} does not move the UAV; only moves are vetoed")));
+        }
+        if self.vetoed.len() > Action::COUNT {
+            return Err(invalid("vetoed", format!("{} actions, at most {}", self.vetoed.len(), Action::COUNT)));
+        }
         check_snapshot(&self.memory_snapshot)
     }
 }

@@ -76,20 +76,23 @@ fn snapshot() -> impl Strategy<Value = Option<ByteBuf>> {
 }
 
 fn plan_request() -> impl Strategy<Value = PlanRequest> {
-    (name(), name(), any::<u32>(), ".{0,200}", image(), pose(), any::<u32>(), any::<u64>(), snapshot()).prop_map(
-        |(uav, episode, step, instruction, image, pose, deadline_ms, sent_at_us, memory_snapshot)| PlanRequest {
-            version: PROTOCOL_VERSION,
-            uav,
-            episode,
-            step,
-            instruction,
-            image,
-            pose,
-            deadline_ms,
-            sent_at_us,
-            memory_snapshot,
-        },
-    )
+    let vetoed = prop::collection::vec(action().prop_filter("only moves are vetoed", |a| a.translates()), 0..4);
+    (name(), name(), any::<u32>(), ".{0,200}", image(), pose(), any::<u32>(), any::<u64>(), snapshot(), vetoed)
+        .prop_map(|(uav, episode, step, instruction, image, pose, deadline_ms, sent_at_us, memory_snapshot, vetoed)| {
+            PlanRequest {
+                version: PROTOCOL_VERSION,
+                uav,
+                episode,
+                step,
+                instruction,
+                image,
+                pose,
+                deadline_ms,
+                sent_at_us,
+                memory_snapshot,
+                vetoed,
+            }
+        })
 }
 
 fn plan_reply() -> impl Strategy<Value = PlanReply> {
@@ -283,6 +286,7 @@ fn sample_request() -> PlanRequest {
         deadline_ms: 500,
         sent_at_us: 42,
         memory_snapshot: None,
+        vetoed: Vec::new(),
     }
 }
 

@@ -98,12 +98,14 @@ impl DreamFlyPlanner {
         }
     }
 
-    /// Plans a batch: `rngs[i]` drives decision i only.
+    /// Plans a batch: `rngs[i]` drives decision i only; decision i's first action is none of
+    /// `forbid_first[i]` (the moves the edge's envelope vetoed at this step).
     pub fn plan(
         &self,
         rows: &[Rows<'_>],
         words: &[&Context],
         rngs: &mut [rand_chacha::ChaCha8Rng],
+        forbid_first: &[&[Action]],
     ) -> candle_core::Result<(Vec<Planned>, f32)> {
         let cfg = &self.model.cfg;
         let dev = Device::Cpu;
@@ -133,15 +135,16 @@ impl DreamFlyPlanner {
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
         let cache = PrefixCache::stack(&caches)?;
-        let sampled = sample(&self.sampler, cfg.k, rngs, |which, states| -> candle_core::Result<ActionLogits> {
-            let ids = slot_ids(cfg, states, &dev)?;
-            let logits = if which.len() == all {
-                self.model.forward_slots(&cache, &ids)?
-            } else {
-                self.model.forward_slots(&cache.select(&subset(which)?)?, &ids)?
-            };
-            action_slice(logits)
-        })?;
+        let sampled =
+            sample(&self.sampler, cfg.k, rngs, forbid_first, |which, states| -> candle_core::Result<ActionLogits> {
+                let ids = slot_ids(cfg, states, &dev)?;
+                let logits = if which.len() == all {
+                    self.model.forward_slots(&cache, &ids)?
+                } else {
+                    self.model.forward_slots(&cache.select(&subset(which)?)?, &ids)?
+                };
+                action_slice(logits)
+            })?;
         self.forwards.fetch_add(sampled.forwards as u64, Ordering::Relaxed);
         self.decisions.fetch_add(rows.len() as u64, Ordering::Relaxed);
         self.calls.fetch_add(1, Ordering::Relaxed);
@@ -191,7 +194,8 @@ impl DecisionPolicy for DreamFlyPlanner {
         let rows: Vec<Rows> = owned.iter().map(OwnedRows::as_rows).collect();
         let word_refs: Vec<&Context> = words.iter().collect();
         let mut rngs: Vec<_> = batch.iter().map(|b| decision_rng(self.seed, b.request)).collect();
-        let (planned, litestop_ms) = self.plan(&rows, &word_refs, &mut rngs).map_err(|e| e.to_string())?;
+        let vetoed: Vec<&[Action]> = batch.iter().map(|b| b.request.vetoed.as_slice()).collect();
+        let (planned, litestop_ms) = self.plan(&rows, &word_refs, &mut rngs, &vetoed).map_err(|e| e.to_string())?;
         let threshold = self.litestop.as_ref().map_or(1.0, |(_, eta)| *eta);
         Ok(planned
             .into_iter()
@@ -258,7 +262,7 @@ mod tests {
         let words_b = context_words(&cfg, &[4, 7, 8, 9, 2, 3], &[1, 1, 1, 1, 1, 1], &[]).unwrap();
         let run = |rows: &[Rows], words: &[&Context], seeds: &[u64]| {
             let mut rngs: Vec<ChaCha8Rng> = seeds.iter().map(|&s| ChaCha8Rng::seed_from_u64(s)).collect();
-            p.plan(rows, words, &mut rngs).unwrap().0
+            p.plan(rows, words, &mut rngs, &[]).unwrap().0
         };
         let alone = run(&[a.as_rows()], &[&words_a], &[9]);
         assert_eq!(alone, run(&[a.as_rows()], &[&words_a], &[9]), "same seed, same chunk");

@@ -66,13 +66,18 @@ pub struct Sampled {
     pub forwards: usize,
 }
 
-fn draw(logits: &[f32; Action::COUNT], temperature: f64, rng: &mut ChaCha8Rng) -> Action {
-    let best = (0..Action::COUNT).max_by(|&a, &b| logits[a].total_cmp(&logits[b])).unwrap_or(0);
+/// One action from `logits` at `temperature`, never one of `forbidden` (the edge's vetoed
+/// moves; Stop and the turns are never among them, so something is always allowed).
+fn draw(logits: &[f32; Action::COUNT], temperature: f64, forbidden: &[Action], rng: &mut ChaCha8Rng) -> Action {
+    let allowed = |a: usize| !forbidden.contains(&Action::ALL[a]);
+    let best = (0..Action::COUNT).filter(|&a| allowed(a)).max_by(|&a, &b| logits[a].total_cmp(&logits[b])).unwrap_or(0);
     if temperature == 0.0 {
         return Action::ALL[best];
     }
     let m = logits[best] as f64;
-    let w: Vec<f64> = logits.iter().map(|&l| ((l as f64 - m) / temperature).exp()).collect();
+    let w: Vec<f64> = (0..Action::COUNT)
+        .map(|a| if allowed(a) { ((logits[a] as f64 - m) / temperature).exp() } else { 0.0 })
+        .collect();
     let mut u = rng.random::<f64>() * w.iter().sum::<f64>();
     for (a, wa) in w.iter().enumerate() {
         u -= wa;
@@ -87,10 +92,12 @@ fn draw(logits: &[f32; Action::COUNT], temperature: f64, rng: &mut ChaCha8Rng) -
 /// listed rows (indices into the batch) for their states. Only rows whose slots changed since
 /// their last forward are re-run, so a batch costs what its UAVs would cost one by one.
 /// `rngs[i]` drives sample i only, so a sample's chunk does not depend on its batch mates.
+/// Sample i's first action is none of `forbid_first[i]` (absent: no restriction).
 pub fn sample<E>(
     cfg: &SamplerConfig,
     k: usize,
     rngs: &mut [ChaCha8Rng],
+    forbid_first: &[&[Action]],
     mut forward: impl FnMut(&[usize], &[Vec<Option<Action>>]) -> Result<ActionLogits, E>,
 ) -> Result<Sampled, E> {
     let b = rngs.len();
@@ -120,7 +127,8 @@ pub fn sample<E>(
         for (i, rng) in rngs.iter_mut().enumerate() {
             for h in 0..k {
                 if state[i][h].is_none() && (w >= 1.0 || rng.random::<f64>() < w) {
-                    state[i][h] = Some(draw(&logits[i][h], cfg.temperature, rng));
+                    let forbidden = if h == 0 { forbid_first.get(i).copied().unwrap_or_default() } else { &[] };
+                    state[i][h] = Some(draw(&logits[i][h], cfg.temperature, forbidden, rng));
                     dirty[i] = true;
                 }
             }
@@ -171,13 +179,13 @@ mod tests {
         for seed in 0..20 {
             let rngs = || (0..3).map(|i| ChaCha8Rng::seed_from_u64(seed * 10 + i)).collect::<Vec<_>>();
             let exact = SamplerConfig { reuse_unchanged: false, ..Default::default() };
-            let a = sample(&exact, 4, &mut rngs(), toy).unwrap();
-            let b = sample(&SamplerConfig::default(), 4, &mut rngs(), toy).unwrap();
+            let a = sample(&exact, 4, &mut rngs(), &[], toy).unwrap();
+            let b = sample(&SamplerConfig::default(), 4, &mut rngs(), &[], toy).unwrap();
             assert_eq!(a.chunks, b.chunks);
             assert_eq!(a.h0, b.h0);
             assert_eq!(a.forwards, 12);
             reused += b.forwards;
-            let one = sample(&SamplerConfig::default(), 4, &mut [ChaCha8Rng::seed_from_u64(seed)], toy).unwrap();
+            let one = sample(&SamplerConfig::default(), 4, &mut [ChaCha8Rng::seed_from_u64(seed)], &[], toy).unwrap();
             assert!(one.forwards <= 5, "{} forwards for one UAV", one.forwards);
         }
         assert!(reused < 20 * 12, "a batch of 3 skipped no forward in 20 runs");
@@ -186,12 +194,23 @@ mod tests {
     #[test]
     fn every_slot_is_resolved_and_h0_is_the_all_mask_response() {
         let mut rngs = vec![ChaCha8Rng::seed_from_u64(1)];
-        let out = sample(&SamplerConfig { temperature: 0.0, ..Default::default() }, 4, &mut rngs, toy).unwrap();
+        let greedy = SamplerConfig { temperature: 0.0, ..Default::default() };
+        let out = sample(&greedy, 4, &mut rngs, &[], toy).unwrap();
         assert_eq!(out.chunks[0].len(), 4);
         // All-mask: every slot sees "no previous action" and prefers id 1.
         for h in 0..4 {
             assert_eq!(out.h0[0][h * Action::COUNT + 1], 3.0);
         }
         assert_eq!(out.chunks[0][0], Action::Forward3);
+        // Vetoed moves are never the first action, greedy or not; the other slots are free.
+        let vetoed = [Action::Forward3];
+        let out = sample(&greedy, 4, &mut [ChaCha8Rng::seed_from_u64(1)], &[&vetoed], toy).unwrap();
+        assert_ne!(out.chunks[0][0], Action::Forward3);
+        for seed in 0..50 {
+            let warm = SamplerConfig { temperature: 1.0, ..Default::default() };
+            let vetoed = [Action::Forward3, Action::Forward6, Action::Forward9];
+            let out = sample(&warm, 4, &mut [ChaCha8Rng::seed_from_u64(seed)], &[&vetoed], toy).unwrap();
+            assert!(!vetoed.contains(&out.chunks[0][0]), "seed {seed}: {:?}", out.chunks[0]);
+        }
     }
 }

@@ -61,7 +61,14 @@ impl DecisionPolicy for SamplingBaseline {
             .map(|input| {
                 // Same (uav, episode, step) → same chunk: replays and takeovers stay reproducible.
                 let mut rng = decision_rng(self.seed, input.request);
-                Decision::without_stop_head((0..self.k.max(1)).map(|_| self.draw(&mut rng)).collect())
+                let mut chunk: Vec<Action> = (0..self.k.max(1)).map(|_| self.draw(&mut rng)).collect();
+                // A vetoed first move is drawn again (a baseline that can draw nothing else stops).
+                let vetoed = &input.request.vetoed;
+                if vetoed.contains(&chunk[0]) {
+                    chunk[0] =
+                        (0..256).map(|_| self.draw(&mut rng)).find(|a| !vetoed.contains(a)).unwrap_or(Action::Stop);
+                }
+                Decision::without_stop_head(chunk)
             })
             .collect())
     }

@@ -361,6 +361,7 @@ pub(crate) mod tests {
             deadline_ms: 500,
             sent_at_us: 0,
             memory_snapshot: snapshot,
+            vetoed: Vec::new(),
         }
     }
 
@@ -418,6 +419,22 @@ pub(crate) mod tests {
             tried += 1;
         }
         assert!(tried >= 300);
+    }
+
+    #[test]
+    fn a_vetoed_move_is_never_the_first_action_and_only_moves_are_vetoed() {
+        let svc = service(Arc::new(SamplingBaseline::random(4, 1)));
+        let moves: Vec<Action> = Action::ALL.into_iter().filter(|a| a.translates()).collect();
+        for uav in 0..30 {
+            let mut r = request(0, None);
+            r.uav = format!("u{uav}");
+            r.vetoed = moves.clone();
+            let (reply, _) = svc.handle(&r).unwrap();
+            assert!(!reply.chunk[0].translates(), "{:?}", reply.chunk);
+        }
+        let mut r = request(0, None);
+        r.vetoed = vec![Action::TurnLeft];
+        assert_eq!(svc.handle(&r).unwrap_err().code, ErrorCode::BadRequest);
     }
 
     #[test]

@@ -12,6 +12,7 @@
 //!
 //! ```text
 //! Idle → TakingOff → Flying ⇄ HoverFallback      (a plan missed its deadline: hover, retry)
+//!                      ↺                         (the envelope vetoed the move: hover, replan)
 //!                      ⇅  ⇅
 //!                Holding  LinkLost               (operator hover / the vehicle went silent)
 //!                      ↓
@@ -144,6 +145,8 @@ pub enum Event {
     Planned(Result<Decision, PlanError>),
     /// A wait ([`Effect::Pace`], [`Effect::Wait`]) is over.
     Waited,
+    /// The flight envelope refused the move (answers [`Effect::Execute`]): it was not flown.
+    Vetoed(String),
 }
 
 /// The one piece of I/O the loop does next. Its result is the next [`Event`]; some carry
@@ -192,6 +195,11 @@ pub enum HoverFor {
     },
     /// The episode ends here: hold where it stopped.
     End(EndReason),
+    /// The envelope refused the planned move; the step is planned again.
+    Veto {
+        /// The envelope's reason.
+        reason: String,
+    },
 }
 
 /// Why the vehicle is asked to land.
@@ -228,6 +236,15 @@ pub enum Output {
         accepted: bool,
         /// What the edge does about it, for the operator.
         message: String,
+    },
+    /// The envelope refused a move (the loop records it).
+    Veto {
+        /// The move not flown.
+        action: Action,
+        /// Why, as published.
+        reason: String,
+        /// The step it was planned for.
+        step: u32,
     },
     /// A hover fallback happened (the loop records it with the time the hover was issued).
     Fallback {
@@ -311,6 +328,10 @@ impl Machine {
                 t.m.step += 1;
                 t.enter(FlightState::Flying, None);
                 t.then(Effect::PollCommand);
+            }
+            (Effect::Execute(action), Event::Vetoed(reason)) => {
+                t.out.push(Output::Veto { action, reason: reason.clone(), step: t.m.step });
+                t.then(Effect::Hover(HoverFor::Veto { reason }));
             }
             (Effect::Hover(why), Event::Vehicle(Ok(()))) => t.hovered(why, cfg),
             // Nothing can reach the vehicle; it holds its last target by itself.
@@ -462,6 +483,11 @@ impl Transition {
                 self.then(Effect::PollCommand);
             }
             HoverFor::End(end) => self.end(FlightStatus::Stopped, None, Outcome::Finished(end)),
+            // Not a miss: the cloud answered. The console hears why; the step is asked again.
+            HoverFor::Veto { reason } => {
+                self.publish(Some(reason));
+                self.then(Effect::PollCommand);
+            }
             HoverFor::Miss { error } => {
                 self.m.misses += 1;
                 let misses = self.m.misses;

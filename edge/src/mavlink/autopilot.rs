@@ -667,6 +667,21 @@ impl MavlinkVehicle {
 }
 
 impl Vehicle for MavlinkVehicle {
+    /// Moves chain from the intended pose (see the module doc).
+    fn move_start(&self) -> Pose {
+        self.start_pose().map(|n| self.to_world(&n)).unwrap_or_else(|_| self.pose())
+    }
+
+    /// The same range sensing as the simulator's, from the city the camera is rendered from.
+    fn free_along(&self, from: Pose, to: Pose) -> Option<f64> {
+        crate::envelope::sensed_in_city(&self.city, from, to)
+    }
+
+    fn area(&self) -> Option<crate::envelope::Area> {
+        let h = self.city.half_extent;
+        Some(crate::envelope::Area { x_min: -h, x_max: h, y_min: -h, y_max: h })
+    }
+
     fn mode(&self) -> String {
         self.firmware.mode_name(lock(&self.seen).custom_mode)
     }

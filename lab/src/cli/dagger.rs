@@ -3,7 +3,7 @@
 
 use crate::corrected::{Corrected, CorrectedSet};
 use crate::dagger::{Stats, correct};
-use crate::flying::{MethodSpec, build_policy, cities, fly_episodes, subset};
+use crate::flying::{Envelope, MethodSpec, build_policy, cities, fly_episodes, subset};
 use crate::sets;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
@@ -64,7 +64,7 @@ pub fn run(a: DaggerArgs) -> Result<()> {
     }
     let eps = subset(eps, a.episodes);
     let t = std::time::Instant::now();
-    let flown = fly_episodes(policy, router, &cities, &eps, a.parallel, &format!("fly {}", a.split))?;
+    let flown = fly_episodes(policy, router, &cities, &eps, a.parallel, Envelope::On, &format!("fly {}", a.split))?;
     let metrics: Vec<_> = flown.iter().map(|(e, r)| r.trajectory(e.goal()).metrics()).collect();
     eprintln!("flown {} episodes in {:.0} s: {}", flown.len(), t.elapsed().as_secs_f64(), Summary::of(&metrics).row());
     let t = std::time::Instant::now();

@@ -1,7 +1,7 @@
 //! `dreamfly lab eval`: closed-loop episodes of benchmark splits for each method, OpenFly's
 //! metrics, the tables and the paper's Fig. 4–5 style charts.
 
-use crate::flying::{EpisodeResult, MethodSpec, build_policy, cities, fly_episodes, scored, subset, summary};
+use crate::flying::{Envelope, EpisodeResult, MethodSpec, build_policy, cities, fly_episodes, scored, subset, summary};
 use crate::plots::grouped_bars;
 use crate::sets;
 use anyhow::{Context, Result, anyhow};
@@ -46,6 +46,10 @@ pub struct EvalArgs {
     /// (subset of the) split away, so a method that reads the text loses what it read.
     #[arg(long)]
     swap_instructions: bool,
+    /// Fly without the edge's flight envelope (docs/edge-cloud.md), so that every planned move
+    /// is flown and the simulator counts the collisions the policy alone would cause.
+    #[arg(long)]
+    without_envelope: bool,
 }
 
 /// Each episode with the instruction of the one `len / 2` places further on (wrapping).
@@ -90,6 +94,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
                 &cities,
                 &eps,
                 a.parallel,
+                if a.without_envelope { Envelope::Off } else { Envelope::On },
                 &format!("{name}/{split}"),
             )?);
             let s = summary(&rows);
@@ -165,13 +170,14 @@ fn figures(table: &[(String, String, Vec<EpisodeResult>)], dir: &Path) -> Result
 
 fn print_tables(table: &[(String, String, Vec<EpisodeResult>)]) {
     println!(
-        "\n| method | split | episodes | NE (m) | SR | OSR | SPL | collision-free SR | collisions / episode | mean steps | ended LiteStop/Stop/limit |"
+        "\n| method | split | episodes | NE (m) | SR | OSR | SPL | collision-free SR | collisions / episode | vetoed moves / episode | mean steps | ended LiteStop/Stop/limit/failsafe |"
     );
-    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|");
     for (name, split, rows) in table {
         let s = summary(rows);
+        let vetoes = rows.iter().map(|r| r.vetoes as f64).sum::<f64>() / rows.len().max(1) as f64;
         println!(
-            "| {name} | {split} | {} | {:.2} | {:.1}% | {:.1}% | {:.1}% | {:.1}% | {:.2} | {:.1} | {}/{}/{} |",
+            "| {name} | {split} | {} | {:.2} | {:.1}% | {:.1}% | {:.1}% | {:.1}% | {:.2} | {vetoes:.2} | {:.1} | {}/{}/{}/{} |",
             s.episodes,
             s.ne,
             100.0 * s.sr,
@@ -182,7 +188,8 @@ fn print_tables(table: &[(String, String, Vec<EpisodeResult>)]) {
             s.mean_steps,
             s.ended_by_litestop,
             s.ended_by_action_stop,
-            s.ended_by_step_limit
+            s.ended_by_step_limit,
+            s.ended_by_failsafe
         );
     }
     println!("\n| method | split | SR short | SR average | SR long | SR start ≤ 20 m | SR start > 20 m |");

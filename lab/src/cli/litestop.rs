@@ -3,7 +3,7 @@
 //! OSR − SR gap.
 
 use super::preset::Preset;
-use crate::flying::{cities, fly_episodes, scored, summary};
+use crate::flying::{Envelope, cities, fly_episodes, scored, summary};
 use crate::sets;
 use crate::train::policy::{LiteStopTrainConfig, train_litestop};
 use crate::train::text::TrainingText;
@@ -93,7 +93,15 @@ pub fn run(a: LiteStopArgs) -> Result<()> {
         if let Some((_, t)) = p.litestop.as_mut() {
             *t = eta;
         }
-        let res = scored(fly_episodes(Arc::new(p), router.clone(), &cities, &cal, a.parallel, &format!("η = {eta}"))?);
+        let res = scored(fly_episodes(
+            Arc::new(p),
+            router.clone(),
+            &cities,
+            &cal,
+            a.parallel,
+            Envelope::On,
+            &format!("η = {eta}"),
+        )?);
         let s = summary(&res);
         let row = CalibrationRow {
             eta,

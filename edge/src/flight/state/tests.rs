@@ -9,7 +9,7 @@ use std::collections::{HashSet, VecDeque};
 const T0: Duration = Duration::ZERO;
 
 fn cfg(failsafe: Failsafe) -> FlightConfig {
-    FlightConfig { deadline_ms: 100, max_misses: 2, failsafe, max_steps: 3, max_requests: 6, link_grace_s: 30.0 }
+    FlightConfig { deadline_ms: 100, max_misses: 2, failsafe, max_steps: 3, max_requests: 6, ..FlightConfig::default() }
 }
 
 fn order(id: &str, command: CommandKind) -> OperatorCommand {
@@ -614,4 +614,20 @@ fn random_flights_end_in_a_terminal_status_and_never_fly_after_landing() {
             }
         }
     }
+}
+
+#[test]
+fn a_vetoed_move_hovers_says_why_and_plans_the_same_step_again_without_a_miss() {
+    let c = cfg(Failsafe::Land);
+    let (m, _) = run(Machine::new(), [Event::Start, ok(), none(), ok(), mv()], &c);
+    assert_eq!(m.effect, Effect::Execute(Action::Forward3));
+    let why = "envelope: Forward3 needs 3.5 m free, the vehicle senses 1.0 m".to_string();
+    let (m, out) = m.on(Event::Vetoed(why.clone()), T0, &c);
+    assert_eq!(m.effect, Effect::Hover(HoverFor::Veto { reason: why.clone() }));
+    assert_eq!(out, [Output::Veto { action: Action::Forward3, reason: why.clone(), step: 0 }]);
+    let (m, out) = m.on(ok(), T0, &c);
+    assert_eq!((statuses(&out), reasons(&out)), (vec![FlightStatus::Flying], vec![Some(why)]));
+    assert_eq!((m.step, m.misses, &m.effect), (0, 0, &Effect::PollCommand));
+    let (m, _) = run(m, [none(), ok()], &c);
+    assert_eq!((m.step, m.requests, &m.effect), (0, 2, &Effect::Plan), "the same step, asked again");
 }
