@@ -154,48 +154,46 @@ pub fn check<V: Vehicle>(cfg: &EnvelopeConfig, vehicle: &V, action: Action) -> R
     }
 }
 
-/// Rays of the simulated range sensor around the body's outline (plus one through its centre).
-const OUTLINE_RAYS: usize = 8;
+/// Rays per side of each face of the simulated range sensor's grid (0.5 m apart over the
+/// 3 m body), so no solid thicker than that passes between them unseen.
+const FACE_RAYS: usize = 7;
 
 /// The range sensing of a vehicle whose camera is rendered from `city` (the simulator, and a
-/// MAVLink vehicle flown over a synthetic city): rays cast through the city from `from` toward
-/// `to`, one from the body's centre and [`OUTLINE_RAYS`] from its outline (a circle of the
-/// collision radius across the direction of travel), the depth a range sensor or depth camera
-/// pointed that way would read. Free distance is the nearest hit, less the body's radius ahead
-/// of the centre. `None` for no motion.
+/// MAVLink vehicle flown over a synthetic city): rays cast through the city toward `to` from a
+/// grid over the faces of the body's box (the collision radius each way, as the simulator's
+/// contact test has it) that look along the move, the depth a range sensor or depth camera
+/// pointed that way would read. A ray from body point `from + δ` that hits at t means the body
+/// touches after moving t; the free distance is the least t. `None` for no motion.
 pub fn sensed_in_city(city: &City, from: Pose, to: Pose) -> Option<f64> {
-    let p = from;
-    let d = [to.x - p.x, to.y - p.y, to.z - p.z];
+    let p = [from.x, from.y, from.z];
+    let d = [to.x - from.x, to.y - from.y, to.z - from.z];
     let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
     if len < 1e-9 {
         return None;
     }
     let u = [d[0] / len, d[1] / len, d[2] / len];
-    // Two unit vectors across u.
-    let a = if u[2].abs() < 0.9 { [0.0, 0.0, 1.0] } else { [1.0, 0.0, 0.0] };
-    let e1 = normalize(cross(u, a));
-    let e2 = cross(u, e1);
     let r = dynamics::UAV_RADIUS;
-    let cast = |o: [f64; 3]| {
-        let ray = Ray::new([o[0] as f32, o[1] as f32, o[2] as f32], [u[0] as f32, u[1] as f32, u[2] as f32]);
-        trace(city, &ray).map_or(f64::INFINITY, |h| h.t as f64)
-    };
-    let mut free = cast([p.x, p.y, p.z]) - r;
-    for k in 0..OUTLINE_RAYS {
-        let th = k as f64 * std::f64::consts::TAU / OUTLINE_RAYS as f64;
-        let (c, s) = (th.cos() * r, th.sin() * r);
-        free = free.min(cast([p.x + c * e1[0] + s * e2[0], p.y + c * e1[1] + s * e2[1], p.z + c * e1[2] + s * e2[2]]));
+    let dir = [u[0] as f32, u[1] as f32, u[2] as f32];
+    let mut free = f64::INFINITY;
+    // Each face of the box whose outward normal points along the move (x, y or z).
+    for axis in 0..3 {
+        if u[axis].abs() < 1e-9 {
+            continue;
+        }
+        let (a, b) = ((axis + 1) % 3, (axis + 2) % 3);
+        for i in 0..FACE_RAYS {
+            for j in 0..FACE_RAYS {
+                let step = 2.0 * r / (FACE_RAYS - 1) as f64;
+                let mut o = p;
+                o[axis] += r * u[axis].signum();
+                o[a] += -r + i as f64 * step;
+                o[b] += -r + j as f64 * step;
+                let ray = Ray::new([o[0] as f32, o[1] as f32, o[2] as f32], dir);
+                free = free.min(trace(city, &ray).map_or(f64::INFINITY, |h| h.t as f64));
+            }
+        }
     }
     Some(free.max(0.0))
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-}
-
-fn normalize(v: [f64; 3]) -> [f64; 3] {
-    let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-12);
-    [v[0] / n, v[1] / n, v[2] / n]
 }
 
 fn distance(a: &Pose, b: &Pose) -> f64 {
@@ -266,5 +264,61 @@ mod tests {
         );
         assert!(EnvelopeConfig { margin_m: f64::NAN, ..Default::default() }.validate().is_err());
         EnvelopeConfig::default().validate().unwrap();
+    }
+}
+
+#[cfg(test)]
+mod sensing {
+    use super::*;
+    use dreamfly_sim::city::{CitySpec, Style};
+    use dreamfly_sim::dynamics::{Blocked, Limits};
+    use rand::{Rng, SeedableRng};
+
+    /// Every move the simulator would call a collision, the range sensing sees too (all but
+    /// one in a thousand, below): random collision-free poses in both city styles, every move.
+    #[test]
+    fn the_sensing_sees_every_collision_the_simulator_would_count() {
+        let mut missed = Vec::new();
+        let mut collisions = 0;
+        for (seed, style) in [(0, Style::BigCity), (1, Style::SmallCity), (2, Style::BigCity)] {
+            let city = City::generate(CitySpec::new(seed, style));
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let h = city.half_extent * 0.9;
+            let mut tried = 0;
+            while tried < 3000 {
+                let p = Pose::new(
+                    rng.random_range(-h..h),
+                    rng.random_range(-h..h),
+                    rng.random_range(4.0..60.0),
+                    rng.random_range(-3.14..3.14),
+                );
+                if city.occupied(p.position(), dynamics::UAV_RADIUS) {
+                    continue;
+                }
+                tried += 1;
+                for a in Action::ALL.into_iter().filter(|a| a.translates()) {
+                    let out = dynamics::step(&city, &Limits::default(), &p, a);
+                    if out.blocked == Some(Blocked::Collision) {
+                        collisions += 1;
+                        let to = a.apply(&p);
+                        let free = sensed_in_city(&city, p, to).unwrap();
+                        let needed = distance(&p, &to) + EnvelopeConfig::default().margin_m;
+                        if free >= needed {
+                            missed.push((seed, p, a, free));
+                        }
+                    }
+                }
+            }
+        }
+        assert!(collisions > 500, "{collisions} collisions tried");
+        // The simulator's contact test counts a cone's bounding cylinder as solid; a ray sees
+        // the cone, so a move past a cone's narrow top can be a "collision" no sensor sees
+        // (2 of 3,122 here). Everything else is seen.
+        assert!(
+            missed.len() * 1000 <= collisions,
+            "{} of {collisions} collisions not sensed, e.g. {:?}",
+            missed.len(),
+            &missed[..missed.len().min(5)]
+        );
     }
 }

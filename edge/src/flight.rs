@@ -428,7 +428,8 @@ impl Emitter<'_> {
                 self.ack = Some(CommandAck { command_id: command.id, accepted, message });
             }
             Output::Veto { action, reason, step } => {
-                tracing::info!(uav = %self.mission.uav, step, "{reason}");
+                // Published in telemetry (the console shows it); evaluation vetoes thousands.
+                tracing::debug!(uav = %self.mission.uav, step, "{reason}");
                 report.vetoes.push(Vetoed { step, action, reason });
             }
             Output::Fallback { reason, step } => {
