@@ -290,7 +290,7 @@ mod sensing {
                     rng.random_range(-h..h),
                     rng.random_range(-h..h),
                     rng.random_range(4.0..60.0),
-                    rng.random_range(-3.14..3.14),
+                    rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
                 );
                 if city.occupied(p.position(), dynamics::UAV_RADIUS) {
                     continue;
