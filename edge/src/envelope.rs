@@ -68,26 +68,6 @@ impl EnvelopeConfig {
     }
 }
 
-/// The flying area in the city frame: `x_min..=x_max` × `y_min..=y_max`, metres.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Area {
-    /// West edge.
-    pub x_min: f64,
-    /// East edge.
-    pub x_max: f64,
-    /// South edge.
-    pub y_min: f64,
-    /// North edge.
-    pub y_max: f64,
-}
-
-impl Area {
-    /// Whether (x, y) is inside.
-    pub fn contains(&self, x: f64, y: f64) -> bool {
-        (self.x_min..=self.x_max).contains(&x) && (self.y_min..=self.y_max).contains(&y)
-    }
-}
-
 /// Why a move was not flown.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Veto {
@@ -203,7 +183,7 @@ fn distance(a: &Pose, b: &Pose) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::vehicle::{Executed, VehicleError};
+    use crate::vehicle::{Area, Executed, VehicleError};
     use dreamfly_proto::ImagePayload;
 
     /// A vehicle at `pose` that senses `free` metres in every direction (`None`: no sensor).

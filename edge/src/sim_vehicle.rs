@@ -1,7 +1,7 @@
 //! The simulator backend: the built-in city, renderer and dynamics as a vehicle.
 
-use crate::envelope::{Area, sensed_in_city};
-use crate::vehicle::{Executed, Vehicle, VehicleError};
+use crate::envelope::sensed_in_city;
+use crate::vehicle::{Area, Executed, Vehicle, VehicleError};
 use dreamfly_proto::{Action, ImageEncoding, ImagePayload, Pose};
 use dreamfly_sim::city::City;
 use dreamfly_sim::dynamics::{self, Blocked, Limits};

@@ -69,7 +69,7 @@ pub trait Vehicle: Send {
         None
     }
     /// The area it may fly in, in the city frame; `None`: unbounded.
-    fn area(&self) -> Option<crate::envelope::Area> {
+    fn area(&self) -> Option<Area> {
         None
     }
     /// Get airborne and ready to be steered: from the ground, or, already flying, take it over
@@ -78,5 +78,25 @@ pub trait Vehicle: Send {
     /// the air.
     fn take_off(&mut self) -> impl Future<Output = Result<(), VehicleError>> + Send {
         async { Ok(()) }
+    }
+}
+
+/// The flying area in the city frame: `x_min..=x_max` × `y_min..=y_max`, metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Area {
+    /// West edge.
+    pub x_min: f64,
+    /// East edge.
+    pub x_max: f64,
+    /// South edge.
+    pub y_min: f64,
+    /// North edge.
+    pub y_max: f64,
+}
+
+impl Area {
+    /// Whether (x, y) is inside.
+    pub fn contains(&self, x: f64, y: f64) -> bool {
+        (self.x_min..=self.x_max).contains(&x) && (self.y_min..=self.y_max).contains(&y)
     }
 }

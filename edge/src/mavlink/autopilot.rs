@@ -677,9 +677,9 @@ impl Vehicle for MavlinkVehicle {
         crate::envelope::sensed_in_city(&self.city, from, to)
     }
 
-    fn area(&self) -> Option<crate::envelope::Area> {
+    fn area(&self) -> Option<crate::vehicle::Area> {
         let h = self.city.half_extent;
-        Some(crate::envelope::Area { x_min: -h, x_max: h, y_min: -h, y_max: h })
+        Some(crate::vehicle::Area { x_min: -h, x_max: h, y_min: -h, y_max: h })
     }
 
     fn mode(&self) -> String {
