@@ -127,7 +127,7 @@ pub fn check<V: Vehicle>(cfg: &EnvelopeConfig, vehicle: &V, action: Action) -> R
     if vehicle.area().is_some_and(|a| !a.contains(to.x, to.y)) {
         return Err(Veto::Geofence { action, x: to.x, y: to.y });
     }
-    let needed = distance(&from, &to) + cfg.margin_m;
+    let needed = from.distance(&to) + cfg.margin_m;
     match vehicle.free_along(from, to) {
         Some(free) if free < needed => Err(Veto::Obstacle { action, free, needed }),
         _ => Ok(()),
@@ -145,14 +145,15 @@ const FACE_RAYS: usize = 7;
 /// pointed that way would read. A ray from body point `from + δ` that hits at t means the body
 /// touches after moving t; the free distance is the least t. `None` for no motion.
 pub fn sensed_in_city(city: &City, from: Pose, to: Pose) -> Option<f64> {
-    let p = [from.x, from.y, from.z];
+    let p = from.position();
     let d = [to.x - from.x, to.y - from.y, to.z - from.z];
-    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    let len = from.distance(&to);
     if len < 1e-9 {
         return None;
     }
     let u = [d[0] / len, d[1] / len, d[2] / len];
     let r = dynamics::UAV_RADIUS;
+    let step = 2.0 * r / (FACE_RAYS - 1) as f64;
     let dir = [u[0] as f32, u[1] as f32, u[2] as f32];
     let mut free = f64::INFINITY;
     // Each face of the box whose outward normal points along the move (x, y or z).
@@ -163,7 +164,6 @@ pub fn sensed_in_city(city: &City, from: Pose, to: Pose) -> Option<f64> {
         let (a, b) = ((axis + 1) % 3, (axis + 2) % 3);
         for i in 0..FACE_RAYS {
             for j in 0..FACE_RAYS {
-                let step = 2.0 * r / (FACE_RAYS - 1) as f64;
                 let mut o = p;
                 o[axis] += r * u[axis].signum();
                 o[a] += -r + i as f64 * step;
@@ -174,10 +174,6 @@ pub fn sensed_in_city(city: &City, from: Pose, to: Pose) -> Option<f64> {
         }
     }
     Some(free.max(0.0))
-}
-
-fn distance(a: &Pose, b: &Pose) -> f64 {
-    ((b.x - a.x).powi(2) + (b.y - a.y).powi(2) + (b.z - a.z).powi(2)).sqrt()
 }
 
 #[cfg(test)]
@@ -282,7 +278,7 @@ mod sensing {
                         collisions += 1;
                         let to = a.apply(&p);
                         let free = sensed_in_city(&city, p, to).unwrap();
-                        let needed = distance(&p, &to) + EnvelopeConfig::default().margin_m;
+                        let needed = p.distance(&to) + EnvelopeConfig::default().margin_m;
                         if free >= needed {
                             missed.push((seed, p, a, free));
                         }

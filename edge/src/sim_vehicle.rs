@@ -72,8 +72,7 @@ impl Vehicle for SimVehicle {
     }
 
     fn area(&self) -> Option<Area> {
-        let h = self.city.half_extent;
-        Some(Area { x_min: -h, x_max: h, y_min: -h, y_max: h })
+        Some(Area::of_city(&self.city))
     }
 
     fn mode(&self) -> String {

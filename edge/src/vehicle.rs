@@ -95,6 +95,13 @@ pub struct Area {
 }
 
 impl Area {
+    /// A generated city's extent (the simulator's, and the synthetic city a MAVLink vehicle's
+    /// camera is rendered from).
+    pub fn of_city(city: &dreamfly_sim::city::City) -> Area {
+        let h = city.half_extent;
+        Area { x_min: -h, x_max: h, y_min: -h, y_max: h }
+    }
+
     /// Whether (x, y) is inside.
     pub fn contains(&self, x: f64, y: f64) -> bool {
         (self.x_min..=self.x_max).contains(&x) && (self.y_min..=self.y_max).contains(&y)

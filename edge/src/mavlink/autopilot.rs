@@ -678,8 +678,7 @@ impl Vehicle for MavlinkVehicle {
     }
 
     fn area(&self) -> Option<crate::vehicle::Area> {
-        let h = self.city.half_extent;
-        Some(crate::vehicle::Area { x_min: -h, x_max: h, y_min: -h, y_max: h })
+        Some(crate::vehicle::Area::of_city(&self.city))
     }
 
     fn mode(&self) -> String {
