@@ -53,22 +53,29 @@ impl Planner for ReplayPlanner {
             tokio::time::sleep(delay).await;
         }
         let chunk = replay_chunk(&self.actions, req.step, 4);
-        let action = chunk[0];
-        Ok(PlanReply {
-            version: PROTOCOL_VERSION,
-            uav: req.uav,
-            episode: req.episode,
-            step: req.step,
-            chunk,
-            action,
-            p_stop: 0.0,
-            threshold: 1.0,
-            termination: if action == Action::Stop { Termination::ActionStop } else { Termination::None },
-            timing: Timing { batch_size: 1, ..Timing::default() },
-            memory: Vec::new(),
-            memory_snapshot: req.memory_snapshot,
-            model_id: self.model_id.clone(),
-            replied_at_us: 0,
-        })
+        Ok(reply_with(req, chunk, &self.model_id))
+    }
+}
+
+/// The reply of a planner without a stop head that plans `chunk` for `req`: it executes the
+/// first action, or ends the episode when that is Stop (or the chunk is empty). The memory
+/// snapshot goes back unchanged.
+pub fn reply_with(req: PlanRequest, chunk: Vec<Action>, model_id: &str) -> PlanReply {
+    let action = chunk.first().copied().unwrap_or(Action::Stop);
+    PlanReply {
+        version: PROTOCOL_VERSION,
+        uav: req.uav,
+        episode: req.episode,
+        step: req.step,
+        chunk,
+        action,
+        p_stop: 0.0,
+        threshold: 1.0,
+        termination: if action == Action::Stop { Termination::ActionStop } else { Termination::None },
+        timing: Timing { batch_size: 1, ..Timing::default() },
+        memory: Vec::new(),
+        memory_snapshot: req.memory_snapshot,
+        model_id: model_id.to_string(),
+        replied_at_us: 0,
     }
 }

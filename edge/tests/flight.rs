@@ -345,30 +345,14 @@ struct Straight {
 
 impl Planner for Straight {
     async fn plan(&self, req: PlanRequest) -> Result<PlanReply, PlanError> {
-        use dreamfly_proto::{Action, Termination};
+        use dreamfly_proto::Action;
         self.requests.lock().unwrap().push(req.clone());
         let action = match req.step {
             30.. => Action::Stop,
             _ if req.vetoed.contains(&Action::Forward9) => Action::TurnLeft,
             _ => Action::Forward9,
         };
-        let termination = if action == Action::Stop { Termination::ActionStop } else { Termination::None };
-        Ok(PlanReply {
-            version: PROTOCOL_VERSION,
-            uav: req.uav,
-            episode: req.episode,
-            step: req.step,
-            chunk: vec![action],
-            action,
-            p_stop: 0.0,
-            threshold: 1.0,
-            termination,
-            timing: Default::default(),
-            memory: Vec::new(),
-            memory_snapshot: req.memory_snapshot,
-            model_id: "straight".into(),
-            replied_at_us: 0,
-        })
+        Ok(dreamfly_edge::replay::reply_with(req, vec![action], "straight"))
     }
 }
 
