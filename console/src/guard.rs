@@ -48,7 +48,14 @@ impl<S: Send + Sync> FromRequestParts<S> for Peer {
     type Rejection = Infallible;
 
     async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
-        Ok(Peer(parts.extensions.get::<ConnectInfo<SocketAddr>>().map(|c| c.0)))
+        Ok(Peer::of(parts))
+    }
+}
+
+impl Peer {
+    /// The peer of the request these parts belong to.
+    pub fn of(parts: &Parts) -> Peer {
+        Peer(parts.extensions.get::<ConnectInfo<SocketAddr>>().map(|c| c.0))
     }
 }
 
@@ -174,11 +181,14 @@ impl Throttle {
     }
 }
 
-/// The 429 a throttled peer gets, with `Retry-After`.
-pub fn too_many(wait: Duration) -> Response {
+/// The 429 (with `Retry-After`, counted in `throttled`) for a peer that sent too many wrong
+/// credentials; `None` if it may try.
+pub fn throttled(app: &App, peer: Peer) -> Option<Response> {
+    let wait = app.throttle.blocked(peer)?;
+    bump(&app.hub.counters.throttled, 1);
     let secs = wait.as_secs().max(1);
     let body = json!({ "error": format!("too many failed logins from this address; retry in {secs} s") });
-    (StatusCode::TOO_MANY_REQUESTS, [(header::RETRY_AFTER, secs.to_string())], axum::Json(body)).into_response()
+    Some((StatusCode::TOO_MANY_REQUESTS, [(header::RETRY_AFTER, secs.to_string())], axum::Json(body)).into_response())
 }
 
 #[cfg(test)]

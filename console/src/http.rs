@@ -18,7 +18,6 @@ use dreamfly_proto::keys::{Topic, UavKey};
 use dreamfly_proto::{CommandKind, ImagePayload, OperatorCommand, PROTOCOL_VERSION, Validate, encode, now_us};
 use serde::Deserialize;
 use serde_json::json;
-use std::net::SocketAddr;
 use tokio::sync::broadcast::error::RecvError;
 
 /// Largest command body accepted (an instruction is at most 16 KiB of the protocol's limit,
@@ -62,10 +61,9 @@ impl FromRequestParts<App> for Authed {
     type Rejection = Response;
 
     async fn from_request_parts(parts: &mut Parts, app: &App) -> Result<Self, Self::Rejection> {
-        let peer = Peer(parts.extensions.get::<axum::extract::ConnectInfo<SocketAddr>>().map(|c| c.0));
-        if let Some(wait) = app.throttle.blocked(peer) {
-            bump(&app.hub.counters.throttled, 1);
-            return Err(guard::too_many(wait));
+        let peer = Peer::of(parts);
+        if let Some(refused) = guard::throttled(app, peer) {
+            return Err(refused);
         }
         app.auth.from_headers(&parts.headers).map(Authed).map_err(|e| {
             tracing::warn!(path = %parts.uri.path(), %peer, "refused: {e}");
@@ -93,10 +91,9 @@ fn cookie(id: &str, ttl: std::time::Duration, headers: &axum::http::HeaderMap) -
 }
 
 async fn login(State(app): State<App>, peer: Peer, headers: axum::http::HeaderMap, body: Json<Login>) -> Response {
-    if let Some(wait) = app.throttle.blocked(peer) {
+    if let Some(refused) = guard::throttled(&app, peer) {
         tracing::warn!(%peer, "login refused: too many failures from this address");
-        bump(&app.hub.counters.throttled, 1);
-        return guard::too_many(wait);
+        return refused;
     }
     match app.auth.login(&body.token) {
         Ok((op, id)) => {
