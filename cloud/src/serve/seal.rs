@@ -164,12 +164,15 @@ impl SnapshotSeal {
     pub fn from_file(fleet: &str, path: &Path) -> Result<(SnapshotSeal, bool), KeyFileError> {
         let shown = path.display().to_string();
         let io = |source| KeyFileError::Io { path: shown.clone(), source };
-        let created = match std::fs::read_to_string(path) {
-            Ok(_) => false,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => create_key_file(path).map_err(io)?,
+        let (text, created) = match std::fs::read_to_string(path) {
+            Ok(text) => (text, false),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                // Read back what is in place: ours, or a concurrent creator's.
+                let created = create_key_file(path).map_err(io)?;
+                (std::fs::read_to_string(path).map_err(io)?, created)
+            }
             Err(e) => return Err(io(e)),
         };
-        let text = std::fs::read_to_string(path).map_err(io)?;
         Ok((SnapshotSeal { fleet: fleet.into(), keys: parse_keys(&text, &shown)? }, created))
     }
 
