@@ -149,10 +149,10 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 let mut set = tokio::task::JoinSet::new();
                 for u in 0..n {
                     let edge = crate::loopback::client(vec![endpoint.clone()]).await?;
+                    let planner = ZenohPlanner::new(edge.clone(), "fleet").await?;
                     let (city, episodes, record) = (city.clone(), episodes.clone(), record.clone());
                     set.spawn_on(
                         async move {
-                            let planner = ZenohPlanner { session: edge.clone(), fleet: "fleet".into() };
                             // Independent UAVs are not in step: spread their frame phases over a period.
                             tokio::time::sleep(period.mul_f64(u as f64 / n as f64)).await;
                             let mut k = u;

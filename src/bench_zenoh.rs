@@ -74,7 +74,7 @@ pub fn run(a: BenchZenohArgs) -> Result<()> {
         tokio::spawn(zenoh_server::serve(cloud.clone(), "bench".into(), batcher));
         tokio::time::sleep(Duration::from_millis(500)).await;
         let local = LocalPlanner(service);
-        let remote = ZenohPlanner { session: edge.clone(), fleet: "bench".into() };
+        let remote = ZenohPlanner::new(edge.clone(), "bench").await?;
         let (mut l, mut z) = (Vec::new(), Vec::new());
         for i in 0..a.requests + 20 {
             let t = Instant::now();

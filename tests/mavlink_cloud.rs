@@ -75,7 +75,7 @@ async fn cloud_killed_mid_flight_holds_the_vehicle_and_a_new_cloud_flies_on() {
         replace_cloud_at(step.clone(), cut_at, cloud_a, Duration::from_millis(1500), endpoint.clone(), e.clone());
 
     let cfg = FlightConfig { deadline_ms: 400, max_misses: 1000, ..FlightConfig::default() };
-    let planner = ZenohPlanner { session: edge.clone(), fleet: "f".into() };
+    let planner = ZenohPlanner::new(edge.clone(), "f").await.unwrap();
     let mission =
         Mission { uav: "uav3".into(), episode: "ep-mav".into(), instruction: e.instruction.clone(), goal: None };
     let mut tel: Vec<Telemetry> = Vec::new();

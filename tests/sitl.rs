@@ -107,7 +107,7 @@ async fn fly_through_an_outage(
     let step = Arc::new(AtomicU32::new(0));
     let outage = replace_cloud_at(step.clone(), cut_at, cloud, gap, endpoint, e.clone());
     let cfg = FlightConfig { deadline_ms: 400, max_misses: 1000, ..FlightConfig::default() };
-    let planner = ZenohPlanner { session: edge.clone(), fleet: "f".into() };
+    let planner = ZenohPlanner::new(edge.clone(), "f").await.unwrap();
     let mission =
         Mission { uav: uav.into(), episode: format!("{uav}-e"), instruction: e.instruction.clone(), goal: None };
     let mut tel: Vec<Telemetry> = Vec::new();
@@ -271,7 +271,7 @@ async fn three_vehicles_of_each_firmware_fly_at_once_against_one_cloud() {
             v.face(e.start().yaw).await.unwrap();
             let start = v.intended_pose().unwrap();
             let edge = open("client", vec![], vec![endpoint]).await;
-            let planner = ZenohPlanner { session: edge.clone(), fleet: "f".into() };
+            let planner = ZenohPlanner::new(edge.clone(), "f").await.unwrap();
             let uav = format!("v{n}");
             let mission = Mission {
                 uav: uav.clone(),

@@ -35,6 +35,8 @@ async fn login(who: &str, port: u16) -> Session {
 
 const COMMAND: &str = "dreamfly/f/u1/command";
 const PLAN: &str = "dreamfly/f/u1/plan";
+/// The same UAV's plan key at one cloud instance.
+const INSTANCE_PLAN: &str = "dreamfly/f/u1/plan/a1";
 
 /// Collects what arrives on `sub` until `until` is among it or `within` passes.
 async fn gather(
@@ -68,8 +70,8 @@ async fn only_the_console_commands(edge: &Session, console: &Session, cloud: &Se
     assert!(!got.iter().any(|g| g == "from-cloud"), "a non-console command got through: {got:?}");
 }
 
-async fn replies(session: &Session) -> Vec<String> {
-    let rx = session.get(PLAN).timeout(Duration::from_millis(800)).await.unwrap();
+async fn replies(session: &Session, key: &str) -> Vec<String> {
+    let rx = session.get(key).timeout(Duration::from_millis(800)).await.unwrap();
     let mut out = Vec::new();
     while let Ok(r) = rx.recv_async().await {
         if let Ok(s) = r.result() {
@@ -95,27 +97,31 @@ async fn only_authenticated_sessions_connect_and_roles_are_enforced() {
     let (edge, console, cloud) = (login("edge", port).await, login("console", port).await, login("cloud", port).await);
     only_the_console_commands(&edge, &console, &cloud).await;
 
-    // An edge pretending to be the planner is refused; the cloud's queryable answers.
-    let _rogue = edge
-        .declare_queryable(PLAN)
-        .callback(|q| {
-            tokio::spawn(async move { drop(q.reply(PLAN, "from-edge").await) });
-        })
-        .await
-        .unwrap();
-    let _planner = cloud
-        .declare_queryable(PLAN)
-        .callback(|q| {
-            tokio::spawn(async move { drop(q.reply(PLAN, "from-cloud").await) });
-        })
-        .await
-        .unwrap();
-    let mut answers = Vec::new();
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while !answers.iter().any(|a: &String| a == "from-cloud") && Instant::now() < deadline {
-        answers.extend(replies(&console).await);
+    // An edge pretending to be the planner is refused, on the fleet's key and on an instance's;
+    // the cloud's queryables answer.
+    let mut queryables = Vec::new();
+    for key in [PLAN, INSTANCE_PLAN] {
+        for (session, says) in [(&edge, "from-edge"), (&cloud, "from-cloud")] {
+            let q = session
+                .declare_queryable(key)
+                .callback(move |q| {
+                    tokio::spawn(async move { drop(q.reply(q.key_expr().clone(), says).await) });
+                })
+                .await
+                .unwrap();
+            queryables.push(q);
+        }
     }
-    assert!(answers.iter().any(|a| a == "from-cloud"), "the cloud did not answer: {answers:?}");
+    let mut answers = Vec::new();
+    for key in [PLAN, INSTANCE_PLAN] {
+        let mut here = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while !here.iter().any(|a: &String| a == "from-cloud") && Instant::now() < deadline {
+            here.extend(replies(&console, key).await);
+        }
+        assert!(here.iter().any(|a| a == "from-cloud"), "the cloud did not answer on {key}: {here:?}");
+        answers.extend(here);
+    }
     assert!(!answers.iter().any(|a| a == "from-edge"), "an edge answered a plan query: {answers:?}");
 
     // An edge announcing a cloud instance is not counted; the cloud's announcement is.

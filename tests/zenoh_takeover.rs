@@ -78,9 +78,9 @@ async fn cloud_takeover_keeps_the_memory_and_garbage_gets_an_error() {
     let steps = Arc::new(AtomicU32::new(0));
     let watcher = replace_cloud_at(steps.clone(), 8, cloud_a, Duration::from_millis(600), endpoint.clone(), e.clone());
     let flights = UAVS.iter().zip(&edges).enumerate().map(|(i, (uav, session))| {
-        let planner = ZenohPlanner { session: session.clone(), fleet: "f".into() };
-        let (city, e, cfg, steps) = (city.clone(), e.clone(), cfg.clone(), steps.clone());
+        let (city, e, cfg, steps, session) = (city.clone(), e.clone(), cfg.clone(), steps.clone(), session.clone());
         async move {
+            let planner = ZenohPlanner::new(session, "f").await.unwrap();
             let mut v = SimVehicle::new(city, e.start(), e.pitch_deg(), 128);
             let mut tel: Vec<Telemetry> = Vec::new();
             let report = fly(&planner, &mut v, &mission(uav, &e), &cfg, &mut |t: Telemetry| {

@@ -8,11 +8,13 @@
 //! before it is flown. [`sim_vehicle`] is the simulator backend,
 //! [`mavlink`] the MAVLink autopilot backend (and a MAVLink test vehicle); [`replay`] a
 //! planner that replays recorded actions (the expert's), for checking the loop end to end.
-//! [`zenoh_edge`] puts one UAV on Zenoh ([`zenoh_planner`] asks the cloud, [`outbox`] queues
-//! what goes out without ever blocking the loop).
+//! [`zenoh_edge`] puts one UAV on Zenoh ([`zenoh_planner`] asks the cloud instance that
+//! [`cloud_instances`] picks for it, [`outbox`] queues what goes out without ever blocking the
+//! loop).
 
 #![warn(missing_docs)]
 
+pub mod cloud_instances;
 pub mod envelope;
 pub mod flight;
 pub mod mavlink;

@@ -188,7 +188,7 @@ pub async fn fly_over_zenoh<V: Vehicle>(
 ) -> Result<FlightReport, EdgeError> {
     let uav = UavKey::new(fleet, &mission.uav)?;
     let mut link = ZenohLink::open(session, &uav, link_cfg).await?;
-    let planner = ZenohPlanner { session: session.clone(), fleet: fleet.to_string() };
+    let planner = ZenohPlanner::new(session.clone(), fleet).await.map_err(|e| EdgeError::Zenoh(e.to_string()))?;
     let report = fly(&planner, vehicle, mission, cfg, &mut link).await;
     link.close().await;
     Ok(report?)
@@ -208,7 +208,7 @@ pub async fn serve_missions<V: Vehicle>(
 ) -> Result<(), EdgeError> {
     let uav = UavKey::new(fleet, &first.uav)?;
     let mut link = ZenohLink::open(session, &uav, link_cfg).await?;
-    let planner = ZenohPlanner { session: session.clone(), fleet: fleet.to_string() };
+    let planner = ZenohPlanner::new(session.clone(), fleet).await.map_err(|e| EdgeError::Zenoh(e.to_string()))?;
     let mut mission = first;
     loop {
         let report = fly(&planner, vehicle, &mission, cfg, &mut link).await?;

@@ -1,44 +1,74 @@
 //! The cloud, seen from the edge: a `Planner` that asks over Zenoh.
 //!
-//! One `get` on `dreamfly/<fleet>/<uav>/plan` per decision, with the request's deadline as the
-//! query timeout and the best-matching queryable as target (one cloud answers). A query that
-//! ends early with no reply is [`PlanError::NoPlanner`], not a timeout.
+//! One decision is one `get` with the request's deadline as the query timeout, sent to the cloud
+//! instance that [`CloudInstances`] ranks first for the UAV
+//! (`dreamfly/<fleet>/<uav>/plan/<instance>`). An instance whose query ends at once with no
+//! reply (it is gone) or that sheds the request is skipped for the next one within the same
+//! deadline; one that lets the deadline pass is ranked last, so the next decision asks another.
+//! With no instance known yet, the fleet's shared key (`dreamfly/<fleet>/<uav>/plan`), which
+//! reaches one instance. A query that ends early with no reply is [`PlanError::NoPlanner`], not a
+//! timeout.
 
+use crate::cloud_instances::CloudInstances;
 use dreamfly_proto::keys::{Topic, UavKey};
-use dreamfly_proto::{ErrorReply, PlanError, PlanReply, PlanRequest, Planner, decode, encode};
-use std::time::Duration;
+use dreamfly_proto::{ErrorCode, ErrorReply, PlanError, PlanReply, PlanRequest, Planner, decode, encode};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 use zenoh::Session;
 use zenoh::query::QueryTarget;
 
-/// The edge's [`Planner`] over Zenoh: one query per decision to whichever cloud serves
-/// `fleet`. Holds only a session handle (cloning a Zenoh session is shallow).
+/// The edge's [`Planner`] over Zenoh, for one fleet. Cloning is shallow (a Zenoh session handle
+/// and the shared instance list).
+#[derive(Clone)]
 pub struct ZenohPlanner {
-    /// The Zenoh session the queries go out on.
-    pub session: Session,
-    /// The fleet whose plan service answers (the `<fleet>` in the key).
-    pub fleet: String,
+    session: Session,
+    fleet: String,
+    instances: Arc<CloudInstances>,
 }
 
-impl Planner for ZenohPlanner {
-    async fn plan(&self, req: PlanRequest) -> Result<PlanReply, PlanError> {
-        let key = UavKey::new(&self.fleet, &req.uav).map_err(|e| PlanError::Transport(e.to_string()))?.key(Topic::Plan);
-        let bytes = encode(&req).map_err(|e| PlanError::Transport(e.to_string()))?;
-        let timeout = PlanError::Timeout { after_ms: req.deadline_ms };
-        let asked = std::time::Instant::now();
+/// Less time left than this, and another instance is not asked.
+const LAST_TRY: Duration = Duration::from_millis(2);
+
+impl ZenohPlanner {
+    /// Starts watching `fleet`'s cloud instances on `session`.
+    pub async fn new(session: Session, fleet: impl Into<String>) -> Result<Self, PlanError> {
+        let fleet = fleet.into();
+        let instances = CloudInstances::watch(&session, &fleet).await.map_err(PlanError::Transport)?;
+        Ok(ZenohPlanner { session, fleet, instances: Arc::new(instances) })
+    }
+
+    /// The fleet's cloud instances as this planner sees them.
+    pub fn instances(&self) -> &CloudInstances {
+        &self.instances
+    }
+
+    /// One query on `key` with `timeout`; `deadline_ms` is the request's, for the error.
+    async fn ask(
+        &self,
+        key: String,
+        bytes: &[u8],
+        timeout: Duration,
+        deadline_ms: u32,
+    ) -> Result<PlanReply, PlanError> {
+        let asked = Instant::now();
         let replies = self
             .session
             .get(&key)
-            .payload(bytes)
+            .payload(bytes.to_vec())
             .target(QueryTarget::BestMatching)
-            .timeout(Duration::from_millis(req.deadline_ms as u64))
+            .timeout(timeout)
             .await
             .map_err(|e| PlanError::Transport(e.to_string()))?;
+        let timed_out = PlanError::Timeout { after_ms: deadline_ms };
         let Ok(reply) = replies.recv_async().await else {
             // The query ends early when no queryable matches (no cloud, or it just died): say
             // so, rather than blame a deadline that has not passed.
-            let after_ms = asked.elapsed().as_secs_f32() * 1e3;
-            let early = after_ms + 1.0 < req.deadline_ms as f32;
-            return Err(if early { PlanError::NoPlanner { key, after_ms } } else { timeout });
+            let after = asked.elapsed();
+            return Err(if after + Duration::from_millis(1) < timeout {
+                PlanError::NoPlanner { key, after_ms: after.as_secs_f32() * 1e3 }
+            } else {
+                timed_out
+            });
         };
         match reply.into_result() {
             Ok(sample) => Ok(decode::<PlanReply>(&sample.payload().to_bytes())?),
@@ -47,10 +77,51 @@ impl Planner for ZenohPlanner {
                 match decode::<ErrorReply>(&raw) {
                     Ok(e) => Err(PlanError::Rejected { code: e.code, message: e.message }),
                     // Zenoh's own error replies ("Timeout") are not ours.
-                    Err(_) if String::from_utf8_lossy(&raw).contains("Timeout") => Err(timeout),
+                    Err(_) if String::from_utf8_lossy(&raw).contains("Timeout") => Err(timed_out),
                     Err(_) => Err(PlanError::Transport(format!("error reply: {}", String::from_utf8_lossy(&raw)))),
                 }
             }
         }
+    }
+}
+
+impl Planner for ZenohPlanner {
+    async fn plan(&self, req: PlanRequest) -> Result<PlanReply, PlanError> {
+        let uav = UavKey::new(&self.fleet, &req.uav).map_err(|e| PlanError::Transport(e.to_string()))?;
+        let bytes = encode(&req).map_err(|e| PlanError::Transport(e.to_string()))?;
+        let deadline = Duration::from_millis(req.deadline_ms as u64);
+        let asked = Instant::now();
+        let left = || deadline.saturating_sub(asked.elapsed());
+        let mut last = None;
+        for instance in self.instances.ranked(&req.uav) {
+            if left() < LAST_TRY {
+                break;
+            }
+            let key = uav.instance_plan(&instance).map_err(|e| PlanError::Transport(e.to_string()))?;
+            match self.ask(key, &bytes, left(), req.deadline_ms).await {
+                Err(e @ PlanError::NoPlanner { .. }) => {
+                    // Gone (its token may outlive it by a lease): the next instance, now.
+                    self.instances.failed(&instance);
+                    last = Some(e);
+                }
+                Err(e @ PlanError::Rejected { code: ErrorCode::Overloaded, .. }) => last = Some(e),
+                Err(e @ PlanError::Timeout { .. }) => {
+                    // Hung or swamped: this decision is lost, the next one asks another.
+                    self.instances.failed(&instance);
+                    return Err(e);
+                }
+                answered => {
+                    self.instances.answered(&instance);
+                    return answered;
+                }
+            }
+        }
+        match last {
+            Some(shed @ PlanError::Rejected { .. }) => return Err(shed),
+            last if left() < LAST_TRY => return Err(last.unwrap_or(PlanError::Timeout { after_ms: req.deadline_ms })),
+            _ => {}
+        }
+        // No instance seen yet (or none left): the fleet's key reaches whichever serves it.
+        self.ask(uav.key(Topic::Plan), &bytes, left(), req.deadline_ms).await
     }
 }

@@ -125,6 +125,42 @@ impl UavKey {
     }
 }
 
+impl UavKey {
+    /// `dreamfly/<fleet>/<uav>/plan/<instance>`: this UAV's plan queries to one cloud instance
+    /// only (the instance's name as in its liveliness token), so instances share a fleet
+    /// instead of each planning every request.
+    pub fn instance_plan(&self, instance: &str) -> Result<String, KeyError> {
+        validate_name(instance)?;
+        Ok(format!("{}/{instance}", self.key(Topic::Plan)))
+    }
+
+    /// The UAV a plan query was sent for: on the fleet's shared key (`…/<uav>/plan`) or on one
+    /// instance's (`…/<uav>/plan/<instance>`).
+    pub fn parse_plan(key: &str) -> Result<UavKey, KeyError> {
+        let shared = match key.splitn(6, '/').collect::<Vec<_>>()[..] {
+            [_, _, _, "plan", instance] if validate_name(instance).is_ok() => &key[..key.len() - instance.len() - 1],
+            _ => key,
+        };
+        match UavKey::parse(shared)? {
+            (uav, Topic::Plan) => Ok(uav),
+            _ => Err(KeyError::NotDreamfly(key.to_string())),
+        }
+    }
+}
+
+/// `dreamfly/<fleet>/*/plan/<instance>`: the queryable of one cloud instance, answering the
+/// UAVs that picked it.
+pub fn fleet_instance_plan(fleet: &str, instance: &str) -> Result<String, KeyError> {
+    validate_name(instance)?;
+    Ok(format!("{}/{instance}", fleet_topic(fleet, Topic::Plan)?))
+}
+
+/// The instance named by a cloud liveliness token `dreamfly/<fleet>/_cloud/<instance>`.
+pub fn cloud_instance_of<'a>(token: &'a str, fleet: &str) -> Option<&'a str> {
+    let instance = token.strip_prefix(ROOT)?.strip_prefix('/')?.strip_prefix(fleet)?.strip_prefix("/_cloud/")?;
+    validate_name(instance).ok().map(|_| instance)
+}
+
 /// `dreamfly/<fleet>/*/<topic>`: one topic of every UAV in a fleet (the cloud's queryable).
 pub fn fleet_topic(fleet: &str, topic: Topic) -> Result<String, KeyError> {
     validate_name(fleet)?;
@@ -176,5 +212,26 @@ mod tests {
         assert!(UavKey::parse("dreamfly/f/u/plan/extra").is_err());
         assert!(UavKey::parse("other/f/u/plan").is_err());
         assert!(matches!(UavKey::parse("dreamfly/f/u/nope"), Err(KeyError::UnknownTopic(_))));
+    }
+
+    #[test]
+    fn one_instance_has_its_own_plan_key() {
+        let k = UavKey::new("f", "u1").unwrap();
+        let key = k.instance_plan("a1b2").unwrap();
+        assert_eq!(key, "dreamfly/f/u1/plan/a1b2");
+        assert_eq!(fleet_instance_plan("f", "a1b2").unwrap(), "dreamfly/f/*/plan/a1b2");
+        assert_eq!(UavKey::parse_plan(&key).unwrap(), k);
+        assert_eq!(UavKey::parse_plan("dreamfly/f/u1/plan").unwrap(), k);
+        for bad in ["dreamfly/f/u1/event", "dreamfly/f/u1/event/a1", "dreamfly/f/u1/plan/a/b", "dreamfly/f/plan"] {
+            assert!(UavKey::parse_plan(bad).is_err(), "{bad}");
+        }
+        assert!(k.instance_plan("a*").is_err());
+        let named_plan = UavKey::new("f", "plan").unwrap();
+        assert_eq!(UavKey::parse_plan(&named_plan.instance_plan("i").unwrap()).unwrap(), named_plan);
+        assert_eq!(UavKey::parse_plan("dreamfly/f/plan/plan").unwrap(), named_plan);
+        let token = cloud_liveliness("f", "a1b2").unwrap();
+        assert_eq!(cloud_instance_of(&token, "f"), Some("a1b2"));
+        assert_eq!(cloud_instance_of(&token, "g"), None);
+        assert_eq!(cloud_instance_of("dreamfly/f/_cloud/a/b", "f"), None);
     }
 }

@@ -1,5 +1,6 @@
 //! What the end-to-end tests share: an expert-replaying policy behind the real plan service,
-//! a long benchmark route, and Zenoh sessions on loopback.
+//! a long benchmark route, and Zenoh sessions on loopback. Each test crate uses a part of it.
+#![allow(dead_code)]
 
 use dreamfly_cloud::memory::{DualEncoderRouter, MemoryConfig};
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
@@ -65,8 +66,17 @@ pub fn service(e: &Episode) -> Arc<PlanService> {
 }
 
 pub async fn open(mode: &str, listen: Vec<String>, connect: Vec<String>) -> zenoh::Session {
+    open_as(mode, listen, connect, None).await
+}
+
+/// [`open`] with a chosen Zenoh id (hex), so that a cloud instance's name is known in advance.
+pub async fn open_as(mode: &str, listen: Vec<String>, connect: Vec<String>, id: Option<&str>) -> zenoh::Session {
     let s = ZenohSettings { mode: mode.into(), listen, connect, ..ZenohSettings::default() };
-    zenoh::open(s.to_config().unwrap()).await.unwrap()
+    let mut config = s.to_config().unwrap();
+    if let Some(id) = id {
+        config.insert_json5("id", &format!("\"{id}\"")).unwrap();
+    }
+    zenoh::open(config).await.unwrap()
 }
 
 pub type Serving = tokio::task::JoinHandle<Result<(), zenoh_server::ServeError>>;

@@ -73,6 +73,11 @@ impl ServeMetrics {
         self.answers.get_or_create(&Outcome { outcome: code_name(code) }).inc();
     }
 
+    /// Requests answered with a plan so far.
+    pub fn plans(&self) -> u64 {
+        self.answers.get_or_create(&Outcome { outcome: "ok" }).get()
+    }
+
     /// The text exposition format.
     pub fn render(&self) -> String {
         let mut out = String::new();

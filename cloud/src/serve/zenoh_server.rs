@@ -1,5 +1,11 @@
-//! The plan service on a Zenoh queryable, `dreamfly/<fleet>/*/plan`, plus one event per
-//! decision on `dreamfly/<fleet>/<uav>/event`.
+//! The plan service on Zenoh queryables, plus one event per decision on
+//! `dreamfly/<fleet>/<uav>/event`.
+//!
+//! Every instance serves two keys. `dreamfly/<fleet>/*/plan/<instance>` is its own: edges pick
+//! one live instance per UAV (rendezvous hashing over the `_cloud` liveliness tokens, in the
+//! edge's `ZenohPlanner`) and ask it alone, so N instances share a fleet. `dreamfly/<fleet>/*/plan`
+//! is the fleet's, for clients that do not pick: it is declared complete, so a best-matching
+//! query reaches one instance, not all.
 //!
 //! Each query is decoded on arrival and handed to the [`Batcher`], whose worker thread runs
 //! the CPU work (router, memory, policy) for every request that arrived together, so a slow
@@ -26,30 +32,38 @@ pub enum ServeError {
 /// Serves until the session closes, holding a liveliness token
 /// `dreamfly/<fleet>/_cloud/<session id>` for as long as it does.
 pub async fn serve(session: Session, fleet: String, batcher: Batcher) -> Result<(), ServeError> {
-    let key = keys::fleet_topic(&fleet, Topic::Plan)?;
+    let instance = session.zid().to_string();
+    let shared = keys::fleet_topic(&fleet, Topic::Plan)?;
+    let own = keys::fleet_instance_plan(&fleet, &instance)?;
     let zerr = |e: zenoh::Error| ServeError::Zenoh(e.to_string());
-    let alive = keys::cloud_liveliness(&fleet, &session.zid().to_string())?;
+    let alive = keys::cloud_liveliness(&fleet, &instance)?;
+    let shared = session.declare_queryable(&shared).complete(true).await.map_err(zerr)?;
+    let own = session.declare_queryable(&own).await.map_err(zerr)?;
+    // The token last: an edge that sees it can already reach the instance's own key.
     let _token = session.liveliness().declare_token(&alive).await.map_err(zerr)?;
-    let queryable = session.declare_queryable(&key).await.map_err(zerr)?;
-    tracing::info!(%key, %alive, "serving plans");
-    while let Ok(query) = queryable.recv_async().await {
+    tracing::info!(shared = %shared.key_expr(), own = %own.key_expr(), %alive, "serving plans");
+    loop {
+        let query = tokio::select! {
+            q = shared.recv_async() => q,
+            q = own.recv_async() => q,
+        };
+        let Ok(query) = query else { return Ok(()) };
         let (session, batcher) = (session.clone(), batcher.clone());
         tokio::spawn(async move { answer(session, batcher, query).await });
     }
-    Ok(())
 }
 
 async fn answer(session: Session, batcher: Batcher, query: Query) {
     let key = query.key_expr().as_str().to_string();
     let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-    let target = UavKey::parse(&key).ok();
+    let target = UavKey::parse_plan(&key).ok();
     let refuse = |message: String| {
         batcher.metrics().refused(ErrorCode::BadRequest);
         ErrorReply { version: PROTOCOL_VERSION, code: ErrorCode::BadRequest, message }
     };
     let outcome = match decode::<PlanRequest>(&payload) {
         Err(e) => Err(refuse(e.to_string())),
-        Ok(req) if target.as_ref().is_none_or(|(k, _)| k.uav != req.uav) => {
+        Ok(req) if target.as_ref().is_none_or(|k| k.uav != req.uav) => {
             Err(refuse(format!("request for {} sent on {key}", req.uav)))
         }
         Ok(req) => batcher.submit(req).await,
@@ -63,7 +77,7 @@ async fn answer(session: Session, batcher: Batcher, query: Query) {
             if let Err(e) = query.reply(query.key_expr().clone(), reply_bytes).await {
                 tracing::warn!(%key, "reply failed: {e}");
             }
-            if let Some((uav, _)) = target
+            if let Some(uav) = target
                 && let Err(e) = session.put(uav.key(Topic::Event), event_bytes).await
             {
                 tracing::warn!(%key, "event publish failed: {e}");

@@ -1,0 +1,212 @@
+//! Cloud instances that share a fleet: each UAV is planned by one instance (rendezvous hashing
+//! over the `_cloud` liveliness tokens), never by all; instances meet through two connected
+//! routers; when one dies its UAVs continue on another within one deadline, with the memory
+//! intact; a new one takes a share at the next decision.
+
+mod common;
+mod port;
+
+use common::{Serving, open_as, route, service};
+use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
+use dreamfly_cloud::serve::metrics::ServeMetrics;
+use dreamfly_cloud::serve::service::LocalPlanner;
+use dreamfly_cloud::serve::zenoh_server;
+use dreamfly_edge::cloud_instances::rendezvous_score;
+use dreamfly_edge::flight::{FlightConfig, FlightReport, Mission, fly};
+use dreamfly_edge::sim_vehicle::SimVehicle;
+use dreamfly_edge::zenoh_planner::ZenohPlanner;
+use dreamfly_proto::Telemetry;
+use dreamfly_sim::city::City;
+use dreamfly_sim::dataset::Episode;
+use dreamfly_sim::metrics::EndReason;
+use port::free_port;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::Duration;
+
+const UAVS: [&str; 8] = ["u0", "u1", "u2", "u3", "u4", "u5", "u6", "u7"];
+const DEADLINE_MS: u32 = 400;
+
+struct Cloud {
+    session: zenoh::Session,
+    metrics: Arc<ServeMetrics>,
+    serving: Serving,
+}
+
+async fn cloud(id: &str, endpoint: &str, e: &Episode) -> Cloud {
+    let session = open_as("client", vec![], vec![endpoint.to_string()], Some(id)).await;
+    let batcher = Batcher::spawn(service(e), BatchConfig::default());
+    let metrics = batcher.metrics();
+    let serving = tokio::spawn(zenoh_server::serve(session.clone(), "f".into(), batcher));
+    Cloud { session, metrics, serving }
+}
+
+impl Cloud {
+    async fn kill(self) {
+        self.session.close().await.unwrap();
+        let _ = self.serving.await;
+    }
+}
+
+fn owner<'a>(uav: &str, instances: &[&'a str]) -> &'a str {
+    instances.iter().copied().max_by_key(|i| rendezvous_score(uav, i)).unwrap()
+}
+
+fn mission(uav: &str, e: &Episode) -> Mission {
+    Mission { uav: uav.into(), episode: format!("ep-{uav}"), instruction: e.instruction.clone(), goal: None }
+}
+
+async fn planner_seeing(session: &zenoh::Session, n: usize) -> ZenohPlanner {
+    let planner = ZenohPlanner::new(session.clone(), "f").await.unwrap();
+    for _ in 0..200 {
+        if planner.instances().live().len() == n {
+            return planner;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    panic!("saw {:?}, expected {n} instances", planner.instances().live());
+}
+
+/// The flight every UAV should fly: the same service in-process, uninterrupted.
+async fn reference(city: &Arc<City>, e: &Episode) -> FlightReport {
+    let mut v = SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), 128);
+    let cfg = FlightConfig { deadline_ms: DEADLINE_MS, ..FlightConfig::default() };
+    fly(&LocalPlanner(service(e)), &mut v, &mission("ref", e), &cfg, &mut |_: Telemetry| {}).await.unwrap()
+}
+
+/// Flies every UAV at once, each reporting its step into `steps[i]`.
+async fn fly_all(
+    planners: Vec<ZenohPlanner>,
+    city: &Arc<City>,
+    e: &Episode,
+    frame: Duration,
+    steps: Arc<Vec<AtomicU32>>,
+) -> Vec<FlightReport> {
+    let cfg = FlightConfig { deadline_ms: DEADLINE_MS, max_misses: 1000, ..FlightConfig::default() };
+    let flights = planners.into_iter().enumerate().map(|(i, planner)| {
+        let (city, e, cfg, steps) = (city.clone(), e.clone(), cfg.clone(), steps.clone());
+        async move {
+            let mut v = SimVehicle::new(city, e.start(), e.pitch_deg(), 128).with_frame_period(frame);
+            let mut on_telemetry = |t: Telemetry| steps[i].store(t.step, Ordering::SeqCst);
+            fly(&planner, &mut v, &mission(UAVS[i], &e), &cfg, &mut on_telemetry).await.unwrap()
+        }
+    });
+    futures_util::future::join_all(flights).await
+}
+
+fn check_flown(reports: &[FlightReport], reference: &FlightReport) {
+    for (uav, r) in UAVS.iter().zip(reports) {
+        assert_eq!(r.end, EndReason::ActionStop, "{uav}");
+        assert_eq!(r.poses, reference.poses, "{uav}: the same flight as uninterrupted");
+        for f in &r.fallbacks {
+            assert!(f.hover_issued_after <= Duration::from_millis(DEADLINE_MS as u64 + 50), "{uav}: {f:?}");
+            assert!(!f.reason.contains("does not answer"), "{uav}: a mismatched reply: {}", f.reason);
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_instances_behind_two_routers_plan_each_uav_once() {
+    let (city, e) = route();
+    let reference = reference(&city, &e).await;
+    let (site_a, site_b) = (format!("tcp/127.0.0.1:{}", free_port()), format!("tcp/127.0.0.1:{}", free_port()));
+    let _router_a = open_as("router", vec![site_a.clone()], vec![], None).await;
+    let _router_b = open_as("router", vec![site_b.clone()], vec![site_a.clone()], None).await;
+    let (a, b) = (cloud("a1", &site_a, &e).await, cloud("b2", &site_b, &e).await);
+    let mine = |who: &str| UAVS.iter().filter(|u| owner(u, &["a1", "b2"]) == who).count();
+    assert!(mine("a1") >= 2 && mine("b2") >= 2, "the fixed names split the fleet");
+
+    // Half the edges at each site.
+    let mut planners = Vec::new();
+    for i in 0..UAVS.len() {
+        let site = if i % 2 == 0 { &site_a } else { &site_b };
+        let edge = open_as("client", vec![], vec![site.clone()], None).await;
+        planners.push(planner_seeing(&edge, 2).await);
+    }
+    let steps = Arc::new(UAVS.map(|_| AtomicU32::new(0)).into_iter().collect::<Vec<_>>());
+    let reports = fly_all(planners, &city, &e, Duration::ZERO, steps).await;
+    check_flown(&reports, &reference);
+
+    let decisions = |who: &str| -> u64 {
+        UAVS.iter()
+            .zip(&reports)
+            .filter(|(u, _)| owner(u, &["a1", "b2"]) == who)
+            .map(|(_, r)| r.latencies.len() as u64)
+            .sum()
+    };
+    assert!(reports.iter().all(|r| r.fallbacks.is_empty()), "both instances stayed up");
+    assert_eq!(a.metrics.plans(), decisions("a1"), "instance a planned exactly its UAVs' decisions");
+    assert_eq!(b.metrics.plans(), decisions("b2"), "instance b planned exactly its UAVs' decisions");
+
+    // A client that does not pick asks the fleet's shared key. With a and b, and c beside b:
+    // Zenoh sends it to one complete queryable per router (b or c at site b, and a), not to all.
+    let client = open_as("client", vec![], vec![site_b.clone()], None).await;
+    let c = cloud("c3", &site_b, &e).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let replies = client.get("dreamfly/f/u0/plan").payload(vec![0xc1u8]).timeout(Duration::from_secs(1)).await.unwrap();
+    let mut answers = 0;
+    while replies.recv_async().await.is_ok() {
+        answers += 1;
+    }
+    assert_eq!(answers, 2, "the shared key reaches one instance per router, of three");
+    c.kill().await;
+    a.kill().await;
+    b.kill().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dead_instances_uavs_move_on_and_a_new_one_takes_a_share() {
+    let (city, e) = route();
+    assert!(e.actions.len() > 20, "a route long enough for a death and a join");
+    let reference = reference(&city, &e).await;
+    let hub = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = open_as("router", vec![hub.clone()], vec![], None).await;
+    let (a, b) = (cloud("a1", &hub, &e).await, cloud("b2", &hub, &e).await);
+    let owned = |set: &[&str], who: &str| UAVS.iter().filter(|u| owner(u, set) == who).count();
+    assert!(owned(&["a1", "b2"], "a1") >= 2, "a has UAVs to lose");
+    assert!(owned(&["b2", "c3"], "c3") >= 2, "c takes UAVs from b");
+
+    let mut planners = Vec::new();
+    for _ in UAVS {
+        let edge = open_as("client", vec![], vec![hub.clone()], None).await;
+        planners.push(planner_seeing(&edge, 2).await);
+    }
+    let steps = Arc::new(UAVS.map(|_| AtomicU32::new(0)).into_iter().collect::<Vec<_>>());
+    let slowest = {
+        let steps = steps.clone();
+        move || steps.iter().map(|s| s.load(Ordering::SeqCst)).min().unwrap_or(0)
+    };
+    let events = tokio::spawn({
+        let (slowest, hub, e) = (slowest.clone(), hub.clone(), e.clone());
+        async move {
+            while slowest() < 6 {
+                tokio::time::sleep(Duration::from_millis(2)).await;
+            }
+            let planned_by_a = a.metrics.clone();
+            a.kill().await;
+            // A decision already in its batcher still finishes (its reply goes nowhere).
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            let a_final = planned_by_a.plans();
+            while slowest() < 12 {
+                tokio::time::sleep(Duration::from_millis(2)).await;
+            }
+            let c = cloud("c3", &hub, &e).await;
+            (planned_by_a, a_final, c)
+        }
+    });
+    // 40 ms a frame: the flights last long enough for the instance changes to land mid-route.
+    let reports = fly_all(planners, &city, &e, Duration::from_millis(40), steps).await;
+    let (planned_by_a, a_final, c) = events.await.unwrap();
+    check_flown(&reports, &reference);
+
+    assert_eq!(planned_by_a.plans(), a_final, "nothing reached the dead instance");
+    assert!(a_final > 0, "a planned before it died");
+    assert!(c.metrics.plans() > 0, "the new instance took a share");
+    let answered: u64 = reports.iter().map(|r| r.latencies.len() as u64).sum();
+    let planned = a_final + b.metrics.plans() + c.metrics.plans();
+    // Planned once each, but for those in flight at a's death (one per UAV of a's at most).
+    let in_flight = owned(&["a1", "b2"], "a1") as u64;
+    assert!((answered..=answered + in_flight).contains(&planned), "planned {planned}, answered {answered}");
+    b.kill().await;
+    c.kill().await;
+}
