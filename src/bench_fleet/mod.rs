@@ -1,7 +1,12 @@
-//! `dreamfly bench-fleet`: many simulated UAVs against one cloud over Zenoh on loopback.
+//! `dreamfly bench-fleet`: many simulated UAVs against the cloud over Zenoh on loopback.
 //!
-//! For each fleet size, one cloud session (the shipped policy behind the batcher, batching on
-//! or off, `--workers` planning threads) and one Zenoh client session per UAV; every UAV flies
+//! For each fleet size, the cloud and one Zenoh client session per UAV. The cloud is either one
+//! session in this process (the shipped policy behind the batcher, batching on or off,
+//! `--workers` planning threads), or `--clouds N` instances as `dreamfly cloud` processes
+//! ([`cloud_processes`]), one planning worker each, pinned to one core each with `--pin`, all
+//! clients of a router in this process; every edge asks the instance its UAV ranks first (the
+//! edge's rendezvous hashing), `--kill-at` kills one mid-window and `--join-at` starts one more.
+//! Every UAV flies
 //! benchmark routes back to back in closed loop (observe → plan → execute) for the measuring
 //! window, at `--rate-hz` decisions a second or as fast as it is answered. Reported:
 //! decisions/s for the fleet and per UAV, the edge-measured round trip median and p99, hover
@@ -13,9 +18,12 @@
 //! its planning workers, as separate machines would. They still have to keep up: a starved
 //! edge asks less often, which the per-UAV rate shows.
 
+mod cloud_processes;
+
 use crate::stats::quantile;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
+use cloud_processes::{CloudProcesses, Usage};
 use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::seal::SnapshotSeal;
@@ -66,6 +74,19 @@ pub struct BenchFleetArgs {
     /// Nice value of the simulated edges' threads (0: the cloud's priority; Linux only).
     #[arg(long, default_value_t = 10)]
     edge_nice: i32,
+    /// Cloud instances as their own processes (one planning worker each); 0: one cloud in
+    /// this process with `--workers` workers.
+    #[arg(long, default_value_t = 0)]
+    clouds: usize,
+    /// Pin cloud instance i to core i (`taskset`), with `--clouds`.
+    #[arg(long)]
+    pin: bool,
+    /// Kill (SIGKILL) one cloud instance this many seconds into the measuring window.
+    #[arg(long)]
+    kill_at: Option<f64>,
+    /// Start one more cloud instance this many seconds into the measuring window.
+    #[arg(long)]
+    join_at: Option<f64>,
 }
 
 #[derive(Default)]
@@ -88,12 +109,23 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
              and --edge-nice 0 to 19"
         );
     }
+    let in_window = |t: Option<f64>| t.is_none_or(|t| (0.0..a.seconds).contains(&t));
+    if a.clouds == 0 && (a.pin || a.kill_at.is_some() || a.join_at.is_some()) {
+        bail!("--pin, --kill-at and --join-at need --clouds");
+    }
+    if !in_window(a.kill_at) || !in_window(a.join_at) {
+        bail!("--kill-at and --join-at are seconds into the {} s window", a.seconds);
+    }
+    if a.clouds > 0 && a.batching.as_deref().is_some_and(|b| b != "off") {
+        bail!("--clouds runs with batching off (the shipped cloud config's)");
+    }
     crate::compute::set_kernel_threads(a.workers);
     let router = Arc::new(crate::models::router(&a.router)?);
     let planner = DreamFlyPlanner::load(&a.model, router.vocab().clone(), &a.text_encoder)
         .map_err(|e| anyhow!("{e} (train it with `dreamfly lab train --recipe config/recipes/shipped.toml`)"))?;
     let planner = Arc::new(planner);
     let modes: Vec<bool> = match a.batching.as_deref() {
+        None if a.clouds > 0 => vec![false],
         None => vec![false, true],
         Some("on") => vec![true],
         Some("off") => vec![false],
@@ -117,6 +149,12 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
         .enable_all()
         .build()
         .context("cannot start the simulated edges' runtime")?;
+    let cloud = match (a.clouds, a.pin) {
+        (0, _) => format!("1 in-process, {} workers", a.workers),
+        (n, false) => format!("{n} processes"),
+        (n, true) => format!("{n} processes, one core each"),
+    };
+    println!("cloud: {cloud}");
     println!(
         "| UAVs | batching | decisions/s | per UAV | round trip median (ms) | p99 (ms) | hover fallbacks | mean batch |"
     );
@@ -138,10 +176,30 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
             let endpoint = format!("tcp/127.0.0.1:{}", a.port);
             let window = Duration::from_secs_f64(a.seconds);
             let period = if a.rate_hz > 0.0 { Duration::from_secs_f64(1.0 / a.rate_hz) } else { Duration::ZERO };
+            let mut processes = None;
+            let mut usage = Vec::new();
             runtime.block_on(async {
-                let cloud = crate::loopback::session(vec![endpoint.clone()], vec![]).await?;
-                let batcher = Batcher::spawn(service, cfg);
-                let serving = tokio::spawn(zenoh_server::serve(cloud.clone(), "fleet".into(), batcher));
+                // In this process: the cloud, listening. As processes: a router they and the edges meet at.
+                let hub = crate::loopback::session(vec![endpoint.clone()], vec![]).await?;
+                let serving = if a.clouds == 0 {
+                    let batcher = Batcher::spawn(service, cfg);
+                    Some(tokio::spawn(zenoh_server::serve(hub.clone(), "fleet".into(), batcher)))
+                } else {
+                    let mut p = CloudProcesses::new(cloud_processes::Spec {
+                        endpoint: endpoint.clone(),
+                        model: a.model.clone(),
+                        router: a.router.clone(),
+                        text_encoder: a.text_encoder.clone(),
+                        pin: a.pin,
+                        metrics_port: a.port + 1,
+                    })?;
+                    for _ in 0..a.clouds {
+                        p.start()?;
+                    }
+                    cloud_processes::wait_for(&hub, &mut p, a.clouds).await?;
+                    processes = Some(p);
+                    None
+                };
                 tokio::time::sleep(Duration::from_millis(300)).await;
                 let start = Instant::now();
                 let measure_from = start + Duration::from_secs(3);
@@ -193,9 +251,14 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                         edges.handle(),
                     );
                 }
+                if let Some(p) = processes.as_mut() {
+                    usage = change_clouds(p, &hub, measure_from, stop_at, a.kill_at, a.join_at).await?;
+                }
                 while set.join_next().await.is_some() {}
-                serving.abort();
-                cloud.close().await.map_err(|e| anyhow!("zenoh close: {e}"))
+                if let Some(serving) = serving {
+                    serving.abort();
+                }
+                hub.close().await.map_err(|e| anyhow!("zenoh close: {e}"))
             })?;
             let after = planner.counters();
             let mut r = record.lock().unwrap_or_else(|p| p.into_inner());
@@ -203,8 +266,9 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
             let rate = r.latencies_ms.len() as f64 / a.seconds;
             let calls = (after.calls - before.calls).max(1);
             let mean_batch = (after.decisions - before.decisions) as f64 / calls as f64;
+            let mean_batch = if a.clouds == 0 { format!("{mean_batch:.1}") } else { "–".into() };
             println!(
-                "| {n} | {} | {:.1} | {:.2} | {:.1} | {:.1} | {} | {:.1} |",
+                "| {n} | {} | {:.1} | {:.2} | {:.1} | {:.1} | {} | {} |",
                 if batching { "on" } else { "off" },
                 rate,
                 rate / n as f64,
@@ -213,9 +277,62 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 r.fallbacks,
                 mean_batch
             );
+            for (i, (core, window)) in usage.iter().enumerate() {
+                let core = core.map_or(String::new(), |c| format!(" (core {c})"));
+                match window {
+                    Some((plans, cpu_s)) => println!(
+                        "  cloud instance {i}{core}: {plans} plans, {:.2} cores busy, {:.2} ms CPU per plan",
+                        cpu_s / a.seconds,
+                        1e3 * cpu_s / (*plans).max(1) as f64
+                    ),
+                    None => println!("  cloud instance {i}{core}: killed in the window"),
+                }
+            }
         }
     }
     Ok(())
+}
+
+/// Kills one instance and starts one more at their times into the window (from `measure_from`),
+/// and yields each instance's core and plans and CPU seconds over the window (from its start
+/// for one that joined; `None` for one killed).
+async fn change_clouds(
+    p: &mut CloudProcesses,
+    hub: &zenoh::Session,
+    measure_from: Instant,
+    stop_at: Instant,
+    kill_at: Option<f64>,
+    join_at: Option<f64>,
+) -> Result<Vec<(Option<usize>, Option<(u64, f64)>)>> {
+    let mut events: Vec<(f64, bool)> =
+        kill_at.map(|t| (t, true)).into_iter().chain(join_at.map(|t| (t, false))).collect();
+    events.sort_by(|x, y| x.0.total_cmp(&y.0));
+    tokio::time::sleep_until(measure_from.into()).await;
+    let before = p.sample();
+    for (t, kill) in events {
+        tokio::time::sleep_until((measure_from + Duration::from_secs_f64(t)).into()).await;
+        if kill {
+            let i = p.kill_one()?;
+            println!("  killed cloud instance {i} at {t:.1} s");
+        } else {
+            let started = Instant::now();
+            p.start()?;
+            let n = p.running();
+            cloud_processes::wait_for(hub, p, n).await?;
+            println!("  cloud instance joined at {t:.1} s, serving after {:.1} s", started.elapsed().as_secs_f64());
+        }
+    }
+    tokio::time::sleep_until(stop_at.into()).await;
+    let after = p.sample();
+    Ok(after
+        .into_iter()
+        .enumerate()
+        .map(|(i, (core, end))| {
+            // One that joined in the window counts from its start.
+            let start = before.get(i).map_or(Some(Usage { plans: 0, cpu_s: 0.0 }), |b| b.1);
+            (core, start.zip(end).map(|(s, e)| (e.plans - s.plans, e.cpu_s - s.cpu_s)))
+        })
+        .collect())
 }
 
 /// Gives the calling thread the nice value `nice` (Linux keeps one per thread).
