@@ -31,7 +31,7 @@ use std::time::Duration;
 
 #[derive(Args)]
 pub struct DemoArgs {
-    /// Where each UAV's map goes.
+    /// Where each UAV's map goes, and each flight's recording (`recordings/`, MCAP).
     #[arg(long, default_value = "out/demo")]
     out_dir: PathBuf,
     #[arg(long, default_value = "models/policy")]
@@ -150,6 +150,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
                 goal: Some(episode.goal()),
             };
             let done_tx = done_tx.clone();
+            let recordings = a.out_dir.join("recordings");
             set.spawn(async move {
                 let mut first = true;
                 let mut on_report = |m: &Mission, r: FlightReport| {
@@ -166,6 +167,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
                     mission,
                     &FlightConfig::default(),
                     LinkConfig::default(),
+                    Some(&recordings),
                     &mut on_report,
                 )
                 .await;

@@ -25,6 +25,9 @@ pub const EDGE_DEFAULT: &str = include_str!("../config/edge.toml");
 struct EdgeConfig {
     fleet: String,
     uav: String,
+    /// Each flight is recorded into this directory (MCAP); absent: none.
+    #[serde(default)]
+    recordings: Option<PathBuf>,
     zenoh: ZenohSettings,
     flight: FlightConfig,
     #[serde(default)]
@@ -130,7 +133,7 @@ pub fn run(a: EdgeArgs) -> Result<()> {
 }
 
 async fn fly<V: Vehicle>(session: &zenoh::Session, cfg: &EdgeConfig, v: &mut V, m: &Mission) -> Result<FlightReport> {
-    Ok(fly_over_zenoh(session, &cfg.fleet, v, m, &cfg.flight, cfg.link).await?)
+    Ok(fly_over_zenoh(session, &cfg.fleet, v, m, &cfg.flight, cfg.link, cfg.recordings.as_deref()).await?)
 }
 
 #[cfg(test)]

@@ -19,6 +19,7 @@ mod edge_cmd;
 mod loopback;
 mod mavlink_cmd;
 mod models;
+mod replay_cmd;
 mod router_cmd;
 mod sim_cmd;
 mod sim_vehicle_cmd;
@@ -52,8 +53,11 @@ enum Command {
     BenchZenoh(bench_zenoh::BenchZenohArgs),
     /// What one DreamFly decision costs: batch 1 latency, forwards, batch-16 throughput.
     BenchPolicy(bench_policy::BenchPolicyArgs),
-    /// Many simulated UAVs against one cloud over Zenoh: decisions/s and latency, batching on/off.
+    /// Many simulated UAVs against the cloud over Zenoh: decisions/s and latency, batching on/off,
+    /// one cloud or several instances.
     BenchFleet(bench_fleet::BenchFleetArgs),
+    /// Re-plan a recorded flight (MCAP) and report every decision that differs from the recording.
+    Replay(replay_cmd::ReplayArgs),
     /// A MAVLink multicopter with ArduCopter GUIDED semantics, for the MAVLink edge backend.
     SimVehicle(sim_vehicle_cmd::SimVehicleArgs),
     /// Check a MAVLink autopilot: connect, GUIDED, arm, take off, move, turn, climb, hover, land.
@@ -88,6 +92,7 @@ fn main() {
         Command::BenchZenoh(a) => bench_zenoh::run(a),
         Command::BenchPolicy(a) => bench_policy::run(a),
         Command::BenchFleet(a) => bench_fleet::run(a),
+        Command::Replay(a) => replay_cmd::run(a),
         Command::Edge(a) => edge_cmd::run(a),
         Command::Console(a) => console_cmd::run(a),
         Command::ConsoleLoad(a) => console_load::run(a),

@@ -132,6 +132,27 @@ fn demo_flies_three_uavs_over_zenoh_with_the_shipped_policy() {
         assert!(dir.path().join("demo").join(uav).join("map.png").exists(), "{uav}");
         assert!(t.contains(&format!("== {uav}")), "{t}");
     }
+    // Every flight was recorded, and re-planning one reproduces each of its decisions.
+    let recording = dir.path().join("demo/recordings/uav0-demo-0.mcap");
+    let file = recording.display().to_string();
+    let o = dreamfly(&["replay", &file, "--model", &model, "--router", &router], dir.path());
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("decisions identical"), "{t}");
+    for uav in ["uav1-demo-1", "uav2-demo-2"] {
+        assert!(dir.path().join(format!("demo/recordings/{uav}.mcap")).exists(), "{uav}");
+    }
+    // A cloud with another step limit decides otherwise from there on, and the replay says where.
+    let o = dreamfly(&["replay", &file, "--model", &model, "--router", &router, "--max-steps", "5"], dir.path());
+    let t = text(&o);
+    assert!(
+        !o.status.success() && t.contains("step   5: recorded") && t.contains("StepLimit") && t.contains("differ"),
+        "{t}"
+    );
+    // A file that is not a recording: a clear error.
+    let random = dir.path().join("not-mcap");
+    std::fs::write(&random, b"hello").unwrap();
+    let o = dreamfly(&["replay", &random.display().to_string(), "--model", &model, "--router", &router], dir.path());
+    assert!(!o.status.success() && text(&o).contains("not an MCAP file"), "{}", text(&o));
 }
 
 #[test]
@@ -363,6 +384,18 @@ fn bench_fleet_flies_a_small_fleet_and_refuses_bad_arguments() {
     assert!(o.status.success() && t.contains("| 2 | off |"), "{t}");
     let o = dreamfly(&[&base[..], &["--edge-nice", "25"]].concat(), dir.path());
     assert!(!o.status.success() && text(&o).contains("--edge-nice 0 to 19"), "{}", text(&o));
+    // Two cloud processes sharing the fleet, one killed mid-window: no UAV misses a plan.
+    let o = dreamfly(
+        &[&base[..], &["--uavs", "4", "--rate-hz", "2", "--clouds", "2", "--kill-at", "0.5"]].concat(),
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("killed cloud instance 0 at 0.5 s"), "{t}");
+    assert!(t.contains("cloud instance 0: killed in the window") && t.contains("cloud instance 1: "), "{t}");
+    let row = t.lines().find(|l| l.starts_with("| 4 | off |")).unwrap_or_else(|| panic!("{t}"));
+    assert_eq!(row.split('|').nth(7).map(str::trim), Some("0"), "no hover fallback: {row}");
+    let o = dreamfly(&[&base[..], &["--kill-at", "1"]].concat(), dir.path());
+    assert!(!o.status.success() && text(&o).contains("need --clouds"), "{}", text(&o));
 }
 
 #[test]

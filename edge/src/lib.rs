@@ -8,6 +8,7 @@
 //! before it is flown. [`sim_vehicle`] is the simulator backend,
 //! [`mavlink`] the MAVLink autopilot backend (and a MAVLink test vehicle); [`replay`] a
 //! planner that replays recorded actions (the expert's), for checking the loop end to end.
+//! [`recording`] writes each flight to an MCAP file.
 //! [`zenoh_edge`] puts one UAV on Zenoh ([`zenoh_planner`] asks the cloud instance that
 //! [`cloud_instances`] picks for it, [`outbox`] queues what goes out without ever blocking the
 //! loop).
@@ -19,6 +20,7 @@ pub mod envelope;
 pub mod flight;
 pub mod mavlink;
 pub mod outbox;
+pub mod recording;
 pub mod replay;
 pub mod sim_vehicle;
 pub mod vehicle;

@@ -8,8 +8,9 @@
 //! publishers may send commands is Zenoh's access control (config/zenoh/); a command that
 //! does not decode is logged and dropped here.
 
-use crate::flight::{FlightConfig, FlightError, FlightReport, Link, Mission, fly};
+use crate::flight::{FlightConfig, FlightError, FlightReport, Link, Mission};
 use crate::outbox::{self, Outbox, OutboxReader};
+use crate::recording::fly_recorded;
 use crate::vehicle::Vehicle;
 use crate::zenoh_planner::ZenohPlanner;
 use dreamfly_proto::keys::{KeyError, Topic, UavKey};
@@ -17,6 +18,7 @@ use dreamfly_proto::{
     CameraFrame, CommandAck, CommandKind, FlightStatus, OperatorCommand, Telemetry, decode, encode, now_us,
 };
 use serde::{Deserialize, Serialize};
+use std::path::Path;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 use zenoh::Session;
@@ -177,7 +179,8 @@ async fn publish(session: Session, uav: UavKey, mut rx: OutboxReader<Out>, heart
     }
 }
 
-/// Flies `mission` with plans from whichever cloud answers on `fleet`.
+/// Flies `mission` with plans from whichever cloud answers on `fleet`, recorded into
+/// `recordings` when given.
 pub async fn fly_over_zenoh<V: Vehicle>(
     session: &Session,
     fleet: &str,
@@ -185,18 +188,20 @@ pub async fn fly_over_zenoh<V: Vehicle>(
     mission: &Mission,
     cfg: &FlightConfig,
     link_cfg: LinkConfig,
+    recordings: Option<&Path>,
 ) -> Result<FlightReport, EdgeError> {
     let uav = UavKey::new(fleet, &mission.uav)?;
     let mut link = ZenohLink::open(session, &uav, link_cfg).await?;
     let planner = ZenohPlanner::new(session.clone(), fleet).await.map_err(|e| EdgeError::Zenoh(e.to_string()))?;
-    let report = fly(&planner, vehicle, mission, cfg, &mut link).await;
+    let report = fly_recorded(recordings, &planner, vehicle, mission, cfg, &mut link).await;
     link.close().await;
     Ok(report?)
 }
 
 /// Flies `first`, then keeps the UAV available to operators: each `start_mission` command
 /// flies a new episode from where the UAV is; `land` and `hover` are obeyed while idle.
-/// Runs until the task is dropped; `on_report` sees every finished flight.
+/// Runs until the task is dropped; `on_report` sees every finished flight. With `recordings`,
+/// each flight is recorded there ([`crate::recording`]).
 pub async fn serve_missions<V: Vehicle>(
     session: &Session,
     fleet: &str,
@@ -204,6 +209,7 @@ pub async fn serve_missions<V: Vehicle>(
     first: Mission,
     cfg: &FlightConfig,
     link_cfg: LinkConfig,
+    recordings: Option<&Path>,
     on_report: &mut (dyn FnMut(&Mission, FlightReport) + Send),
 ) -> Result<(), EdgeError> {
     let uav = UavKey::new(fleet, &first.uav)?;
@@ -211,7 +217,7 @@ pub async fn serve_missions<V: Vehicle>(
     let planner = ZenohPlanner::new(session.clone(), fleet).await.map_err(|e| EdgeError::Zenoh(e.to_string()))?;
     let mut mission = first;
     loop {
-        let report = fly(&planner, vehicle, &mission, cfg, &mut link).await?;
+        let report = fly_recorded(recordings, &planner, vehicle, &mission, cfg, &mut link).await?;
         on_report(&mission, report);
         mission = next_mission(vehicle, &mut link, &mission).await?;
     }
