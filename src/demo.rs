@@ -18,7 +18,7 @@ use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_console::config::{ConsoleConfig, OperatorConfig, random_token};
 use dreamfly_edge::flight::{FlightConfig, FlightReport, Mission};
 use dreamfly_edge::sim_vehicle::SimVehicle;
-use dreamfly_edge::zenoh_edge::{LinkConfig, serve_missions};
+use dreamfly_edge::zenoh_edge::{FlightSetup, LinkConfig, serve_missions};
 use dreamfly_sim::city::{City, Style};
 use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::map::MapImage;
@@ -160,17 +160,14 @@ pub fn run(a: DemoArgs) -> Result<()> {
                         println!("{}: {} ended by {:?} after {} decisions", m.uav, m.episode, r.end, r.poses.len());
                     }
                 };
-                let served = serve_missions(
-                    &edge,
-                    FLEET,
-                    &mut vehicle,
-                    mission,
-                    &FlightConfig::default(),
-                    LinkConfig::default(),
-                    Some(&recordings),
-                    &mut on_report,
-                )
-                .await;
+                let flight = FlightConfig::default();
+                let setup = FlightSetup {
+                    fleet: FLEET,
+                    flight: &flight,
+                    link: LinkConfig::default(),
+                    recordings: Some(&recordings),
+                };
+                let served = serve_missions(&edge, setup, &mut vehicle, mission, &mut on_report).await;
                 if let Err(e) = served {
                     tracing::error!("uav{i}: {e}");
                 }

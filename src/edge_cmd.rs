@@ -7,7 +7,7 @@ use dreamfly_edge::flight::{FlightConfig, FlightReport, Mission};
 use dreamfly_edge::mavlink::autopilot::{AutopilotConfig, MavlinkVehicle};
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::vehicle::Vehicle;
-use dreamfly_edge::zenoh_edge::{LinkConfig, fly_over_zenoh};
+use dreamfly_edge::zenoh_edge::{FlightSetup, LinkConfig, fly_over_zenoh};
 use dreamfly_proto::keys::UavKey;
 use dreamfly_proto::transport::ZenohSettings;
 use dreamfly_sim::city::{City, CitySpec, Style};
@@ -133,7 +133,9 @@ pub fn run(a: EdgeArgs) -> Result<()> {
 }
 
 async fn fly<V: Vehicle>(session: &zenoh::Session, cfg: &EdgeConfig, v: &mut V, m: &Mission) -> Result<FlightReport> {
-    Ok(fly_over_zenoh(session, &cfg.fleet, v, m, &cfg.flight, cfg.link, cfg.recordings.as_deref()).await?)
+    let setup =
+        FlightSetup { fleet: &cfg.fleet, flight: &cfg.flight, link: cfg.link, recordings: cfg.recordings.as_deref() };
+    Ok(fly_over_zenoh(session, setup, v, m).await?)
 }
 
 #[cfg(test)]

@@ -179,45 +179,50 @@ async fn publish(session: Session, uav: UavKey, mut rx: OutboxReader<Out>, heart
     }
 }
 
-/// Flies `mission` with plans from whichever cloud answers on `fleet`, recorded into
-/// `recordings` when given.
+/// How a UAV flies on Zenoh: its fleet, its loop, its link and where its flights are recorded.
+#[derive(Debug, Clone, Copy)]
+pub struct FlightSetup<'a> {
+    /// The fleet whose cloud plans for it.
+    pub fleet: &'a str,
+    /// The edge loop's settings.
+    pub flight: &'a FlightConfig,
+    /// Telemetry and camera rates.
+    pub link: LinkConfig,
+    /// Each flight is recorded here ([`crate::recording`]); `None`: not recorded.
+    pub recordings: Option<&'a Path>,
+}
+
+/// Flies `mission` with plans from the fleet's cloud.
 pub async fn fly_over_zenoh<V: Vehicle>(
     session: &Session,
-    fleet: &str,
+    setup: FlightSetup<'_>,
     vehicle: &mut V,
     mission: &Mission,
-    cfg: &FlightConfig,
-    link_cfg: LinkConfig,
-    recordings: Option<&Path>,
 ) -> Result<FlightReport, EdgeError> {
-    let uav = UavKey::new(fleet, &mission.uav)?;
-    let mut link = ZenohLink::open(session, &uav, link_cfg).await?;
-    let planner = ZenohPlanner::new(session.clone(), fleet).await.map_err(|e| EdgeError::Zenoh(e.to_string()))?;
-    let report = fly_recorded(recordings, &planner, vehicle, mission, cfg, &mut link).await;
+    let uav = UavKey::new(setup.fleet, &mission.uav)?;
+    let mut link = ZenohLink::open(session, &uav, setup.link).await?;
+    let planner = ZenohPlanner::new(session.clone(), setup.fleet).await.map_err(|e| EdgeError::Zenoh(e.to_string()))?;
+    let report = fly_recorded(setup.recordings, &planner, vehicle, mission, setup.flight, &mut link).await;
     link.close().await;
     Ok(report?)
 }
 
 /// Flies `first`, then keeps the UAV available to operators: each `start_mission` command
 /// flies a new episode from where the UAV is; `land` and `hover` are obeyed while idle.
-/// Runs until the task is dropped; `on_report` sees every finished flight. With `recordings`,
-/// each flight is recorded there ([`crate::recording`]).
+/// Runs until the task is dropped; `on_report` sees every finished flight.
 pub async fn serve_missions<V: Vehicle>(
     session: &Session,
-    fleet: &str,
+    setup: FlightSetup<'_>,
     vehicle: &mut V,
     first: Mission,
-    cfg: &FlightConfig,
-    link_cfg: LinkConfig,
-    recordings: Option<&Path>,
     on_report: &mut (dyn FnMut(&Mission, FlightReport) + Send),
 ) -> Result<(), EdgeError> {
-    let uav = UavKey::new(fleet, &first.uav)?;
-    let mut link = ZenohLink::open(session, &uav, link_cfg).await?;
-    let planner = ZenohPlanner::new(session.clone(), fleet).await.map_err(|e| EdgeError::Zenoh(e.to_string()))?;
+    let uav = UavKey::new(setup.fleet, &first.uav)?;
+    let mut link = ZenohLink::open(session, &uav, setup.link).await?;
+    let planner = ZenohPlanner::new(session.clone(), setup.fleet).await.map_err(|e| EdgeError::Zenoh(e.to_string()))?;
     let mut mission = first;
     loop {
-        let report = fly_recorded(recordings, &planner, vehicle, &mission, cfg, &mut link).await?;
+        let report = fly_recorded(setup.recordings, &planner, vehicle, &mission, setup.flight, &mut link).await?;
         on_report(&mission, report);
         mission = next_mission(vehicle, &mut link, &mission).await?;
     }
