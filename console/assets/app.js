@@ -258,6 +258,7 @@ function connectSocket() {
   ws.onopen = () => {
     state.backoffMs = BACKOFF_MIN_MS;
     setWsState(true);
+    sendWatch();
   };
   ws.onmessage = (msg) => {
     try {
@@ -271,6 +272,14 @@ function connectSocket() {
     setWsState(false);
     scheduleReconnect();
   };
+}
+
+// The server sends a UAV's decisions and camera notices only to browsers showing its page.
+function sendWatch() {
+  const ws = state.ws;
+  if (!ws || ws.readyState !== WebSocket.OPEN) return;  // onopen sends it
+  const uav = state.route.page === 'uav' ? state.route.uav : null;
+  ws.send(JSON.stringify({ watch: uav }));
 }
 
 function scheduleReconnect() {
@@ -394,10 +403,13 @@ function route() {
   if (match) {
     const uav = decodeURIComponent(match[1]);
     state.route = { page: 'uav', uav };
+    // Watch first, then fetch the history: a decision in between is then sent, not lost.
+    sendWatch();
     if (!state.detail || state.detail.uav !== uav) openDetail(uav);
   } else {
     state.route = { page: 'fleet' };
     state.detail = null;
+    sendWatch();
   }
   $('fleet-page').hidden = state.route.page !== 'fleet';
   $('uav-page').hidden = state.route.page !== 'uav';

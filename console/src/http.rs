@@ -3,7 +3,7 @@
 
 use crate::auth::{AuthError, COOKIE, Operator, session_cookie};
 use crate::guard::{self, Peer};
-use crate::hub::bump;
+use crate::hub::{Route, SUMMARY_PERIOD, bump};
 use crate::ingest::lock;
 use crate::state::{Frame, content_type};
 use crate::{App, hub::Stats};
@@ -18,6 +18,8 @@ use dreamfly_proto::keys::{Topic, UavKey};
 use dreamfly_proto::{CommandKind, ImagePayload, OperatorCommand, PROTOCOL_VERSION, Validate, encode, now_us};
 use serde::Deserialize;
 use serde_json::json;
+use std::collections::HashMap;
+use std::sync::Arc;
 use tokio::sync::broadcast::error::RecvError;
 
 /// Largest command body accepted (an instruction is at most 16 KiB of the protocol's limit,
@@ -200,28 +202,65 @@ async fn ws(State(app): State<App>, Authed(op): Authed, upgrade: WebSocketUpgrad
     upgrade.on_upgrade(move |socket| push(app, op, socket))
 }
 
+/// What a browser says on its socket: which UAV's page it shows (`null`: the fleet page).
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Watch {
+    watch: Option<String>,
+}
+
 /// One browser: a hello, every UAV's summary, then the live frames until either side closes.
+/// A UAV's decisions and camera notices are sent only while the browser says it watches that
+/// UAV (`{"watch": "<uav>"}`; `{"watch": null}` for the fleet page, where it starts).
 async fn push(app: App, op: Operator, mut socket: WebSocket) {
     let counters = app.hub.counters.clone();
     bump(&counters.ws_clients, 1);
     let mut rx = app.hub.subscribe();
+    let op_name = op.name.clone();
     let mut first = vec![Frame::Hello { fleet: app.fleet.clone(), operator: op.name }];
     first.extend(lock(&app.state).summaries().into_iter().map(|summary| Frame::Uav { summary }));
     let mut ok = true;
     for f in first {
         ok &= send(&mut socket, &f).await;
     }
+    let mut watching: Option<String> = None;
+    // The latest summary of each UAV not watched, until the next tick.
+    let mut pending: HashMap<Arc<str>, Arc<str>> = HashMap::new();
+    let mut tick = tokio::time::interval(SUMMARY_PERIOD);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     while ok {
         tokio::select! {
             r = rx.recv() => match r {
-                Ok(text) => ok = socket.send(Message::Text(text.as_ref().into())).await.is_ok(),
+                Ok(out) => match out.route(watching.as_deref()) {
+                    Route::Now => ok = socket.send(Message::Text(out.text.as_ref().into())).await.is_ok(),
+                    Route::Coalesce(uav) => drop(pending.insert(uav, out.text)),
+                    Route::Skip => {}
+                },
                 Err(RecvError::Lagged(n)) => {
                     bump(&counters.ws_dropped, n);
                     ok = send(&mut socket, &Frame::Lagged { dropped: n }).await;
                 }
                 Err(RecvError::Closed) => ok = false,
             },
-            m = socket.recv() => ok = matches!(m, Some(Ok(_))) && !matches!(m, Some(Ok(Message::Close(_)))),
+            _ = tick.tick(), if !pending.is_empty() => {
+                for (_, text) in pending.drain() {
+                    ok &= socket.send(Message::Text(text.as_ref().into())).await.is_ok();
+                }
+            }
+            m = socket.recv() => match m {
+                Some(Ok(Message::Text(t))) => match serde_json::from_str::<Watch>(&t) {
+                    Ok(w) => {
+                        // The newly watched UAV's summary is not held back.
+                        if let Some(text) = w.watch.as_deref().and_then(|u| pending.remove(u)) {
+                            ok &= socket.send(Message::Text(text.as_ref().into())).await.is_ok();
+                        }
+                        watching = w.watch;
+                    }
+                    Err(e) => tracing::debug!(operator = %op_name, "ignored a browser message: {e}"),
+                },
+                Some(Ok(Message::Close(_))) | Some(Err(_)) | None => ok = false,
+                Some(Ok(_)) => {}
+            },
         }
     }
     counters.ws_clients.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);

@@ -3,12 +3,23 @@
 //! A `tokio::sync::broadcast` channel is the per-client bounded queue: a browser that falls
 //! more than `client_queue` frames behind loses the oldest (its receiver reports how many, and
 //! we count them), while the sender never waits, so a slow browser cannot slow ingestion.
+//!
+//! What a browser gets depends on the page it shows ([`Outgoing::route`]): a UAV's decisions
+//! and camera notices (most of the bytes: 16 memory slots per decision) go only to browsers
+//! watching that UAV, and the summaries of the UAVs it is not watching are coalesced to the
+//! latest per UAV every [`SUMMARY_PERIOD`]; so a fleet page's traffic grows with the fleet at
+//! that rate, not with its decisions.
 
 use crate::state::Frame;
 use serde::Serialize;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
 use tokio::sync::broadcast;
+
+/// How often a browser gets the summaries of UAVs whose page it is not showing (the latest of
+/// each): the fleet table's refresh rate.
+pub const SUMMARY_PERIOD: Duration = Duration::from_millis(500);
 
 /// Messages that failed to decode, by topic.
 #[derive(Debug, Default)]
@@ -120,7 +131,7 @@ impl Counters {
 /// channel and the counters.
 #[derive(Clone)]
 pub struct Hub {
-    tx: broadcast::Sender<Arc<str>>,
+    tx: broadcast::Sender<Outgoing>,
     /// Shared with every clone, and read by `GET /api/stats`.
     pub counters: Arc<Counters>,
 }
@@ -133,20 +144,58 @@ impl Hub {
         Hub { tx, counters: Arc::new(Counters::default()) }
     }
 
-    /// Sends frames to every connected browser; never blocks. Frames are serialised once.
+    /// Sends frames to the connected browsers; never blocks. Frames are serialised once.
     pub fn publish(&self, frames: Vec<Frame>) {
         for f in frames {
+            let about = match &f {
+                Frame::Event { uav, .. } | Frame::Camera { uav, .. } => Some((Arc::from(uav.as_str()), true)),
+                Frame::Uav { summary } => Some((Arc::from(summary.uav.as_str()), false)),
+                _ => None,
+            };
             match serde_json::to_string(&f) {
                 // An error only means no browser is connected.
-                Ok(text) => drop(self.tx.send(Arc::from(text))),
+                Ok(text) => drop(self.tx.send(Outgoing { about, text: Arc::from(text) })),
                 Err(e) => tracing::error!("frame not serialisable: {e}"),
             }
         }
     }
 
-    /// A new browser's queue: it receives frames published from now on, as JSON text.
-    pub fn subscribe(&self) -> broadcast::Receiver<Arc<str>> {
+    /// A new browser's queue: it receives frames published from now on.
+    pub fn subscribe(&self) -> broadcast::Receiver<Outgoing> {
         self.tx.subscribe()
+    }
+}
+
+/// One frame on its way to the browsers, as JSON text.
+#[derive(Debug, Clone)]
+pub struct Outgoing {
+    /// The UAV it is about, and whether it is detail (a decision or camera notice) rather than
+    /// its summary; `None` for frames about no UAV.
+    about: Option<(Arc<str>, bool)>,
+    /// The frame.
+    pub text: Arc<str>,
+}
+
+/// What a browser does with an [`Outgoing`] frame.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Route {
+    /// Send it now.
+    Now,
+    /// Keep it as this UAV's latest summary, sent at the next [`SUMMARY_PERIOD`] tick.
+    Coalesce(Arc<str>),
+    /// Not for this browser.
+    Skip,
+}
+
+impl Outgoing {
+    /// Where it goes for a browser showing `watching`'s page (`None`: the fleet page).
+    pub fn route(&self, watching: Option<&str>) -> Route {
+        match &self.about {
+            None => Route::Now,
+            Some((uav, _)) if watching == Some(&**uav) => Route::Now,
+            Some((_, true)) => Route::Skip,
+            Some((uav, false)) => Route::Coalesce(uav.clone()),
+        }
     }
 }
 
@@ -167,6 +216,26 @@ mod tests {
             other => panic!("expected lag, got {other:?}"),
         }
         let next = slow.try_recv().unwrap();
-        assert!(next.contains("\"seq\":6"), "{next}");
+        assert!(next.text.contains("\"seq\":6"), "{}", next.text);
+    }
+
+    #[test]
+    fn a_uavs_details_go_to_its_watchers_and_other_summaries_are_coalesced() {
+        use crate::state::{Bounds, FleetState, test_telemetry};
+        let hub = Hub::new(8);
+        let mut rx = hub.subscribe();
+        hub.publish(vec![Frame::Camera { uav: "u1".into(), seq: 1 }, Frame::Lagged { dropped: 2 }]);
+        let bounds = Bounds { history: 10, path_points: 10, offline_after: Duration::from_secs(5) };
+        let state = std::sync::Arc::new(std::sync::Mutex::new(FleetState::new(bounds)));
+        let telemetry = dreamfly_proto::encode(&test_telemetry("u1", 0, dreamfly_proto::FlightStatus::Flying)).unwrap();
+        crate::ingest::ingest("dreamfly/f/u1/telemetry", &telemetry, &state, &hub);
+        let camera = rx.try_recv().unwrap();
+        assert_eq!(camera.route(Some("u1")), Route::Now);
+        assert_eq!((camera.route(Some("u2")), camera.route(None)), (Route::Skip, Route::Skip));
+        let lagged = rx.try_recv().unwrap();
+        assert_eq!((lagged.route(None), lagged.route(Some("u2"))), (Route::Now, Route::Now));
+        let summary = rx.try_recv().unwrap();
+        assert_eq!(summary.route(Some("u1")), Route::Now);
+        assert_eq!(summary.route(None), Route::Coalesce("u1".into()));
     }
 }

@@ -113,7 +113,7 @@ mod tests {
         assert!(rx.try_recv().is_err(), "nothing reached the browsers");
         ingest("dreamfly/f/u/event", &encode(&test_event("u", 0, 0.2)).unwrap(), &state, &hub);
         assert_eq!(lock(&state).summaries().len(), 1);
-        assert!(rx.try_recv().unwrap().contains("\"type\":\"uav\""));
+        assert!(rx.try_recv().unwrap().text.contains("\"type\":\"uav\""));
         assert_eq!(hub.counters.snapshot().events, 1);
     }
 }

@@ -10,10 +10,11 @@ use dreamfly_proto::{
     Action, DecisionEvent, FlightStatus, OperatorCommand, PROTOCOL_VERSION, Pose, SlotSummary, Telemetry, Termination,
     Timing, decode, encode,
 };
-use futures_util::StreamExt;
+use futures_util::{SinkExt, StreamExt};
 use http_body_util::BodyExt;
 use serde_json::Value;
 use std::time::Duration;
+use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tower::ServiceExt;
 
@@ -307,6 +308,11 @@ async fn the_websocket_streams_recorded_messages_and_never_garbage() {
     assert_eq!((hello["type"].as_str(), hello["operator"].as_str()), (Some("hello"), Some("alice")));
     let first = next_json(&mut ws).await;
     assert_eq!((first["type"].as_str(), first["summary"]["uav"].as_str()), (Some("uav"), Some("u1")));
+    // This browser shows u1's page; a second one stays on the fleet page.
+    watch(&mut ws, Some("u1")).await;
+    let mut fleet = connect(&url).await;
+    let _ = (next_json(&mut fleet).await, next_json(&mut fleet).await);
+    tokio::time::sleep(Duration::from_millis(200)).await;
 
     // Over real Zenoh this time: garbage first, then a decision.
     app.session.put(key("u1", Topic::Event), b"\xc1not msgpack".to_vec()).await.unwrap();
@@ -325,6 +331,43 @@ async fn the_websocket_streams_recorded_messages_and_never_garbage() {
     assert_eq!(s["summary"]["status"], "HOVER_FALLBACK");
     let ev = next_json(&mut ws).await;
     assert_eq!((ev["event"]["step"].as_u64(), ev["event"]["network_ms"].as_f64()), (Some(0), Some(10.0)));
+
+    // The fleet page got the summaries (coalesced to the latest per half second) and no decision.
+    summaries_until(&mut fleet, |f| f["summary"]["status"] == "HOVER_FALLBACK").await;
+    // Back on the fleet page, the watcher gets no more decisions either; a message that is not a
+    // watch is ignored and the feed goes on.
+    ws.send(Message::Text("{\"watch\": 5}".into())).await.unwrap();
+    watch(&mut ws, None).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    feed(&app, "u1", Topic::Event, &event("u1", 1));
+    feed(&app, "u1", Topic::Telemetry, &telemetry("u1", 2, FlightStatus::Flying));
+    for socket in [&mut ws, &mut fleet] {
+        summaries_until(socket, |f| f["summary"]["step"] == 2).await;
+    }
+}
+
+/// Reads frames until one satisfies `done`; every one on the way must be a UAV summary.
+async fn summaries_until<S>(ws: &mut S, done: impl Fn(&Value) -> bool)
+where
+    S: futures_util::Stream<
+            Item = Result<tokio_tungstenite::tungstenite::Message, tokio_tungstenite::tungstenite::Error>,
+        > + Unpin,
+{
+    loop {
+        let f = next_json(ws).await;
+        assert_eq!(f["type"], "uav", "only summaries: {f}");
+        if done(&f) {
+            return;
+        }
+    }
+}
+
+/// Tells the console which UAV's page this browser shows.
+async fn watch<S: futures_util::Sink<Message> + Unpin>(ws: &mut S, uav: Option<&str>)
+where
+    S::Error: std::fmt::Debug,
+{
+    ws.send(Message::Text(serde_json::json!({ "watch": uav }).to_string().into())).await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -333,6 +376,8 @@ async fn a_browser_that_does_not_read_loses_old_frames_and_never_slows_ingestion
     let (url, _stop) = serve(&app).await;
     let mut stalled = connect(&url).await;
     let _hello = next_json(&mut stalled).await;
+    watch(&mut stalled, Some("u1")).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
     let started = std::time::Instant::now();
     // Far more than the socket buffers hold: the push task blocks on the socket, its queue
     // overflows, and the ingesting side carries on regardless.

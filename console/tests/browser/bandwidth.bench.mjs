@@ -1,0 +1,61 @@
+// What a browser receives as the fleet grows: `dreamfly demo` flies its 3 UAVs and
+// `dreamfly console-load` adds synthetic ones (telemetry and a decision each per tick, like
+// real edges and a cloud), one headless Chromium window shows the fleet page and another one
+// UAV's page. Prints the WebSocket bytes per second each received and, for the UAV page, the
+// decision -> DOM latency. Run from the repository root:
+//   DREAMFLY_BIN=target/release/dreamfly node console/tests/browser/bandwidth.bench.mjs [seconds] [synthetic UAVs]
+import { chromium } from 'playwright-core';
+import { spawn } from 'node:child_process';
+import { startDemo, launch } from './demo.mjs';
+
+const seconds = Number(process.argv[2] || 20);
+const synthetic = Number(process.argv[3] || 61);
+const demo = await startDemo({ spawn, out: 'out/console-bench/demo', paceMs: 150 });
+const bin = process.env.DREAMFLY_BIN || 'target/debug/dreamfly';
+const load = spawn(bin, ['console-load', '--connect', demo.zenoh, '--fleet', 'demo', '--uavs', String(synthetic)],
+  { stdio: 'ignore' });
+let browser;
+try {
+  browser = await launch(chromium);
+  const open = async (uav) => {
+    const p = await (await browser.newContext()).newPage();
+    const counted = { bytes: 0, frames: 0 };
+    p.on('websocket', (ws) => ws.on('framereceived', (f) => {
+      counted.bytes += typeof f.payload === 'string' ? Buffer.byteLength(f.payload) : f.payload.length;
+      counted.frames += 1;
+    }));
+    await p.goto(demo.url);
+    await p.fill('#login-token', demo.token);
+    await p.click('#login-button');
+    await p.waitForSelector('#fleet-table tbody tr[data-uav]', { timeout: 30000 });
+    if (uav) {
+      await p.goto(`${demo.url}#/uav/${uav}`);
+      await p.waitForSelector('#chunk .action', { timeout: 30000 });
+    }
+    return { p, counted, uav };
+  };
+  const pages = [await open(null), await open('load-000')];
+  // Wait for the whole fleet, then start counting.
+  await pages[0].p.waitForFunction((n) => document.body.innerText.includes(`of ${n}`), 3 + synthetic, { timeout: 30000 });
+  for (const { p, counted } of pages) {
+    counted.bytes = 0;
+    counted.frames = 0;
+    await p.evaluate(() => { window.dreamflyMetrics.eventToDomMs.length = 0; });
+  }
+  await new Promise((r) => setTimeout(r, seconds * 1000));
+  console.log(`${3 + synthetic} UAVs (${synthetic} from console-load at 4 decisions/s), ${seconds} s:`);
+  for (const { p, counted, uav } of pages) {
+    const kbs = counted.bytes / 1024 / seconds;
+    let line = `${uav ? `UAV page (${uav})` : 'fleet page'}: ${kbs.toFixed(1)} KB/s, ${(counted.frames / seconds).toFixed(1)} frames/s`;
+    const samples = (await p.evaluate(() => window.dreamflyMetrics.eventToDomMs)).sort((a, b) => a - b);
+    if (samples.length) {
+      const q = (f) => samples[Math.min(samples.length - 1, Math.floor(f * samples.length))];
+      line += `; decision -> DOM median ${q(0.5).toFixed(1)} ms, p99 ${q(0.99).toFixed(1)} ms (${samples.length} decisions)`;
+    }
+    console.log(line);
+  }
+} finally {
+  load.kill('SIGINT');
+  if (browser) await browser.close();
+  await demo.stop();
+}
