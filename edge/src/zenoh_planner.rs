@@ -6,8 +6,8 @@
 //! reply (it is gone) or that sheds the request is skipped for the next one within the same
 //! deadline; one that lets the deadline pass is ranked last, so the next decision asks another.
 //! With no instance known yet, the fleet's shared key (`dreamfly/<fleet>/<uav>/plan`), which
-//! reaches one instance. A query that ends early with no reply is [`PlanError::NoPlanner`], not a
-//! timeout.
+//! reaches one instance per router on the way. A query that ends early with no reply is
+//! [`PlanError::NoPlanner`], not a timeout.
 
 use crate::cloud_instances::CloudInstances;
 use dreamfly_proto::keys::{Topic, UavKey};

@@ -5,7 +5,7 @@
 //! one live instance per UAV (rendezvous hashing over the `_cloud` liveliness tokens, in the
 //! edge's `ZenohPlanner`) and ask it alone, so N instances share a fleet. `dreamfly/<fleet>/*/plan`
 //! is the fleet's, for clients that do not pick: it is declared complete, so a best-matching
-//! query reaches one instance, not all.
+//! query reaches one instance per router on its way, not all.
 //!
 //! Each query is decoded on arrival and handed to the [`Batcher`], whose worker thread runs
 //! the CPU work (router, memory, policy) for every request that arrived together, so a slow
