@@ -1,27 +1,29 @@
 //! Cloud instances that share a fleet: each UAV is planned by one instance (rendezvous hashing
 //! over the `_cloud` liveliness tokens), never by all; instances meet through two connected
 //! routers; when one dies its UAVs continue on another within one deadline, with the memory
-//! intact; a new one takes a share at the next decision.
+//! intact; a new one takes a share at the next decision; one that hangs costs its UAVs one
+//! missed decision each, then they move on.
 
 mod common;
 mod port;
 
-use common::{Serving, open_as, route, service};
+use common::{Expert, Serving, open_as, route, service};
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::metrics::ServeMetrics;
-use dreamfly_cloud::serve::service::LocalPlanner;
+use dreamfly_cloud::serve::seal::SnapshotSeal;
+use dreamfly_cloud::serve::service::{Decision, DecisionPolicy, LocalPlanner, PlanService, PolicyInput};
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::cloud_instances::rendezvous_score;
 use dreamfly_edge::flight::{FlightConfig, FlightReport, Mission, fly};
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
-use dreamfly_proto::Telemetry;
+use dreamfly_proto::{ImageEncoding, ImagePayload, PROTOCOL_VERSION, PlanRequest, Planner, Telemetry};
 use dreamfly_sim::city::City;
 use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::metrics::EndReason;
 use port::free_port;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::time::Duration;
 
 const UAVS: [&str; 8] = ["u0", "u1", "u2", "u3", "u4", "u5", "u6", "u7"];
@@ -33,9 +35,31 @@ struct Cloud {
     serving: Serving,
 }
 
+/// The expert, unless `hung` is set: then every decision takes longer than any deadline.
+struct Hanging {
+    expert: Expert,
+    hung: Arc<AtomicBool>,
+}
+
+impl DecisionPolicy for Hanging {
+    fn model_id(&self) -> String {
+        self.expert.model_id()
+    }
+    fn decide_batch(&self, inputs: &[PolicyInput<'_>]) -> Result<Vec<Decision>, String> {
+        if self.hung.load(Ordering::SeqCst) {
+            std::thread::sleep(Duration::from_millis(3 * DEADLINE_MS as u64));
+        }
+        self.expert.decide_batch(inputs)
+    }
+}
+
 async fn cloud(id: &str, endpoint: &str, e: &Episode) -> Cloud {
+    cloud_with(id, endpoint, service(e)).await
+}
+
+async fn cloud_with(id: &str, endpoint: &str, service: Arc<PlanService>) -> Cloud {
     let session = open_as("client", vec![], vec![endpoint.to_string()], Some(id)).await;
-    let batcher = Batcher::spawn(service(e), BatchConfig::default());
+    let batcher = Batcher::spawn(service, BatchConfig::default());
     let metrics = batcher.metrics();
     let serving = tokio::spawn(zenoh_server::serve(session.clone(), "f".into(), batcher));
     Cloud { session, metrics, serving }
@@ -209,4 +233,121 @@ async fn a_dead_instances_uavs_move_on_and_a_new_one_takes_a_share() {
     assert!((answered..=answered + in_flight).contains(&planned), "planned {planned}, answered {answered}");
     b.kill().await;
     c.kill().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_hung_instance_costs_its_uavs_one_decision_then_they_move_on() {
+    let (city, e) = route();
+    let reference = reference(&city, &e).await;
+    let hub = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = open_as("router", vec![hub.clone()], vec![], None).await;
+    let hung = Arc::new(AtomicBool::new(false));
+    let base = service(&e);
+    let hanging = Arc::new(PlanService {
+        router: base.router.clone(),
+        memory: base.memory.clone(),
+        policy: Arc::new(Hanging { expert: Expert(e.actions.clone()), hung: hung.clone() }),
+        dim: base.dim,
+        max_steps: base.max_steps,
+        seal: SnapshotSeal::with_key("f", [7; 32]),
+    });
+    let (a, b) = (cloud_with("a1", &hub, hanging).await, cloud("b2", &hub, &e).await);
+    let of_a: Vec<usize> = (0..UAVS.len()).filter(|&i| owner(UAVS[i], &["a1", "b2"]) == "a1").collect();
+    assert!(of_a.len() >= 2, "a has UAVs to strand");
+
+    let mut planners = Vec::new();
+    for _ in UAVS {
+        let edge = open_as("client", vec![], vec![hub.clone()], None).await;
+        planners.push(planner_seeing(&edge, 2).await);
+    }
+    let steps = Arc::new(UAVS.map(|_| AtomicU32::new(0)).into_iter().collect::<Vec<_>>());
+    let hang = tokio::spawn({
+        let (steps, hung) = (steps.clone(), hung.clone());
+        async move {
+            while steps.iter().map(|s| s.load(Ordering::SeqCst)).min().unwrap_or(0) < 6 {
+                tokio::time::sleep(Duration::from_millis(2)).await;
+            }
+            hung.store(true, Ordering::SeqCst);
+        }
+    });
+    let reports = fly_all(planners, &city, &e, Duration::from_millis(20), steps).await;
+    hang.await.unwrap();
+    check_flown(&reports, &reference);
+    // The hung instance keeps its token (its session is alive): each of its UAVs loses the
+    // decisions in flight when it hung (one, or two when a worker was mid-decision) to a
+    // timeout, then asks b. The others never notice.
+    for (i, r) in reports.iter().enumerate() {
+        let misses = r.fallbacks.len();
+        if of_a.contains(&i) {
+            assert!((1..=2).contains(&misses), "{}: {:?}", UAVS[i], r.fallbacks);
+            assert!(r.fallbacks.iter().all(|f| f.reason.contains("no plan within")), "{:?}", r.fallbacks);
+        } else {
+            assert_eq!(misses, 0, "{}: {:?}", UAVS[i], r.fallbacks);
+        }
+    }
+    assert!(b.metrics.plans() > 0);
+    hung.store(false, Ordering::SeqCst);
+    a.kill().await;
+    b.kill().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_instance_that_never_answers_costs_its_uavs_one_decision_each() {
+    let (city, e) = route();
+    let reference = reference(&city, &e).await;
+    let hub = format!("tcp/127.0.0.1:{}", free_port());
+    let _router = open_as("router", vec![hub.clone()], vec![], None).await;
+    let b = cloud("b2", &hub, &e).await;
+    // A frozen process, as the network sees it: its token and queryable stay, no reply comes.
+    let frozen = open_as("client", vec![], vec![hub.clone()], Some("c3")).await;
+    let _token = frozen.liveliness().declare_token("dreamfly/f/_cloud/c3").await.unwrap();
+    let held = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let _queryable = frozen
+        .declare_queryable("dreamfly/f/*/plan/c3")
+        .callback({
+            let held = held.clone();
+            move |q| held.lock().unwrap().push(q)
+        })
+        .await
+        .unwrap();
+    let of_c: Vec<usize> = (0..UAVS.len()).filter(|&i| owner(UAVS[i], &["b2", "c3"]) == "c3").collect();
+    assert!(of_c.len() >= 2, "c has UAVs to strand");
+
+    // An edge loop that gives up before the query's own timeout (it drops the plan future)
+    // still ranks the silent instance last.
+    let edge = open_as("client", vec![], vec![hub.clone()], None).await;
+    let probe = planner_seeing(&edge, 2).await;
+    let stranded = UAVS[of_c[0]];
+    assert_eq!(probe.instances().ranked(stranded)[0], "c3");
+    let rgb = vec![90u8; 8 * 8 * 3];
+    let req = PlanRequest {
+        version: PROTOCOL_VERSION,
+        uav: stranded.into(),
+        episode: "probe".into(),
+        step: 0,
+        instruction: e.instruction.clone(),
+        image: ImagePayload::encode(ImageEncoding::Jpeg, 8, 8, &rgb).unwrap(),
+        pose: e.start(),
+        deadline_ms: DEADLINE_MS,
+        sent_at_us: 0,
+        memory_snapshot: None,
+        vetoed: Vec::new(),
+    };
+    assert!(tokio::time::timeout(Duration::from_millis(50), probe.plan(req)).await.is_err());
+    assert_eq!(probe.instances().ranked(stranded)[0], "b2");
+
+    let mut planners = Vec::new();
+    for _ in UAVS {
+        let edge = open_as("client", vec![], vec![hub.clone()], None).await;
+        planners.push(planner_seeing(&edge, 2).await);
+    }
+    let steps = Arc::new(UAVS.map(|_| AtomicU32::new(0)).into_iter().collect::<Vec<_>>());
+    let reports = fly_all(planners, &city, &e, Duration::ZERO, steps).await;
+    check_flown(&reports, &reference);
+    for (i, r) in reports.iter().enumerate() {
+        let expected = usize::from(of_c.contains(&i));
+        assert_eq!(r.fallbacks.len(), expected, "{}: {:?}", UAVS[i], r.fallbacks);
+    }
+    assert_eq!(held.lock().unwrap().len(), of_c.len() + 1, "the probe and each of c's UAVs asked it once");
+    b.kill().await;
 }

@@ -85,6 +85,21 @@ impl ZenohPlanner {
     }
 }
 
+/// Ranks `instance` last if dropped before its query settled.
+struct Asking<'a> {
+    instances: &'a CloudInstances,
+    instance: &'a str,
+    settled: bool,
+}
+
+impl Drop for Asking<'_> {
+    fn drop(&mut self) {
+        if !self.settled {
+            self.instances.failed(self.instance);
+        }
+    }
+}
+
 impl Planner for ZenohPlanner {
     async fn plan(&self, req: PlanRequest) -> Result<PlanReply, PlanError> {
         let uav = UavKey::new(&self.fleet, &req.uav).map_err(|e| PlanError::Transport(e.to_string()))?;
@@ -98,7 +113,12 @@ impl Planner for ZenohPlanner {
                 break;
             }
             let key = uav.instance_plan(&instance).map_err(|e| PlanError::Transport(e.to_string()))?;
-            match self.ask(key, &bytes, left(), req.deadline_ms).await {
+            // The edge loop may give up on this decision first (its own deadline), dropping this
+            // future mid-query: the guard then ranks the instance last all the same.
+            let mut asking = Asking { instances: &self.instances, instance: &instance, settled: false };
+            let answer = self.ask(key, &bytes, left(), req.deadline_ms).await;
+            asking.settled = true;
+            match answer {
                 Err(e @ PlanError::NoPlanner { .. }) => {
                     // Gone (its token may outlive it by a lease): the next instance, now.
                     self.instances.failed(&instance);
