@@ -17,8 +17,6 @@ pub struct Spec {
     pub text_encoder: PathBuf,
     /// Pin instance i to core i (mod the cores there are).
     pub pin: bool,
-    /// Instance i serves its metrics on this port + i.
-    pub metrics_port: u16,
 }
 
 /// The running instances; dropping this kills them and removes their files.
@@ -52,7 +50,11 @@ impl CloudProcesses {
     /// Starts one more instance (it is serving once its liveliness token shows).
     pub fn start(&mut self) -> Result<()> {
         let i = self.instances.len();
-        let metrics = format!("127.0.0.1:{}", self.spec.metrics_port as usize + i);
+        // A port the OS has just handed out and taken back: free unless another process grabs it
+        // in the moment before the instance binds it (then the instance exits and says so).
+        let port =
+            std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).context("no free port")?.port();
+        let metrics = format!("127.0.0.1:{port}");
         let config = self.dir.path().join(format!("cloud-{i}.toml"));
         std::fs::write(&config, self.config(&metrics)?).context("cannot write a cloud config")?;
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());

@@ -191,7 +191,6 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                         router: a.router.clone(),
                         text_encoder: a.text_encoder.clone(),
                         pin: a.pin,
-                        metrics_port: a.port + 1,
                     })?;
                     for _ in 0..a.clouds {
                         p.start()?;
