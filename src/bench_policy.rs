@@ -6,12 +6,13 @@
 //! network forwards actually run, the ratio to one full forward, and throughput when 16
 //! UAVs share each call.
 
+use crate::models::ModelArgs;
 use crate::stats::quantile;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
 use dreamfly_cloud::memory::{CausalMemory, Observation, Router};
+use dreamfly_cloud::policy::SamplerConfig;
 use dreamfly_cloud::policy::features::{OwnedRows, context_of, context_tokens, inputs, slot_ids, tokens};
-use dreamfly_cloud::policy::{DreamFlyPlanner, SamplerConfig};
 use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::PlanService;
 use dreamfly_cloud::text::reader::TextReader;
@@ -24,13 +25,8 @@ use std::time::Instant;
 
 #[derive(Args)]
 pub struct BenchPolicyArgs {
-    #[arg(long, default_value = "models/policy")]
-    model: PathBuf,
-    #[arg(long, default_value = "models/router")]
-    router: PathBuf,
-    /// Where a policy that reads the text encoder finds it.
-    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
-    text_encoder: PathBuf,
+    #[command(flatten)]
+    models: ModelArgs,
     #[arg(long, default_value = "data")]
     data: PathBuf,
     /// Decisions measured at batch 1.
@@ -72,12 +68,10 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     if a.decisions < 20 {
         bail!("--decisions must be at least 20");
     }
-    let router = Arc::new(crate::models::router(&a.router)?);
-    let mut planner =
-        DreamFlyPlanner::load(&a.model, router.vocab().clone(), &a.text_encoder).map_err(|e| anyhow!("{e}"))?;
+    let (router, mut planner) = a.models.load()?;
     planner.sampler = SamplerConfig { reuse_unchanged: !a.every_step, ..planner.sampler };
     if planner.litestop.is_none() {
-        eprintln!("note: {} has no LiteStop head; timing the policy alone", a.model.display());
+        eprintln!("note: {} has no LiteStop head; timing the policy alone", a.models.model.display());
     }
     let planner = Arc::new(planner);
     let (episodes, frames) = dreamfly_sim::dataset::open_split(&a.data, "test_unseen")

@@ -8,9 +8,9 @@
 //! flown path on a map and prints the metrics table; with `--keep-open` the UAVs then take new
 //! missions from the console until Ctrl-C. Ctrl-C stops everything and closes the sessions.
 
+use crate::models::ModelArgs;
 use anyhow::{Context, Result, anyhow};
 use clap::Args;
-use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
@@ -34,13 +34,8 @@ pub struct DemoArgs {
     /// Where each UAV's map goes, and each flight's recording (`recordings/`, MCAP).
     #[arg(long, default_value = "out/demo")]
     out_dir: PathBuf,
-    #[arg(long, default_value = "models/policy")]
-    model: PathBuf,
-    #[arg(long, default_value = "models/router")]
-    router: PathBuf,
-    /// Where a policy that reads the text encoder finds it.
-    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
-    text_encoder: PathBuf,
+    #[command(flatten)]
+    models: ModelArgs,
     /// Loopback port of the cloud's Zenoh session.
     #[arg(long, default_value_t = 7460)]
     port: u16,
@@ -61,9 +56,7 @@ pub struct DemoArgs {
 const FLEET: &str = "demo";
 
 pub fn run(a: DemoArgs) -> Result<()> {
-    let router = Arc::new(crate::models::router(&a.router)?);
-    let planner = DreamFlyPlanner::load(&a.model, router.vocab().clone(), &a.text_encoder)
-        .map_err(|e| anyhow!("{e} (train it with `dreamfly lab train --recipe config/recipes/shipped.toml`)"))?;
+    let (router, planner) = a.models.load()?;
     println!(
         "cloud: {} with K = {}, LiteStop {}",
         planner.model_id(),

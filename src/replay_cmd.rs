@@ -9,9 +9,9 @@
 //! agree. Requests that got no plan (a missed deadline) are skipped: the next try at that step
 //! carries the same memory.
 
+use crate::models::ModelArgs;
 use anyhow::{Result, anyhow, bail};
 use clap::Args;
-use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::{DecisionPolicy, PlanService};
 use dreamfly_edge::recording::{Exchange, read_exchanges};
@@ -25,13 +25,8 @@ use std::sync::Arc;
 pub struct ReplayArgs {
     /// The recording (`<uav>-<episode>.mcap`, written by the edge or the demo).
     file: PathBuf,
-    #[arg(long, default_value = "models/policy")]
-    model: PathBuf,
-    #[arg(long, default_value = "models/router")]
-    router: PathBuf,
-    /// Where a policy that reads the text encoder finds it.
-    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
-    text_encoder: PathBuf,
+    #[command(flatten)]
+    models: ModelArgs,
     /// The plan service's step limit (the cloud config's `max_steps`).
     #[arg(long, default_value_t = 100)]
     max_steps: u32,
@@ -57,9 +52,7 @@ pub fn answered(exchanges: Vec<Exchange>) -> Vec<(PlanRequest, PlanReply)> {
 pub fn run(a: ReplayArgs) -> Result<()> {
     let flown = answered(read_exchanges(&a.file)?);
     let Some((first, _)) = flown.first() else { bail!("{}: no answered plan requests", a.file.display()) };
-    let router = Arc::new(crate::models::router(&a.router)?);
-    let planner =
-        DreamFlyPlanner::load(&a.model, router.vocab().clone(), &a.text_encoder).map_err(|e| anyhow!("{e}"))?;
+    let (router, planner) = a.models.load()?;
     let recorded_model = &flown[0].1.model_id;
     let model = planner.model_id();
     println!("{}: {} on {}, {} decisions", a.file.display(), first.uav, first.episode, flown.len());

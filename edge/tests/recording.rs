@@ -8,6 +8,7 @@ use dreamfly_edge::replay::ReplayPlanner;
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_proto::{CameraFrame, CommandKind, OperatorCommand, PROTOCOL_VERSION, Telemetry};
 use dreamfly_sim::city::{City, CitySpec, Style};
+use dreamfly_sim::dataset::Episode;
 use dreamfly_sim::metrics::EndReason;
 use dreamfly_sim::splits::{self, EnvGroup, SplitSpec};
 use std::collections::BTreeMap;
@@ -33,8 +34,8 @@ impl Link for Counting {
     }
 }
 
-#[tokio::test]
-async fn a_flight_is_recorded_whole_and_reads_back_exactly() {
+/// A short benchmark route, its city and a mission to fly it as `uav0`, episode `ep0`.
+fn route() -> (Arc<City>, Episode, Mission) {
     let spec = SplitSpec {
         name: "t".into(),
         routes_per_env: 1,
@@ -45,6 +46,12 @@ async fn a_flight_is_recorded_whole_and_reads_back_exactly() {
     let e = splits::generate(&spec, &|| {}).remove(0).episodes.remove(0);
     let city = Arc::new(City::generate(CitySpec::new(2, Style::BigCity)));
     let mission = Mission { uav: "uav0".into(), episode: "ep0".into(), instruction: e.instruction.clone(), goal: None };
+    (city, e, mission)
+}
+
+#[tokio::test]
+async fn a_flight_is_recorded_whole_and_reads_back_exactly() {
+    let (city, e, mission) = route();
     let dir = tempfile::tempdir().unwrap();
     let resume = OperatorCommand {
         version: PROTOCOL_VERSION,
@@ -123,16 +130,7 @@ async fn a_flight_is_recorded_whole_and_reads_back_exactly() {
 
 #[tokio::test]
 async fn a_recording_that_cannot_be_made_does_not_ground_the_flight() {
-    let spec = SplitSpec {
-        name: "t".into(),
-        routes_per_env: 1,
-        route_seed: 5,
-        envs: vec![EnvGroup { style: Style::BigCity, seeds: vec![2] }],
-        ..Default::default()
-    };
-    let e = splits::generate(&spec, &|| {}).remove(0).episodes.remove(0);
-    let city = Arc::new(City::generate(CitySpec::new(2, Style::BigCity)));
-    let mission = Mission { uav: "uav0".into(), episode: "ep0".into(), instruction: e.instruction.clone(), goal: None };
+    let (city, e, mission) = route();
     let dir = tempfile::tempdir().unwrap();
     // A file where the directory should be.
     let blocked = dir.path().join("file");

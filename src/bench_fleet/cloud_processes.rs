@@ -12,9 +12,7 @@ use std::time::{Duration, Instant};
 pub struct Spec {
     /// The router the instances connect to.
     pub endpoint: String,
-    pub model: PathBuf,
-    pub router: PathBuf,
-    pub text_encoder: PathBuf,
+    pub models: crate::models::ModelArgs,
     /// Pin instance i to core i (mod the cores there are).
     pub pin: bool,
 }
@@ -148,9 +146,9 @@ impl CloudProcesses {
             "fleet = \"fleet\"\nrouter = {}\npolicy = \"dreamfly\"\ncheckpoint = {}\ntext_encoder = {}\nchunk = 4\n\
              max_steps = 100\nsnapshot_keys = {}\n\n[batch]\nmax_batch = 1\nmax_wait_ms = 0.0\nworkers = 1\n\n\
              [metrics]\nhttp = \"{metrics}\"\n\n[zenoh]\nmode = \"client\"\nconnect = [\"{}\"]\n",
-            path(&self.spec.router)?,
-            path(&self.spec.model)?,
-            path(&self.spec.text_encoder)?,
+            path(&self.spec.models.router)?,
+            path(&self.spec.models.model)?,
+            path(&self.spec.models.text_encoder)?,
             path(&self.dir.path().join("snapshot-keys"))?,
             self.spec.endpoint,
         ))

@@ -20,11 +20,11 @@
 
 mod cloud_processes;
 
+use crate::models::ModelArgs;
 use crate::stats::quantile;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use cloud_processes::{CloudProcesses, Usage};
-use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::serve::batcher::{BatchConfig, Batcher};
 use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::PlanService;
@@ -36,7 +36,6 @@ use dreamfly_proto::{FlightStatus, Telemetry};
 use dreamfly_sim::city::{City, CitySpec, Style};
 use dreamfly_sim::render::POLICY_RESOLUTION;
 use dreamfly_sim::splits::{self, EnvGroup, SplitSpec};
-use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -50,13 +49,8 @@ pub struct BenchFleetArgs {
     /// Largest batch when batching is on.
     #[arg(long, default_value_t = 64)]
     max_batch: usize,
-    #[arg(long, default_value = "models/policy")]
-    model: PathBuf,
-    #[arg(long, default_value = "models/router")]
-    router: PathBuf,
-    /// Where a policy that reads the text encoder finds it.
-    #[arg(long, default_value = dreamfly_cloud::text::encoder::DEFAULT_DIR)]
-    text_encoder: PathBuf,
+    #[command(flatten)]
+    models: ModelArgs,
     #[arg(long, default_value_t = 7470)]
     port: u16,
     /// Only this batching mode (`on` or `off`); both when absent.
@@ -120,9 +114,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
         bail!("--clouds runs with batching off (the shipped cloud config's)");
     }
     crate::compute::set_kernel_threads(a.workers);
-    let router = Arc::new(crate::models::router(&a.router)?);
-    let planner = DreamFlyPlanner::load(&a.model, router.vocab().clone(), &a.text_encoder)
-        .map_err(|e| anyhow!("{e} (train it with `dreamfly lab train --recipe config/recipes/shipped.toml`)"))?;
+    let (router, planner) = a.models.load()?;
     let planner = Arc::new(planner);
     let modes: Vec<bool> = match a.batching.as_deref() {
         None if a.clouds > 0 => vec![false],
@@ -187,9 +179,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 } else {
                     let mut p = CloudProcesses::new(cloud_processes::Spec {
                         endpoint: endpoint.clone(),
-                        model: a.model.clone(),
-                        router: a.router.clone(),
-                        text_encoder: a.text_encoder.clone(),
+                        models: a.models.clone(),
                         pin: a.pin,
                     })?;
                     for _ in 0..a.clouds {
