@@ -78,6 +78,7 @@ fn messages(uav: &str, step: u32, pose: Pose, rng: &mut impl Rng) -> (Telemetry,
         collisions: 0,
         ack: None,
         notices: Vec::new(),
+        world: None,
         goal: Some([0.0, 0.0, 30.0]),
     };
     (telemetry, event)

@@ -121,7 +121,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         ));
         let console = match a.console_port {
             0 => None,
-            port => Some(start_console(&endpoint, port, &token).await?),
+            port => Some(start_console(&endpoint, port, &token, &a.out_dir, &routes).await?),
         };
         println!("cloud serving dreamfly/{FLEET}/*/plan on {endpoint}");
         if let Some(c) = &console {
@@ -214,9 +214,26 @@ impl RunningConsole {
     }
 }
 
-async fn start_console(endpoint: &str, port: u16, token: &str) -> Result<RunningConsole> {
+/// The console, with the past flights the UAVs record into `out/recordings` and a top-down map
+/// of each city flown (`out/maps`).
+async fn start_console(
+    endpoint: &str,
+    port: u16,
+    token: &str,
+    out: &std::path::Path,
+    routes: &[(Arc<City>, Episode)],
+) -> Result<RunningConsole> {
+    let maps = out.join("maps");
+    for (city, _) in routes {
+        let world = dreamfly_sim::splits::env_name(&city.spec);
+        MapImage::of_city(city, 512)
+            .save_for_console(&maps, &world)
+            .with_context(|| format!("cannot write the map of {world} into {}", maps.display()))?;
+    }
     let session = crate::loopback::session(vec![], vec![endpoint.to_string()]).await?;
-    let cfg = ConsoleConfig::new(FLEET, OperatorConfig { name: "operator".into(), token: token.into() });
+    let mut cfg = ConsoleConfig::new(FLEET, OperatorConfig { name: "operator".into(), token: token.into() });
+    cfg.recordings = Some(out.join("recordings"));
+    cfg.maps = Some(maps);
     let app = dreamfly_console::App::new(&cfg, session.clone())?;
     let addr = format!("127.0.0.1:{port}");
     let listener =

@@ -84,6 +84,10 @@ pub struct MapArgs {
     /// Draw an expert route sampled with this seed.
     #[arg(long)]
     route_seed: Option<u64>,
+    /// Instead of --out, write the console's map of this city into DIR (`<world>.png` and
+    /// `<world>.json`, its bounds; docs/console.md, "Maps"), with no route drawn.
+    #[arg(long, conflicts_with_all = ["out", "route_seed"])]
+    console_dir: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -204,6 +208,12 @@ fn sample_route(
 fn map_cmd(a: MapArgs) -> Result<()> {
     let city = a.city.city()?;
     let mut map = MapImage::of_city(&city, a.size);
+    if let Some(dir) = &a.console_dir {
+        let world = dreamfly_sim::splits::env_name(&city.spec);
+        map.save_for_console(dir, &world).with_context(|| format!("cannot write the map into {}", dir.display()))?;
+        println!("wrote {world}.png and {world}.json into {}", dir.display());
+        return Ok(());
+    }
     if let Some(seed) = a.route_seed {
         let (r, _) = sample_route(&city, seed, DistanceClass::Long, AltitudeClass::Medium)?;
         map.path(&r.poses.iter().map(|p| p.position()).collect::<Vec<_>>(), [255, 220, 0]);

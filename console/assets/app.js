@@ -6,6 +6,8 @@
 
 const HISTORY_MAX = 300;       // decision events kept for the open UAV
 const PATH_MAX = 5000;         // map points kept for the open UAV
+const TRAIL_MAX = 400;         // fleet-map trail points kept per UAV
+const ALERTS_SHOWN = 100;      // alert rows drawn
 const PAGE_SIZE = 20;          // fleet rows per page
 const INSTRUCTION_CHARS = 70;  // fleet table truncation
 const BACKOFF_MIN_MS = 500;
@@ -35,6 +37,10 @@ const LATENCY_PARTS = [
 const state = {
   operator: null,
   summaries: new Map(),  // uav name → latest UavSummary
+  trails: new Map(),     // uav name → { episode, points: [[x, y]...] } for the fleet map
+  alerts: new Map(),     // alert id → alert, as the server last sent it
+  alertsOpenOnly: false,
+  flights: null,         // the past-flights list, once fetched
   route: { page: 'fleet' },
   fleetPage: 0,
   filter: '',
@@ -148,6 +154,8 @@ function showLogin(message) {
   closeSocket();
   state.operator = null;
   state.summaries.clear();
+  state.trails.clear();
+  state.alerts.clear();
   state.detail = null;
   state.pending = null;
   $('app-view').hidden = true;
@@ -192,6 +200,7 @@ function enterApp(operator) {
   state.backoffMs = BACKOFF_MIN_MS;
   connectSocket();
   loadFleet();
+  loadAlerts();
   route();
 }
 
@@ -209,9 +218,22 @@ async function loadFleet() {
   }
 }
 
+async function loadAlerts() {
+  try {
+    const res = await authed('/api/alerts');
+    if (!res.ok) return;
+    for (const a of res.data.alerts) state.alerts.set(a.id, a);
+    markDirty('alerts');
+  } catch (err) {
+    if (!(err instanceof Unauthorized)) console.warn('alerts load failed', err);
+  }
+}
+
 function openDetail(uav) {
-  state.detail = { uav, events: [], path: [], goal: null, cameraSeq: 0 };
+  state.detail = { uav, episode: null, events: [], path: [], goal: null, cameraSeq: 0, series: [], commands: [] };
+  state.pending = null;
   $('command-feedback').textContent = '';
+  $('mission-instruction').value = '';  // an instruction typed for one UAV is not for the next
   $('uav-error').textContent = '';
   $('camera').removeAttribute('src');
   loadDetail();
@@ -237,11 +259,15 @@ async function loadDetail() {
     return;
   }
   $('uav-error').textContent = '';
-  const { summary, events, path, goal } = res.data;
+  const { summary, events, path, goal, series, commands } = res.data;
   const lastTime = events.length ? events[events.length - 1].time_us : -Infinity;
   detail.events = events.concat(detail.events.filter((e) => e.time_us > lastTime)).slice(-HISTORY_MAX);
   detail.path = path.map(([x, y]) => [x, y]).slice(-PATH_MAX);
   detail.goal = goal;
+  detail.episode = summary.episode;
+  const lastSample = series.length ? series[series.length - 1].time_ms : -Infinity;
+  detail.series = series.concat(detail.series.filter((p) => p.time_ms > lastSample)).slice(-PATH_MAX);
+  detail.commands = commands;
   detail.cameraSeq = Math.max(detail.cameraSeq, summary.camera_seq || 0);
   applySummary(summary);
   markDirty('summary', 'events', 'camera');
@@ -301,6 +327,7 @@ async function reconnect() {
   if (!state.operator) return;  // logged out while asking
   connectSocket();
   loadFleet();
+  loadAlerts();
   if (state.detail) loadDetail();
 }
 
@@ -332,6 +359,10 @@ function handleFrame(frame) {
     case 'camera':
       applyCamera(frame.uav, frame.seq);
       break;
+    case 'alert':
+      state.alerts.set(frame.alert.id, frame.alert);
+      markDirty('alerts');
+      break;
     case 'lagged':
       applyLagged(frame.dropped);
       break;
@@ -343,12 +374,54 @@ function applySummary(summary) {
   const known = state.summaries.get(summary.uav);
   if (known && known.last_seen_ms > summary.last_seen_ms) return;
   state.summaries.set(summary.uav, summary);
+  extendTrail(summary);
   markDirty('fleet');
   const detail = state.detail;
   if (!detail || detail.uav !== summary.uav) return;
+  if (detail.episode !== summary.episode) {
+    // A new mission: the old one's path, decisions and plots are not this flight's.
+    detail.episode = summary.episode;
+    detail.path = [];
+    detail.events = [];
+    detail.series = [];
+    detail.goal = summary.goal;
+    markDirty('events');
+  }
   if (summary.pose) extendPath(detail, summary.pose);
+  extendSeries(detail, summary);
+  noteCommand(detail, summary.last_command);
   checkAck(summary);
   markDirty('summary');
+}
+
+// The fleet map's trail of a UAV: its positions in the current episode.
+function extendTrail(summary) {
+  let trail = state.trails.get(summary.uav);
+  if (!trail || trail.episode !== summary.episode) {
+    trail = { episode: summary.episode, points: [] };
+    state.trails.set(summary.uav, trail);
+  }
+  const p = summary.pose;
+  const last = trail.points[trail.points.length - 1];
+  if (!p || (last && Math.hypot(p.x - last[0], p.y - last[1]) < 0.5)) return;
+  trail.points.push([p.x, p.y]);
+  if (trail.points.length > TRAIL_MAX) trail.points.shift();
+}
+
+function extendSeries(detail, s) {
+  const time = s.last_seen_ms;
+  const last = detail.series[detail.series.length - 1];
+  if (last && last.time_ms >= time) return;
+  detail.series.push({ time_ms: time, altitude_m: s.pose.z, speed_mps: s.speed_mps, latency_ms: s.last_latency_ms });
+  if (detail.series.length > PATH_MAX) detail.series.shift();
+}
+
+// The command log: a command is added once, and updated in place when its ack arrives.
+function noteCommand(detail, command) {
+  if (!command) return;
+  const i = detail.commands.findIndex((c) => c.id === command.id);
+  if (i >= 0) detail.commands[i] = command;
+  else detail.commands.push(command);
 }
 
 function applyEvent(uav, event) {
@@ -381,8 +454,9 @@ function applyLagged(dropped) {
   const node = $('lagged');
   node.hidden = false;
   node.textContent = `dropped ${state.dropped}`;
-  // Missed frames may include summaries and events: fetch the truth again.
+  // Missed frames may include summaries, events and alerts: fetch the truth again.
   loadFleet();
+  loadAlerts();
   if (state.detail) loadDetail();
 }
 
@@ -400,7 +474,13 @@ function extendPath(detail, pose) {
 function route() {
   if (!state.operator) return;  // enterApp routes once logged in
   const match = /^#\/uav\/(.+)$/.exec(location.hash);
-  if (match) {
+  const flight = /^#\/flight\/(.+)$/.exec(location.hash);
+  if (flight) {
+    state.route = { page: 'flight', name: decodeURIComponent(flight[1]) };
+    state.detail = null;
+    sendWatch();
+    openReplay(state.route.name);
+  } else if (match) {
     const uav = decodeURIComponent(match[1]);
     state.route = { page: 'uav', uav };
     // Watch first, then fetch the history: a decision in between is then sent, not lost.
@@ -410,10 +490,13 @@ function route() {
     state.route = { page: 'fleet' };
     state.detail = null;
     sendWatch();
+    loadFlights();
   }
+  if (state.route.page !== 'flight') closeReplay();
   $('fleet-page').hidden = state.route.page !== 'fleet';
   $('uav-page').hidden = state.route.page !== 'uav';
-  markDirty('fleet', 'summary', 'events', 'camera');
+  $('flight-page').hidden = state.route.page !== 'flight';
+  markDirty('fleet', 'summary', 'events', 'camera', 'alerts');
 }
 
 // ---------------------------------------------------------------------------------------
@@ -435,12 +518,23 @@ function renderFrame() {
   frameRequested = false;
   const parts = new Set(dirty);
   dirty.clear();
+  if (parts.has('alerts')) renderAlertsBadge();
   if (state.route.page === 'fleet') {
-    if (parts.has('fleet')) renderFleet();
+    if (parts.has('fleet')) {
+      renderFleet();
+      renderFleetMaps();
+    }
+    if (parts.has('alerts')) renderAlerts();
+    if (parts.has('flights')) renderFlights();
     return;
   }
   if (!state.detail) return;
-  if (parts.has('summary')) renderUavHead();
+  if (parts.has('summary')) {
+    renderUavHead();
+    renderNumbers();
+    renderPlots();
+    renderCommandLog();
+  }
   if (parts.has('camera')) renderCamera();
   if (parts.has('events')) renderEventParts();
   if (parts.has('summary') || parts.has('events')) renderMap();
@@ -669,12 +763,17 @@ const PSTOP_W = 900, PSTOP_H = 180;
 const PSTOP_PAD = { left: 34, right: 10, top: 10, bottom: 22 };
 
 function renderPstop() {
-  const svg = $('pstop');
   const all = state.detail.events;
   const last = all[all.length - 1];
   setText($('pstop-value'), fmt(last ? last.p_stop : currentSummary()?.p_stop, 3));
   // Steps restart with each episode, so the timeline shows the current one only.
-  const events = last ? all.filter((e) => e.episode === last.episode) : [];
+  drawPstop($('pstop'), last ? all.filter((e) => e.episode === last.episode) : []);
+}
+
+// p_stop over the steps of `events` ({ step, p_stop, threshold, termination }), with η, the
+// terminations, and a cursor at step `cursor` when given (the replay's position).
+function drawPstop(svg, events, cursor) {
+  const last = events[events.length - 1];
   const minStep = events.length ? events[0].step : 0;
   const maxStep = Math.max(minStep + 1, events.length ? events[events.length - 1].step : 1);
   const plotW = PSTOP_W - PSTOP_PAD.left - PSTOP_PAD.right;
@@ -705,6 +804,9 @@ function renderPstop() {
       }
     }
   }
+  if (typeof cursor === 'number') {
+    nodes.push(svgEl('line', { x1: x(cursor), x2: x(cursor), y1: y(1), y2: y(0), class: 'cursor' }));
+  }
   svg.replaceChildren(...nodes);
 }
 
@@ -718,77 +820,90 @@ function terminationMarker(kind, cx, cy, step) {
 
 // --- map
 
-const MAP_W = 400, MAP_H = 300, MAP_MARGIN = 24, MAP_MIN_SPAN_M = 20;
-
 function renderMap() {
-  const svg = $('map');
   const detail = state.detail;
   const s = currentSummary();
   const pose = s?.pose || latestEvent()?.pose || null;
   const goal = s?.goal || detail.goal;
-  const points = detail.path.slice();
-  if (goal) points.push([goal[0], goal[1]]);
-  if (pose) points.push([pose.x, pose.y]);
-  if (!points.length) {
-    svg.replaceChildren(svgEl('text', { x: MAP_W / 2, y: MAP_H / 2, class: 'axis-label', 'text-anchor': 'middle' },
-      'no position yet'));
+  drawMap($('map'), {
+    world: s?.world,
+    uavs: [{ uav: detail.uav, pose, trail: detail.path, start: s?.start, goal, status: s?.status }],
+    redraw: () => markDirty('summary'),
+  });
+}
+
+// --- numbers and plots over time
+
+function compass(yaw) {
+  // Yaw is counter-clockwise from east; a heading is clockwise from north.
+  const deg = ((90 - (yaw * 180) / Math.PI) % 360 + 360) % 360;
+  return `${deg.toFixed(0)}°`;
+}
+
+function renderNumbers() {
+  const s = currentSummary();
+  if (!s) return;
+  const p = s.pose;
+  setText($('num-altitude'), `${fmt(p.z)} m`);
+  setText($('num-position'), `${fmt(p.x)}, ${fmt(p.y)} m`);
+  setText($('num-speed'), s.speed_mps === null || s.speed_mps === undefined ? '—' : `${fmt(s.speed_mps)} m/s`);
+  setText($('num-heading'), compass(p.yaw || 0));
+  setText($('num-mode'), text(s.mode));
+  renderLinkAge();
+  setText($('num-misses'), text(s.consecutive_misses));
+  setText($('num-collisions'), text(s.collisions));
+}
+
+// How long since the UAV was last heard from, kept current between messages.
+function renderLinkAge() {
+  const s = state.detail && currentSummary();
+  if (!s) return;
+  const age = Math.max(0, (Date.now() - s.last_seen_ms) / 1000);
+  const rtt = s.last_latency_ms === null || s.last_latency_ms === undefined ? '' : ` · plan ${fmt(s.last_latency_ms, 0)} ms`;
+  setText($('num-link'), `${s.online ? 'heard' : 'OFFLINE, last heard'} ${fmt(age, 1)} s ago${rtt}`);
+}
+setInterval(() => { if (state.route.page === 'uav') renderLinkAge(); }, 1000);
+
+function renderPlots() {
+  const series = state.detail.series;
+  lineChart($('plot-altitude'), series.map((p) => [p.time_ms, p.altitude_m]), 'm');
+  lineChart($('plot-latency'), series.filter((p) => typeof p.latency_ms === 'number').map((p) => [p.time_ms, p.latency_ms]), 'ms');
+}
+
+// A line over time with its range labelled; x is wall-clock ms.
+function lineChart(svg, points, unit) {
+  const [, , w, h] = svg.getAttribute('viewBox').split(' ').map(Number);
+  const pad = { left: 40, right: 8, top: 8, bottom: 18 };
+  const nodes = [svgEl('rect', { x: pad.left, y: pad.top, width: w - pad.left - pad.right, height: h - pad.top - pad.bottom, class: 'plot-bg' })];
+  if (points.length < 2) {
+    nodes.push(svgEl('text', { x: w / 2, y: h / 2, class: 'axis-label', 'text-anchor': 'middle' }, 'not enough data yet'));
+    svg.replaceChildren(...nodes);
     return;
   }
-  const { project, metresPerPx } = mapProjection(points);
-  const nodes = [svgEl('rect', { x: 0, y: 0, width: MAP_W, height: MAP_H, class: 'plot-bg' })];
-  if (detail.path.length > 1) {
-    nodes.push(svgEl('polyline', {
-      class: 'flown-path',
-      points: detail.path.map((p) => project(p).map((v) => v.toFixed(1)).join(',')).join(' '),
-    }));
-  }
-  if (goal) nodes.push(goalMarker(project([goal[0], goal[1]])));
-  if (pose) nodes.push(poseMarker(project([pose.x, pose.y]), pose.yaw));
-  nodes.push(...scaleBar(metresPerPx));
+  const t0 = points[0][0], t1 = points[points.length - 1][0];
+  const vs = points.map((p) => p[1]);
+  let lo = Math.min(...vs), hi = Math.max(...vs);
+  if (hi - lo < 1e-6) { lo -= 1; hi += 1; }
+  const x = (t) => pad.left + ((t - t0) / Math.max(1, t1 - t0)) * (w - pad.left - pad.right);
+  const y = (v) => pad.top + (1 - (v - lo) / (hi - lo)) * (h - pad.top - pad.bottom);
+  nodes.push(
+    svgEl('polyline', { class: 'series-line', points: points.map(([t, v]) => `${x(t).toFixed(1)},${y(v).toFixed(1)}`).join(' ') }),
+    svgEl('text', { x: pad.left - 4, y: y(hi) + 4, class: 'axis-label', 'text-anchor': 'end' }, `${fmt(hi, 0)}`),
+    svgEl('text', { x: pad.left - 4, y: y(lo) + 4, class: 'axis-label', 'text-anchor': 'end' }, `${fmt(lo, 0)}`),
+    svgEl('text', { x: pad.left, y: h - 4, class: 'axis-label' }, `${fmt((t1 - t0) / 1000, 0)} s shown, ${unit}`));
   svg.replaceChildren(...nodes);
 }
 
-// Fits all points with a margin at one scale for both axes; world y (north) grows up, SVG y down.
-function mapProjection(points) {
-  const xs = points.map((p) => p[0]);
-  const ys = points.map((p) => p[1]);
-  const minX = Math.min(...xs), maxX = Math.max(...xs);
-  const minY = Math.min(...ys), maxY = Math.max(...ys);
-  const spanX = Math.max(maxX - minX, MAP_MIN_SPAN_M);
-  const spanY = Math.max(maxY - minY, MAP_MIN_SPAN_M);
-  const pxPerM = Math.min((MAP_W - 2 * MAP_MARGIN) / spanX, (MAP_H - 2 * MAP_MARGIN) / spanY);
-  const cx = (minX + maxX) / 2, cy = (minY + maxY) / 2;
-  const project = ([x, y]) => [MAP_W / 2 + (x - cx) * pxPerM, MAP_H / 2 - (y - cy) * pxPerM];
-  return { project, metresPerPx: 1 / pxPerM };
-}
-
-function goalMarker([gx, gy]) {
-  const g = svgEl('g', { class: 'goal', transform: `translate(${gx.toFixed(1)},${gy.toFixed(1)})` });
-  g.append(
-    svgEl('circle', { r: 7 }), svgEl('circle', { r: 2.5 }),
-    svgEl('title', {}, 'goal'));
-  return g;
-}
-
-function poseMarker([px, py], yaw) {
-  // Yaw is counter-clockwise from east; with y flipped, SVG's clockwise rotate needs -yaw.
-  const deg = (-(yaw || 0) * 180) / Math.PI;
-  const g = svgEl('g', { class: 'pose', transform: `translate(${px.toFixed(1)},${py.toFixed(1)}) rotate(${deg.toFixed(1)})` });
-  g.append(svgEl('polygon', { points: '11,0 -7,6 -7,-6' }), svgEl('title', {}, 'current pose'));
-  return g;
-}
-
-function scaleBar(metresPerPx) {
-  const target = 80 * metresPerPx;  // about 80 px long
-  const pow = 10 ** Math.floor(Math.log10(target));
-  const metres = [1, 2, 5, 10].map((m) => m * pow).filter((m) => m <= target).pop();
-  const len = metres / metresPerPx;
-  const x0 = 12, y0 = MAP_H - 12;
-  return [
-    svgEl('path', { d: `M${x0},${y0 - 5} V${y0} H${(x0 + len).toFixed(1)} V${y0 - 5}`, class: 'scale-bar' }),
-    svgEl('text', { x: x0 + len / 2, y: y0 - 6, class: 'axis-label', 'text-anchor': 'middle' },
-      `${metres >= 1 ? metres : metres.toPrecision(1)} m`),
-  ];
+function renderCommandLog() {
+  const rows = state.detail.commands.slice().reverse().map((c) => {
+    const item = el('li', 'notice');
+    const what = c.instruction ? `${c.command} “${truncate(c.instruction, 60)}”` : c.command;
+    const answer = c.ack ? `${c.ack.accepted ? 'acknowledged' : 'refused'}: ${c.ack.message}` : 'waiting for the edge';
+    item.append(el('span', 'muted', new Date(c.time_ms).toLocaleTimeString()), ' ',
+      el('strong', '', c.operator), ` ${what} — `, el('span', c.ack ? (c.ack.accepted ? 'ok' : 'error') : 'muted', answer));
+    return item;
+  });
+  $('command-log').replaceChildren(...rows);
 }
 
 // --- latency
@@ -827,6 +942,13 @@ const COMMAND_TEXT = {
   hover: 'Hover: hold the current position?',
   resume: 'Resume the mission?',
   land: 'Land now?',
+  return_to_launch: 'Return to launch: end the mission and fly back to the take-off point?',
+};
+
+const FLEET_COMMAND_TEXT = {
+  hover: 'hold its position',
+  land: 'LAND where it is',
+  return_to_launch: 'end its mission and return to launch',
 };
 
 function confirmDialog(message) {
@@ -877,7 +999,7 @@ async function sendCommand(uav, body) {
     showFeedback(`error: ${why}`, 'error');
     return;
   }
-  state.pending = { uav, id: res.data.id };
+  state.pending = { uav, id: res.data.id, operator: state.operator };
   showFeedback('sent, waiting for the edge…', 'pending');
   // The ack may have overtaken the HTTP answer on the WebSocket.
   const summary = state.summaries.get(uav);
@@ -889,7 +1011,153 @@ function checkAck(summary) {
   const ack = summary.ack;
   if (!pending || pending.uav !== summary.uav || !ack || ack.command_id !== pending.id) return;
   state.pending = null;
-  showFeedback(`${ack.accepted ? 'acknowledged' : 'refused'}: ${ack.message}`, ack.accepted ? 'ok' : 'error');
+  const by = summary.last_command && summary.last_command.id === ack.command_id ? summary.last_command.operator : pending.operator;
+  showFeedback(`${ack.accepted ? 'acknowledged' : 'refused'} (sent by ${by}): ${ack.message}`, ack.accepted ? 'ok' : 'error');
+}
+
+// One command to every UAV online, after a confirmation that says how many it reaches.
+async function fleetCommandClicked(kind) {
+  const online = [...state.summaries.values()].filter((s) => s.online).length;
+  if (!online) {
+    setText($('fleet-feedback'), 'No UAV online.');
+    return;
+  }
+  if (!(await confirmDialog(`All ${online} UAVs online will ${FLEET_COMMAND_TEXT[kind]}. Send to the whole fleet?`))) return;
+  setText($('fleet-feedback'), 'sending…');
+  let res;
+  try {
+    res = await authed('/api/fleet/command', { method: 'POST', body: { kind } });
+  } catch (err) {
+    if (!(err instanceof Unauthorized)) setText($('fleet-feedback'), 'error: console unreachable');
+    return;
+  }
+  if (res.status !== 202) {
+    setText($('fleet-feedback'), `error: ${errorText(res)}`);
+    return;
+  }
+  const sent = Object.keys(res.data.ids).length;
+  const failed = res.data.failed.length ? `, not sent to ${res.data.failed.join(', ')}` : '';
+  const offline = res.data.offline.length ? `, ${res.data.offline.length} offline skipped` : '';
+  setText($('fleet-feedback'), `sent to ${sent} UAVs${failed}${offline}; each UAV's page shows its acknowledgement`);
+}
+
+// ---------------------------------------------------------------------------------------
+// Fleet map: one map per world (a city's map image, or the metre grid for UAVs on none).
+
+function renderFleetMaps() {
+  const groups = new Map();
+  for (const s of [...state.summaries.values()].sort((a, b) => a.uav.localeCompare(b.uav))) {
+    const world = s.world || '';
+    if (!groups.has(world)) groups.set(world, []);
+    groups.get(world).push({
+      uav: s.uav, pose: s.pose, trail: state.trails.get(s.uav)?.points || [], start: s.start, goal: s.goal, status: s.status,
+    });
+  }
+  const box = $('fleet-maps');
+  const keep = new Set();
+  for (const [world, uavs] of groups) {
+    const id = `fleet-map-${world || 'grid'}`;
+    keep.add(id);
+    let figure = box.querySelector(`figure[data-map="${CSS.escape(id)}"]`);
+    if (!figure) {
+      figure = el('figure', 'fleet-map');
+      figure.dataset.map = id;
+      const svg = svgEl('svg', { viewBox: '0 0 420 420', role: 'img', 'aria-label': `map of ${world || 'the grid'}` });
+      figure.append(svg, el('figcaption', 'muted'));
+      box.append(figure);
+    }
+    setText(figure.querySelector('figcaption'), `${world || 'no map: grid in metres'} · ${uavs.length} UAV${uavs.length === 1 ? '' : 's'}`);
+    drawMap(figure.querySelector('svg'), {
+      world: world || null, uavs, redraw: () => markDirty('fleet'),
+      onClick: (uav) => { location.hash = `#/uav/${encodeURIComponent(uav)}`; },
+    });
+  }
+  for (const figure of [...box.children]) if (!keep.has(figure.dataset.map)) figure.remove();
+}
+
+// ---------------------------------------------------------------------------------------
+// Alerts
+
+function openAlerts() {
+  return [...state.alerts.values()].filter((a) => !a.acked_by);
+}
+
+function renderAlertsBadge() {
+  const open = openAlerts();
+  const warnings = open.filter((a) => a.severity === 'warning').length;
+  const badge = $('alerts-badge');
+  badge.hidden = open.length === 0;
+  badge.classList.toggle('warning', warnings > 0);
+  setText(badge, `${open.length} open alert${open.length === 1 ? '' : 's'}`);
+}
+
+function renderAlerts() {
+  const all = [...state.alerts.values()].sort((a, b) => b.id - a.id);
+  const shown = (state.alertsOpenOnly ? all.filter((a) => !a.acked_by) : all).slice(0, ALERTS_SHOWN);
+  $('alerts-none').hidden = shown.length > 0;
+  $('alerts').replaceChildren(...shown.map(alertRow));
+}
+
+function alertRow(a) {
+  const item = el('li', `alert alert-${a.severity}${a.acked_by ? ' acked' : ''}`);
+  item.dataset.alert = a.id;
+  const uav = el('a', 'alert-uav', a.uav);
+  uav.href = `#/uav/${encodeURIComponent(a.uav)}`;
+  item.append(el('span', 'muted', new Date(a.time_ms).toLocaleTimeString()), ' ', uav, ' ',
+    el('span', 'alert-kind', a.kind.replace(/_/g, ' ')), ' ', el('span', 'alert-message', a.message), ' ');
+  if (a.acked_by) {
+    item.append(el('span', 'muted alert-ack', `acknowledged by ${a.acked_by} at ${new Date(a.acked_ms).toLocaleTimeString()}`));
+  } else {
+    const button = el('button', 'small alert-ack-button', 'Acknowledge');
+    button.type = 'button';
+    button.addEventListener('click', () => ackAlert(a.id));
+    item.append(button);
+  }
+  return item;
+}
+
+async function ackAlert(id) {
+  try {
+    const res = await authed(`/api/alerts/${id}/ack`, { method: 'POST' });
+    if (res.ok) {
+      state.alerts.set(res.data.id, res.data);
+      markDirty('alerts');
+    }
+  } catch (err) {
+    if (!(err instanceof Unauthorized)) console.warn('ack failed', err);
+  }
+}
+
+// ---------------------------------------------------------------------------------------
+// Past flights
+
+async function loadFlights() {
+  try {
+    const res = await authed('/api/flights');
+    if (!res.ok) return;
+    state.flights = res.data;
+    markDirty('flights');
+  } catch (err) {
+    if (!(err instanceof Unauthorized)) console.warn('flights load failed', err);
+  }
+}
+
+function renderFlights() {
+  const data = state.flights;
+  const rows = (data?.flights || []).map((f) => {
+    const tr = el('tr');
+    tr.dataset.flight = f.name;
+    const link = el('a', '', f.name);
+    link.href = `#/flight/${encodeURIComponent(f.name)}`;
+    const name = el('td', 'name');
+    name.append(link);
+    tr.append(name, el('td', '', new Date(f.modified_ms).toLocaleString()), el('td', 'num', `${fmt(f.bytes / 1024, 0)} KB`));
+    return tr;
+  });
+  $('flights-table').tBodies[0].replaceChildren(...rows);
+  setText($('flights-none'), !data ? 'loading…'
+    : data.configured === false ? 'This console has no recordings directory.'
+      : rows.length ? '' : 'No flight recorded yet.');
 }
 
 function showFeedback(message, kind) {
@@ -917,6 +1185,13 @@ function bindUi() {
   $('btn-hover').addEventListener('click', () => commandClicked('hover'));
   $('btn-resume').addEventListener('click', () => commandClicked('resume'));
   $('btn-land').addEventListener('click', () => commandClicked('land'));
+  $('btn-rtl').addEventListener('click', () => commandClicked('return_to_launch'));
+  $('fleet-hover').addEventListener('click', () => fleetCommandClicked('hover'));
+  $('fleet-land').addEventListener('click', () => fleetCommandClicked('land'));
+  $('fleet-rtl').addEventListener('click', () => fleetCommandClicked('return_to_launch'));
+  $('flights-refresh').addEventListener('click', loadFlights);
+  $('alerts-open-only').addEventListener('change', (e) => { state.alertsOpenOnly = e.target.checked; markDirty('alerts'); });
+  bindReplay();
 }
 
 boot();

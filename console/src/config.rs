@@ -49,6 +49,13 @@ pub struct ConsoleConfig {
     /// The Zenoh session the console opens.
     #[serde(default)]
     pub zenoh: ZenohSettings,
+    /// Where the edges' flight recordings (`*.mcap`) are, for the past-flights page; `None`:
+    /// no past flights. Relative to the working directory.
+    #[serde(default)]
+    pub recordings: Option<std::path::PathBuf>,
+    /// Where the top-down maps are ([`crate::maps`]); `None`: every UAV on a grid.
+    #[serde(default)]
+    pub maps: Option<std::path::PathBuf>,
 }
 
 fn default_http() -> String {
@@ -93,6 +100,8 @@ impl ConsoleConfig {
             session_hours: default_session_hours(),
             operators: vec![operator],
             zenoh: ZenohSettings::default(),
+            recordings: None,
+            maps: None,
         }
     }
 

@@ -2,6 +2,7 @@
 //! views, images, operator commands onto Zenoh, and the WebSocket push.
 
 use crate::auth::{AuthError, COOKIE, Operator, session_cookie};
+use crate::flights::{FlightsError, Opened};
 use crate::guard::{self, Peer};
 use crate::hub::{Route, SUMMARY_PERIOD, bump};
 use crate::ingest::lock;
@@ -32,6 +33,8 @@ pub fn router(app: App) -> Router {
     Router::new()
         .route("/", get(|| async { Html(include_str!("../assets/index.html")) }))
         .route("/assets/app.js", get(|| async { asset("text/javascript", include_str!("../assets/app.js")) }))
+        .route("/assets/maps.js", get(|| async { asset("text/javascript", include_str!("../assets/maps.js")) }))
+        .route("/assets/replay.js", get(|| async { asset("text/javascript", include_str!("../assets/replay.js")) }))
         .route("/assets/style.css", get(|| async { asset("text/css", include_str!("../assets/style.css")) }))
         .route("/api/login", post(login))
         .route("/api/logout", post(logout))
@@ -42,6 +45,13 @@ pub fn router(app: App) -> Router {
         .route("/api/uav/{uav}/camera.jpg", get(camera))
         .route("/api/uav/{uav}/slot/{file}", get(slot))
         .route("/api/uav/{uav}/command", post(command).layer(DefaultBodyLimit::max(MAX_COMMAND_BODY)))
+        .route("/api/fleet/command", post(fleet_command).layer(DefaultBodyLimit::max(MAX_COMMAND_BODY)))
+        .route("/api/alerts", get(alerts))
+        .route("/api/flights", get(flights))
+        .route("/api/flights/{name}", get(flight))
+        .route("/api/flights/{name}/camera/{index}", get(flight_camera))
+        .route("/api/maps/{file}", get(map_file))
+        .route("/api/alerts/{id}/ack", post(ack_alert))
         .route("/ws", get(ws))
         .layer(axum::middleware::from_fn_with_state(app.clone(), guard::protect))
         .with_state(app)
@@ -170,32 +180,140 @@ async fn command(
         Ok(Json(k)) => k,
         Err(e) => return error(e.status(), e.body_text()),
     };
-    let key = match UavKey::new(&app.fleet, &uav) {
-        Ok(k) => k,
-        Err(e) => return error(StatusCode::BAD_REQUEST, format!("uav: {e}")),
-    };
     if !lock(&app.state).contains(&uav) {
         return error(StatusCode::NOT_FOUND, format!("no UAV {uav:?} in fleet {}", app.fleet));
     }
-    let id = match crate::config::random_token() {
-        Ok(id) => id,
-        Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
-    };
+    match send_command(&app, &op, &uav, kind).await {
+        Ok(id) => (StatusCode::ACCEPTED, Json(json!({ "id": id }))).into_response(),
+        Err(refused) => refused,
+    }
+}
+
+/// Publishes one command to `uav` as `op`; its id, or the response that says why not.
+async fn send_command(app: &App, op: &Operator, uav: &str, kind: CommandKind) -> Result<String, Response> {
+    let key = UavKey::new(&app.fleet, uav).map_err(|e| error(StatusCode::BAD_REQUEST, format!("uav: {e}")))?;
+    let id = crate::config::random_token().map_err(|e| error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
     let cmd =
         OperatorCommand { version: PROTOCOL_VERSION, id, operator: op.name.clone(), time_us: now_us(), command: kind };
-    if let Err(e) = cmd.validate() {
-        return error(StatusCode::UNPROCESSABLE_ENTITY, e);
-    }
-    let bytes = match encode(&cmd) {
-        Ok(b) => b,
-        Err(e) => return error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
-    };
-    if let Err(e) = app.session.put(key.key(Topic::Command), bytes).await {
-        return error(StatusCode::BAD_GATEWAY, format!("zenoh: {e}"));
-    }
+    cmd.validate().map_err(|e| error(StatusCode::UNPROCESSABLE_ENTITY, e))?;
+    let bytes = encode(&cmd).map_err(|e| error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?;
+    app.session
+        .put(key.key(Topic::Command), bytes)
+        .await
+        .map_err(|e| error(StatusCode::BAD_GATEWAY, format!("zenoh: {e}")))?;
     bump(&app.hub.counters.commands_sent, 1);
     tracing::info!(operator = %op.name, %uav, command = ?cmd.command, id = %cmd.id, "command sent");
-    (StatusCode::ACCEPTED, Json(json!({ "id": cmd.id }))).into_response()
+    Ok(cmd.id)
+}
+
+/// The same command to every UAV the console sees online: a fleet-wide hold, resume, land or
+/// return to launch (never a mission: one instruction for every UAV is not a plan).
+async fn fleet_command(
+    State(app): State<App>,
+    Authed(op): Authed,
+    body: Result<Json<CommandKind>, axum::extract::rejection::JsonRejection>,
+) -> Response {
+    let kind = match body {
+        Ok(Json(k)) => k,
+        Err(e) => return error(e.status(), e.body_text()),
+    };
+    if matches!(kind, CommandKind::StartMission { .. }) {
+        return error(StatusCode::UNPROCESSABLE_ENTITY, "a mission is started per UAV, not for the whole fleet");
+    }
+    let (online, offline): (Vec<_>, Vec<_>) = lock(&app.state).summaries().into_iter().partition(|s| s.online);
+    let mut sent = serde_json::Map::new();
+    for s in &online {
+        match send_command(&app, &op, &s.uav, kind.clone()).await {
+            Ok(id) => drop(sent.insert(s.uav.clone(), id.into())),
+            // Whatever went out stays out; the operator learns which UAVs it reached.
+            Err(refused) if sent.is_empty() => return refused,
+            Err(_) => break,
+        }
+    }
+    let skipped: Vec<String> = offline.into_iter().map(|s| s.uav).collect();
+    let missed: Vec<&str> = online.iter().map(|s| s.uav.as_str()).filter(|u| !sent.contains_key(*u)).collect();
+    (StatusCode::ACCEPTED, Json(json!({ "ids": sent, "offline": skipped, "failed": missed }))).into_response()
+}
+
+fn flights_error(e: FlightsError) -> Response {
+    let code = match e {
+        FlightsError::BadName(_) | FlightsError::NotFound(_) | FlightsError::NotConfigured => StatusCode::NOT_FOUND,
+        FlightsError::Unreadable(_) => StatusCode::UNPROCESSABLE_ENTITY,
+    };
+    error(code, e.to_string())
+}
+
+async fn flights(State(app): State<App>, Authed(_): Authed) -> Response {
+    let flights = app.flights.clone();
+    match tokio::task::spawn_blocking(move || flights.list()).await {
+        Ok(Ok(list)) => Json(json!({ "flights": list })).into_response(),
+        Ok(Err(FlightsError::NotConfigured)) => Json(json!({ "flights": [], "configured": false })).into_response(),
+        Ok(Err(e)) => flights_error(e),
+        Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+    }
+}
+
+/// Parses a recording off the runtime (a long flight is megabytes).
+async fn opened(app: &App, name: String) -> Result<Arc<Opened>, Response> {
+    let flights = app.flights.clone();
+    match tokio::task::spawn_blocking(move || flights.open(&name)).await {
+        Ok(r) => r.map_err(flights_error),
+        Err(e) => Err(error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string())),
+    }
+}
+
+async fn flight(State(app): State<App>, Authed(_): Authed, Path(name): Path<String>) -> Response {
+    match opened(&app, name).await {
+        Ok(o) => Json(&o.timeline).into_response(),
+        Err(refused) => refused,
+    }
+}
+
+async fn flight_camera(
+    State(app): State<App>,
+    Authed(_): Authed,
+    Path((name, index)): Path<(String, String)>,
+) -> Response {
+    let o = match opened(&app, name).await {
+        Ok(o) => o,
+        Err(refused) => return refused,
+    };
+    match index.parse::<usize>().ok().and_then(|i| o.camera.get(i)) {
+        Some(img) => {
+            let kind = if img.format == "png" { "image/png" } else { "image/jpeg" };
+            ([(header::CONTENT_TYPE, kind)], img.data.clone()).into_response()
+        }
+        None => error(StatusCode::NOT_FOUND, format!("no camera frame {index:?} in this flight")),
+    }
+}
+
+async fn map_file(State(app): State<App>, Authed(_): Authed, Path(file): Path<String>) -> Response {
+    let maps = app.maps.clone();
+    let name = file.clone();
+    match tokio::task::spawn_blocking(move || maps.read(&name)).await {
+        Ok(Some((kind, bytes))) => ([(header::CONTENT_TYPE, kind.content_type())], bytes).into_response(),
+        Ok(None) => error(StatusCode::NOT_FOUND, format!("no map {file:?}")),
+        Err(e) => error(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
+    }
+}
+
+async fn alerts(State(app): State<App>, Authed(_): Authed) -> Response {
+    Json(json!({ "alerts": lock(&app.state).alerts() })).into_response()
+}
+
+async fn ack_alert(State(app): State<App>, Authed(op): Authed, Path(id): Path<String>) -> Response {
+    let Ok(id) = id.parse::<u64>() else {
+        return error(StatusCode::NOT_FOUND, format!("{id:?} is not an alert id"));
+    };
+    let acked = lock(&app.state).ack_alert(id, &op.name);
+    match acked {
+        Ok((alert, frame)) => {
+            tracing::info!(operator = %op.name, id, uav = %alert.uav, kind = ?alert.kind, "alert acknowledged");
+            app.hub.publish(vec![frame]);
+            Json(alert).into_response()
+        }
+        Err(e) => error(StatusCode::NOT_FOUND, e.to_string()),
+    }
 }
 
 async fn ws(State(app): State<App>, Authed(op): Authed, upgrade: WebSocketUpgrade) -> Response {
@@ -218,7 +336,7 @@ async fn push(app: App, op: Operator, mut socket: WebSocket) {
     let mut rx = app.hub.subscribe();
     let op_name = op.name.clone();
     let mut first = vec![Frame::Hello { fleet: app.fleet.clone(), operator: op.name }];
-    first.extend(lock(&app.state).summaries().into_iter().map(|summary| Frame::Uav { summary }));
+    first.extend(lock(&app.state).summaries().into_iter().map(|summary| Frame::Uav { summary: Box::new(summary) }));
     let mut ok = true;
     for f in first {
         ok &= send(&mut socket, &f).await;

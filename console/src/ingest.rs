@@ -48,9 +48,9 @@ pub fn ingest(key: &str, payload: &[u8], state: &Shared, hub: &Hub) {
             Ok(f) => Err((&c.malformed.camera, format!("camera frame of {} on {key}", f.uav))),
             Err(e) => Err((&c.malformed.camera, e.to_string())),
         },
-        // Commands (ours or another console's) change nothing here until the edge acks them.
+        // Commands, ours or another console's, go into the UAV's log; the edge's ack answers them.
         Topic::Command => match decode::<OperatorCommand>(payload) {
-            Ok(_) => Ok(Vec::new()),
+            Ok(cmd) => Ok(lock(state).apply_command(&uav.uav, cmd)),
             Err(e) => Err((&c.malformed.command, e.to_string())),
         },
         Topic::Plan => Ok(Vec::new()),

@@ -1,19 +1,23 @@
 //! DreamFly operator console (DESIGN §8): an axum server that watches one fleet on Zenoh and
 //! shows it live in the browser, and the only way operators' commands reach the edges.
 //!
-//! [`ingest`] folds Zenoh messages into [`state`]; [`hub`] fans changes out to browsers with a
+//! [`ingest`] folds Zenoh messages into [`state`] (and raises [`alerts`]); [`hub`] fans changes out to browsers with a
 //! bounded, drop-oldest queue each; [`http`] serves the embedded UI, the JSON API and the
 //! WebSocket; [`auth`] decides who is an operator; [`guard`] keeps other pages and guessers
-//! out. docs/console.md has the API.
+//! out; [`flights`] replays the edges' recordings; [`maps`] has the cities' top-down maps.
+//! docs/console.md has the API.
 
 #![warn(missing_docs)]
 
+pub mod alerts;
 pub mod auth;
 pub mod config;
+pub mod flights;
 pub mod guard;
 pub mod http;
 pub mod hub;
 pub mod ingest;
+pub mod maps;
 pub mod state;
 
 use auth::Auth;
@@ -44,6 +48,10 @@ pub struct App {
     pub session_ttl: Duration,
     /// The Zenoh session commands are published on and ingestion subscribes with.
     pub session: Session,
+    /// Past flights, from the `recordings` directory.
+    pub flights: Arc<flights::Flights>,
+    /// Top-down maps, from the `maps` directory.
+    pub maps: Arc<maps::Maps>,
 }
 
 /// Why the console did not start or stopped serving.
@@ -76,6 +84,8 @@ impl App {
             throttle: Arc::default(),
             session_ttl,
             session,
+            flights: Arc::new(flights::Flights::new(cfg.recordings.clone())),
+            maps: Arc::new(maps::Maps::new(cfg.maps.clone())),
         })
     }
 }

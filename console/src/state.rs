@@ -2,9 +2,10 @@
 //! bounded history, folded from the messages on Zenoh. Every change returns the [`Frame`]s that
 //! browsers must see, so the pushing side never has to diff.
 
+use crate::alerts::{self, Alert, AlertKind, Alerts, NoSuchAlert};
 use dreamfly_proto::{
-    CameraFrame, CommandAck, DecisionEvent, FlightStatus, ImageEncoding, ImagePayload, Pose, Telemetry, Termination,
-    Timing,
+    CameraFrame, CommandAck, CommandKind, DecisionEvent, FlightStatus, ImageEncoding, ImagePayload, OperatorCommand,
+    Pose, Telemetry, Termination, Timing,
 };
 use serde::Serialize;
 use std::collections::{BTreeMap, VecDeque};
@@ -35,6 +36,19 @@ pub struct UavSummary {
     pub step: u32,
     /// From telemetry, world frame.
     pub pose: Pose,
+    /// Ground and vertical speed together, m/s, from the last two telemetry positions.
+    pub speed_mps: Option<f32>,
+    /// Where the current episode was first reported, world frame: its start on the map.
+    pub start: Option<[f64; 3]>,
+    /// From telemetry: the map the pose is on ([`crate::maps`]).
+    pub world: Option<String>,
+    /// From telemetry: plan misses in a row (the cloud link's health).
+    pub consecutive_misses: u32,
+    /// From telemetry: moves blocked by an obstacle this episode.
+    pub collisions: u32,
+    /// The latest operator command seen for this UAV (from any console), with the edge's
+    /// answer once it came.
+    pub last_command: Option<CommandView>,
     /// The edge-measured round trip of the last plan, milliseconds.
     pub last_latency_ms: Option<f32>,
     /// From the last decision event; `None` before the first of this episode.
@@ -59,6 +73,43 @@ pub struct UavSummary {
 
 /// How many autopilot lines a UAV's summary keeps.
 pub const NOTICES_SHOWN: usize = 20;
+
+/// The speed is the distance flown over about this long (µs): a simulated vehicle jumps a
+/// whole move at once, a real one reports ten times a second; both read as a speed over it.
+pub const SPEED_WINDOW_US: u64 = 2_000_000;
+
+/// How many operator commands a UAV's page lists.
+pub const COMMANDS_KEPT: usize = 50;
+
+/// One operator command and the edge's answer, as the browser lists it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CommandView {
+    /// [`OperatorCommand::id`].
+    pub id: String,
+    /// When the console sent it, ms since the Unix epoch.
+    pub time_ms: u64,
+    /// The operator who sent it.
+    pub operator: String,
+    /// What it asks, in words ([`CommandKind::name`]).
+    pub command: &'static str,
+    /// The mission's instruction, for a start.
+    pub instruction: Option<String>,
+    /// The edge's answer; `None` while it has not come.
+    pub ack: Option<CommandAck>,
+}
+
+/// One point of a UAV's plots over time, from telemetry.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Sample {
+    /// When the edge sent it, ms since the Unix epoch.
+    pub time_ms: u64,
+    /// Height above the city's ground, metres.
+    pub altitude_m: f64,
+    /// [`UavSummary::speed_mps`] then.
+    pub speed_mps: Option<f32>,
+    /// The round trip of the last plan then, ms.
+    pub latency_ms: Option<f32>,
+}
 
 /// One autopilot line as the browser shows it.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -132,8 +183,8 @@ pub enum Frame {
     },
     /// A UAV's summary changed.
     Uav {
-        /// The whole new summary (small, so no diffs).
-        summary: UavSummary,
+        /// The whole new summary (small, so no diffs; boxed, the other frames are smaller).
+        summary: Box<UavSummary>,
     },
     /// One decision of the cloud, or an earlier one now carrying its `network_ms`.
     Event {
@@ -149,6 +200,11 @@ pub enum Frame {
         uav: String,
         /// Its [`UavSummary::camera_seq`].
         seq: u64,
+    },
+    /// An alert was raised, or acknowledged (same id: replace it).
+    Alert {
+        /// The alert as it now is.
+        alert: Alert,
     },
     /// This browser fell behind and lost frames; it should re-fetch what it shows.
     Lagged {
@@ -168,6 +224,10 @@ pub struct UavDetail {
     pub path: Vec<[f64; 3]>,
     /// The mission's goal, when the edge reports one.
     pub goal: Option<[f64; 3]>,
+    /// Altitude, speed and latency over time, oldest first.
+    pub series: Vec<Sample>,
+    /// The latest operator commands, oldest first.
+    pub commands: Vec<CommandView>,
 }
 
 struct UavState {
@@ -179,6 +239,10 @@ struct UavState {
     crops: Vec<Option<ImagePayload>>,
     camera: Option<ImagePayload>,
     last_seen: Instant,
+    /// The telemetry positions of about the last [`SPEED_WINDOW_US`] (time µs, pose), for the speed.
+    fixes: VecDeque<(u64, Pose)>,
+    series: VecDeque<Sample>,
+    commands: VecDeque<CommandView>,
 }
 
 /// How much [`FleetState`] keeps per UAV, from the config.
@@ -198,6 +262,7 @@ pub struct Bounds {
 pub struct FleetState {
     bounds: Bounds,
     uavs: BTreeMap<String, UavState>,
+    alerts: Alerts,
 }
 
 /// The wire name of a status (`HOVER_FALLBACK`...), from its serde form so there is one spelling.
@@ -222,6 +287,12 @@ impl UavState {
                 episode: None,
                 step: 0,
                 pose: Pose::default(),
+                speed_mps: None,
+                start: None,
+                world: None,
+                consecutive_misses: 0,
+                collisions: 0,
+                last_command: None,
                 last_latency_ms: None,
                 p_stop: None,
                 threshold: None,
@@ -238,6 +309,9 @@ impl UavState {
             crops: Vec::new(),
             camera: None,
             last_seen: Instant::now(),
+            fixes: VecDeque::new(),
+            series: VecDeque::new(),
+            commands: VecDeque::new(),
         }
     }
 
@@ -299,7 +373,7 @@ fn event_view(e: &DecisionEvent) -> EventView {
 impl FleetState {
     /// An empty fleet.
     pub fn new(bounds: Bounds) -> Self {
-        FleetState { bounds, uavs: BTreeMap::new() }
+        FleetState { bounds, uavs: BTreeMap::new(), alerts: Alerts::default() }
     }
 
     /// The UAV's state, created on its first message unless the fleet is full.
@@ -319,6 +393,8 @@ impl FleetState {
     pub fn apply_telemetry(&mut self, t: Telemetry, now: Instant) -> Vec<Frame> {
         let max_path = self.bounds.path_points;
         let Some(u) = self.entry(&t.uav) else { return Vec::new() };
+        let before = u.flight_status.map(|s| (s, u.summary.reason.as_deref()));
+        let raised = alerts::from_telemetry(before, &t);
         u.flight_status = Some(t.status);
         u.seen(now);
         let other_episode = |e: Option<&String>| e.is_some_and(|e| Some(e) != t.episode.as_ref());
@@ -328,20 +404,49 @@ impl FleetState {
         s.mode = t.mode;
         s.instruction = t.instruction;
         if stale {
-            // A new mission: the old one's decisions and path would only mislead.
+            // A new mission: the old one's decisions, path and plots would only mislead.
             u.events.clear();
             u.path.clear();
+            u.series.clear();
+            u.fixes.clear();
             s.p_stop = None;
             s.threshold = None;
             s.termination = None;
+            s.start = None;
+        }
+        if s.start.is_none() && t.episode.is_some() {
+            s.start = Some(t.pose.position());
+        }
+        if u.fixes.back().is_none_or(|(time_us, _)| t.time_us > *time_us) {
+            u.fixes.push_back((t.time_us, t.pose));
+            // Keep one fix at least a window old, so the window is always spanned.
+            while u.fixes.get(1).is_some_and(|(time_us, _)| t.time_us - time_us >= SPEED_WINDOW_US) {
+                u.fixes.pop_front();
+            }
+            if let (Some((t0, p0)), Some((t1, p1))) = (u.fixes.front(), u.fixes.back())
+                && t1 > t0
+            {
+                let (a, b) = (p0.position(), p1.position());
+                let metres = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt();
+                s.speed_mps = Some((metres / ((t1 - t0) as f64 / 1e6)) as f32);
+            }
         }
         s.episode = t.episode;
         s.step = t.step;
         s.pose = t.pose;
         s.last_latency_ms = t.last_latency_ms;
         s.goal = t.goal;
-        if t.ack.is_some() {
-            s.ack = t.ack;
+        s.consecutive_misses = t.consecutive_misses;
+        s.world = t.world;
+        s.collisions = t.collisions;
+        if let Some(ack) = t.ack {
+            if let Some(c) = u.commands.iter_mut().find(|c| c.id == ack.command_id) {
+                c.ack = Some(ack.clone());
+                if s.last_command.as_ref().is_some_and(|l| l.id == c.id) {
+                    s.last_command = Some(c.clone());
+                }
+            }
+            s.ack = Some(ack);
         }
         for text in t.notices {
             if s.notices.len() == NOTICES_SHOWN {
@@ -350,6 +455,18 @@ impl FleetState {
             s.notices.push_back(NoticeView { time_ms: t.time_us / 1000, text });
         }
         let summary = s.summary_frame();
+        let sample = Sample {
+            time_ms: t.time_us / 1000,
+            altitude_m: t.pose.z,
+            speed_mps: s.speed_mps,
+            latency_ms: s.last_latency_ms,
+        };
+        if u.series.back().is_none_or(|b| b.time_ms < sample.time_ms) {
+            u.series.push_back(sample);
+            while u.series.len() > max_path {
+                u.series.pop_front();
+            }
+        }
         u.push_point(t.pose.position(), max_path);
         let mut frames = vec![summary];
         // The round trip of decision `step - 1` (or of the stopping one) arrives with this telemetry.
@@ -360,7 +477,53 @@ impl FleetState {
                 frames.push(Frame::Event { uav: t.uav.clone(), event: last.clone() });
             }
         }
+        for (kind, message) in raised {
+            frames.push(self.raise(&t.uav, kind, message));
+        }
         frames
+    }
+
+    fn raise(&mut self, uav: &str, kind: AlertKind, message: String) -> Frame {
+        Frame::Alert { alert: self.alerts.raise(uav, kind, message, now_ms()) }
+    }
+
+    /// Records an operator command seen on Zenoh (this console's or another's) in the UAV's
+    /// command log; the edge's ack fills in its answer. Commands for UAVs never heard from
+    /// are not recorded.
+    pub fn apply_command(&mut self, uav: &str, c: OperatorCommand) -> Vec<Frame> {
+        let Some(u) = self.uavs.get_mut(uav) else { return Vec::new() };
+        if u.commands.iter().any(|k| k.id == c.id) {
+            return Vec::new();
+        }
+        let instruction = match &c.command {
+            CommandKind::StartMission { instruction } => Some(instruction.clone()),
+            _ => None,
+        };
+        let view = CommandView {
+            id: c.id,
+            time_ms: c.time_us / 1000,
+            operator: c.operator,
+            command: c.command.name(),
+            instruction,
+            ack: None,
+        };
+        if u.commands.len() == COMMANDS_KEPT {
+            u.commands.pop_front();
+        }
+        u.commands.push_back(view.clone());
+        u.summary.last_command = Some(view);
+        vec![u.summary.summary_frame()]
+    }
+
+    /// Acknowledges alert `id` for `operator`; the frame tells every browser.
+    pub fn ack_alert(&mut self, id: u64, operator: &str) -> Result<(Alert, Frame), NoSuchAlert> {
+        let alert = self.alerts.ack(id, operator, now_ms())?;
+        Ok((alert.clone(), Frame::Alert { alert }))
+    }
+
+    /// Every kept alert, oldest first.
+    pub fn alerts(&self) -> Vec<Alert> {
+        self.alerts.list()
     }
 
     /// Folds a decision: the summary's p_stop, the bounded history, the slots' crops.
@@ -378,7 +541,16 @@ impl FleetState {
         while u.events.len() > history {
             u.events.pop_front();
         }
-        vec![u.summary.summary_frame(), Frame::Event { uav: e.uav, event: view }]
+        let mut frames = vec![u.summary.summary_frame()];
+        if view.termination == Termination::LiteStop {
+            let why = format!(
+                "LiteStop ended the episode at step {}: p_stop {:.2} ≥ η {:.2}",
+                view.step, view.p_stop, view.threshold
+            );
+            frames.push(self.raise(&e.uav, AlertKind::LiteStop, why));
+        }
+        frames.push(Frame::Event { uav: e.uav, event: view });
+        frames
     }
 
     /// Keeps the frame as the UAV's latest and announces it.
@@ -394,12 +566,18 @@ impl FleetState {
     pub fn sweep(&mut self, now: Instant) -> Vec<Frame> {
         let after = self.bounds.offline_after;
         let mut frames = Vec::new();
+        let mut silent = Vec::new();
         for u in self.uavs.values_mut() {
             if u.summary.online && now.duration_since(u.last_seen) > after {
                 u.summary.online = false;
                 u.refresh_status();
                 frames.push(u.summary.summary_frame());
+                silent.push(u.summary.uav.clone());
             }
+        }
+        for uav in silent {
+            let why = format!("nothing heard for {:.0} s", after.as_secs_f64());
+            frames.push(self.raise(&uav, AlertKind::Offline, why));
         }
         frames
     }
@@ -416,6 +594,8 @@ impl FleetState {
             events: u.events.iter().cloned().collect(),
             path: u.path.iter().copied().collect(),
             goal: u.summary.goal,
+            series: u.series.iter().copied().collect(),
+            commands: u.commands.iter().cloned().collect(),
         })
     }
 
@@ -437,7 +617,7 @@ impl FleetState {
 
 impl UavSummary {
     fn summary_frame(&self) -> Frame {
-        Frame::Uav { summary: self.clone() }
+        Frame::Uav { summary: Box::new(self.clone()) }
     }
 }
 
@@ -503,6 +683,7 @@ pub(crate) fn test_telemetry(uav: &str, step: u32, status: FlightStatus) -> Tele
         collisions: 0,
         ack: None,
         notices: Vec::new(),
+        world: None,
         goal: Some([100.0, 0.0, 30.0]),
     }
 }
@@ -582,10 +763,92 @@ mod tests {
         f.apply_telemetry(test_telemetry("u", 0, FlightStatus::HoverFallback), t0);
         assert!(f.sweep(t0 + Duration::from_secs(1)).is_empty());
         let frames = f.sweep(t0 + Duration::from_secs(6));
-        assert!(matches!(&frames[..], [Frame::Uav { summary }] if summary.status == "OFFLINE" && !summary.online));
+        assert!(matches!(&frames[0], Frame::Uav { summary } if summary.status == "OFFLINE" && !summary.online));
+        assert!(matches!(&frames[1], Frame::Alert { alert } if alert.kind == AlertKind::Offline && alert.uav == "u"));
         assert!(f.sweep(t0 + Duration::from_secs(7)).is_empty(), "reported once");
         f.apply_telemetry(test_telemetry("u", 1, FlightStatus::HoverFallback), t0 + Duration::from_secs(8));
         assert_eq!(f.summaries()[0].status, "HOVER_FALLBACK");
+    }
+
+    #[test]
+    fn commands_are_logged_with_who_sent_them_and_the_edges_answer() {
+        let mut f = fleet(10);
+        let t0 = Instant::now();
+        f.apply_telemetry(test_telemetry("u", 1, FlightStatus::Flying), t0);
+        let cmd = |id: &str, command| OperatorCommand {
+            version: dreamfly_proto::PROTOCOL_VERSION,
+            id: id.into(),
+            operator: "alice".into(),
+            time_us: 5_000,
+            command,
+        };
+        assert!(f.apply_command("nobody", cmd("c0", CommandKind::Hover)).is_empty(), "unknown UAV");
+        let frames = f.apply_command("u", cmd("c1", CommandKind::Hover));
+        assert!(
+            matches!(&frames[..], [Frame::Uav { summary }] if summary.last_command.as_ref().is_some_and(|c| c.operator == "alice" && c.command == "hold"))
+        );
+        assert!(f.apply_command("u", cmd("c1", CommandKind::Hover)).is_empty(), "seen once");
+        let mut t = test_telemetry("u", 1, FlightStatus::Holding);
+        t.ack = Some(CommandAck { command_id: "c1".into(), accepted: true, message: "holding position".into() });
+        f.apply_telemetry(t, t0);
+        let d = f.detail("u").unwrap();
+        let last = d.summary.last_command.unwrap();
+        assert_eq!((last.id.as_str(), last.ack.map(|a| a.accepted)), ("c1", Some(true)));
+        assert_eq!(d.commands.len(), 1);
+        assert!(d.commands[0].ack.is_some());
+    }
+
+    #[test]
+    fn speed_start_and_series_come_from_telemetry() {
+        let mut f = fleet(10);
+        let t0 = Instant::now();
+        let at = |time_ms: u64, x: f64| {
+            let mut t = test_telemetry("u", 1, FlightStatus::Flying);
+            t.time_us = time_ms * 1000;
+            t.pose = Pose::new(x, 0.0, 30.0, 0.0);
+            t
+        };
+        f.apply_telemetry(at(1000, 10.0), t0);
+        f.apply_telemetry(at(1500, 13.0), t0);
+        // A repeat (the heartbeat re-sending) changes neither the speed nor the series.
+        f.apply_telemetry(at(1500, 13.0), t0);
+        let d = f.detail("u").unwrap();
+        assert_eq!(d.summary.speed_mps, Some(6.0));
+        // Over the window: 3 m in 0.5 s then standing still for 1.5 s is 1.5 m/s.
+        f.apply_telemetry(at(3000, 13.0), t0);
+        assert_eq!(f.detail("u").unwrap().summary.speed_mps, Some(1.5));
+        f.apply_telemetry(at(5500, 13.0), t0);
+        assert_eq!(f.detail("u").unwrap().summary.speed_mps, Some(0.0), "the move is out of the window");
+        assert_eq!(d.summary.start, Some([10.0, 0.0, 30.0]));
+        assert_eq!(d.series.iter().map(|s| s.time_ms).collect::<Vec<_>>(), [1000, 1500]);
+        let mut next = at(2000, 50.0);
+        next.episode = Some("next".into());
+        f.apply_telemetry(next, t0);
+        let d = f.detail("u").unwrap();
+        assert_eq!((d.summary.start, d.series.len()), (Some([50.0, 0.0, 30.0]), 1), "a new episode starts afresh");
+    }
+
+    #[test]
+    fn alerts_are_raised_for_fallbacks_and_lite_stop_and_acknowledged_once() {
+        let mut f = fleet(10);
+        let t0 = Instant::now();
+        f.apply_telemetry(test_telemetry("u", 1, FlightStatus::Flying), t0);
+        let frames = f.apply_telemetry(test_telemetry("u", 2, FlightStatus::HoverFallback), t0);
+        assert!(matches!(frames.last(), Some(Frame::Alert { alert }) if alert.kind == AlertKind::HoverFallback));
+        let again = f.apply_telemetry(test_telemetry("u", 2, FlightStatus::HoverFallback), t0);
+        assert!(!again.iter().any(|f| matches!(f, Frame::Alert { .. })));
+        let mut stop = test_event("u", 3, 0.93);
+        stop.termination = Termination::LiteStop;
+        let frames = f.apply_event(stop, t0);
+        assert!(
+            matches!(&frames[1], Frame::Alert { alert } if alert.kind == AlertKind::LiteStop && alert.message.contains("step 3"))
+        );
+        let alerts = f.alerts();
+        assert_eq!(alerts.len(), 2);
+        let (acked, frame) = f.ack_alert(alerts[0].id, "bob").unwrap();
+        assert_eq!(acked.acked_by.as_deref(), Some("bob"));
+        assert!(matches!(frame, Frame::Alert { alert } if alert.id == alerts[0].id));
+        assert!(f.ack_alert(999, "bob").is_err());
     }
 
     #[test]

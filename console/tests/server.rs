@@ -49,6 +49,7 @@ fn telemetry(uav: &str, step: u32, status: FlightStatus) -> Telemetry {
         collisions: 0,
         ack: None,
         notices: Vec::new(),
+        world: None,
         goal: None,
     }
 }
@@ -331,9 +332,13 @@ async fn the_websocket_streams_recorded_messages_and_never_garbage() {
     assert_eq!(s["summary"]["status"], "HOVER_FALLBACK");
     let ev = next_json(&mut ws).await;
     assert_eq!((ev["event"]["step"].as_u64(), ev["event"]["network_ms"].as_f64()), (Some(0), Some(10.0)));
+    let alert = next_json(&mut ws).await;
+    assert_eq!((alert["type"].as_str(), alert["alert"]["kind"].as_str()), (Some("alert"), Some("hover_fallback")));
 
-    // The fleet page got the summaries (coalesced to the latest per half second) and no decision.
-    summaries_until(&mut fleet, |f| f["summary"]["status"] == "HOVER_FALLBACK").await;
+    // The fleet page got the summaries (coalesced to the latest per half second), the alert
+    // (not held back), and no decision.
+    let alerts = summaries_until(&mut fleet, |f| f["summary"]["status"] == "HOVER_FALLBACK").await;
+    assert_eq!(alerts.iter().map(|a| a["alert"]["kind"].as_str()).collect::<Vec<_>>(), [Some("hover_fallback")]);
     // Back on the fleet page, the watcher gets no more decisions either; a message that is not a
     // watch is ignored and the feed goes on.
     ws.send(Message::Text("{\"watch\": 5}".into())).await.unwrap();
@@ -346,18 +351,24 @@ async fn the_websocket_streams_recorded_messages_and_never_garbage() {
     }
 }
 
-/// Reads frames until one satisfies `done`; every one on the way must be a UAV summary.
-async fn summaries_until<S>(ws: &mut S, done: impl Fn(&Value) -> bool)
+/// Reads frames until one satisfies `done`; every one on the way must be a UAV summary or an
+/// alert (every browser gets those), and the alerts are returned.
+async fn summaries_until<S>(ws: &mut S, done: impl Fn(&Value) -> bool) -> Vec<Value>
 where
     S: futures_util::Stream<
             Item = Result<tokio_tungstenite::tungstenite::Message, tokio_tungstenite::tungstenite::Error>,
         > + Unpin,
 {
+    let mut alerts = Vec::new();
     loop {
         let f = next_json(ws).await;
-        assert_eq!(f["type"], "uav", "only summaries: {f}");
+        if f["type"] == "alert" {
+            alerts.push(f);
+            continue;
+        }
+        assert_eq!(f["type"], "uav", "only summaries and alerts: {f}");
         if done(&f) {
-            return;
+            return alerts;
         }
     }
 }
@@ -398,4 +409,122 @@ async fn a_browser_that_does_not_read_loses_old_frames_and_never_slows_ingestion
     let dropped = lagged.expect("a lagged frame");
     assert!(dropped > 0);
     assert!(app.hub.counters.snapshot().ws_dropped >= dropped);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fleet_command_reaches_every_online_uav_and_the_log_shows_who_sent_it() {
+    let app = app(16).await;
+    let sub = app.session.declare_subscriber(format!("dreamfly/{FLEET}/*/command")).await.unwrap();
+    for u in ["u1", "u2"] {
+        feed(&app, u, Topic::Telemetry, &telemetry(u, 0, FlightStatus::Flying));
+    }
+    let (code, _, body) = call(&app, post_json("/api/fleet/command", bearer(), r#"{"kind":"hover"}"#.into())).await;
+    assert_eq!(code, StatusCode::ACCEPTED);
+    assert_eq!(body["ids"].as_object().map(|o| o.len()), Some(2));
+    assert_eq!((body["offline"].as_array().map(Vec::len), body["failed"].as_array().map(Vec::len)), (Some(0), Some(0)));
+    let mut reached = Vec::new();
+    for _ in 0..2 {
+        let s = tokio::time::timeout(Duration::from_secs(5), sub.recv_async()).await.unwrap().unwrap();
+        let cmd: OperatorCommand = decode(&s.payload().to_bytes()).unwrap();
+        assert_eq!((cmd.operator.as_str(), &cmd.command), ("alice", &dreamfly_proto::CommandKind::Hover));
+        // The console's own subscriber logs it as it logs another console's.
+        ingest::ingest(s.key_expr().as_str(), &s.payload().to_bytes(), &app.state, &app.hub);
+        reached.push(s.key_expr().as_str().to_string());
+    }
+    reached.sort();
+    assert_eq!(reached, [key("u1", Topic::Command), key("u2", Topic::Command)]);
+    let (_, _, u1) = call(&app, get("/api/uav/u1", bearer())).await;
+    assert_eq!(
+        (u1["commands"][0]["operator"].as_str(), u1["commands"][0]["command"].as_str()),
+        (Some("alice"), Some("hold"))
+    );
+    assert_eq!(u1["summary"]["last_command"]["id"], body["ids"]["u1"]);
+
+    // A mission is per UAV: refused for the fleet, nothing sent.
+    let mission = r#"{"kind":"start_mission","instruction":"everyone to the tower"}"#.to_string();
+    assert_eq!(
+        call(&app, post_json("/api/fleet/command", bearer(), mission)).await.0,
+        StatusCode::UNPROCESSABLE_ENTITY
+    );
+    assert_eq!(
+        call(&app, post_json("/api/fleet/command", None, r#"{"kind":"land"}"#.into())).await.0,
+        StatusCode::UNAUTHORIZED
+    );
+    assert!(tokio::time::timeout(Duration::from_millis(300), sub.recv_async()).await.is_err());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn alerts_are_listed_and_acknowledged_by_name() {
+    let app = app(16).await;
+    feed(&app, "u1", Topic::Telemetry, &telemetry("u1", 0, FlightStatus::Flying));
+    let mut lost = telemetry("u1", 1, FlightStatus::LinkLost);
+    lost.reason = Some("no heartbeat for 2.0 s".into());
+    feed(&app, "u1", Topic::Telemetry, &lost);
+    let (code, _, body) = call(&app, get("/api/alerts", bearer())).await;
+    assert_eq!(code, StatusCode::OK);
+    let alert = &body["alerts"][0];
+    assert_eq!((alert["kind"].as_str(), alert["severity"].as_str()), (Some("link_lost"), Some("warning")));
+    assert_eq!(alert["message"], "vehicle link lost: no heartbeat for 2.0 s");
+    assert!(alert["acked_by"].is_null());
+    let id = alert["id"].as_u64().unwrap();
+    assert_eq!(call(&app, get("/api/alerts", None)).await.0, StatusCode::UNAUTHORIZED);
+    let ack =
+        |path: String| Request::post(path).header("authorization", bearer().unwrap().1).body(Body::empty()).unwrap();
+    let (code, _, acked) = call(&app, ack(format!("/api/alerts/{id}/ack"))).await;
+    assert_eq!((code, acked["acked_by"].as_str()), (StatusCode::OK, Some("alice")));
+    assert_eq!(call(&app, ack("/api/alerts/999/ack".into())).await.0, StatusCode::NOT_FOUND);
+    assert_eq!(call(&app, ack("/api/alerts/x/ack".into())).await.0, StatusCode::NOT_FOUND);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn past_flights_are_listed_and_replayed_and_maps_served_from_their_directories_only() {
+    use dreamfly_edge::recording::Recorder;
+    let dir = tempfile::tempdir().unwrap();
+    let (recordings, maps) = (dir.path().join("recordings"), dir.path().join("maps"));
+    let mut rec = Recorder::create(&recordings.join("u1-ep.mcap")).unwrap();
+    for step in 0..3 {
+        let mut t = telemetry("u1", step, FlightStatus::Flying);
+        t.time_us = 1_000_000 * (u64::from(step) + 1);
+        t.world = Some("env_sim_grid_01".into());
+        rec.telemetry(&t);
+    }
+    rec.finish().unwrap();
+    std::fs::write(recordings.join("notes.txt"), b"not a flight").unwrap();
+    std::fs::create_dir_all(&maps).unwrap();
+    std::fs::write(maps.join("env_sim_grid_01.json"), br#"{"x_min":-10,"x_max":10,"y_min":-10,"y_max":10}"#).unwrap();
+    std::fs::write(dir.path().join("secret.json"), b"{}").unwrap();
+
+    let mut z = zenoh::Config::default();
+    z.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    z.insert_json5("listen/endpoints", "[]").unwrap();
+    let session = zenoh::open(z).await.unwrap();
+    let mut cfg = ConsoleConfig::new(FLEET, OperatorConfig { name: "alice".into(), token: TOKEN.into() });
+    cfg.recordings = Some(recordings);
+    cfg.maps = Some(maps);
+    let app = App::new(&cfg, session).unwrap();
+
+    let (code, _, list) = call(&app, get("/api/flights", bearer())).await;
+    assert_eq!(code, StatusCode::OK);
+    assert_eq!(
+        list["flights"].as_array().unwrap().iter().map(|f| f["name"].as_str()).collect::<Vec<_>>(),
+        [Some("u1-ep.mcap")]
+    );
+    let (code, _, t) = call(&app, get("/api/flights/u1-ep.mcap", bearer())).await;
+    assert_eq!(code, StatusCode::OK);
+    assert_eq!((t["uav"].as_str(), t["world"].as_str()), (Some("u1"), Some("env_sim_grid_01")));
+    assert_eq!(
+        t["telemetry"].as_array().unwrap().iter().map(|p| p["time_ms"].as_u64()).collect::<Vec<_>>(),
+        [Some(1000), Some(2000), Some(3000)]
+    );
+    for bad in ["/api/flights/..%2Fsecret.json", "/api/flights/notes.txt", "/api/flights/none.mcap"] {
+        assert_eq!(call(&app, get(bad, bearer())).await.0, StatusCode::NOT_FOUND, "{bad}");
+    }
+    assert_eq!(call(&app, get("/api/flights/u1-ep.mcap/camera/0", bearer())).await.0, StatusCode::NOT_FOUND);
+    assert_eq!(call(&app, get("/api/flights", None)).await.0, StatusCode::UNAUTHORIZED);
+
+    let (code, _, bounds) = call(&app, get("/api/maps/env_sim_grid_01.json", bearer())).await;
+    assert_eq!((code, bounds["x_max"].as_f64()), (StatusCode::OK, Some(10.0)));
+    for bad in ["/api/maps/..%2Fsecret.json", "/api/maps/env_sim_grid_01.png", "/api/maps/x.txt"] {
+        assert_eq!(call(&app, get(bad, bearer())).await.0, StatusCode::NOT_FOUND, "{bad}");
+    }
 }

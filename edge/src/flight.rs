@@ -122,6 +122,7 @@ impl Mission {
             ack: None,
             goal: self.goal,
             notices: Vec::new(),
+            world: vehicle.world(),
         }
     }
 }
@@ -364,7 +365,7 @@ pub async fn fly<P: Planner, V: Vehicle>(
                 Event::Vehicle(done)
             }
             Effect::Land(_) => Event::Vehicle(vehicle.land().await),
-            Effect::ReturnToStart { .. } => Event::Vehicle(vehicle.return_to_start().await),
+            Effect::ReturnToStart(_) => Event::Vehicle(vehicle.return_to_start().await),
             Effect::Pace => {
                 if let Some(rest) = deadline.checked_sub(sent.elapsed()) {
                     tokio::time::sleep(rest).await;

@@ -20,10 +20,11 @@
 use crate::flight::{FlightConfig, FlightError, FlightReport, Link, Mission, fly};
 use crate::vehicle::Vehicle;
 use base64::Engine;
+use dreamfly_proto::Termination;
 use dreamfly_proto::{
     CameraFrame, OperatorCommand, PlanError, PlanReply, PlanRequest, Planner, Telemetry, decode, encode,
 };
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
@@ -31,11 +32,58 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
-/// The `/decision` topic's JSON schema.
-const DECISION_SCHEMA: &str = r#"{"type":"object","properties":{"step":{"type":"integer"},"chunk":{"type":"array","items":{"type":"string"}},"action":{"type":"string"},"p_stop":{"type":"number"},"threshold":{"type":"number"},"termination":{"type":"string"},"round_trip_ms":{"type":"number"},"model_id":{"type":"string"}}}"#;
+/// The `/decision` topic's JSON schema ([`RecordedDecision`]).
+const DECISION_SCHEMA: &str = r#"{"type":"object","properties":{"time_ms":{"type":"integer"},"step":{"type":"integer"},"chunk":{"type":"array","items":{"type":"string"}},"action":{"type":"string"},"p_stop":{"type":"number"},"threshold":{"type":"number"},"termination":{"type":"string"},"round_trip_ms":{"type":"number"},"model_id":{"type":"string"}}}"#;
 
 /// Foxglove's `CompressedImage`, in its JSON-schema form.
 const COMPRESSED_IMAGE_SCHEMA: &str = r#"{"title":"foxglove.CompressedImage","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"data":{"type":"string","contentEncoding":"base64"},"format":{"type":"string"}}}"#;
+
+/// One `/decision` message: what the cloud decided for a step, for people and viewers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordedDecision {
+    /// When the reply arrived, ms since the Unix epoch.
+    pub time_ms: u64,
+    /// The decision step.
+    pub step: u32,
+    /// The planned actions by name; the first is executed.
+    pub chunk: Vec<String>,
+    /// What the edge executes, by name.
+    pub action: String,
+    /// LiteStop's stop probability.
+    pub p_stop: f32,
+    /// The threshold η.
+    pub threshold: f32,
+    /// Whether and why the episode ended here.
+    pub termination: Termination,
+    /// The edge-measured round trip, ms.
+    pub round_trip_ms: f64,
+    /// Which checkpoint decided.
+    pub model_id: String,
+}
+
+/// One `/camera` frame of a recording.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedImage {
+    /// When it was taken, ms since the Unix epoch.
+    pub time_ms: u64,
+    /// `jpeg` or `png`.
+    pub format: String,
+    /// The encoded image.
+    pub data: Vec<u8>,
+}
+
+/// What a viewer shows of a recording: every topic but the plan bytes, in the order written.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RecordedFlight {
+    /// `/telemetry`.
+    pub telemetry: Vec<Telemetry>,
+    /// `/decision`.
+    pub decisions: Vec<RecordedDecision>,
+    /// `/command`.
+    pub commands: Vec<OperatorCommand>,
+    /// `/camera`.
+    pub camera: Vec<RecordedImage>,
+}
 
 /// Why a recording could not be made or read.
 #[derive(Debug, thiserror::Error)]
@@ -172,16 +220,17 @@ impl Recorder {
                     Ok(bytes) => self.write(self.channels.reply, reply.replied_at_us * 1000, &bytes),
                     Err(e) => tracing::error!("reply not recorded: {e}"),
                 }
-                let decision = serde_json::json!({
-                    "step": reply.step,
-                    "chunk": reply.chunk.iter().map(|a| a.name()).collect::<Vec<_>>(),
-                    "action": reply.action.name(),
-                    "p_stop": reply.p_stop,
-                    "threshold": reply.threshold,
-                    "termination": format!("{:?}", reply.termination),
-                    "round_trip_ms": round_trip_ms,
-                    "model_id": reply.model_id,
-                });
+                let decision = RecordedDecision {
+                    time_ms: now / 1_000_000,
+                    step: reply.step,
+                    chunk: reply.chunk.iter().map(|a| a.name().to_string()).collect(),
+                    action: reply.action.name().to_string(),
+                    p_stop: reply.p_stop,
+                    threshold: reply.threshold,
+                    termination: reply.termination,
+                    round_trip_ms,
+                    model_id: reply.model_id.clone(),
+                };
                 self.json(self.channels.decision, now, &decision);
             }
             Err(e) => self.json(self.channels.error, now, &serde_json::json!({"step": step, "error": e.to_string()})),
@@ -305,32 +354,83 @@ pub enum Exchange {
     Reply(PlanReply),
 }
 
-/// Reads a recording's plan requests and replies (the other topics are for viewers).
-pub fn read_exchanges(path: &Path) -> Result<Vec<Exchange>, RecordingError> {
+/// Calls `each(index, topic, data)` for every message of the recording at `path`, in order.
+/// A file cut short (an edge that lost power) still gives every message before the cut.
+fn read_messages(
+    path: &Path,
+    mut each: impl FnMut(usize, &str, &[u8]) -> Result<(), String>,
+) -> Result<(), RecordingError> {
     let io = |why: String| RecordingError::Io { path: path.to_path_buf(), why };
     let bytes = std::fs::read(path).map_err(|e| io(format!("cannot read: {e}")))?;
     if !bytes.starts_with(mcap::MAGIC) {
         return Err(io("not an MCAP file (no MCAP magic at the start)".into()));
     }
     let stream = mcap::MessageStream::new(&bytes).map_err(|e| io(format!("not an MCAP file: {e}")))?;
-    let mut out = Vec::new();
     for (index, message) in stream.enumerate() {
-        // A file cut short (an edge that lost power) still gives every message before the cut.
         let message = match message {
             Ok(m) => m,
-            Err(e) if !out.is_empty() => {
+            Err(e) if index > 0 => {
                 tracing::warn!(path = %path.display(), "read up to message {index}: {e}");
                 break;
             }
             Err(e) => return Err(io(format!("message {index}: {e}"))),
         };
         let topic = message.channel.topic.as_str();
-        let bad = |why: String| RecordingError::Bad { path: path.to_path_buf(), index, topic: topic.to_string(), why };
+        each(index, topic, &message.data).map_err(|why| RecordingError::Bad {
+            path: path.to_path_buf(),
+            index,
+            topic: topic.to_string(),
+            why,
+        })?;
+    }
+    Ok(())
+}
+
+/// Reads a recording's plan requests and replies (the other topics are for viewers).
+pub fn read_exchanges(path: &Path) -> Result<Vec<Exchange>, RecordingError> {
+    let mut out = Vec::new();
+    read_messages(path, |_, topic, data| {
         match topic {
-            "/plan/request" => out.push(Exchange::Request(decode(&message.data).map_err(|e| bad(e.to_string()))?)),
-            "/plan/reply" => out.push(Exchange::Reply(decode(&message.data).map_err(|e| bad(e.to_string()))?)),
+            "/plan/request" => out.push(Exchange::Request(decode(data).map_err(|e| e.to_string())?)),
+            "/plan/reply" => out.push(Exchange::Reply(decode(data).map_err(|e| e.to_string())?)),
             _ => {}
         }
-    }
+        Ok(())
+    })?;
     Ok(out)
+}
+
+/// The `/camera` message as [`Recorder::camera`] writes it.
+#[derive(Deserialize)]
+struct CompressedImage {
+    timestamp: Timestamp,
+    data: String,
+    format: String,
+}
+
+#[derive(Deserialize)]
+struct Timestamp {
+    sec: u64,
+    nsec: u64,
+}
+
+/// Reads what a viewer shows of a recording (the console's past flights).
+pub fn read_flight(path: &Path) -> Result<RecordedFlight, RecordingError> {
+    let mut f = RecordedFlight::default();
+    read_messages(path, |_, topic, data| {
+        match topic {
+            "/telemetry" => f.telemetry.push(serde_json::from_slice(data).map_err(|e| e.to_string())?),
+            "/decision" => f.decisions.push(serde_json::from_slice(data).map_err(|e| e.to_string())?),
+            "/command" => f.commands.push(serde_json::from_slice(data).map_err(|e| e.to_string())?),
+            "/camera" => {
+                let c: CompressedImage = serde_json::from_slice(data).map_err(|e| e.to_string())?;
+                let data = base64::engine::general_purpose::STANDARD.decode(c.data).map_err(|e| e.to_string())?;
+                let time_ms = c.timestamp.sec * 1000 + c.timestamp.nsec / 1_000_000;
+                f.camera.push(RecordedImage { time_ms, format: c.format, data });
+            }
+            _ => {}
+        }
+        Ok(())
+    })?;
+    Ok(f)
 }

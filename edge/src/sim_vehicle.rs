@@ -75,6 +75,10 @@ impl Vehicle for SimVehicle {
         Some(Area::of_city(&self.city))
     }
 
+    fn world(&self) -> Option<String> {
+        Some(dreamfly_sim::splits::env_name(&self.city.spec))
+    }
+
     fn mode(&self) -> String {
         "sim".into()
     }

@@ -68,6 +68,11 @@ pub trait Vehicle: Send {
         let _ = (from, to);
         None
     }
+    /// The map its poses are on, for the console ([`dreamfly_proto::Telemetry::world`]);
+    /// `None` for a real vehicle.
+    fn world(&self) -> Option<String> {
+        None
+    }
     /// The area it may fly in, in the city frame; `None`: unbounded.
     fn area(&self) -> Option<Area> {
         None

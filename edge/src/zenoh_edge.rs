@@ -65,7 +65,8 @@ impl Default for LinkConfig {
 
 /// One message waiting in the outbox.
 enum Out {
-    Telemetry(Telemetry),
+    /// Boxed: a telemetry message is three times a camera frame's header.
+    Telemetry(Box<Telemetry>),
     Camera(CameraFrame),
 }
 
@@ -122,7 +123,7 @@ impl ZenohLink {
 
 impl Link for ZenohLink {
     fn telemetry(&mut self, t: Telemetry) {
-        self.tx.push(Out::Telemetry(t));
+        self.tx.push(Out::Telemetry(Box::new(t)));
     }
 
     fn camera(&mut self, frame: CameraFrame) {
@@ -156,15 +157,15 @@ async fn publish(session: Session, uav: UavKey, mut rx: OutboxReader<Out>, heart
                 t.ack = None;
                 t.notices.clear();
                 t.time_us = now_us();
-                Out::Telemetry(t)
+                Out::Telemetry(Box::new(t))
             }
         };
         let (key, bytes) = match out {
             Out::Telemetry(mut t) => {
                 seq += 1;
                 t.seq = seq;
-                last = Some(t.clone());
-                (&tkey, encode(&t))
+                last = Some((*t).clone());
+                (&tkey, encode(&*t))
             }
             Out::Camera(f) => (&ckey, encode(&f)),
         };
@@ -223,13 +224,20 @@ pub async fn serve_missions<V: Vehicle>(
     let mut mission = first;
     loop {
         let report = fly_recorded(setup.recordings, &planner, vehicle, &mission, setup.flight, &mut link).await?;
+        let steps = u32::try_from(report.actions.len()).unwrap_or(u32::MAX);
         on_report(&mission, report);
-        mission = next_mission(vehicle, &mut link, &mission).await?;
+        mission = next_mission(vehicle, &mut link, &mission, steps).await?;
     }
 }
 
-/// Waits, idle, for an operator's `start_mission`; acknowledges every command in telemetry.
-async fn next_mission<V: Vehicle>(vehicle: &mut V, link: &mut ZenohLink, last: &Mission) -> Result<Mission, EdgeError> {
+/// Waits, idle, for an operator's `start_mission`; acknowledges every command in telemetry,
+/// which keeps reporting the last mission and the `steps` it flew.
+async fn next_mission<V: Vehicle>(
+    vehicle: &mut V,
+    link: &mut ZenohLink,
+    last: &Mission,
+    steps: u32,
+) -> Result<Mission, EdgeError> {
     loop {
         let Some(cmd) = link.command() else {
             tokio::time::sleep(Duration::from_millis(20)).await;
@@ -257,11 +265,16 @@ async fn next_mission<V: Vehicle>(vehicle: &mut V, link: &mut ZenohLink, last: &
                 status = FlightStatus::Holding;
                 (true, "holding position".to_string(), None)
             }
+            CommandKind::ReturnToLaunch => {
+                vehicle.return_to_start().await.map_err(FlightError::from)?;
+                (true, "returning to launch".to_string(), None)
+            }
             CommandKind::Resume => (false, "no mission to resume: start one".to_string(), None),
         };
         tracing::info!(uav = %last.uav, operator = %cmd.operator, accepted, "command {:?}: {message}", cmd.command);
         let ack = CommandAck { command_id: cmd.id.clone(), accepted, message };
-        link.telemetry(Telemetry { ack: Some(ack), ..last.telemetry(vehicle, status) });
+        let reason = accepted.then(|| format!("{} ordered by {}", cmd.command.name(), cmd.operator));
+        link.telemetry(Telemetry { ack: Some(ack), step: steps, reason, ..last.telemetry(vehicle, status) });
         if let Some(next) = next {
             return Ok(next);
         }

@@ -3,7 +3,7 @@
 //! that leaves the flight flying.
 
 use dreamfly_edge::flight::{FlightConfig, Link, Mission};
-use dreamfly_edge::recording::{Exchange, fly_recorded, read_exchanges};
+use dreamfly_edge::recording::{Exchange, fly_recorded, read_exchanges, read_flight};
 use dreamfly_edge::replay::ReplayPlanner;
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_proto::{CameraFrame, CommandKind, OperatorCommand, PROTOCOL_VERSION, Telemetry};
@@ -112,6 +112,16 @@ async fn a_flight_is_recorded_whole_and_reads_back_exactly() {
     let jpeg = base64::engine::general_purpose::STANDARD.decode(image["data"].as_str().unwrap()).unwrap();
     assert_eq!(&jpeg[..2], &[0xff, 0xd8], "JPEG start of image");
     assert_eq!(requests[0].image.data, jpeg, "the first frame is the first observation");
+
+    // What a viewer reads: every topic decoded, in order.
+    let flight = read_flight(&path).unwrap();
+    assert_eq!((flight.telemetry.len(), flight.camera.len()), (link.telemetry, link.camera));
+    assert_eq!(flight.decisions.len(), replies.len());
+    assert!(flight.decisions.iter().zip(&replies).all(|(d, r)| d.step == r.step && d.p_stop == r.p_stop));
+    assert_eq!(flight.decisions.last().map(|d| d.termination), report.last_reply.as_ref().map(|r| r.termination));
+    assert_eq!(flight.commands.iter().map(|c| c.operator.as_str()).collect::<Vec<_>>(), ["ana"]);
+    assert_eq!(flight.camera[0].data, jpeg);
+    assert!(flight.telemetry.windows(2).all(|w| w[0].time_us <= w[1].time_us));
 
     // Cut short (the edge lost power mid-flight): every whole message before the cut.
     let cut = dir.path().join("cut.mcap");

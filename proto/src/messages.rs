@@ -261,6 +261,10 @@ pub struct Telemetry {
     /// previous telemetry message, oldest first; each line is sent once.
     #[serde(default)]
     pub notices: Vec<String>,
+    /// The map the pose is on: a simulator city's name (`env_sim_<style>_<seed>`), whose
+    /// top-down map the console may have; absent for real vehicles (a grid in metres).
+    #[serde(default)]
+    pub world: Option<String>,
 }
 
 /// Cloud → console, on `dreamfly/<fleet>/<uav>/event`, one per decision: the request's
@@ -333,6 +337,22 @@ pub enum CommandKind {
     Resume,
     /// End the episode and land.
     Land,
+    /// End the episode and go back to where the UAV took off (the autopilot's RTL mode on
+    /// MAVLink; the simulator moves it back to its start).
+    ReturnToLaunch,
+}
+
+impl CommandKind {
+    /// What it asks, in words ("start mission", "return to launch").
+    pub fn name(&self) -> &'static str {
+        match self {
+            CommandKind::StartMission { .. } => "start mission",
+            CommandKind::Hover => "hold",
+            CommandKind::Resume => "resume",
+            CommandKind::Land => "land",
+            CommandKind::ReturnToLaunch => "return to launch",
+        }
+    }
 }
 
 /// Console → edge, on `dreamfly/<fleet>/<uav>/command`.

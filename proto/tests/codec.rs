@@ -162,6 +162,7 @@ fn telemetry() -> impl Strategy<Value = Telemetry> {
         prop::option::of((".{1,20}", any::<bool>(), ".{0,20}")),
         prop::option::of(prop::array::uniform3(-1e4..1e4f64)),
         prop::collection::vec(".{0,50}", 0..4),
+        prop::option::of(name()),
     )
         .prop_map(
             |(
@@ -170,6 +171,7 @@ fn telemetry() -> impl Strategy<Value = Telemetry> {
                 ack,
                 goal,
                 notices,
+                world,
             )| {
                 Telemetry {
                     version: PROTOCOL_VERSION,
@@ -189,6 +191,7 @@ fn telemetry() -> impl Strategy<Value = Telemetry> {
                     ack: ack.map(|(command_id, accepted, message)| CommandAck { command_id, accepted, message }),
                     goal,
                     notices,
+                    world,
                 }
             },
         )
@@ -200,6 +203,7 @@ fn command() -> impl Strategy<Value = OperatorCommand> {
         Just(CommandKind::Hover),
         Just(CommandKind::Resume),
         Just(CommandKind::Land),
+        Just(CommandKind::ReturnToLaunch),
     ];
     ("[a-f0-9]{1,32}", ".{0,20}", any::<u64>(), kind).prop_map(|(id, operator, time_us, command)| OperatorCommand {
         version: PROTOCOL_VERSION,

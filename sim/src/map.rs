@@ -80,6 +80,22 @@ impl MapImage {
     pub fn save(&self, path: &std::path::Path) -> Result<(), image::ImageError> {
         image::save_buffer(path, &self.rgb, self.size, self.size, image::ExtendedColorType::Rgb8)
     }
+
+    /// The world rectangle the image covers, `[x_min, x_max, y_min, y_max]` metres.
+    pub fn bounds(&self) -> [f64; 4] {
+        [-self.half, self.half, -self.half, self.half]
+    }
+
+    /// Writes `<dir>/<world>.png` and, beside it, `<world>.json` with [`MapImage::bounds`]
+    /// (`{"x_min": .., "x_max": .., "y_min": .., "y_max": ..}`): the console's map of `world`
+    /// (docs/console.md, "Maps").
+    pub fn save_for_console(&self, dir: &std::path::Path, world: &str) -> std::io::Result<()> {
+        std::fs::create_dir_all(dir)?;
+        self.save(&dir.join(format!("{world}.png"))).map_err(std::io::Error::other)?;
+        let [x_min, x_max, y_min, y_max] = self.bounds();
+        let json = serde_json::json!({ "x_min": x_min, "x_max": x_max, "y_min": y_min, "y_max": y_max });
+        std::fs::write(dir.join(format!("{world}.json")), json.to_string())
+    }
 }
 
 fn pixel_to_world(half: f64, size: u32, i: u32, j: u32) -> (f64, f64) {

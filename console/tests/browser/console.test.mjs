@@ -1,7 +1,9 @@
 // The operator console in headless Chromium against a real `dreamfly demo`: log in, see the
-// UAVs fly, open one, see its chunk, memory slots and stop probability update live, command a
-// hover, see the edge acknowledge it and the status change, resume. Screenshots go to
-// $ARTIFACTS (default out/console-test). Run from the repository root:
+// UAVs fly on the fleet map, open one, see its chunk, memory slots, numbers and stop
+// probability update live, command a hover, see the edge acknowledge it and the status change,
+// resume; the LiteStop alert raised and acknowledged; land, a new mission, and a replay of
+// the recorded first flight. Screenshots go to $ARTIFACTS (default out/console-test). Run from
+// the repository root:
 //   DREAMFLY_BIN=target/debug/dreamfly node console/tests/browser/console.test.mjs
 import { chromium } from 'playwright-core';
 import { spawn } from 'node:child_process';
@@ -40,9 +42,17 @@ try {
   await page.waitForSelector('#fleet-table .status-FLYING', { timeout: 20000 });
   check((await page.$$('#fleet-table tbody tr')).length === 3, 'the fleet page lists the 3 demo UAVs');
   await page.waitForFunction(() => document.querySelector('#ws-state').textContent === 'live');
+  // The fleet map: the 3 UAVs, each over its city's top-down map, with start and goal.
+  await page.waitForFunction(() => document.querySelectorAll('#fleet-maps .uav-marker').length === 3, null, { timeout: 20000 });
+  check((await page.$$('#fleet-maps image.map-image')).length === 3, 'the fleet map draws the 3 UAVs, each over its city map');
+  check((await page.$$('#fleet-maps .marker-goal')).length === 3 && (await page.$$('#fleet-maps .marker-start')).length === 3,
+    'each UAV has its start and goal marked');
+  await page.waitForTimeout(1500);  // a few steps of trail
   await page.screenshot({ path: join(artifacts, 'fleet.png'), fullPage: true });
 
-  await page.click('#fleet-table tbody tr[data-uav="uav0"]');
+  await page.click('#fleet-maps .uav-marker[data-uav="uav0"]');
+  await page.waitForFunction(() => location.hash === '#/uav/uav0');
+  check(true, 'clicking a UAV on the fleet map opens its page');
   await page.waitForSelector('#chunk .action.executed', { timeout: 20000 });
   const planned = await page.$$('#chunk .action.planned');
   check(planned.length === 3, 'the chunk shows 1 executed + 3 planned actions (K = 4)');
@@ -57,6 +67,16 @@ try {
   await page.waitForFunction(() => { const i = document.querySelector('#camera'); return i.complete && i.naturalWidth > 0; }, null, { timeout: 20000 });
   check(true, 'the camera frame is shown');
   check(/^\d\.\d+$/.test((await page.textContent('#pstop-value')).trim()), 'p_stop is shown as a number');
+  const altitude = parseFloat(await page.textContent('#num-altitude'));
+  check(altitude > 0 && /m\/s$/.test(await page.textContent('#num-speed')) && /°$/.test(await page.textContent('#num-heading')),
+    `altitude (${altitude} m), speed and heading are shown`);
+  check((await page.$$('#plot-altitude polyline')).length === 1, 'altitude is plotted over time');
+  check(/^heard \d/.test(await page.textContent('#num-link')), 'the link age is shown');
+  await page.evaluate(() => window.scrollTo(0, document.body.scrollHeight));
+  const land = await page.$('#btn-land');
+  const box = await land.boundingBox();
+  check(box && box.y >= 0 && box.y + box.height <= 1000, 'Hover/Land stay in view at the bottom of the page');
+  await page.evaluate(() => window.scrollTo(0, 0));
   await page.screenshot({ path: join(artifacts, 'uav.png'), fullPage: true });
 
   await page.click('#btn-hover');
@@ -65,6 +85,8 @@ try {
   await page.waitForFunction(() => document.querySelector('#command-feedback').textContent.includes('acknowledged'), null, { timeout: 20000 });
   await page.waitForFunction(() => document.querySelector('#uav-status').textContent === 'HOLDING', null, { timeout: 20000 });
   check(true, 'hover is acknowledged by the edge and the status turns HOLDING');
+  check((await page.textContent('#uav-reason')) === 'hold ordered by operator', 'the hold says who ordered it');
+  check((await page.textContent('#command-feedback')).includes('(sent by operator)'), 'the acknowledgement says who sent the command');
   const held = Number(await page.textContent('#uav-step'));
   await page.waitForTimeout(1500);
   check(Number(await page.textContent('#uav-step')) === held, 'the step does not advance while holding');
@@ -74,11 +96,81 @@ try {
   await page.click('#confirm-yes');
   await page.waitForFunction(() => document.querySelector('#uav-status').textContent !== 'HOLDING', null, { timeout: 20000 });
   check(true, 'resume: the UAV leaves HOLDING');
+  await page.waitForFunction(() => document.querySelector('#command-feedback').textContent.includes('acknowledged'), null, { timeout: 20000 });
+  check((await page.textContent('#command-feedback')).includes('resuming the mission'), 'resume is acknowledged in the UI');
+  check((await page.$$('#command-log li')).length === 2, 'the command log lists the hover and the resume');
 
   await page.click('#btn-hover');
   await page.click('#confirm-no');
   await page.waitForTimeout(500);
   check((await page.textContent('#uav-status')) !== 'HOLDING', 'a cancelled confirmation sends nothing');
+
+  // uav0's first flight ends by LiteStop (the demo's first route does): an alert is raised,
+  // the final state stays, the step is kept.
+  await page.waitForFunction(() => document.querySelector('#uav-status').textContent === 'STOPPED', null, { timeout: 60000 });
+  const stoppedAt = Number(await page.textContent('#uav-step'));
+  await page.waitForTimeout(2500);
+  check((await page.textContent('#uav-status')) === 'STOPPED' && Number(await page.textContent('#uav-step')) === stoppedAt && stoppedAt > 0,
+    `a finished flight keeps showing STOPPED at its last step (${stoppedAt}), not FLYING or step 0`);
+  await page.goto(`${demo.url}#/`);
+  await page.waitForSelector('#alerts li.alert[data-alert] .alert-ack-button', { timeout: 20000 });
+  const alertText = await page.textContent('#alerts li.alert');
+  check(/lite stop/i.test(alertText) && alertText.includes('uav0'), `the LiteStop alert is in the log (${alertText.trim().slice(0, 80)}…)`);
+  const badge = await page.textContent('#alerts-badge');
+  check(/^\d+ open alerts?$/.test(badge), `the top bar counts the open alerts (${badge})`);
+  await page.screenshot({ path: join(artifacts, 'alerts.png'), fullPage: true });
+  const open = Number(badge.split(' ')[0]);
+  const first = await page.getAttribute('#alerts li.alert', 'data-alert');
+  await page.click(`#alerts li.alert[data-alert="${first}"] .alert-ack-button`);
+  await page.waitForFunction((id) => document.querySelector(`#alerts li.alert[data-alert="${id}"]`).textContent.includes('acknowledged by operator'), first);
+  const after = (await page.isHidden('#alerts-badge')) ? 0 : Number((await page.textContent('#alerts-badge')).split(' ')[0]);
+  check(after === open - 1, `acknowledged by the operator: recorded with their name, ${after} open left of ${open}`);
+
+  // Land, then a new mission from the ground: it climbs again, flies, and the map starts afresh.
+  await page.goto(`${demo.url}#/uav/uav0`);
+  await page.waitForSelector('#map .flown-path');
+  const oldPath = await page.evaluate(() => document.querySelector('#map .flown-path').getAttribute('points').split(' ').length);
+  await page.click('#btn-land');
+  await page.click('#confirm-yes');
+  await page.waitForFunction(() => document.querySelector('#uav-status').textContent === 'LANDED', null, { timeout: 20000 });
+  check((await page.textContent('#uav-reason')) === 'land ordered by operator' && Number(await page.textContent('#uav-step')) === stoppedAt,
+    'Land: LANDED, ordered by the operator, the step still the last one');
+  check(parseFloat(await page.textContent('#num-altitude')) === 0, 'the altitude reads 0 m on the ground');
+  await page.fill('#mission-instruction', 'Fly forward past the buildings and stop above the square.');
+  await page.click('#btn-start');
+  await page.click('#confirm-yes');
+  await page.waitForFunction(() => document.querySelector('#uav-status').textContent === 'FLYING', null, { timeout: 20000 });
+  await page.waitForFunction((end) => {
+    const step = Number(document.querySelector('#uav-step').textContent);
+    return step >= 3 && step < end;
+  }, stoppedAt, { timeout: 30000 });
+  check(parseFloat(await page.textContent('#num-altitude')) > 0, 'a mission started after Land takes off again');
+  const newPath = await page.evaluate(() => document.querySelector('#map .flown-path')?.getAttribute('points').split(' ').length || 0);
+  const served = await page.evaluate(() => fetch('/api/uav/uav0').then((r) => r.json()));
+  check(newPath < oldPath && (await page.$$('#map .marker-start')).length === 1 && served.path.length < oldPath,
+    `the map shows the new mission's path only (${newPath} points drawn, ${served.path.length} kept; the last flight had ${oldPath})`);
+  await page.goto(`${demo.url}#/uav/uav1`);
+  await page.waitForFunction(() => document.querySelector('#uav-name').textContent === 'uav1');
+  check((await page.inputValue('#mission-instruction')) === '', "another UAV's page does not keep the instruction typed for uav0");
+
+  // Replay uav0's recorded first flight.
+  await page.goto(`${demo.url}#/`);
+  await page.waitForSelector('#flights-table a[href="#/flight/uav0-demo-0.mcap"]', { timeout: 20000 });
+  await page.click('#flights-table a[href="#/flight/uav0-demo-0.mcap"]');
+  await page.waitForFunction(() => Number(document.querySelector('#replay-slider').max) > 10, null, { timeout: 20000 });
+  const last = Number(await page.$eval('#replay-slider', (s) => s.max));
+  await page.$eval('#replay-slider', (s, v) => { s.value = String(v); s.dispatchEvent(new Event('input')); }, last);
+  check((await page.textContent('#replay-status')) === 'STOPPED', 'the replay ends where the flight ended: STOPPED');
+  check((await page.textContent('#replay-decision')).includes('lite_stop'), 'its last decision is the LiteStop');
+  check((await page.$$('#replay-chunk .action')).length === 4, 'the chunk of that moment is drawn');
+  await page.waitForFunction(() => { const i = document.querySelector('#replay-camera'); return i.complete && i.naturalWidth > 0; });
+  check((await page.$$('#replay-commands li')).length === 2, 'the recorded hover and resume are on the timeline');
+  await page.$eval('#replay-slider', (s) => { s.value = '3'; s.dispatchEvent(new Event('input')); });
+  check((await page.textContent('#replay-status')) !== 'STOPPED', 'moving the slider back shows an earlier state');
+  await page.click('#replay-play');
+  await page.waitForFunction(() => Number(document.querySelector('#replay-slider').value) > 4, null, { timeout: 10000 });
+  check(true, 'Play advances the replay');
+  await page.screenshot({ path: join(artifacts, 'replay.png'), fullPage: true });
 
   // A hostile page on another port of the same host, in the logged-in operator's browser: the
   // cookie goes with its requests (same site), so only the console's origin check stands between.

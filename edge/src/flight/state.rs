@@ -51,7 +51,7 @@ pub enum FlightState {
     HoverFallback,
     /// Hovering on an operator's command until they resume or land.
     Holding {
-        /// Who ordered the hold ("operator alice"): the reason every HOLDING telemetry carries.
+        /// Who ordered the hold ("hold ordered by alice"): the reason every HOLDING telemetry carries.
         by: String,
     },
     /// The vehicle's own link is silent; nothing is sent to it until it answers again.
@@ -169,11 +169,8 @@ pub enum Effect {
     Hover(HoverFor),
     /// Land.
     Land(LandFor),
-    /// Go back to the start (the return failsafe).
-    ReturnToStart {
-        /// The failsafe's reason, published when the vehicle is on its way.
-        why: String,
-    },
+    /// Go back to the start: the return failsafe, or an operator's return to launch.
+    ReturnToStart(ReturnFor),
     /// Wait until one deadline after the last request was sent, so that an early failure (no
     /// cloud reachable, a refusal) does not turn into a request storm.
     Pace,
@@ -200,6 +197,23 @@ pub enum HoverFor {
         /// The envelope's reason.
         reason: String,
     },
+}
+
+/// Why the vehicle is asked to go back to its start.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ReturnFor {
+    /// An operator's return to launch (acknowledged once the vehicle is on its way).
+    Operator(OperatorCommand),
+    /// The return failsafe, with its reason.
+    Failsafe {
+        /// "failsafe ReturnToStart after N misses".
+        why: String,
+    },
+}
+
+/// Who ordered what, as the reason of the status it leads to ("hold ordered by alice").
+fn ordered(what: &str, command: &OperatorCommand) -> String {
+    format!("{what} ordered by {}", command.operator)
 }
 
 /// Why the vehicle is asked to land.
@@ -341,15 +355,20 @@ impl Machine {
                 Outcome::Finished(end),
             ),
             (Effect::Land(LandFor::Operator(command)), Event::Vehicle(Ok(()))) => {
-                let by = format!("operator {}", command.operator);
+                let by = ordered("land", &command);
                 t.ack(command, true, "landed");
                 t.end(FlightStatus::Landed, Some(by), Outcome::Finished(EndReason::Operator));
             }
             (Effect::Land(LandFor::Failsafe { why }), Event::Vehicle(Ok(()))) => {
                 t.end(FlightStatus::Landed, Some(why), Outcome::Finished(EndReason::Failsafe))
             }
-            (Effect::ReturnToStart { why }, Event::Vehicle(Ok(()))) => {
+            (Effect::ReturnToStart(ReturnFor::Failsafe { why }), Event::Vehicle(Ok(()))) => {
                 t.end(FlightStatus::Stopped, Some(why), Outcome::Finished(EndReason::Failsafe))
+            }
+            (Effect::ReturnToStart(ReturnFor::Operator(command)), Event::Vehicle(Ok(()))) => {
+                let by = ordered("return to launch", &command);
+                t.ack(command, true, "returning to launch");
+                t.end(FlightStatus::Stopped, Some(by), Outcome::Finished(EndReason::Operator));
             }
             // A lost link while observing, executing or hovering after a miss is waited out:
             // the step is planned again from a fresh observation once the vehicle answers.
@@ -365,7 +384,7 @@ impl Machine {
                 | Effect::Execute(_)
                 | Effect::Hover(_)
                 | Effect::Land(_)
-                | Effect::ReturnToStart { .. },
+                | Effect::ReturnToStart(_),
                 Event::Vehicle(Err(e)),
             ) => t.fail(e),
             (Effect::Pace | Effect::Wait(_), Event::Waited) => t.then(Effect::PollCommand),
@@ -426,8 +445,11 @@ impl Transition {
             (Some(_), None) => self.then(Effect::Wait(HOLD_POLL)),
             (None, None) => self.proceed(cfg),
             (_, Some(c)) if matches!(c.command, CommandKind::Land) => {
-                self.enter(FlightState::Landing, Some(format!("operator {}", c.operator)));
+                self.enter(FlightState::Landing, Some(ordered("land", &c)));
                 self.then(Effect::Land(LandFor::Operator(c)));
+            }
+            (_, Some(c)) if matches!(c.command, CommandKind::ReturnToLaunch) => {
+                self.then(Effect::ReturnToStart(ReturnFor::Operator(c)));
             }
             (Some(by), Some(c)) => match c.command {
                 CommandKind::Resume => {
@@ -477,7 +499,7 @@ impl Transition {
     fn hovered(&mut self, why: HoverFor, cfg: &FlightConfig) {
         match why {
             HoverFor::Operator(c) => {
-                let by = format!("operator {}", c.operator);
+                let by = ordered("hold", &c);
                 self.ack(c, true, "holding position");
                 self.enter(FlightState::Holding { by: by.clone() }, Some(by));
                 self.then(Effect::PollCommand);
@@ -500,7 +522,7 @@ impl Transition {
                         self.then(Effect::Land(LandFor::Failsafe { why }));
                     }
                     Failsafe::ReturnToStart if misses >= cfg.max_misses => {
-                        self.then(Effect::ReturnToStart { why });
+                        self.then(Effect::ReturnToStart(ReturnFor::Failsafe { why }));
                     }
                     _ => {
                         self.enter(FlightState::HoverFallback, Some(reason));

@@ -149,7 +149,10 @@ fn the_return_failsafe_ends_stopped_and_the_hover_failsafe_spends_the_budget() {
     let c = cfg(Failsafe::ReturnToStart);
     let miss = [none(), ok(), Event::Planned(Err(late())), ok()];
     let (m, _) = run(airborne(&c), miss.clone().into_iter().chain([Event::Waited]).chain(miss.clone()), &c);
-    assert_eq!(m.effect, Effect::ReturnToStart { why: "failsafe ReturnToStart after 2 misses".into() });
+    assert_eq!(
+        m.effect,
+        Effect::ReturnToStart(ReturnFor::Failsafe { why: "failsafe ReturnToStart after 2 misses".into() })
+    );
     let (m, out) = run(m, [ok()], &c);
     assert_eq!(statuses(&out), [S::Stopped]);
     assert_eq!(m.outcome(), Some(&Outcome::Finished(EndReason::Failsafe)));
@@ -182,7 +185,7 @@ fn the_step_limit_ends_stopped() {
 #[test]
 fn operator_hover_holds_until_resume_and_land_lands_with_acks() {
     let c = cfg(Failsafe::Hover);
-    let by = Some("operator alice".to_string());
+    let by = Some("hold ordered by alice".to_string());
     let hover = order("c1", CommandKind::Hover);
     let (m, out) = run(airborne(&c), [Event::Command(Some(hover.clone()))], &c);
     assert!(out.is_empty(), "acknowledged once the vehicle holds");
@@ -212,12 +215,36 @@ fn operator_hover_holds_until_resume_and_land_lands_with_acks() {
     let (m, _) = run(m, [ok(), mv(), ok()], &c);
     let land = order("c6", CommandKind::Land);
     let (m, out) = run(m, [Event::Command(Some(land.clone()))], &c);
-    assert_eq!((statuses(&out), reasons(&out), acks(&out)), (vec![S::Landing], vec![by.clone()], vec![]));
+    let landing = Some("land ordered by alice".to_string());
+    assert_eq!((statuses(&out), reasons(&out), acks(&out)), (vec![S::Landing], vec![landing.clone()], vec![]));
     assert_eq!(m.effect, Effect::Land(LandFor::Operator(land)));
     let (m, out) = run(m, [ok()], &c);
     assert_eq!(acks(&out), [("c6".into(), true, "landed".into())]);
-    assert_eq!((statuses(&out), reasons(&out)), (vec![S::Landed], vec![by]));
+    assert_eq!((statuses(&out), reasons(&out)), (vec![S::Landed], vec![landing]));
     assert_eq!(m.outcome(), Some(&Outcome::Finished(EndReason::Operator)));
+}
+
+#[test]
+fn return_to_launch_ends_the_flight_once_the_vehicle_is_on_its_way_while_flying_or_holding() {
+    let c = cfg(Failsafe::Hover);
+    for held in [false, true] {
+        let mut m = airborne(&c);
+        if held {
+            (m, _) = run(m, [Event::Command(Some(order("h", CommandKind::Hover))), ok()], &c);
+            assert!(matches!(m.state, FlightState::Holding { .. }));
+        }
+        let rtl = order("r", CommandKind::ReturnToLaunch);
+        let (m, out) = run(m, [Event::Command(Some(rtl.clone()))], &c);
+        assert!(out.is_empty(), "acknowledged once the vehicle goes");
+        assert_eq!(m.effect, Effect::ReturnToStart(ReturnFor::Operator(rtl)));
+        let (m, out) = run(m, [ok()], &c);
+        assert_eq!(acks(&out), [("r".into(), true, "returning to launch".into())]);
+        assert_eq!(
+            (statuses(&out), reasons(&out)),
+            (vec![S::Stopped], vec![Some("return to launch ordered by alice".to_string())])
+        );
+        assert_eq!(m.outcome(), Some(&Outcome::Finished(EndReason::Operator)));
+    }
 }
 
 #[test]
@@ -336,13 +363,14 @@ fn answers_with(effect: &Effect, id: &str) -> Vec<Event> {
         | Effect::Execute(_)
         | Effect::Hover(_)
         | Effect::Land(_)
-        | Effect::ReturnToStart { .. } => {
+        | Effect::ReturnToStart(_) => {
             vec![ok(), Event::Vehicle(Err(link_down())), Event::Vehicle(Err(refused()))]
         }
         Effect::PollCommand => {
             let kinds = [
                 CommandKind::Hover,
                 CommandKind::Land,
+                CommandKind::ReturnToLaunch,
                 CommandKind::Resume,
                 CommandKind::StartMission { instruction: "x".into() },
             ];
