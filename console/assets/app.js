@@ -359,6 +359,9 @@ function handleFrame(frame) {
     case 'camera':
       applyCamera(frame.uav, frame.seq);
       break;
+    case 'batch':
+      for (const f of frame.frames) handleFrame(f);
+      break;
     case 'alert':
       state.alerts.set(frame.alert.id, frame.alert);
       markDirty('alerts');
@@ -436,7 +439,7 @@ function applyEvent(uav, event) {
     return;
   }
   detail.events.push(event);
-  detail.liveEvent = event;
+  detail.liveEvent = { event, receivedMs: Date.now() };
   if (detail.events.length > HISTORY_MAX) detail.events.splice(0, detail.events.length - HISTORY_MAX);
   extendPath(detail, event.pose);
   markDirty('events');
@@ -487,9 +490,12 @@ function route() {
     sendWatch();
     if (!state.detail || state.detail.uav !== uav) openDetail(uav);
   } else {
+    const wasFleet = state.route.page === 'fleet';
     state.route = { page: 'fleet' };
     state.detail = null;
     sendWatch();
+    // A UAV's page gets no other UAV's summaries: catch up on the fleet.
+    if (!wasFleet) loadFleet();
     loadFlights();
   }
   if (state.route.page !== 'flight') closeReplay();
@@ -667,19 +673,25 @@ function renderEventParts() {
   measureEventToDom();
 }
 
-// The console's update-latency benchmark (console/tests/browser/latency.bench.mjs) reads
-// these: for each decision that arrived live, cloud reply time -> its chunk in the DOM, in ms.
-// Cloud, console and browser share one clock only on one machine; elsewhere this is skewed.
-window.dreamflyMetrics = { eventToDomMs: [] };
+// The console's update-latency benchmarks (console/tests/browser/*.bench.mjs) read these: for
+// each decision that arrived live, cloud reply time -> its chunk in the DOM, and the part of
+// it from the WebSocket frame's arrival, in ms. Cloud, console and browser share one clock
+// only on one machine; elsewhere the first is skewed.
+window.dreamflyMetrics = { eventToDomMs: [], receivedToDomMs: [] };
 
 function measureEventToDom() {
   const detail = state.detail;
   const live = detail && detail.liveEvent;
   if (!live) return;
   detail.liveEvent = null;
-  const samples = window.dreamflyMetrics.eventToDomMs;
-  samples.push(Date.now() - live.time_us / 1000);
-  if (samples.length > 100000) samples.shift();
+  const now = Date.now();
+  const m = window.dreamflyMetrics;
+  m.eventToDomMs.push(now - live.event.time_us / 1000);
+  m.receivedToDomMs.push(now - live.receivedMs);
+  if (m.eventToDomMs.length > 100000) {
+    m.eventToDomMs.shift();
+    m.receivedToDomMs.shift();
+  }
 }
 
 // --- chunk

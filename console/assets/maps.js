@@ -120,12 +120,23 @@ function drawMap(svg, { world, uavs, onClick, redraw }) {
     if (u.start) nodes.push(pointMarker('start', fix(u.start), `${u.uav}: start`));
     if (u.goal) nodes.push(pointMarker('goal', fix(u.goal), `${u.uav}: goal`));
   }
+  nodes.push(...mapScaleBar(proj, h));
+  // Markers are kept and moved, not redrawn: a click must not land on a node replaced
+  // between the press and the release (the fleet map redraws twice a second).
+  const layer = svg.querySelector('g.uav-markers') || svgEl('g', { class: 'uav-markers' });
+  svg.replaceChildren(...nodes, layer);
+  const seen = new Set();
   for (const u of uavs) {
     if (!u.pose) continue;
-    nodes.push(uavMarker(u, fix([u.pose.x, u.pose.y]), onClick));
+    seen.add(u.uav);
+    let marker = [...layer.children].find((m) => m.dataset.uav === u.uav);
+    if (!marker) {
+      marker = newUavMarker(u.uav, onClick);
+      layer.append(marker);
+    }
+    placeUavMarker(marker, u, fix([u.pose.x, u.pose.y]));
   }
-  nodes.push(...mapScaleBar(proj, h));
-  svg.replaceChildren(...nodes);
+  for (const m of [...layer.children]) if (!seen.has(m.dataset.uav)) m.remove();
 }
 
 function pointMarker(kind, [x, y], title) {
@@ -136,18 +147,21 @@ function pointMarker(kind, [x, y], title) {
   return g;
 }
 
-function uavMarker(u, [x, y], onClick) {
+function newUavMarker(uav, onClick) {
+  const g = svgEl('g', { 'data-uav': uav });
+  g.append(svgEl('polygon', { points: '11,0 -7,6 -7,-6' }), svgEl('text', { x: 10, y: -9, class: 'uav-label' }, uav),
+    svgEl('title'));
+  if (onClick) g.addEventListener('click', () => onClick(uav));
+  g.dataset.clickable = onClick ? 'yes' : '';
+  return g;
+}
+
+function placeUavMarker(g, u, [x, y]) {
   // Yaw is counter-clockwise from east; with y flipped, SVG's clockwise rotate needs -yaw.
   const deg = (-(u.pose.yaw || 0) * 180) / Math.PI;
-  const g = svgEl('g', { class: `uav-marker status-${u.status || 'UNKNOWN'}`, 'data-uav': u.uav,
-    transform: `translate(${x},${y})` });
-  g.append(
-    svgEl('polygon', { points: '11,0 -7,6 -7,-6', transform: `rotate(${deg.toFixed(1)})` }),
-    svgEl('text', { x: 10, y: -9, class: 'uav-label' }, u.uav),
-    svgEl('title', {}, `${u.uav}: ${u.status || ''} at (${fmt(u.pose.x)}, ${fmt(u.pose.y)}, ${fmt(u.pose.z)}) m`));
-  if (onClick) {
-    g.classList.add('clickable');
-    g.addEventListener('click', () => onClick(u.uav));
-  }
-  return g;
+  g.setAttribute('class', `uav-marker status-${u.status || 'UNKNOWN'}${g.dataset.clickable ? ' clickable' : ''}`);
+  g.setAttribute('transform', `translate(${x},${y})`);
+  g.querySelector('polygon').setAttribute('transform', `rotate(${deg.toFixed(1)})`);
+  g.querySelector('title').textContent =
+    `${u.uav}: ${u.status || ''} at (${fmt(u.pose.x)}, ${fmt(u.pose.y)}, ${fmt(u.pose.z)}) m`;
 }

@@ -341,7 +341,9 @@ async fn push(app: App, op: Operator, mut socket: WebSocket) {
     for f in first {
         ok &= send(&mut socket, &f).await;
     }
-    let mut watching: Option<String> = None;
+    // The UAV whose page this browser shows, and the claim that makes the hub serialise its
+    // decisions while it does.
+    let mut watching: Option<(String, crate::hub::Watching)> = None;
     // The latest summary of each UAV not watched, until the next tick.
     let mut pending: HashMap<Arc<str>, Arc<str>> = HashMap::new();
     let mut tick = tokio::time::interval(SUMMARY_PERIOD);
@@ -349,7 +351,7 @@ async fn push(app: App, op: Operator, mut socket: WebSocket) {
     while ok {
         tokio::select! {
             r = rx.recv() => match r {
-                Ok(out) => match out.route(watching.as_deref()) {
+                Ok(out) => match out.route(watching.as_ref().map(|(u, _)| u.as_str())) {
                     Route::Now => ok = socket.send(Message::Text(out.text.as_ref().into())).await.is_ok(),
                     Route::Coalesce(uav) => drop(pending.insert(uav, out.text)),
                     Route::Skip => {}
@@ -361,9 +363,11 @@ async fn push(app: App, op: Operator, mut socket: WebSocket) {
                 Err(RecvError::Closed) => ok = false,
             },
             _ = tick.tick(), if !pending.is_empty() => {
-                for (_, text) in pending.drain() {
-                    ok &= socket.send(Message::Text(text.as_ref().into())).await.is_ok();
-                }
+                // One WebSocket message per tick, `{"type": "batch", "frames": [...]}` (docs/
+                // console.md): the texts are frames already, so nothing is serialised again.
+                let texts: Vec<Arc<str>> = pending.drain().map(|(_, text)| text).collect();
+                let batch = format!("{{\"type\":\"batch\",\"frames\":[{}]}}", texts.join(","));
+                ok = socket.send(Message::Text(batch.into())).await.is_ok();
             }
             m = socket.recv() => match m {
                 Some(Ok(Message::Text(t))) => match serde_json::from_str::<Watch>(&t) {
@@ -372,7 +376,14 @@ async fn push(app: App, op: Operator, mut socket: WebSocket) {
                         if let Some(text) = w.watch.as_deref().and_then(|u| pending.remove(u)) {
                             ok &= socket.send(Message::Text(text.as_ref().into())).await.is_ok();
                         }
-                        watching = w.watch;
+                        if w.watch.is_some() {
+                            // Its page shows no other UAV.
+                            pending.clear();
+                        }
+                        watching = w.watch.map(|u| {
+                            let claim = app.hub.watch(&u);
+                            (u, claim)
+                        });
                     }
                     Err(e) => tracing::debug!(operator = %op_name, "ignored a browser message: {e}"),
                 },

@@ -4,16 +4,17 @@
 //! more than `client_queue` frames behind loses the oldest (its receiver reports how many, and
 //! we count them), while the sender never waits, so a slow browser cannot slow ingestion.
 //!
-//! What a browser gets depends on the page it shows ([`Outgoing::route`]): a UAV's decisions
-//! and camera notices (most of the bytes: 16 memory slots per decision) go only to browsers
-//! watching that UAV, and the summaries of the UAVs it is not watching are coalesced to the
-//! latest per UAV every [`SUMMARY_PERIOD`]; so a fleet page's traffic grows with the fleet at
-//! that rate, not with its decisions.
+//! What a browser gets depends on the page it shows ([`Outgoing::route`]): a UAV's decisions,
+//! camera notices and summaries go only to browsers watching that UAV, and a fleet page gets
+//! every UAV's summary coalesced to the latest per UAV every [`SUMMARY_PERIOD`]; so a fleet
+//! page's traffic grows with the fleet at that rate, not with its decisions, and a UAV page's
+//! not at all. Alerts go to every browser at once.
 
 use crate::state::Frame;
 use serde::Serialize;
-use std::sync::Arc;
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::sync::broadcast;
 
@@ -134,6 +135,28 @@ pub struct Hub {
     tx: broadcast::Sender<Outgoing>,
     /// Shared with every clone, and read by `GET /api/stats`.
     pub counters: Arc<Counters>,
+    /// How many browsers show each UAV's page: a decision nobody watches is not even
+    /// serialised (at 64 UAVs that was most of the console's work).
+    watched: Arc<Mutex<HashMap<String, usize>>>,
+}
+
+/// One browser's claim on a UAV's page; dropping it (the page changes, the socket closes)
+/// releases it.
+pub struct Watching {
+    watched: Arc<Mutex<HashMap<String, usize>>>,
+    uav: String,
+}
+
+impl Drop for Watching {
+    fn drop(&mut self) {
+        let mut w = self.watched.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = w.get_mut(&self.uav) {
+            *n -= 1;
+            if *n == 0 {
+                w.remove(&self.uav);
+            }
+        }
+    }
 }
 
 impl Hub {
@@ -141,14 +164,30 @@ impl Hub {
     /// they lose the oldest.
     pub fn new(client_queue: usize) -> Self {
         let (tx, _) = broadcast::channel(client_queue.max(1));
-        Hub { tx, counters: Arc::new(Counters::default()) }
+        Hub { tx, counters: Arc::new(Counters::default()), watched: Arc::default() }
     }
 
-    /// Sends frames to the connected browsers; never blocks. Frames are serialised once.
+    /// Records that a browser shows `uav`'s page until the returned claim is dropped.
+    pub fn watch(&self, uav: &str) -> Watching {
+        *self.watched.lock().unwrap_or_else(|p| p.into_inner()).entry(uav.to_string()).or_insert(0) += 1;
+        Watching { watched: self.watched.clone(), uav: uav.to_string() }
+    }
+
+    fn is_watched(&self, uav: &str) -> bool {
+        self.watched.lock().unwrap_or_else(|p| p.into_inner()).contains_key(uav)
+    }
+
+    /// Sends frames to the connected browsers; never blocks. Frames are serialised once, and
+    /// a UAV's decisions and camera notices only while some browser watches it.
     pub fn publish(&self, frames: Vec<Frame>) {
         for f in frames {
             let about = match &f {
-                Frame::Event { uav, .. } | Frame::Camera { uav, .. } => Some((Arc::from(uav.as_str()), true)),
+                Frame::Event { uav, .. } | Frame::Camera { uav, .. } => {
+                    if !self.is_watched(uav) {
+                        continue;
+                    }
+                    Some((Arc::from(uav.as_str()), true))
+                }
                 Frame::Uav { summary } => Some((Arc::from(summary.uav.as_str()), false)),
                 _ => None,
             };
@@ -188,13 +227,15 @@ pub enum Route {
 }
 
 impl Outgoing {
-    /// Where it goes for a browser showing `watching`'s page (`None`: the fleet page).
+    /// Where it goes for a browser showing `watching`'s page (`None`: the fleet page). A UAV's
+    /// page shows no other UAV, so it gets no other UAV's summary either (the browser fetches
+    /// the fleet again when it goes back to the fleet page).
     pub fn route(&self, watching: Option<&str>) -> Route {
-        match &self.about {
-            None => Route::Now,
-            Some((uav, _)) if watching == Some(&**uav) => Route::Now,
-            Some((_, true)) => Route::Skip,
-            Some((uav, false)) => Route::Coalesce(uav.clone()),
+        match (&self.about, watching) {
+            (None, _) => Route::Now,
+            (Some((uav, _)), Some(w)) if w == &**uav => Route::Now,
+            (Some(_), Some(_)) | (Some((_, true)), None) => Route::Skip,
+            (Some((uav, false)), None) => Route::Coalesce(uav.clone()),
         }
     }
 }
@@ -208,6 +249,7 @@ mod tests {
     fn a_slow_receiver_loses_the_oldest_and_learns_how_many() {
         let hub = Hub::new(4);
         let mut slow = hub.subscribe();
+        let _watching = hub.watch("u");
         for seq in 0..10 {
             hub.publish(vec![Frame::Camera { uav: "u".into(), seq }]);
         }
@@ -224,6 +266,9 @@ mod tests {
         use crate::state::{Bounds, FleetState, test_telemetry};
         let hub = Hub::new(8);
         let mut rx = hub.subscribe();
+        hub.publish(vec![Frame::Camera { uav: "u0".into(), seq: 1 }]);
+        assert!(rx.try_recv().is_err(), "nobody watches u0: not even serialised");
+        let watching = hub.watch("u1");
         hub.publish(vec![Frame::Camera { uav: "u1".into(), seq: 1 }, Frame::Lagged { dropped: 2 }]);
         let bounds = Bounds { history: 10, path_points: 10, offline_after: Duration::from_secs(5) };
         let state = std::sync::Arc::new(std::sync::Mutex::new(FleetState::new(bounds)));
@@ -237,5 +282,9 @@ mod tests {
         let summary = rx.try_recv().unwrap();
         assert_eq!(summary.route(Some("u1")), Route::Now);
         assert_eq!(summary.route(None), Route::Coalesce("u1".into()));
+        assert_eq!(summary.route(Some("u2")), Route::Skip, "another UAV's page does not show u1");
+        drop(watching);
+        hub.publish(vec![Frame::Camera { uav: "u1".into(), seq: 2 }]);
+        assert!(rx.try_recv().is_err(), "u1's last watcher left");
     }
 }

@@ -351,8 +351,8 @@ async fn the_websocket_streams_recorded_messages_and_never_garbage() {
     }
 }
 
-/// Reads frames until one satisfies `done`; every one on the way must be a UAV summary or an
-/// alert (every browser gets those), and the alerts are returned.
+/// Reads frames (batches unpacked) until one satisfies `done`; every one on the way must be a
+/// UAV summary or an alert (every browser gets those), and the alerts are returned.
 async fn summaries_until<S>(ws: &mut S, done: impl Fn(&Value) -> bool) -> Vec<Value>
 where
     S: futures_util::Stream<
@@ -360,8 +360,16 @@ where
         > + Unpin,
 {
     let mut alerts = Vec::new();
+    let mut queued = std::collections::VecDeque::new();
     loop {
-        let f = next_json(ws).await;
+        let f = match queued.pop_front() {
+            Some(f) => f,
+            None => next_json(ws).await,
+        };
+        if f["type"] == "batch" {
+            queued.extend(f["frames"].as_array().expect("a batch has frames").iter().cloned());
+            continue;
+        }
         if f["type"] == "alert" {
             alerts.push(f);
             continue;

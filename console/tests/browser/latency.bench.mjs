@@ -26,7 +26,7 @@ try {
     pages.push(p);
   }
   // The first decisions after opening a page are not steady state.
-  for (const p of pages) await p.evaluate(() => { window.dreamflyMetrics.eventToDomMs.length = 0; });
+  for (const p of pages) await p.evaluate(() => { window.dreamflyMetrics.eventToDomMs.length = 0; window.dreamflyMetrics.receivedToDomMs.length = 0; });
   await new Promise((r) => setTimeout(r, seconds * 1000));
   const samples = [];
   for (const p of pages) samples.push(...await p.evaluate(() => window.dreamflyMetrics.eventToDomMs));
