@@ -79,6 +79,7 @@ fn messages(uav: &str, step: u32, pose: Pose, rng: &mut impl Rng) -> (Telemetry,
         ack: None,
         notices: Vec::new(),
         world: None,
+        battery: None,
         goal: Some([0.0, 0.0, 30.0]),
     };
     (telemetry, event)

@@ -861,6 +861,10 @@ function renderNumbers() {
   setText($('num-speed'), s.speed_mps === null || s.speed_mps === undefined ? '—' : `${fmt(s.speed_mps)} m/s`);
   setText($('num-heading'), compass(p.yaw || 0));
   setText($('num-mode'), text(s.mode));
+  const b = s.battery;
+  setText($('num-battery'), !b ? 'not reported'
+    : [b.percent === null ? null : `${fmt(b.percent, 0)} %`, b.voltage_v === null ? null : `${fmt(b.voltage_v, 2)} V`]
+      .filter(Boolean).join(' · ') + (b.modelled ? ' (modelled)' : ''));
   renderLinkAge();
   setText($('num-misses'), text(s.consecutive_misses));
   setText($('num-collisions'), text(s.collisions));

@@ -149,8 +149,9 @@ function pointMarker(kind, [x, y], title) {
 
 function newUavMarker(uav, onClick) {
   const g = svgEl('g', { 'data-uav': uav });
-  g.append(svgEl('polygon', { points: '11,0 -7,6 -7,-6' }), svgEl('text', { x: 10, y: -9, class: 'uav-label' }, uav),
-    svgEl('title'));
+  // A round target bigger than the arrow, so a click need not hit the arrow exactly.
+  g.append(svgEl('circle', { r: 13, class: 'uav-hit' }), svgEl('polygon', { points: '11,0 -7,6 -7,-6' }),
+    svgEl('text', { x: 10, y: -9, class: 'uav-label' }, uav), svgEl('title'));
   if (onClick) g.addEventListener('click', () => onClick(uav));
   g.dataset.clickable = onClick ? 'yes' : '';
   return g;

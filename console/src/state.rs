@@ -4,8 +4,8 @@
 
 use crate::alerts::{self, Alert, AlertKind, Alerts, NoSuchAlert};
 use dreamfly_proto::{
-    CameraFrame, CommandAck, CommandKind, DecisionEvent, FlightStatus, ImageEncoding, ImagePayload, OperatorCommand,
-    Pose, Telemetry, Termination, Timing,
+    Battery, CameraFrame, CommandAck, CommandKind, DecisionEvent, FlightStatus, ImageEncoding, ImagePayload,
+    OperatorCommand, Pose, Telemetry, Termination, Timing,
 };
 use serde::Serialize;
 use std::collections::{BTreeMap, VecDeque};
@@ -42,6 +42,8 @@ pub struct UavSummary {
     pub start: Option<[f64; 3]>,
     /// From telemetry: the map the pose is on ([`crate::maps`]).
     pub world: Option<String>,
+    /// From telemetry.
+    pub battery: Option<Battery>,
     /// From telemetry: plan misses in a row (the cloud link's health).
     pub consecutive_misses: u32,
     /// From telemetry: moves blocked by an obstacle this episode.
@@ -290,6 +292,7 @@ impl UavState {
                 speed_mps: None,
                 start: None,
                 world: None,
+                battery: None,
                 consecutive_misses: 0,
                 collisions: 0,
                 last_command: None,
@@ -438,6 +441,7 @@ impl FleetState {
         s.goal = t.goal;
         s.consecutive_misses = t.consecutive_misses;
         s.world = t.world;
+        s.battery = t.battery;
         s.collisions = t.collisions;
         if let Some(ack) = t.ack {
             if let Some(c) = u.commands.iter_mut().find(|c| c.id == ack.command_id) {
@@ -684,6 +688,7 @@ pub(crate) fn test_telemetry(uav: &str, step: u32, status: FlightStatus) -> Tele
         ack: None,
         notices: Vec::new(),
         world: None,
+        battery: None,
         goal: Some([100.0, 0.0, 30.0]),
     }
 }

@@ -50,6 +50,7 @@ fn telemetry(uav: &str, step: u32, status: FlightStatus) -> Telemetry {
         ack: None,
         notices: Vec::new(),
         world: None,
+        battery: None,
         goal: None,
     }
 }

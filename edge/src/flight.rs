@@ -123,6 +123,7 @@ impl Mission {
             goal: self.goal,
             notices: Vec::new(),
             world: vehicle.world(),
+            battery: vehicle.battery(),
         }
     }
 }

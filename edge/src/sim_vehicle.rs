@@ -26,7 +26,15 @@ pub struct SimVehicle {
     last_frame: Option<tokio::time::Instant>,
     /// Counts hover commands (tests check that fallbacks really commanded one).
     pub hovers: u32,
+    /// Charge used so far, percent ([`DRAIN_PER_METRE`], [`DRAIN_PER_ACTION`]).
+    drained: f64,
 }
+
+/// The modelled battery: percent used per metre flown...
+pub const DRAIN_PER_METRE: f64 = 0.05;
+/// ...and per action executed (hovering and turning cost too): a 60-action, 500 m route
+/// uses 26 % of a charge.
+pub const DRAIN_PER_ACTION: f64 = 0.02;
 
 impl SimVehicle {
     /// A vehicle at `start` in `city`, its camera pitched `pitch_deg` and rendering
@@ -44,6 +52,7 @@ impl SimVehicle {
             frame_period: Duration::ZERO,
             last_frame: None,
             hovers: 0,
+            drained: 0.0,
         }
     }
 
@@ -75,6 +84,11 @@ impl Vehicle for SimVehicle {
         Some(Area::of_city(&self.city))
     }
 
+    fn battery(&self) -> Option<dreamfly_proto::Battery> {
+        let percent = (100.0 - self.drained).max(0.0) as f32;
+        Some(dreamfly_proto::Battery { percent: Some(percent), voltage_v: None, modelled: true })
+    }
+
     fn world(&self) -> Option<String> {
         Some(dreamfly_sim::splits::env_name(&self.city.spec))
     }
@@ -104,6 +118,7 @@ impl Vehicle for SimVehicle {
         }
         let out = dynamics::step(&self.city, &self.limits, &self.pose, action);
         self.pose = out.pose;
+        self.drained += DRAIN_PER_ACTION + DRAIN_PER_METRE * out.travelled;
         Ok(Executed { pose: out.pose, collided: out.blocked == Some(Blocked::Collision), travelled: out.travelled })
     }
 

@@ -68,6 +68,10 @@ pub trait Vehicle: Send {
         let _ = (from, to);
         None
     }
+    /// Its battery as last reported; `None` when it reports none.
+    fn battery(&self) -> Option<dreamfly_proto::Battery> {
+        None
+    }
     /// The map its poses are on, for the console ([`dreamfly_proto::Telemetry::world`]);
     /// `None` for a real vehicle.
     fn world(&self) -> Option<String> {

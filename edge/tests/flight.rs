@@ -45,11 +45,21 @@ async fn expert_replay_flies_the_route_through_the_loop() {
     let planner = ReplayPlanner::new(e.actions.clone());
     let mut v = vehicle(&city, &e);
     let mut statuses = Vec::new();
-    let r = fly(&planner, &mut v, &mission(&e), &FlightConfig::default(), &mut |t: Telemetry| statuses.push(t.status))
-        .await
-        .unwrap();
+    let mut batteries = Vec::new();
+    let r = fly(&planner, &mut v, &mission(&e), &FlightConfig::default(), &mut |t: Telemetry| {
+        statuses.push(t.status);
+        batteries.push(t.battery.and_then(|b| b.modelled.then_some(b.percent)).flatten());
+    })
+    .await
+    .unwrap();
     let m = r.trajectory(e.goal()).metrics();
     assert!(m.success && m.ne < 1e-6, "{m:?}");
+    // The modelled battery: full at the start, drained by every action and metre flown.
+    let drained = dreamfly_edge::sim_vehicle::DRAIN_PER_ACTION * r.poses.len() as f64
+        + dreamfly_edge::sim_vehicle::DRAIN_PER_METRE * r.path_length;
+    assert_eq!(batteries[0], Some(100.0));
+    let last = batteries.last().copied().flatten().unwrap();
+    assert!((f64::from(last) - (100.0 - drained)).abs() < 1e-3, "{last} after {drained} % drained");
     assert_eq!((r.end, r.collisions, r.fallbacks.len()), (EndReason::ActionStop, 0, 0));
     assert_eq!(r.poses.len(), e.actions.len() - 1);
     // Every state the flight went through, published: on the ground, up, flying, stopped.

@@ -87,6 +87,9 @@ async fn fly_every_kind_of_action(firmware: Firmware, flying: &str, hovering: &s
         assert!(near(&done.pose, &want, 0.8), "{a:?}: at {:?}, expected {want:?}", done.pose);
     }
     assert_eq!(v.landed_state(), Some(MavLandedState::MAV_LANDED_STATE_IN_AIR));
+    // SYS_STATUS, as the vehicle sends it (87 %, 16.2 V), measured not modelled.
+    let battery = Vehicle::battery(&v).expect("SYS_STATUS read");
+    assert_eq!((battery.percent, battery.voltage_v, battery.modelled), (Some(87.0), Some(16.2), false));
     let frame = v.observe().await.unwrap();
     assert_eq!((frame.width, frame.height), (64, 64));
     v.hover().await.unwrap();

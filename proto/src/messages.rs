@@ -261,10 +261,24 @@ pub struct Telemetry {
     /// previous telemetry message, oldest first; each line is sent once.
     #[serde(default)]
     pub notices: Vec<String>,
+    /// The vehicle's battery, when it reports one (MAVLink SYS_STATUS; modelled in the sim).
+    #[serde(default)]
+    pub battery: Option<Battery>,
     /// The map the pose is on: a simulator city's name (`env_sim_<style>_<seed>`), whose
     /// top-down map the console may have; absent for real vehicles (a grid in metres).
     #[serde(default)]
     pub world: Option<String>,
+}
+
+/// A vehicle's battery, as its autopilot reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Battery {
+    /// Charge left, 0–100 %; `None` when the autopilot does not estimate it.
+    pub percent: Option<f32>,
+    /// Pack voltage; `None` when not measured.
+    pub voltage_v: Option<f32>,
+    /// True when the edge modelled it (the simulator), not measured.
+    pub modelled: bool,
 }
 
 /// Cloud → console, on `dreamfly/<fleet>/<uav>/event`, one per decision: the request's

@@ -192,6 +192,7 @@ fn telemetry() -> impl Strategy<Value = Telemetry> {
                     goal,
                     notices,
                     world,
+                    battery: None,
                 }
             },
         )

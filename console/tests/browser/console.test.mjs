@@ -50,7 +50,7 @@ try {
   await page.waitForTimeout(1500);  // a few steps of trail
   await page.screenshot({ path: join(artifacts, 'fleet.png'), fullPage: true });
 
-  await page.click('#fleet-maps .uav-marker[data-uav="uav0"]');
+  await page.click('#fleet-maps .uav-marker[data-uav="uav0"] polygon');
   await page.waitForFunction(() => location.hash === '#/uav/uav0');
   check(true, 'clicking a UAV on the fleet map opens its page');
   await page.waitForSelector('#chunk .action.executed', { timeout: 20000 });
@@ -71,6 +71,8 @@ try {
   check(altitude > 0 && /m\/s$/.test(await page.textContent('#num-speed')) && /°$/.test(await page.textContent('#num-heading')),
     `altitude (${altitude} m), speed and heading are shown`);
   check((await page.$$('#plot-altitude polyline')).length === 1, 'altitude is plotted over time');
+  const battery = await page.textContent('#num-battery');
+  check(/^\d+ % \(modelled\)$/.test(battery), `the simulated battery is shown as modelled (${battery})`);
   check(/^heard \d/.test(await page.textContent('#num-link')), 'the link age is shown');
   await page.evaluate(() => window.scrollTo(0, document.body.scrollHeight));
   const land = await page.$('#btn-land');
@@ -171,6 +173,21 @@ try {
   await page.waitForFunction(() => Number(document.querySelector('#replay-slider').value) > 4, null, { timeout: 10000 });
   check(true, 'Play advances the replay');
   await page.screenshot({ path: join(artifacts, 'replay.png'), fullPage: true });
+
+  // The whole fleet: hold, then return to launch, each after a confirmation naming how many.
+  await page.goto(`${demo.url}#/`);
+  await page.click('#fleet-hover');
+  check((await page.textContent('#confirm-message')).includes('All 3 UAVs online'), 'a fleet command asks first, naming how many');
+  await page.click('#confirm-yes');
+  await page.waitForFunction(() => document.querySelector('#fleet-feedback').textContent.startsWith('sent to 3 UAVs'));
+  await page.waitForFunction(() => [...document.querySelectorAll('#fleet-table tbody tr .badge')].every((b) => b.textContent === 'HOLDING'),
+    null, { timeout: 20000 });
+  check(true, 'Hold all: every UAV holds');
+  await page.click('#fleet-rtl');
+  await page.click('#confirm-yes');
+  await page.waitForFunction(() => [...document.querySelectorAll('#fleet-table tbody tr .reason')]
+    .every((r) => r.textContent === 'return to launch ordered by operator'), null, { timeout: 20000 });
+  check(true, 'Return all to launch: every UAV acknowledges, ordered by the operator');
 
   // A hostile page on another port of the same host, in the logged-in operator's browser: the
   // cookie goes with its requests (same site), so only the console's origin check stands between.

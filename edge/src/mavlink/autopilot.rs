@@ -725,6 +725,11 @@ impl Vehicle for MavlinkVehicle {
         self.hand_over(self.firmware.return_mode()).await
     }
 
+    /// From SYS_STATUS.
+    fn battery(&self) -> Option<dreamfly_proto::Battery> {
+        lock(&self.seen).battery
+    }
+
     /// The autopilot's STATUSTEXT lines not reported yet (at most the last 64).
     fn notices(&self) -> Vec<String> {
         lock(&self.seen).unreported.drain(..).collect()

@@ -21,7 +21,7 @@ use super::{mode, px4};
 use ::mavlink::dialects::ardupilotmega::{
     ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA,
     LOCAL_POSITION_NED_DATA, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity,
-    MavState, MavType, MavVtolState, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA,
+    MavState, MavType, MavVtolState, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA, SYS_STATUS_DATA,
 };
 use ::mavlink::{AsyncMavConnection, MavHeader};
 use dreamfly_proto::pose::wrap_yaw;
@@ -401,6 +401,13 @@ pub async fn serve(cfg: CopterSimConfig, state: watch::Sender<Copter>) -> std::i
                 }
                 if n % 25 == 2 {
                     out.push(copter.extended_state());
+                    // A pack that does not drain: the point is that the edge reads it.
+                    out.push(MavMessage::SYS_STATUS(SYS_STATUS_DATA {
+                        voltage_battery: 16_200,
+                        battery_remaining: 87,
+                        current_battery: -1,
+                        ..Default::default()
+                    }));
                 }
                 out
             }

@@ -53,6 +53,8 @@ pub(super) struct Seen {
     /// PX4: what the setpoint task streams; `None` streams nothing.
     pub(super) setpoint: Option<Ned>,
     pub(super) setpoints_sent: u64,
+    /// From SYS_STATUS, once sent.
+    pub(super) battery: Option<dreamfly_proto::Battery>,
 }
 
 impl Seen {
@@ -180,6 +182,14 @@ pub(super) async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcas
                 }
             }
             MavMessage::EXTENDED_SYS_STATE(x) => s.landed = Some(x.landed_state),
+            // -1 and UINT16_MAX are MAVLink's "not known".
+            MavMessage::SYS_STATUS(x) => {
+                s.battery = Some(dreamfly_proto::Battery {
+                    percent: (x.battery_remaining >= 0).then_some(f32::from(x.battery_remaining)),
+                    voltage_v: (x.voltage_battery != u16::MAX).then(|| f32::from(x.voltage_battery) / 1000.0),
+                    modelled: false,
+                })
+            }
             MavMessage::HOME_POSITION(h) => s.home = Some([h.x as f64, h.y as f64, h.z as f64]),
             MavMessage::STATUSTEXT(t) => {
                 let text = match t.text.to_str() {
