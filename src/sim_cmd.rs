@@ -85,7 +85,7 @@ pub struct MapArgs {
     #[arg(long)]
     route_seed: Option<u64>,
     /// Instead of --out, write the console's map of this city into DIR (`<world>.png` and
-    /// `<world>.json`, its bounds; docs/console.md, "Maps"), with no route drawn.
+    /// `<world>.json`, its bounds; docs/console.md), with no route drawn.
     #[arg(long, conflicts_with_all = ["out", "route_seed"])]
     console_dir: Option<PathBuf>,
 }

@@ -53,6 +53,22 @@ fn render_writes_a_frame_with_depth_and_instances() {
 }
 
 #[test]
+fn sim_map_writes_the_consoles_map_of_a_city_with_its_bounds() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = dreamfly(
+        &["sim", "map", "--style", "smallcity", "--seed", "3", "--size", "64", "--console-dir", "maps"],
+        dir.path(),
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let png = image::open(dir.path().join("maps/env_sim_smallcity_03.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (64, 64));
+    let bounds: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("maps/env_sim_smallcity_03.json")).unwrap()).unwrap();
+    let (x0, x1) = (bounds["x_min"].as_f64().unwrap(), bounds["x_max"].as_f64().unwrap());
+    assert!(x0 < 0.0 && x1 == -x0 && bounds["y_max"].as_f64() == Some(x1), "{bounds}");
+}
+
+#[test]
 fn unknown_style_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let o = dreamfly(&["sim", "render", "--style", "megacity"], dir.path());
@@ -132,6 +148,10 @@ fn demo_flies_three_uavs_over_zenoh_with_the_shipped_policy() {
         assert!(dir.path().join("demo").join(uav).join("map.png").exists(), "{uav}");
         assert!(t.contains(&format!("== {uav}")), "{t}");
     }
+    // The console's maps of the three cities flown, each with its bounds.
+    let maps: Vec<_> =
+        std::fs::read_dir(dir.path().join("demo/maps")).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(maps.len(), 6, "{maps:?}");
     // Every flight was recorded, and re-planning one reproduces each of its decisions.
     let recording = dir.path().join("demo/recordings/uav0-demo-0.mcap");
     let file = recording.display().to_string();

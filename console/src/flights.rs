@@ -1,10 +1,11 @@
 //! Past flights: the edges' MCAP recordings (`<uav>-<episode>.mcap`, written by
 //! `dreamfly_edge::recording`) in the console's `recordings` directory, listed and turned into
 //! a timeline the browser replays — telemetry, decisions, commands and camera frames on one
-//! clock. The last flight opened stays parsed, so its camera frames are served without
-//! reading the file again.
+//! clock. The last flight opened stays parsed while its file does not change, so its camera
+//! frames are served without reading the file again (a flight still being recorded is read
+//! afresh when it has grown).
 
-use dreamfly_edge::recording::{RecordedDecision, RecordedImage, read_flight};
+use dreamfly_proto::recording::{RecordedDecision, RecordedImage, read_flight};
 use dreamfly_proto::{FlightStatus, Pose};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
@@ -97,8 +98,11 @@ pub enum FlightsError {
 #[derive(Default)]
 pub struct Flights {
     dir: Option<PathBuf>,
-    open: Mutex<Option<(String, Arc<Opened>)>>,
+    open: Mutex<Option<(Version, Arc<Opened>)>>,
 }
+
+/// A recording as it was when parsed: its name, size and modification time.
+type Version = (String, u64, Option<std::time::SystemTime>);
 
 /// A parsed recording: its timeline and its camera frames.
 pub struct Opened {
@@ -160,13 +164,13 @@ impl Flights {
     pub fn open(&self, name: &str) -> Result<Arc<Opened>, FlightsError> {
         let name = checked(name)?;
         let path = self.dir()?.join(name);
+        let meta = std::fs::metadata(&path).ok().filter(|m| m.is_file());
+        let Some(meta) = meta else { return Err(FlightsError::NotFound(name.to_string())) };
+        let version = (name.to_string(), meta.len(), meta.modified().ok());
         if let Some((kept, opened)) = self.open.lock().unwrap_or_else(|p| p.into_inner()).as_ref()
-            && kept == name
+            && *kept == version
         {
             return Ok(opened.clone());
-        }
-        if !path.is_file() {
-            return Err(FlightsError::NotFound(name.to_string()));
         }
         let flight = read_flight(&path).map_err(|e| FlightsError::Unreadable(e.to_string()))?;
         let first = flight.telemetry.first();
@@ -201,7 +205,7 @@ impl Flights {
             camera_ms: flight.camera.iter().map(|c| c.time_ms).collect(),
         };
         let opened = Arc::new(Opened { timeline, camera: flight.camera });
-        *self.open.lock().unwrap_or_else(|p| p.into_inner()) = Some((name.to_string(), opened.clone()));
+        *self.open.lock().unwrap_or_else(|p| p.into_inner()) = Some((version, opened.clone()));
         Ok(opened)
     }
 }

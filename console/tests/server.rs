@@ -487,7 +487,7 @@ async fn alerts_are_listed_and_acknowledged_by_name() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn past_flights_are_listed_and_replayed_and_maps_served_from_their_directories_only() {
-    use dreamfly_edge::recording::Recorder;
+    use dreamfly_proto::recording::Recorder;
     let dir = tempfile::tempdir().unwrap();
     let (recordings, maps) = (dir.path().join("recordings"), dir.path().join("maps"));
     let mut rec = Recorder::create(&recordings.join("u1-ep.mcap")).unwrap();

@@ -15,6 +15,8 @@ pub mod keys;
 pub mod messages;
 pub mod planner;
 pub mod pose;
+#[cfg(feature = "recording")]
+pub mod recording;
 #[cfg(feature = "zenoh")]
 pub mod transport;
 

@@ -394,7 +394,9 @@ fn answers(effect: &Effect) -> Vec<Event> {
 /// The command an effect is carrying out, whose ack follows the vehicle's result.
 fn carried(effect: &Effect) -> Option<&OperatorCommand> {
     match effect {
-        Effect::Hover(HoverFor::Operator(c)) | Effect::Land(LandFor::Operator(c)) => Some(c),
+        Effect::Hover(HoverFor::Operator(c))
+        | Effect::Land(LandFor::Operator(c))
+        | Effect::ReturnToStart(ReturnFor::Operator(c)) => Some(c),
         _ => None,
     }
 }
@@ -455,9 +457,13 @@ fn check(m: &Machine, e: &Event, n: &Machine, out: &[Output], c: &FlightConfig) 
     if matches!(e, Event::Planned(Err(_))) {
         assert!(out.is_empty() && matches!(n.effect, Effect::Hover(HoverFor::Miss { .. })), "{}", ctx());
     }
-    // While holding the vehicle is only polled for the next command; landing only lands.
+    // While holding the vehicle is only polled for the next command, or handed its return to
+    // launch (it holds until the return takes over); landing only lands.
     if let FlightState::Holding { .. } = n.state {
-        assert!(matches!(n.effect, Effect::PollCommand | Effect::Wait(HOLD_POLL)), "{}", ctx());
+        let next = &n.effect;
+        let allowed = matches!(next, Effect::PollCommand | Effect::Wait(HOLD_POLL))
+            || matches!(next, Effect::ReturnToStart(ReturnFor::Operator(_)));
+        assert!(allowed, "{}", ctx());
     }
     if n.state == FlightState::Landing {
         assert!(matches!(n.effect, Effect::Land(_)), "{}", ctx());
@@ -476,8 +482,8 @@ fn check(m: &Machine, e: &Event, n: &Machine, out: &[Output], c: &FlightConfig) 
     if after_miss {
         assert_eq!(n.misses, m.misses + 1, "{}", ctx());
     }
-    // Acks answer the command just polled, or the one whose hover or land just finished —
-    // a hover or land is acknowledged only once done.
+    // Acks answer the command just polled, or the one whose hover, land or return just
+    // finished — those are acknowledged only once done.
     for (id, ..) in acks(out) {
         let polled = matches!(e, Event::Command(Some(c)) if c.id == id);
         let done = carried(&m.effect).is_some_and(|c| c.id == id) && *e == ok();
