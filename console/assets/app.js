@@ -404,11 +404,7 @@ function extendTrail(summary) {
     trail = { episode: summary.episode, points: [] };
     state.trails.set(summary.uav, trail);
   }
-  const p = summary.pose;
-  const last = trail.points[trail.points.length - 1];
-  if (!p || (last && Math.hypot(p.x - last[0], p.y - last[1]) < 0.5)) return;
-  trail.points.push([p.x, p.y]);
-  if (trail.points.length > TRAIL_MAX) trail.points.shift();
+  if (summary.pose) pushPoint(trail.points, summary.pose, 0.5, TRAIL_MAX);
 }
 
 function extendSeries(detail, s) {
@@ -464,11 +460,16 @@ function applyLagged(dropped) {
 }
 
 function extendPath(detail, pose) {
-  const last = detail.path[detail.path.length - 1];
-  // Telemetry repeats the pose while hovering; only movement adds a point.
-  if (last && Math.hypot(pose.x - last[0], pose.y - last[1]) < 0.05) return;
-  detail.path.push([pose.x, pose.y]);
-  if (detail.path.length > PATH_MAX) detail.path.shift();
+  pushPoint(detail.path, pose, 0.05, PATH_MAX);
+}
+
+// Adds the pose's (x, y) to `points` when it moved at least `minMove` metres (telemetry
+// repeats the pose while hovering; only movement adds a point), keeping the last `max`.
+function pushPoint(points, pose, minMove, max) {
+  const last = points[points.length - 1];
+  if (last && Math.hypot(pose.x - last[0], pose.y - last[1]) < minMove) return;
+  points.push([pose.x, pose.y]);
+  if (points.length > max) points.shift();
 }
 
 // ---------------------------------------------------------------------------------------

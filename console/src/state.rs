@@ -429,9 +429,7 @@ impl FleetState {
             if let (Some((t0, p0)), Some((t1, p1))) = (u.fixes.front(), u.fixes.back())
                 && t1 > t0
             {
-                let (a, b) = (p0.position(), p1.position());
-                let metres = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2) + (b[2] - a[2]).powi(2)).sqrt();
-                s.speed_mps = Some((metres / ((t1 - t0) as f64 / 1e6)) as f32);
+                s.speed_mps = Some((p0.distance(p1) / ((t1 - t0) as f64 / 1e6)) as f32);
             }
         }
         s.episode = t.episode;

@@ -273,7 +273,7 @@ async fn next_mission<V: Vehicle>(
         };
         tracing::info!(uav = %last.uav, operator = %cmd.operator, accepted, "command {:?}: {message}", cmd.command);
         let ack = CommandAck { command_id: cmd.id.clone(), accepted, message };
-        let reason = accepted.then(|| format!("{} ordered by {}", cmd.command.name(), cmd.operator));
+        let reason = accepted.then(|| crate::flight::state::ordered(&cmd));
         link.telemetry(Telemetry { ack: Some(ack), step: steps, reason, ..last.telemetry(vehicle, status) });
         if let Some(next) = next {
             return Ok(next);

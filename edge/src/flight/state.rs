@@ -212,8 +212,8 @@ pub enum ReturnFor {
 }
 
 /// Who ordered what, as the reason of the status it leads to ("hold ordered by alice").
-fn ordered(what: &str, command: &OperatorCommand) -> String {
-    format!("{what} ordered by {}", command.operator)
+pub fn ordered(command: &OperatorCommand) -> String {
+    format!("{} ordered by {}", command.command.name(), command.operator)
 }
 
 /// Why the vehicle is asked to land.
@@ -355,7 +355,7 @@ impl Machine {
                 Outcome::Finished(end),
             ),
             (Effect::Land(LandFor::Operator(command)), Event::Vehicle(Ok(()))) => {
-                let by = ordered("land", &command);
+                let by = ordered(&command);
                 t.ack(command, true, "landed");
                 t.end(FlightStatus::Landed, Some(by), Outcome::Finished(EndReason::Operator));
             }
@@ -366,7 +366,7 @@ impl Machine {
                 t.end(FlightStatus::Stopped, Some(why), Outcome::Finished(EndReason::Failsafe))
             }
             (Effect::ReturnToStart(ReturnFor::Operator(command)), Event::Vehicle(Ok(()))) => {
-                let by = ordered("return to launch", &command);
+                let by = ordered(&command);
                 t.ack(command, true, "returning to launch");
                 t.end(FlightStatus::Stopped, Some(by), Outcome::Finished(EndReason::Operator));
             }
@@ -445,7 +445,7 @@ impl Transition {
             (Some(_), None) => self.then(Effect::Wait(HOLD_POLL)),
             (None, None) => self.proceed(cfg),
             (_, Some(c)) if matches!(c.command, CommandKind::Land) => {
-                self.enter(FlightState::Landing, Some(ordered("land", &c)));
+                self.enter(FlightState::Landing, Some(ordered(&c)));
                 self.then(Effect::Land(LandFor::Operator(c)));
             }
             (_, Some(c)) if matches!(c.command, CommandKind::ReturnToLaunch) => {
@@ -499,7 +499,7 @@ impl Transition {
     fn hovered(&mut self, why: HoverFor, cfg: &FlightConfig) {
         match why {
             HoverFor::Operator(c) => {
-                let by = ordered("hold", &c);
+                let by = ordered(&c);
                 self.ack(c, true, "holding position");
                 self.enter(FlightState::Holding { by: by.clone() }, Some(by));
                 self.then(Effect::PollCommand);
