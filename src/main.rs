@@ -16,6 +16,7 @@ mod console_load;
 mod datagen;
 mod demo;
 mod edge_cmd;
+mod hub_acl;
 mod loopback;
 mod mavlink_cmd;
 mod models;
@@ -45,6 +46,9 @@ enum Command {
     Console(console_cmd::ConsoleArgs),
     /// A Zenoh router from a zenohd-format config (auth, ACL), for sites without zenohd.
     Router(router_cmd::RouterArgs),
+    /// The access control of a fleet's hub from its users file: every edge user may publish only
+    /// under its own UAV's keys.
+    HubAcl(hub_acl::HubAclArgs),
     /// A synthetic fleet of N UAVs publishing telemetry and decisions, to load-test the console.
     ConsoleLoad(console_load::ConsoleLoadArgs),
     /// One simulated UAV flying a benchmark route against the cloud over Zenoh.
@@ -77,7 +81,10 @@ enum Command {
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
+            // Zenoh reports a refused login (bad password, unknown user, no credentials) only
+            // at debug, in its link-accepting module; a hub's operator needs to see those.
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn,zenoh_transport::unicast::establishment::accept=debug".into()),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -97,6 +104,7 @@ fn main() {
         Command::Console(a) => console_cmd::run(a),
         Command::ConsoleLoad(a) => console_load::run(a),
         Command::Router(a) => router_cmd::run(a),
+        Command::HubAcl(a) => hub_acl::run(a),
         Command::Sim(c) => sim_cmd::run(c),
         Command::SimVehicle(a) => sim_vehicle_cmd::run(a),
         Command::MavlinkPreflight(a) => mavlink_cmd::run(a),

@@ -1,8 +1,8 @@
 //! The secured deployment as separate processes, over two bridged sites: a router with
 //! config/zenoh/hub-secure.json5 (usrpwd + ACL) at site A, a second with site-b.json5 connected
 //! to it as user `hub`; `dreamfly cloud` at site A logging in as `cloud`; one `dreamfly edge` at
-//! each site logging in as `edge`, each flying its route to the end (site B's plans cross the
-//! bridge); an edge without credentials cannot join; the cloud's Prometheus endpoint counts
+//! each site logging in as its UAV, each flying its route to the end (site B's plans cross the
+//! bridge); an edge without credentials cannot join (and `dreamfly router` logs it); the cloud's Prometheus endpoint counts
 //! the answers. The routers are `dreamfly router` processes, and in the second test real
 //! `zenohd` processes (Eclipse Zenoh's router binary, `cargo install zenohd --version 1.10.2
 //! --locked`; `.ci/run` installs it) given by `DREAMFLY_ZENOHD`.
@@ -42,6 +42,16 @@ fn spawn_program(program: &str, args: &[&str]) -> Process {
         .spawn()
         .unwrap_or_else(|e| panic!("start {program}: {e}"));
     Process(child)
+}
+
+/// Stops a process that runs until killed, and returns what it printed.
+fn stop(mut p: Process) -> String {
+    let _ = p.0.kill();
+    let _ = p.0.wait();
+    let mut text = String::new();
+    p.0.stdout.take().unwrap().read_to_string(&mut text).unwrap();
+    p.0.stderr.take().unwrap().read_to_string(&mut text).unwrap();
+    text
 }
 
 fn output(mut p: Process, within: Duration) -> (bool, String) {
@@ -125,7 +135,7 @@ fn bridged_sites(router: Router) {
     let (port, port_b, metrics) = (free_port(), free_port(), free_port());
     let (hub, site_b) = (format!("tcp/127.0.0.1:{port}"), format!("tcp/127.0.0.1:{port_b}"));
     let _router = router.start("config/zenoh/hub-secure.json5", &hub, None);
-    let _site_b = router.start("config/zenoh/site-b.json5", &site_b, Some(&hub));
+    let site_b_router = router.start("config/zenoh/site-b.json5", &site_b, Some(&hub));
     let cloud_cfg = dir.path().join("cloud.toml");
     std::fs::write(
         &cloud_cfg,
@@ -148,7 +158,7 @@ fn bridged_sites(router: Router) {
         .iter()
         .enumerate()
         .map(|(i, (uav, site))| {
-            let cfg = edge_config(dir.path(), uav, i, &zenoh_table(*site, "edge"));
+            let cfg = edge_config(dir.path(), uav, i, &zenoh_table(*site, uav));
             (*uav, spawn(&["edge", "--config", &cfg]))
         })
         .collect();
@@ -164,6 +174,11 @@ fn bridged_sites(router: Router) {
         assert!(text.contains(&format!("{uav}: ")) && text.contains("decisions"), "{uav}:\n{text}");
         // Every plan arrived in time, across the bridge too.
         assert!(text.contains(" 0 hover fallbacks"), "{uav} was not served:\n{text}");
+    }
+    if matches!(router, Router::Dreamfly) {
+        // `dreamfly router` logs the refused login (zenohd logs it only with RUST_LOG=debug).
+        let log = stop(site_b_router);
+        assert!(log.contains("UsrPwd extension - Recv"), "site B's router did not log the refused login:\n{log}");
     }
     let m = scrape(metrics);
     let answered: f64 = m
