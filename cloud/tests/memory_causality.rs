@@ -117,6 +117,22 @@ proptest! {
         }
     }
 
+    /// Snapshot bodies of real episodes, mutated, restored directly (under the seal that the
+    /// service checks first): an error or a memory that works — it can be viewed, step on and
+    /// be snapshotted again — never a panic.
+    #[test]
+    fn fuzz_memory_snapshots(seq in prop::collection::vec(raw_obs(), 1..6), changes in dreamfly_proto::fuzz::mutations()) {
+        let seq: Vec<RouterOutput> = seq.iter().map(routed).collect();
+        let (_, m) = run(&seq);
+        let mutated = dreamfly_proto::fuzz::apply(&m.snapshot(), &changes);
+        if let Ok(back) = CausalMemory::restore(&mutated, &MemoryConfig::default(), DIM) {
+            let _ = back.view().tensor();
+            let (_, mut next) = back.decide(&obs(&seq[0]), |view| view.tensor());
+            next.record_executed(Action::Forward3);
+            let _ = next.snapshot();
+        }
+    }
+
     /// A second instance restored from the snapshot continues exactly as the first would.
     #[test]
     fn snapshot_takeover_is_seamless(seq in prop::collection::vec(raw_obs(), 2..14), cut in 1usize..13) {

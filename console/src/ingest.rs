@@ -116,4 +116,47 @@ mod tests {
         assert!(rx.try_recv().unwrap().text.contains("\"type\":\"uav\""));
         assert_eq!(hub.counters.snapshot().events, 1);
     }
+
+    proptest::proptest! {
+        /// What arrives on the fleet's keys, valid messages of each topic mutated, in any order
+        /// and on any UAV's key: never a panic, and what the console holds still serialises for
+        /// the browser.
+        #[test]
+        fn fuzz_console_ingest(
+            sends in proptest::collection::vec((0..4usize, 0..3usize, dreamfly_proto::fuzz::mutations()), 1..12),
+        ) {
+            let (state, hub) = setup();
+            let _rx = hub.subscribe();
+            let camera = dreamfly_proto::CameraFrame {
+                version: dreamfly_proto::PROTOCOL_VERSION,
+                uav: "u0".into(),
+                time_us: 1,
+                step: 1,
+                pose: dreamfly_proto::Pose::default(),
+                image: dreamfly_proto::ImagePayload::encode(dreamfly_proto::ImageEncoding::Jpeg, 8, 8, &[7u8; 8 * 8 * 3]).unwrap(),
+            };
+            let command = dreamfly_proto::OperatorCommand {
+                version: dreamfly_proto::PROTOCOL_VERSION,
+                id: "c1".into(),
+                operator: "alice".into(),
+                time_us: 1,
+                command: dreamfly_proto::CommandKind::Hover,
+            };
+            for (topic, uav, changes) in sends {
+                let (name, valid) = match topic {
+                    0 => ("telemetry", encode(&test_telemetry("u0", 3, FlightStatus::Flying)).unwrap()),
+                    1 => ("event", encode(&test_event("u0", 3, 0.4)).unwrap()),
+                    2 => ("camera", encode(&camera).unwrap()),
+                    _ => ("command", encode(&command).unwrap()),
+                };
+                let key = format!("dreamfly/f/u{uav}/{name}");
+                ingest(&key, &dreamfly_proto::fuzz::apply(&valid, &changes), &state, &hub);
+            }
+            let s = lock(&state);
+            proptest::prop_assert!(serde_json::to_string(&s.summaries()).is_ok());
+            for u in ["u0", "u1", "u2"] {
+                proptest::prop_assert!(serde_json::to_string(&s.detail(u)).is_ok());
+            }
+        }
+    }
 }

@@ -10,6 +10,8 @@
 
 pub mod action;
 pub mod codec;
+#[cfg(feature = "fuzz")]
+pub mod fuzz;
 pub mod image;
 pub mod keys;
 pub mod messages;

@@ -284,24 +284,30 @@ fn read_messages(
         return Err(io("not an MCAP file (no MCAP magic at the start)".into()));
     }
     let stream = mcap::MessageStream::new(&bytes).map_err(|e| io(format!("not an MCAP file: {e}")))?;
-    for (index, message) in stream.enumerate() {
-        let message = match message {
-            Ok(m) => m,
-            Err(e) if index > 0 => {
-                tracing::warn!(path = %path.display(), "read up to message {index}: {e}");
-                break;
-            }
-            Err(e) => return Err(io(format!("message {index}: {e}"))),
-        };
-        let topic = message.channel.topic.as_str();
-        each(index, topic, &message.data).map_err(|why| RecordingError::Bad {
-            path: path.to_path_buf(),
-            index,
-            topic: topic.to_string(),
-            why,
-        })?;
-    }
-    Ok(())
+    // mcap 0.26's reader can panic on a corrupt chunk (an inner record longer than its chunk
+    // underflows a length; found by `fuzz_recordings`): a damaged file is an error, not a crash
+    // of the console that lists it.
+    let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        for (index, message) in stream.enumerate() {
+            let message = match message {
+                Ok(m) => m,
+                Err(e) if index > 0 => {
+                    tracing::warn!(path = %path.display(), "read up to message {index}: {e}");
+                    break;
+                }
+                Err(e) => return Err(io(format!("message {index}: {e}"))),
+            };
+            let topic = message.channel.topic.as_str();
+            each(index, topic, &message.data).map_err(|why| RecordingError::Bad {
+                path: path.to_path_buf(),
+                index,
+                topic: topic.to_string(),
+                why,
+            })?;
+        }
+        Ok(())
+    }));
+    read.unwrap_or_else(|_| Err(io("corrupt MCAP file: the reader gave up on a damaged record".into())))
 }
 
 /// Reads a recording's plan requests and replies (the other topics are for viewers).

@@ -249,22 +249,55 @@ proptest! {
 
     /// Random bytes: never a panic, and never a message that fails its own checks.
     #[test]
-    fn random_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..2048)) {
+    fn fuzz_wire_messages_random_bytes(bytes in prop::collection::vec(any::<u8>(), 0..2048)) {
         decode_all(&bytes);
     }
 
-    /// Valid payloads cut short or with bytes flipped: the realistic corruptions.
+    /// Every message kind, valid, then mutated (cut, flipped, inserted, removed, repeated): the
+    /// realistic corruptions. A cut payload never decodes.
     #[test]
-    fn corrupted_payloads_never_panic(m in plan_reply(), cut in any::<prop::sample::Index>(), flips in prop::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..8)) {
-        let bytes = encode(&m).unwrap();
+    fn fuzz_wire_messages_mutated(
+        request in plan_request(), reply in plan_reply(), telemetry in telemetry(), command in command(),
+        which in 0..5usize, cut in any::<prop::sample::Index>(), changes in dreamfly_proto::fuzz::mutations(),
+    ) {
+        let bytes = match which {
+            0 => encode(&request).unwrap(),
+            1 => encode(&reply).unwrap(),
+            2 => encode(&telemetry).unwrap(),
+            3 => encode(&command).unwrap(),
+            _ => encode(&camera_frame(&reply.uav)).unwrap(),
+        };
         let truncated = &bytes[..cut.index(bytes.len())];
-        prop_assert!(decode::<PlanReply>(truncated).is_err());
-        let mut flipped = bytes.clone();
-        for (i, b) in flips {
-            let i = i.index(flipped.len());
-            flipped[i] ^= b | 1;
+        decode_all(truncated);
+        prop_assert!(decode::<PlanReply>(truncated).is_err() || which != 1);
+        decode_all(&dreamfly_proto::fuzz::apply(&bytes, &changes));
+    }
+
+    /// Image payloads: real JPEG and PNG bytes mutated, under any declared size. Decoding never
+    /// panics, and what decodes has exactly the declared size.
+    #[test]
+    fn fuzz_images(png in any::<bool>(), side in 1..64u32, w in 1..80u32, h in 1..80u32, seed in any::<u8>(), changes in dreamfly_proto::fuzz::mutations()) {
+        let rgb: Vec<u8> = (0..side * side * 3).map(|i| (i as u8).wrapping_mul(seed | 1)).collect();
+        let encoding = if png { ImageEncoding::Png } else { ImageEncoding::Jpeg };
+        let valid = ImagePayload::encode(encoding, side, side, &rgb).unwrap();
+        for (width, height) in [(side, side), (w, h)] {
+            let img = ImagePayload { encoding, width, height, data: dreamfly_proto::fuzz::apply(&valid.data, &changes) };
+            if let Ok(decoded) = img.decode() {
+                prop_assert_eq!((decoded.width, decoded.height), (width, height));
+            }
         }
-        decode_all(&flipped);
+    }
+}
+
+fn camera_frame(uav: &str) -> CameraFrame {
+    let rgb = vec![50u8; 16 * 16 * 3];
+    CameraFrame {
+        version: PROTOCOL_VERSION,
+        uav: uav.to_string(),
+        time_us: 1,
+        step: 2,
+        pose: Pose { x: 1.0, y: 2.0, z: 30.0, yaw: 0.0 },
+        image: ImagePayload::encode(ImageEncoding::Jpeg, 16, 16, &rgb).unwrap(),
     }
 }
 

@@ -119,6 +119,26 @@ impl CloudProcesses {
         Ok(i)
     }
 
+    /// Kills the newest instance still running (SIGKILL), as `kill_one` the oldest.
+    pub fn kill_newest(&mut self) -> Result<usize> {
+        let (i, inst) = self
+            .instances
+            .iter_mut()
+            .enumerate()
+            .rfind(|(_, x)| x.child.is_some())
+            .ok_or_else(|| anyhow!("no cloud instance left to kill"))?;
+        if let Some(mut child) = inst.child.take() {
+            child.kill().context("cannot kill a cloud instance")?;
+            let _ = child.wait();
+        }
+        Ok(i)
+    }
+
+    /// The resident memory of each instance started, in start order (`None` once killed).
+    pub fn rss_mib(&self) -> Vec<Option<f64>> {
+        self.instances.iter().map(|inst| inst.child.as_ref().and_then(|c| rss_mib(c.id()).ok())).collect()
+    }
+
     pub fn running(&self) -> usize {
         self.instances.iter().filter(|x| x.child.is_some()).count()
     }
@@ -176,6 +196,17 @@ fn plans(addr: &str) -> Result<u64> {
     body.lines()
         .find_map(|l| l.strip_prefix("dreamfly_cloud_plan_answers_total{outcome=\"ok\"} "))
         .map_or(Ok(0), |n| n.trim().parse().map_err(|e| anyhow!("metrics from {addr}: {e}")))
+}
+
+/// Resident memory of process `pid` (Linux `/proc/<pid>/status` VmRSS), MiB.
+pub fn rss_mib(pid: u32) -> Result<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status"))?;
+    let kb = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .ok_or_else(|| anyhow!("no VmRSS in /proc/{pid}/status"))?;
+    Ok(kb / 1024.0)
 }
 
 /// User + system CPU time of process `pid` so far (Linux `/proc/<pid>/stat`).

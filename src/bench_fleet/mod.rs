@@ -81,12 +81,32 @@ pub struct BenchFleetArgs {
     /// Start one more cloud instance this many seconds into the measuring window.
     #[arg(long)]
     join_at: Option<f64>,
+    /// Every this many seconds of the window, SIGKILL the newest cloud instance and start a
+    /// new one (the soak: the others, and the bench process, run the whole window). Resident
+    /// memory of every process is then sampled every 10 s and printed.
+    #[arg(long)]
+    restart_every: Option<f64>,
 }
 
 #[derive(Default)]
 struct Record {
     latencies_ms: Vec<f64>,
     fallbacks: usize,
+    /// Hover fallbacks by cause (the first words of the edge's reason).
+    causes: std::collections::BTreeMap<&'static str, usize>,
+}
+
+/// What a hover fallback's reason says went wrong.
+fn cause(reason: &str) -> &'static str {
+    const CAUSES: [(&str, &str); 6] = [
+        ("no plan within", "no reply within the deadline (lost)"),
+        ("no cloud answered", "no instance answered (query ended)"),
+        ("reply does not answer", "mismatched reply"),
+        ("reply did not decode", "undecodable reply"),
+        ("planner refused", "refused by the cloud"),
+        ("transport", "transport error"),
+    ];
+    CAUSES.iter().find(|(prefix, _)| reason.starts_with(prefix)).map_or("other", |(_, c)| c)
 }
 
 pub fn run(a: BenchFleetArgs) -> Result<()> {
@@ -104,8 +124,11 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
         );
     }
     let in_window = |t: Option<f64>| t.is_none_or(|t| (0.0..a.seconds).contains(&t));
-    if a.clouds == 0 && (a.pin || a.kill_at.is_some() || a.join_at.is_some()) {
-        bail!("--pin, --kill-at and --join-at need --clouds");
+    if a.clouds == 0 && (a.pin || a.kill_at.is_some() || a.join_at.is_some() || a.restart_every.is_some()) {
+        bail!("--pin, --kill-at, --join-at and --restart-every need --clouds");
+    }
+    if a.restart_every.is_some_and(|s| !(s >= 5.0 && s < a.seconds)) {
+        bail!("--restart-every needs 5 s or more, and less than the {} s window", a.seconds);
     }
     if !in_window(a.kill_at) || !in_window(a.join_at) {
         bail!("--kill-at and --join-at are seconds into the {} s window", a.seconds);
@@ -222,7 +245,10 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                                     }
                                     let mut r = record.lock().unwrap_or_else(|p| p.into_inner());
                                     match (t.status, t.last_latency_ms) {
-                                        (FlightStatus::HoverFallback, _) => r.fallbacks += 1,
+                                        (FlightStatus::HoverFallback, _) => {
+                                            r.fallbacks += 1;
+                                            *r.causes.entry(cause(t.reason.as_deref().unwrap_or(""))).or_default() += 1;
+                                        }
                                         (_, Some(ms)) => r.latencies_ms.push(ms as f64),
                                         _ => {}
                                     }
@@ -241,7 +267,8 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                     );
                 }
                 if let Some(p) = processes.as_mut() {
-                    usage = change_clouds(p, &hub, measure_from, stop_at, a.kill_at, a.join_at).await?;
+                    let changes = Changes { kill_at: a.kill_at, join_at: a.join_at, restart_every: a.restart_every };
+                    usage = change_clouds(p, &hub, measure_from, stop_at, &changes).await?;
                 }
                 while set.join_next().await.is_some() {}
                 if let Some(serving) = serving {
@@ -266,6 +293,10 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 r.fallbacks,
                 mean_batch
             );
+            if !r.causes.is_empty() {
+                let causes: Vec<String> = r.causes.iter().map(|(c, n)| format!("{n} {c}")).collect();
+                println!("  hover fallbacks by cause: {}", causes.join(", "));
+            }
             for (i, (core, window)) in usage.iter().enumerate() {
                 let core = core.map_or(String::new(), |c| format!(" (core {c})"));
                 match window {
@@ -282,7 +313,22 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
     Ok(())
 }
 
-/// Kills one instance and starts one more at their times into the window (from `measure_from`),
+/// The changes to the cloud instances during the window, in seconds into it.
+struct Changes {
+    kill_at: Option<f64>,
+    join_at: Option<f64>,
+    restart_every: Option<f64>,
+}
+
+#[derive(Clone, Copy)]
+enum Change {
+    Kill,
+    Join,
+    Restart,
+}
+
+/// Makes the changes at their times into the window (from `measure_from`), sampling every
+/// process's resident memory every 10 s when instances are restarted (printed at the end),
 /// and yields each instance's core and plans and CPU seconds over the window (from its start
 /// for one that joined; `None` for one killed).
 async fn change_clouds(
@@ -290,29 +336,63 @@ async fn change_clouds(
     hub: &zenoh::Session,
     measure_from: Instant,
     stop_at: Instant,
-    kill_at: Option<f64>,
-    join_at: Option<f64>,
+    changes: &Changes,
 ) -> Result<Vec<(Option<usize>, Option<(u64, f64)>)>> {
-    let mut events: Vec<(f64, bool)> =
-        kill_at.map(|t| (t, true)).into_iter().chain(join_at.map(|t| (t, false))).collect();
+    let window = stop_at.duration_since(measure_from).as_secs_f64();
+    let mut events: Vec<(f64, Change)> = changes
+        .kill_at
+        .map(|t| (t, Change::Kill))
+        .into_iter()
+        .chain(changes.join_at.map(|t| (t, Change::Join)))
+        .collect();
+    if let Some(every) = changes.restart_every {
+        events.extend((1..).map(|k| k as f64 * every).take_while(|t| *t < window).map(|t| (t, Change::Restart)));
+    }
     events.sort_by(|x, y| x.0.total_cmp(&y.0));
+    let sample_memory = changes.restart_every.is_some();
+    // Memory samples: (seconds into the window, this process, each instance).
+    let mut memory: Vec<(f64, Option<f64>, Vec<Option<f64>>)> = Vec::new();
+    let mut next_sample = 0.0;
     tokio::time::sleep_until(measure_from.into()).await;
     let before = p.sample();
-    for (t, kill) in events {
-        tokio::time::sleep_until((measure_from + Duration::from_secs_f64(t)).into()).await;
-        if kill {
-            let i = p.kill_one()?;
-            println!("  killed cloud instance {i} at {t:.1} s");
-        } else {
-            let started = Instant::now();
-            p.start()?;
-            let n = p.running();
-            cloud_processes::wait_for(hub, p, n).await?;
-            println!("  cloud instance joined at {t:.1} s, serving after {:.1} s", started.elapsed().as_secs_f64());
+    let mut events = events.into_iter().peekable();
+    loop {
+        let next_event = events.peek().map(|e| e.0);
+        let at = match (sample_memory, next_event) {
+            (true, Some(t)) => t.min(next_sample),
+            (true, None) => next_sample,
+            (false, Some(t)) => t,
+            (false, None) => break,
+        };
+        if at >= window {
+            break;
+        }
+        tokio::time::sleep_until((measure_from + Duration::from_secs_f64(at)).into()).await;
+        if sample_memory && at == next_sample {
+            memory.push((at, cloud_processes::rss_mib(std::process::id()).ok(), p.rss_mib()));
+            next_sample += 10.0;
+            continue;
+        }
+        let Some((t, change)) = events.next() else { break };
+        match change {
+            Change::Kill => println!("  killed cloud instance {} at {t:.1} s", p.kill_one()?),
+            Change::Join | Change::Restart => {
+                if let Change::Restart = change {
+                    println!("  killed cloud instance {} at {t:.1} s", p.kill_newest()?);
+                }
+                let started = Instant::now();
+                p.start()?;
+                let n = p.running();
+                cloud_processes::wait_for(hub, p, n).await?;
+                println!("  cloud instance joined at {t:.1} s, serving after {:.1} s", started.elapsed().as_secs_f64());
+            }
         }
     }
     tokio::time::sleep_until(stop_at.into()).await;
     let after = p.sample();
+    if sample_memory {
+        print_memory(&memory);
+    }
     Ok(after
         .into_iter()
         .enumerate()
@@ -322,6 +402,34 @@ async fn change_clouds(
             (core, start.zip(end).map(|(s, e)| (e.plans - s.plans, e.cpu_s - s.cpu_s)))
         })
         .collect())
+}
+
+/// The memory samples as a table, and for each process that ran through the second half of
+/// the window its spread there (max − min over the mean).
+fn print_memory(samples: &[(f64, Option<f64>, Vec<Option<f64>>)]) {
+    let instances = samples.iter().map(|s| s.2.len()).max().unwrap_or(0);
+    let mib = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.0}"));
+    println!("  resident memory (MiB) every 10 s: time | bench process (edges, router) | each cloud instance");
+    for (t, own, clouds) in samples {
+        let clouds: Vec<String> = (0..instances).map(|i| mib(clouds.get(i).copied().flatten())).collect();
+        println!("  {t:>5.0} s | {} | {}", mib(*own), clouds.join(" "));
+    }
+    let half = samples.last().map_or(0.0, |s| s.0) / 2.0;
+    let spread = |values: Vec<Option<f64>>| -> Option<f64> {
+        let v: Option<Vec<f64>> = values.into_iter().collect();
+        let v = v.filter(|v| v.len() >= 2)?;
+        let (min, max) = v.iter().fold((f64::MAX, f64::MIN), |(lo, hi), x| (lo.min(*x), hi.max(*x)));
+        Some(100.0 * (max - min) / (v.iter().sum::<f64>() / v.len() as f64))
+    };
+    let late: Vec<_> = samples.iter().filter(|s| s.0 >= half).collect();
+    if let Some(s) = spread(late.iter().map(|s| s.1).collect()) {
+        println!("  second half: bench process spread {s:.1} %");
+    }
+    for i in 0..instances {
+        if let Some(s) = spread(late.iter().map(|x| x.2.get(i).copied().flatten()).collect()) {
+            println!("  second half: cloud instance {i} spread {s:.1} %");
+        }
+    }
 }
 
 /// Gives the calling thread the nice value `nice` (Linux keeps one per thread).
@@ -368,4 +476,21 @@ mod tests {
         .expect("thread");
         assert_eq!((edge, nice_here()), (19, before));
     }
+
+    #[test]
+    fn every_plan_error_has_its_cause() {
+        use dreamfly_proto::{ErrorCode, PlanError};
+        let errors = [
+            PlanError::Timeout { after_ms: 500 },
+            PlanError::NoPlanner { key: "k".into(), after_ms: 0.5 },
+            PlanError::Mismatch("asked a, got b".into()),
+            PlanError::Rejected { code: ErrorCode::Overloaded, message: "busy".into() },
+            PlanError::Transport("closed".into()),
+        ];
+        for e in errors {
+            // As the edge's hover reason says it.
+            assert_ne!(cause(&format!("{e} (miss 1 of 5)")), "other", "{e}");
+        }
+    }
+
 }

@@ -287,6 +287,16 @@ mod tests {
             sealed[bit / 8] ^= 1 << (bit % 8);
             prop_assert!(s.open(AT, &sealed).is_err());
         }
+
+        /// Any change to a sealed snapshot (cut, flipped, inserted, removed, repeated) is
+        /// refused; one that leaves the bytes as they were opens.
+        #[test]
+        fn fuzz_sealed_snapshots(body in proptest::collection::vec(any::<u8>(), 0..256), changes in dreamfly_proto::fuzz::mutations()) {
+            let s = seal();
+            let sealed = s.seal(AT, &body);
+            let mutated = dreamfly_proto::fuzz::apply(&sealed, &changes);
+            prop_assert_eq!(s.open(AT, &mutated).is_ok(), mutated == sealed);
+        }
     }
 
     #[test]

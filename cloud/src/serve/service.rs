@@ -461,4 +461,28 @@ pub(crate) mod tests {
         let last = last.unwrap();
         assert_eq!((last.termination, last.action), (Termination::StepLimit, Action::Stop));
     }
+
+    proptest::proptest! {
+        /// Plan requests as they arrive off the wire — a first step, a later one with its sealed
+        /// snapshot, one with vetoed moves — mutated: every answer is a reply that passes its
+        /// own checks and re-encodes, or a refusal, never a panic.
+        #[test]
+        fn fuzz_plan_service(which in 0..3usize, changes in dreamfly_proto::fuzz::mutations()) {
+            let svc = service(Arc::new(SamplingBaseline::random(4, 1)));
+            let (r0, _) = svc.handle(&request(0, None)).unwrap();
+            let valid = match which {
+                0 => request(0, None),
+                1 => request(1, r0.memory_snapshot.clone()),
+                _ => PlanRequest { vetoed: vec![Action::Forward3, Action::Left], ..request(1, r0.memory_snapshot.clone()) },
+            };
+            let bytes = dreamfly_proto::fuzz::apply(&encode(&valid).unwrap(), &changes);
+            match svc.handle_bytes(&bytes) {
+                Ok((reply, event)) => {
+                    proptest::prop_assert!(reply.validate().is_ok() && event.validate().is_ok());
+                    proptest::prop_assert!(encode(&reply).is_ok() && encode(&event).is_ok());
+                }
+                Err(e) => proptest::prop_assert!(e.validate().is_ok(), "{e:?}"),
+            }
+        }
+    }
 }

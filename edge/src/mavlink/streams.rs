@@ -58,6 +58,75 @@ pub(super) struct Seen {
 }
 
 impl Seen {
+    /// Folds one message from the link into what is known of the vehicle; a COMMAND_ACK is
+    /// handed back for whoever waits on it. Only the vehicle's own messages count.
+    pub(super) fn absorb(&mut self, header: &MavHeader, msg: MavMessage) -> Option<(MavCmd, MavResult)> {
+        // System ids are one byte on the wire; the crate widens them.
+        let system = u8::try_from(header.system_id).unwrap_or(u8::MAX);
+        let autopilot_beat = matches!(&msg, MavMessage::HEARTBEAT(h)
+            if h.mavtype != MavType::MAV_TYPE_GCS && h.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID);
+        match self.target {
+            // The first autopilot heard (or the one asked for) is the vehicle; until then only
+            // its heartbeat counts.
+            None if !autopilot_beat || self.only_system.is_some_and(|only| only != system) => {
+                if autopilot_beat && self.others.insert(system) {
+                    tracing::warn!("ignoring system {system} on the link: waiting for system {:?}", self.only_system);
+                }
+                return None;
+            }
+            Some((sys, _)) if sys != system => {
+                if self.others.insert(system) {
+                    tracing::warn!("ignoring system {system} on the link: flying system {sys}");
+                }
+                return None;
+            }
+            _ => {}
+        }
+        match msg {
+            MavMessage::HEARTBEAT(h) if autopilot_beat => {
+                self.heartbeat = Some(Instant::now());
+                self.target = Some((system, header.component_id));
+                self.custom_mode = h.custom_mode;
+                self.autopilot = Some(h.autopilot);
+                self.armed = h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+            }
+            // A position or heading that is not a number is no estimate: the last one stands.
+            MavMessage::LOCAL_POSITION_NED(p) if [p.x, p.y, p.z, p.vx, p.vy, p.vz].iter().all(|v| v.is_finite()) => {
+                let yaw = self.ned.map_or(0.0, |n| n.yaw);
+                self.ned = Some(Ned { n: p.x as f64, e: p.y as f64, d: p.z as f64, yaw });
+                // In f64: squaring a large f32 velocity would overflow to infinity.
+                self.speed = [p.vx, p.vy, p.vz].iter().map(|v| f64::from(*v).powi(2)).sum::<f64>().sqrt();
+            }
+            MavMessage::ATTITUDE(a) if a.yaw.is_finite() => {
+                if let Some(n) = self.ned.as_mut() {
+                    n.yaw = a.yaw as f64;
+                }
+            }
+            MavMessage::EXTENDED_SYS_STATE(x) => self.landed = Some(x.landed_state),
+            // -1 and UINT16_MAX are MAVLink's "not known".
+            MavMessage::SYS_STATUS(x) => {
+                self.battery = Some(dreamfly_proto::Battery {
+                    percent: (x.battery_remaining >= 0).then_some(f32::from(x.battery_remaining)),
+                    voltage_v: (x.voltage_battery != u16::MAX).then(|| f32::from(x.voltage_battery) / 1000.0),
+                    modelled: false,
+                })
+            }
+            MavMessage::HOME_POSITION(h) if [h.x, h.y, h.z].iter().all(|v| v.is_finite()) => {
+                self.home = Some([h.x as f64, h.y as f64, h.z as f64])
+            }
+            MavMessage::STATUSTEXT(t) => {
+                let text = match t.text.to_str() {
+                    Ok(text) => text.to_string(),
+                    Err(_) => String::from_utf8_lossy(&t.text[..]).trim_end_matches('\0').to_string(),
+                };
+                self.notice(t.severity, text);
+            }
+            MavMessage::COMMAND_ACK(a) => return Some((a.command, a.result)),
+            _ => {}
+        }
+        None
+    }
+
     /// The vehicle's ids while its heartbeat is fresh.
     pub(super) fn live_target(&self, link_timeout_s: f64) -> Option<(u8, u8)> {
         let fresh = self.heartbeat.is_some_and(|t| t.elapsed().as_secs_f64() < link_timeout_s);
@@ -141,68 +210,9 @@ pub(super) async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcas
                 continue;
             }
         };
-        let mut s = lock(&seen);
-        // System ids are one byte on the wire; the crate widens them.
-        let system = u8::try_from(header.system_id).unwrap_or(u8::MAX);
-        let autopilot_beat = matches!(&msg, MavMessage::HEARTBEAT(h)
-            if h.mavtype != MavType::MAV_TYPE_GCS && h.autopilot != MavAutopilot::MAV_AUTOPILOT_INVALID);
-        match s.target {
-            // The first autopilot heard (or the one asked for) is the vehicle; until then only
-            // its heartbeat counts.
-            None if !autopilot_beat || s.only_system.is_some_and(|only| only != system) => {
-                if autopilot_beat && s.others.insert(system) {
-                    tracing::warn!("ignoring system {system} on the link: waiting for system {:?}", s.only_system);
-                }
-                continue;
-            }
-            Some((sys, _)) if sys != system => {
-                if s.others.insert(system) {
-                    tracing::warn!("ignoring system {system} on the link: flying system {sys}");
-                }
-                continue;
-            }
-            _ => {}
-        }
-        match msg {
-            MavMessage::HEARTBEAT(h) if autopilot_beat => {
-                s.heartbeat = Some(Instant::now());
-                s.target = Some((system, header.component_id));
-                s.custom_mode = h.custom_mode;
-                s.autopilot = Some(h.autopilot);
-                s.armed = h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-            }
-            MavMessage::LOCAL_POSITION_NED(p) => {
-                let yaw = s.ned.map_or(0.0, |n| n.yaw);
-                s.ned = Some(Ned { n: p.x as f64, e: p.y as f64, d: p.z as f64, yaw });
-                s.speed = ((p.vx * p.vx + p.vy * p.vy + p.vz * p.vz) as f64).sqrt();
-            }
-            MavMessage::ATTITUDE(a) => {
-                if let Some(n) = s.ned.as_mut() {
-                    n.yaw = a.yaw as f64;
-                }
-            }
-            MavMessage::EXTENDED_SYS_STATE(x) => s.landed = Some(x.landed_state),
-            // -1 and UINT16_MAX are MAVLink's "not known".
-            MavMessage::SYS_STATUS(x) => {
-                s.battery = Some(dreamfly_proto::Battery {
-                    percent: (x.battery_remaining >= 0).then_some(f32::from(x.battery_remaining)),
-                    voltage_v: (x.voltage_battery != u16::MAX).then(|| f32::from(x.voltage_battery) / 1000.0),
-                    modelled: false,
-                })
-            }
-            MavMessage::HOME_POSITION(h) => s.home = Some([h.x as f64, h.y as f64, h.z as f64]),
-            MavMessage::STATUSTEXT(t) => {
-                let text = match t.text.to_str() {
-                    Ok(text) => text.to_string(),
-                    Err(_) => String::from_utf8_lossy(&t.text[..]).trim_end_matches('\0').to_string(),
-                };
-                s.notice(t.severity, text);
-            }
-            MavMessage::COMMAND_ACK(a) => {
-                drop(s);
-                let _ = acks.send((a.command, a.result));
-            }
-            _ => {}
+        let ack = lock(&seen).absorb(&header, msg);
+        if let Some(ack) = ack {
+            let _ = acks.send(ack);
         }
     }
 }
@@ -295,5 +305,61 @@ mod tests {
             assert_eq!(s.others.iter().copied().collect::<Vec<_>>(), vec![1]);
         }
         reader.abort();
+    }
+
+    fn messages(v: &[f32; 6]) -> Vec<MavMessage> {
+        use ::mavlink::dialects::ardupilotmega::{
+            ATTITUDE_DATA, COMMAND_ACK_DATA, HOME_POSITION_DATA, STATUSTEXT_DATA, SYS_STATUS_DATA,
+        };
+        vec![
+            beat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, MavType::MAV_TYPE_QUADROTOR),
+            MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+                x: v[0],
+                y: v[1],
+                z: v[2],
+                vx: v[3],
+                vy: v[4],
+                vz: v[5],
+                ..Default::default()
+            }),
+            MavMessage::ATTITUDE(ATTITUDE_DATA { yaw: v[3], ..Default::default() }),
+            MavMessage::HOME_POSITION(HOME_POSITION_DATA { x: v[4], y: v[5], z: v[0], ..Default::default() }),
+            MavMessage::STATUSTEXT(STATUSTEXT_DATA::default()),
+            MavMessage::SYS_STATUS(SYS_STATUS_DATA::default()),
+            MavMessage::COMMAND_ACK(COMMAND_ACK_DATA::default()),
+        ]
+    }
+
+    proptest::proptest! {
+        /// What the edge reads off a MAVLink link: real frames (any float values, NaN and
+        /// infinities included) mutated, parsed by the mavlink crate and folded into the
+        /// vehicle state. Never a panic; never a position, heading or home that is not a number.
+        #[test]
+        fn fuzz_mavlink_frames(
+            values in proptest::array::uniform6(proptest::num::f32::ANY),
+            changes in dreamfly_proto::fuzz::mutations(),
+        ) {
+            let mut bytes = Vec::new();
+            for (sequence, m) in messages(&values).iter().enumerate() {
+                let header = MavHeader { system_id: 1, component_id: 1, sequence: sequence as u8 };
+                ::mavlink::write_v2_msg(&mut bytes, header, m).unwrap();
+            }
+            let bytes = dreamfly_proto::fuzz::apply(&bytes, &changes);
+            let mut reader = ::mavlink::MavlinkReader::new(&bytes[..]);
+            let mut seen = Seen::default();
+            for _ in 0..=bytes.len() {
+                match reader.read_any_message::<MavMessage>() {
+                    Ok((header, msg)) => drop(seen.absorb(&header, msg)),
+                    Err(::mavlink::error::MessageReadError::Io(_)) => break,
+                    Err(_) => {}
+                }
+            }
+            if let Some(n) = seen.ned {
+                proptest::prop_assert!([n.n, n.e, n.d, n.yaw].iter().all(|v| v.is_finite()), "{n:?}");
+            }
+            proptest::prop_assert!(seen.speed.is_finite());
+            proptest::prop_assert!(seen.home.is_none_or(|h| h.iter().all(|v| v.is_finite())));
+            proptest::prop_assert!(seen.notices.len() <= NOTICES_KEPT);
+        }
     }
 }
