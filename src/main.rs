@@ -79,16 +79,20 @@ enum Command {
 }
 
 fn main() {
+    let cli = Cli::parse();
+    // A router (the fleet's hub) logs every link it accepts, with the peer's address, and every
+    // refused login (bad password, unknown user, no credentials): Zenoh says both only at debug,
+    // in its link-accepting module.
+    let default_filter = match cli.command {
+        Command::Router(_) => "info,zenoh=warn,zenoh_transport::unicast::establishment::accept=debug",
+        _ => "info,zenoh=warn",
+    };
     tracing_subscriber::fmt()
         .with_env_filter(
-            // Zenoh reports a refused login (bad password, unknown user, no credentials) only
-            // at debug, in its link-accepting module; a hub's operator needs to see those.
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info,zenoh=warn,zenoh_transport::unicast::establishment::accept=debug".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| default_filter.into()),
         )
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
     // The two commands with planning workers set the kernel threads from their own config.
     if !matches!(cli.command, Command::Cloud(_) | Command::BenchFleet(_)) {
         compute::set_kernel_threads(1);

@@ -94,6 +94,8 @@ struct Record {
     fallbacks: usize,
     /// Hover fallbacks by cause (the first words of the edge's reason).
     causes: std::collections::BTreeMap<&'static str, usize>,
+    /// The first few reasons of no known cause, as the edge gave them.
+    other_reasons: Vec<String>,
 }
 
 /// What a hover fallback's reason says went wrong.
@@ -245,9 +247,18 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                                     }
                                     let mut r = record.lock().unwrap_or_else(|p| p.into_inner());
                                     match (t.status, t.last_latency_ms) {
+                                        // A veto while hovering re-publishes the hover with the
+                                        // envelope's reason: the cloud answered, not a miss.
+                                        (FlightStatus::HoverFallback, _)
+                                            if t.reason.as_deref().is_some_and(|r| r.starts_with("envelope:")) => {}
                                         (FlightStatus::HoverFallback, _) => {
                                             r.fallbacks += 1;
-                                            *r.causes.entry(cause(t.reason.as_deref().unwrap_or(""))).or_default() += 1;
+                                            let reason = t.reason.as_deref().unwrap_or("");
+                                            let c = cause(reason);
+                                            *r.causes.entry(c).or_default() += 1;
+                                            if c == "other" && r.other_reasons.len() < 3 {
+                                                r.other_reasons.push(reason.to_string());
+                                            }
                                         }
                                         (_, Some(ms)) => r.latencies_ms.push(ms as f64),
                                         _ => {}
@@ -296,6 +307,9 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
             if !r.causes.is_empty() {
                 let causes: Vec<String> = r.causes.iter().map(|(c, n)| format!("{n} {c}")).collect();
                 println!("  hover fallbacks by cause: {}", causes.join(", "));
+            }
+            for reason in &r.other_reasons {
+                println!("  a fallback of no known cause: {reason}");
             }
             for (i, (core, window)) in usage.iter().enumerate() {
                 let core = core.map_or(String::new(), |c| format!(" (core {c})"));
@@ -350,8 +364,7 @@ async fn change_clouds(
     }
     events.sort_by(|x, y| x.0.total_cmp(&y.0));
     let sample_memory = changes.restart_every.is_some();
-    // Memory samples: (seconds into the window, this process, each instance).
-    let mut memory: Vec<(f64, Option<f64>, Vec<Option<f64>>)> = Vec::new();
+    let mut memory: Vec<MemorySample> = Vec::new();
     let mut next_sample = 0.0;
     tokio::time::sleep_until(measure_from.into()).await;
     let before = p.sample();
@@ -404,9 +417,13 @@ async fn change_clouds(
         .collect())
 }
 
-/// The memory samples as a table, and for each process that ran through the second half of
-/// the window its spread there (max − min over the mean).
-fn print_memory(samples: &[(f64, Option<f64>, Vec<Option<f64>>)]) {
+/// One memory sample: seconds into the window, this process's and each instance's MiB.
+type MemorySample = (f64, Option<f64>, Vec<Option<f64>>);
+
+/// The memory samples as a table, and for each process sampled at least twice after the first
+/// minute (the warm-up) how far its samples there stray from their mean.
+fn print_memory(samples: &[MemorySample]) {
+    const WARM_UP_S: f64 = 60.0;
     let instances = samples.iter().map(|s| s.2.len()).max().unwrap_or(0);
     let mib = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.0}"));
     println!("  resident memory (MiB) every 10 s: time | bench process (edges, router) | each cloud instance");
@@ -414,21 +431,22 @@ fn print_memory(samples: &[(f64, Option<f64>, Vec<Option<f64>>)]) {
         let clouds: Vec<String> = (0..instances).map(|i| mib(clouds.get(i).copied().flatten())).collect();
         println!("  {t:>5.0} s | {} | {}", mib(*own), clouds.join(" "));
     }
-    let half = samples.last().map_or(0.0, |s| s.0) / 2.0;
-    let spread = |values: Vec<Option<f64>>| -> Option<f64> {
-        let v: Option<Vec<f64>> = values.into_iter().collect();
-        let v = v.filter(|v| v.len() >= 2)?;
-        let (min, max) = v.iter().fold((f64::MAX, f64::MIN), |(lo, hi), x| (lo.min(*x), hi.max(*x)));
-        Some(100.0 * (max - min) / (v.iter().sum::<f64>() / v.len() as f64))
+    let stray = |values: Vec<f64>| -> Option<(f64, f64, f64)> {
+        (values.len() >= 2).then(|| {
+            let mean = values.iter().sum::<f64>() / values.len() as f64;
+            let (lo, hi) = values.iter().fold((f64::MAX, f64::MIN), |(lo, hi), x| (lo.min(*x), hi.max(*x)));
+            (lo, hi, 100.0 * (hi - mean).max(mean - lo) / mean)
+        })
     };
-    let late: Vec<_> = samples.iter().filter(|s| s.0 >= half).collect();
-    if let Some(s) = spread(late.iter().map(|s| s.1).collect()) {
-        println!("  second half: bench process spread {s:.1} %");
-    }
-    for i in 0..instances {
-        if let Some(s) = spread(late.iter().map(|x| x.2.get(i).copied().flatten()).collect()) {
-            println!("  second half: cloud instance {i} spread {s:.1} %");
+    let late: Vec<_> = samples.iter().filter(|s| s.0 >= WARM_UP_S).collect();
+    let report = |what: String, values: Vec<f64>| {
+        if let Some((lo, hi, pct)) = stray(values) {
+            println!("  after the first minute: {what} {lo:.0}–{hi:.0} MiB, within ±{pct:.1} % of its mean");
         }
+    };
+    report("bench process".into(), late.iter().filter_map(|s| s.1).collect());
+    for i in 0..instances {
+        report(format!("cloud instance {i}"), late.iter().filter_map(|x| x.2.get(i).copied().flatten()).collect());
     }
 }
 
@@ -492,5 +510,4 @@ mod tests {
             assert_ne!(cause(&format!("{e} (miss 1 of 5)")), "other", "{e}");
         }
     }
-
 }
