@@ -44,24 +44,26 @@ fn spawn_program(program: &str, args: &[&str]) -> Process {
     Process(child)
 }
 
-/// Stops a process that runs until killed, and returns what it printed.
-fn stop(mut p: Process) -> String {
-    let _ = p.0.kill();
-    let _ = p.0.wait();
+/// What an exited process printed, stdout then stderr.
+fn printed(p: &mut Process) -> String {
     let mut text = String::new();
     p.0.stdout.take().unwrap().read_to_string(&mut text).unwrap();
     p.0.stderr.take().unwrap().read_to_string(&mut text).unwrap();
     text
 }
 
+/// Stops a process that runs until killed, and returns what it printed.
+fn stop(mut p: Process) -> String {
+    let _ = p.0.kill();
+    let _ = p.0.wait();
+    printed(&mut p)
+}
+
 fn output(mut p: Process, within: Duration) -> (bool, String) {
     let started = Instant::now();
     loop {
         if let Some(status) = p.0.try_wait().unwrap() {
-            let mut text = String::new();
-            p.0.stdout.take().unwrap().read_to_string(&mut text).unwrap();
-            p.0.stderr.take().unwrap().read_to_string(&mut text).unwrap();
-            return (status.success(), text);
+            return (status.success(), printed(&mut p));
         }
         assert!(started.elapsed() < within, "process still running after {within:?}");
         std::thread::sleep(Duration::from_millis(100));

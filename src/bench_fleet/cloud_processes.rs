@@ -106,28 +106,19 @@ impl CloudProcesses {
 
     /// Kills the first instance still running (SIGKILL: no goodbye on the network).
     pub fn kill_one(&mut self) -> Result<usize> {
-        let (i, inst) = self
-            .instances
-            .iter_mut()
-            .enumerate()
-            .find(|(_, x)| x.child.is_some())
-            .ok_or_else(|| anyhow!("no cloud instance left to kill"))?;
-        if let Some(mut child) = inst.child.take() {
-            child.kill().context("cannot kill a cloud instance")?;
-            let _ = child.wait();
-        }
-        Ok(i)
+        let i = self.instances.iter().position(|x| x.child.is_some());
+        self.kill(i)
     }
 
     /// Kills the newest instance still running (SIGKILL), as `kill_one` the oldest.
     pub fn kill_newest(&mut self) -> Result<usize> {
-        let (i, inst) = self
-            .instances
-            .iter_mut()
-            .enumerate()
-            .rfind(|(_, x)| x.child.is_some())
-            .ok_or_else(|| anyhow!("no cloud instance left to kill"))?;
-        if let Some(mut child) = inst.child.take() {
+        let i = self.instances.iter().rposition(|x| x.child.is_some());
+        self.kill(i)
+    }
+
+    fn kill(&mut self, i: Option<usize>) -> Result<usize> {
+        let i = i.ok_or_else(|| anyhow!("no cloud instance left to kill"))?;
+        if let Some(mut child) = self.instances[i].child.take() {
             child.kill().context("cannot kill a cloud instance")?;
             let _ = child.wait();
         }
