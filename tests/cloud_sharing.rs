@@ -2,7 +2,8 @@
 //! over the `_cloud` liveliness tokens), never by all; instances meet through two connected
 //! routers; when one dies its UAVs continue on another within one deadline, with the memory
 //! intact; a new one takes a share at the next decision; one that hangs costs its UAVs one
-//! missed decision each, then they move on.
+//! missed decision each, then they move on; its plans are counted late when they come after the
+//! deadline, lost when they never do.
 
 mod common;
 mod port;
@@ -15,6 +16,7 @@ use dreamfly_cloud::serve::service::{Decision, DecisionPolicy, LocalPlanner, Pla
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::cloud_instances::rendezvous_score;
 use dreamfly_edge::flight::{FlightConfig, FlightReport, Mission, fly};
+use dreamfly_edge::late_replies::LATE_GRACE;
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
 use dreamfly_proto::{ImageEncoding, ImagePayload, PROTOCOL_VERSION, PlanRequest, Planner, Telemetry};
@@ -118,6 +120,17 @@ async fn fly_all(
     futures_util::future::join_all(flights).await
 }
 
+/// The late and the lost plans of `planners`, once every query past its deadline has settled.
+async fn late_and_lost(planners: &[ZenohPlanner]) -> (u64, u64) {
+    let mut sum = (0, 0);
+    for p in planners {
+        let m = p.late_replies().settled(LATE_GRACE + Duration::from_secs(2)).await;
+        assert_eq!(m.watching, 0, "a query outlived its grace");
+        sum = (sum.0 + m.late, sum.1 + m.lost);
+    }
+    sum
+}
+
 fn check_flown(reports: &[FlightReport], reference: &FlightReport) {
     for (uav, r) in UAVS.iter().zip(reports) {
         assert_eq!(r.end, EndReason::ActionStop, "{uav}");
@@ -150,8 +163,10 @@ async fn two_instances_behind_two_routers_plan_each_uav_once() {
         planners.push(planner_seeing(&edge, 2).await);
     }
     let steps = Arc::new(UAVS.map(|_| AtomicU32::new(0)).into_iter().collect::<Vec<_>>());
+    let watching = planners.clone();
     let reports = fly_all(planners, &city, &e, Duration::ZERO, steps).await;
     check_flown(&reports, &reference);
+    assert_eq!(late_and_lost(&watching).await, (0, 0), "no plan late, none lost");
 
     let decisions = |who: &str| -> u64 {
         UAVS.iter()
@@ -272,9 +287,14 @@ async fn a_hung_instance_costs_its_uavs_one_decision_then_they_move_on() {
             hung.store(true, Ordering::SeqCst);
         }
     });
+    let watching = planners.clone();
     let reports = fly_all(planners, &city, &e, Duration::from_millis(20), steps).await;
     hang.await.unwrap();
     check_flown(&reports, &reference);
+    // The hung instance answered every query it held, after the deadline: late, none lost.
+    let fallbacks: usize = reports.iter().map(|r| r.fallbacks.len()).sum();
+    let (late, lost) = late_and_lost(&watching).await;
+    assert_eq!((late, lost), (fallbacks as u64, 0), "every missed plan came late");
     // The hung instance keeps its token (its session is alive): each of its UAVs loses the
     // decisions in flight when it hung (one, or two when a worker was mid-decision) to a
     // timeout, then asks b. The others never notice.
@@ -344,8 +364,12 @@ async fn an_instance_that_never_answers_costs_its_uavs_one_decision_each() {
         planners.push(planner_seeing(&edge, 2).await);
     }
     let steps = Arc::new(UAVS.map(|_| AtomicU32::new(0)).into_iter().collect::<Vec<_>>());
+    let mut watching = planners.clone();
     let reports = fly_all(planners, &city, &e, Duration::ZERO, steps).await;
     check_flown(&reports, &reference);
+    // No answer ever came: each held query (the probe's too, dropped by its caller) is lost.
+    watching.push(probe);
+    assert_eq!(late_and_lost(&watching).await, (0, of_c.len() as u64 + 1));
     for (i, r) in reports.iter().enumerate() {
         let expected = usize::from(of_c.contains(&i));
         assert_eq!(r.fallbacks.len(), expected, "{}: {:?}", UAVS[i], r.fallbacks);

@@ -6,13 +6,21 @@
 //! the answers. The routers are `dreamfly router` processes, and in the second test real
 //! `zenohd` processes (Eclipse Zenoh's router binary, `cargo install zenohd --version 1.10.2
 //! --locked`; `.ci/run` installs it) given by `DREAMFLY_ZENOHD`.
+//!
+//! And what one edge process tells the fleet when its cloud process dies (SIGKILL) and comes
+//! back: HOVER_FALLBACK at the moment it hovers, with the real cause, no stale FLYING while it
+//! hovers, FLYING again once a cloud answers, and a final state when the flight ends.
 
+mod common;
 mod port;
 
+use dreamfly_proto::keys::{Topic, UavKey};
+use dreamfly_proto::{FlightStatus, Telemetry, decode};
 use port::free_port;
 use std::io::{Read, Write};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 fn repo(path: &str) -> String {
@@ -190,4 +198,113 @@ fn bridged_sites(router: Router) {
         .and_then(|v| v.parse().ok())
         .unwrap_or(0.0);
     assert!(answered >= 2.0, "the cloud answered the edges: {m}");
+}
+
+/// Telemetry as a subscriber in the test saw it: when it arrived, and what it said.
+type Seen = Arc<Mutex<Vec<(Instant, Telemetry)>>>;
+
+/// The first telemetry after `from` that satisfies `what`, waiting up to `within`.
+async fn first_after(
+    seen: &Seen,
+    from: usize,
+    within: Duration,
+    what: impl Fn(&Telemetry) -> bool,
+) -> (usize, Instant, Telemetry) {
+    let until = Instant::now() + within;
+    loop {
+        if let Some((i, (at, t))) = seen.lock().unwrap().iter().enumerate().skip(from).find(|(_, (_, t))| what(t)) {
+            return (i, *at, t.clone());
+        }
+        assert!(
+            Instant::now() < until,
+            "no such telemetry within {within:?}: {:?}",
+            seen.lock().unwrap().iter().skip(from).map(|(_, t)| t.status).collect::<Vec<_>>()
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_edge_process_tells_the_truth_when_its_cloud_process_dies_and_returns() {
+    let dir = tempfile::tempdir().unwrap();
+    let hub = format!("tcp/127.0.0.1:{}", free_port());
+    let router = common::open("router", vec![hub.clone()], vec![]).await;
+    let seen: Seen = Arc::default();
+    let key = UavKey::new("fleet0", "uav0").unwrap().key(Topic::Telemetry);
+    let _watch = router
+        .declare_subscriber(&key)
+        .callback({
+            let seen = seen.clone();
+            move |sample| {
+                if let Ok(t) = decode::<Telemetry>(&sample.payload().to_bytes()) {
+                    seen.lock().unwrap().push((Instant::now(), t));
+                }
+            }
+        })
+        .await
+        .unwrap();
+    let client = format!("[zenoh]\nmode = \"client\"\nconnect = [\"{hub}\"]\n");
+    let cloud_cfg = dir.path().join("cloud.toml");
+    std::fs::write(
+        &cloud_cfg,
+        format!(
+            "fleet = \"fleet0\"\nrouter = \"{}\"\npolicy = \"dreamfly\"\ncheckpoint = \"{}\"\ntext_encoder = \"{}\"\nchunk = 4\nmax_steps = 100\nsnapshot_keys = \"{}\"\n\n[metrics]\nhttp = \"127.0.0.1:{}\"\n\n{client}",
+            repo("models/router"),
+            repo("models/policy"),
+            repo("models/text-encoder"),
+            dir.path().join("snapshot-keys").display(),
+            free_port(),
+        ),
+    )
+    .unwrap();
+    let cloud_cfg = cloud_cfg.display().to_string();
+    let cloud = spawn(&["cloud", "--config", &cloud_cfg]);
+    let edge_cfg = dir.path().join("uav0.toml");
+    std::fs::write(
+        &edge_cfg,
+        format!(
+            "fleet = \"fleet0\"\nuav = \"uav0\"\n{client}\n[flight]\ndeadline_ms = 500\nmax_misses = 1000\nfailsafe = \"hover\"\nmax_steps = 10\nmax_requests = 200\n\n[link]\ntelemetry_hz = 10.0\ncamera_hz = 0.0\n\n[route]\nstyle = \"bigcity\"\nseed = 0\nroute_seed = 4\nindex = 0\n"
+        ),
+    )
+    .unwrap();
+    let edge = spawn(&["edge", "--config", &edge_cfg.display().to_string()]);
+
+    // Flying on the cloud's plans; then the cloud process is SIGKILLed.
+    let (i, _, _) =
+        first_after(&seen, 0, Duration::from_secs(60), |t| t.status == FlightStatus::Flying && t.step >= 2).await;
+    let killed = Instant::now();
+    drop(cloud);
+    let (j, hovered, fallback) =
+        first_after(&seen, i, Duration::from_secs(5), |t| t.status == FlightStatus::HoverFallback).await;
+    // The next decision asks a cloud that is gone: it hovers at once and says so, with why. It
+    // asks at most one decision period (the 500 ms deadline) after the kill.
+    let reason = fallback.reason.clone().unwrap_or_default();
+    eprintln!("HOVER_FALLBACK {:?} after the SIGKILL: {reason}", hovered - killed);
+    assert!(
+        hovered - killed < Duration::from_millis(500 + 300),
+        "HOVER_FALLBACK {:?} after the kill",
+        hovered - killed
+    );
+    assert!(reason.starts_with("no cloud answered"), "the real cause, not a deadline: {reason}");
+    // While it hovers, every message (the 10 Hz heartbeat included) says so.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    {
+        let seen = seen.lock().unwrap();
+        let since: Vec<FlightStatus> = seen[j..].iter().map(|(_, t)| t.status).collect();
+        assert!(since.len() >= 10, "the heartbeat went on: {since:?}");
+        assert!(since.iter().all(|s| *s == FlightStatus::HoverFallback), "a stale state while hovering: {since:?}");
+    }
+
+    // A cloud comes back: the flight goes on, then ends with a final state.
+    let _cloud = spawn(&["cloud", "--config", &cloud_cfg]);
+    let back = seen.lock().unwrap().len();
+    let (_, _, resumed) = first_after(&seen, back, Duration::from_secs(60), |t| t.status == FlightStatus::Flying).await;
+    assert!(resumed.consecutive_misses == 0, "{resumed:?}");
+    let (ok, text) = output(edge, Duration::from_secs(120));
+    assert!(ok, "the edge:\n{text}");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let last = seen.lock().unwrap().last().map(|(_, t)| t.clone()).unwrap();
+    assert_eq!(last.status, FlightStatus::Stopped, "the flight's final state: {last:?}");
+    assert!(last.reason.is_some(), "{last:?}");
+    let _ = router.close().await;
 }

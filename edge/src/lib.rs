@@ -10,7 +10,7 @@
 //! planner that replays recorded actions (the expert's), for checking the loop end to end.
 //! [`recording`] writes each flight to an MCAP file.
 //! [`zenoh_edge`] puts one UAV on Zenoh ([`zenoh_planner`] asks the cloud instance that
-//! [`cloud_instances`] picks for it, [`outbox`] queues what goes out without ever blocking the
+//! [`cloud_instances`] picks for it and [`late_replies`] tells its late plans from lost ones, [`outbox`] queues what goes out without ever blocking the
 //! loop).
 
 #![warn(missing_docs)]
@@ -18,6 +18,7 @@
 pub mod cloud_instances;
 pub mod envelope;
 pub mod flight;
+pub mod late_replies;
 pub mod mavlink;
 pub mod outbox;
 pub mod recording;

@@ -7,9 +7,11 @@
 //! deadline; one that lets the deadline pass is ranked last, so the next decision asks another.
 //! With no instance known yet, the fleet's shared key (`dreamfly/<fleet>/<uav>/plan`), which
 //! reaches one instance per router on the way. A query that ends early with no reply is
-//! [`PlanError::NoPlanner`], not a timeout.
+//! [`PlanError::NoPlanner`], not a timeout. A query whose deadline passes stays open a grace
+//! longer, watched by [`LateReplies`], which tells a late plan from a lost one.
 
 use crate::cloud_instances::CloudInstances;
+use crate::late_replies::{LATE_GRACE, LateReplies, Pending};
 use dreamfly_proto::keys::{Topic, UavKey};
 use dreamfly_proto::{ErrorCode, ErrorReply, PlanError, PlanReply, PlanRequest, Planner, decode, encode};
 use std::sync::Arc;
@@ -24,6 +26,7 @@ pub struct ZenohPlanner {
     session: Session,
     fleet: String,
     instances: Arc<CloudInstances>,
+    late: Arc<LateReplies>,
 }
 
 /// Less time left than this, and another instance is not asked.
@@ -34,12 +37,17 @@ impl ZenohPlanner {
     pub async fn new(session: Session, fleet: impl Into<String>) -> Result<Self, PlanError> {
         let fleet = fleet.into();
         let instances = CloudInstances::watch(&session, &fleet).await.map_err(PlanError::Transport)?;
-        Ok(ZenohPlanner { session, fleet, instances: Arc::new(instances) })
+        Ok(ZenohPlanner { session, fleet, instances: Arc::new(instances), late: Arc::default() })
     }
 
     /// The fleet's cloud instances as this planner sees them.
     pub fn instances(&self) -> &CloudInstances {
         &self.instances
+    }
+
+    /// The plans that missed their deadline: late, or lost.
+    pub fn late_replies(&self) -> &LateReplies {
+        &self.late
     }
 
     /// One query on `key` with `timeout`; `deadline_ms` is the request's, for the error.
@@ -56,16 +64,22 @@ impl ZenohPlanner {
             .get(&key)
             .payload(bytes.to_vec())
             .target(QueryTarget::BestMatching)
-            .timeout(timeout)
+            .timeout(timeout + LATE_GRACE)
             .await
             .map_err(|e| PlanError::Transport(e.to_string()))?;
         let timed_out = PlanError::Timeout { after_ms: deadline_ms };
-        let Ok(reply) = replies.recv_async().await else {
+        // Dropped unsettled (the deadline passed here, or the flight loop gave up first), the
+        // query is watched for a late answer.
+        let mut pending = Pending { replies: Some(replies), asked, key, deadline_ms, watcher: self.late.clone() };
+        let Some(replies) = pending.replies.as_ref() else { return Err(timed_out) };
+        let Ok(answer) = tokio::time::timeout(timeout, replies.recv_async()).await else { return Err(timed_out) };
+        pending.settle();
+        let Ok(reply) = answer else {
             // The query ends early when no queryable matches (no cloud, or it just died): say
             // so, rather than blame a deadline that has not passed.
             let after = asked.elapsed();
             return Err(if after + Duration::from_millis(1) < timeout {
-                PlanError::NoPlanner { key, after_ms: after.as_secs_f32() * 1e3 }
+                PlanError::NoPlanner { key: std::mem::take(&mut pending.key), after_ms: after.as_secs_f32() * 1e3 }
             } else {
                 timed_out
             });

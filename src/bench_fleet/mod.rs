@@ -30,6 +30,7 @@ use dreamfly_cloud::serve::seal::SnapshotSeal;
 use dreamfly_cloud::serve::service::PlanService;
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
+use dreamfly_edge::late_replies::{LATE_GRACE, Misses};
 use dreamfly_edge::sim_vehicle::SimVehicle;
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
 use dreamfly_proto::{FlightStatus, Telemetry};
@@ -101,7 +102,7 @@ struct Record {
 /// What a hover fallback's reason says went wrong.
 fn cause(reason: &str) -> &'static str {
     const CAUSES: [(&str, &str); 6] = [
-        ("no plan within", "no reply within the deadline (lost)"),
+        ("no plan within", "no reply within the deadline"),
         ("no cloud answered", "no instance answered (query ended)"),
         ("reply does not answer", "mismatched reply"),
         ("reply did not decode", "undecodable reply"),
@@ -195,6 +196,8 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
             let period = if a.rate_hz > 0.0 { Duration::from_secs_f64(1.0 / a.rate_hz) } else { Duration::ZERO };
             let mut processes = None;
             let mut usage = Vec::new();
+            let mut planners = Vec::new();
+            let mut misses = Misses::default();
             runtime.block_on(async {
                 // In this process: the cloud, listening. As processes: a router they and the edges meet at.
                 let hub = crate::loopback::session(vec![endpoint.clone()], vec![]).await?;
@@ -222,6 +225,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 for u in 0..n {
                     let edge = crate::loopback::client(vec![endpoint.clone()]).await?;
                     let planner = ZenohPlanner::new(edge.clone(), "fleet").await?;
+                    planners.push(planner.clone());
                     let (city, episodes, record) = (city.clone(), episodes.clone(), record.clone());
                     set.spawn_on(
                         async move {
@@ -277,11 +281,24 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                         edges.handle(),
                     );
                 }
+                let warmed_up = tokio::spawn({
+                    let planners = planners.clone();
+                    async move {
+                        tokio::time::sleep_until(measure_from.into()).await;
+                        total(&planners)
+                    }
+                });
                 if let Some(p) = processes.as_mut() {
                     let changes = Changes { kill_at: a.kill_at, join_at: a.join_at, restart_every: a.restart_every };
                     usage = change_clouds(p, &hub, measure_from, stop_at, &changes).await?;
                 }
                 while set.join_next().await.is_some() {}
+                // Plans past their deadline are watched a grace longer: late, or lost.
+                for p in &planners {
+                    p.late_replies().settled(LATE_GRACE + Duration::from_secs(1)).await;
+                }
+                let (end, start) = (total(&planners), warmed_up.await.unwrap_or_default());
+                misses = Misses { late: end.late - start.late, lost: end.lost - start.lost, ..end };
                 if let Some(serving) = serving {
                     serving.abort();
                 }
@@ -308,6 +325,16 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 let causes: Vec<String> = r.causes.iter().map(|(c, n)| format!("{n} {c}")).collect();
                 println!("  hover fallbacks by cause: {}", causes.join(", "));
             }
+            if misses != Misses::default() {
+                println!(
+                    "  plans past their deadline: {} came late (the slowest of the run {:.0} ms after asking), {} lost (no answer within {} s more){}",
+                    misses.late,
+                    misses.worst_late_ms,
+                    misses.lost,
+                    LATE_GRACE.as_secs(),
+                    if misses.watching > 0 { format!(", {} still unanswered", misses.watching) } else { String::new() }
+                );
+            }
             for reason in &r.other_reasons {
                 println!("  a fallback of no known cause: {reason}");
             }
@@ -325,6 +352,16 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The late and lost plans of every planner so far (the slowest late one of them all).
+fn total(planners: &[ZenohPlanner]) -> Misses {
+    planners.iter().map(|p| p.late_replies().misses()).fold(Misses::default(), |a, m| Misses {
+        late: a.late + m.late,
+        lost: a.lost + m.lost,
+        watching: a.watching + m.watching,
+        worst_late_ms: a.worst_late_ms.max(m.worst_late_ms),
+    })
 }
 
 /// The changes to the cloud instances during the window, in seconds into it.

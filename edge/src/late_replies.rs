@@ -1,0 +1,127 @@
+//! Plans that come after their deadline, told apart from plans that never come.
+//!
+//! A decision whose plan is not back by its deadline is hovered (the flight loop's fallback).
+//! Whether that plan was *late* (a slow or swamped cloud, a congested link) or *lost* (dropped
+//! on the way, an instance that died holding the query) is what whoever runs the fleet needs to
+//! know, and the deadline alone cannot say. So the planner keeps each query open
+//! [`LATE_GRACE`] past its deadline and, when the deadline passes, hands the query to a
+//! background watcher: an answer within the grace (a plan or the cloud's error) is counted late,
+//! with how late; none, lost.
+//! The late answer itself is never used: its decision has already been hovered.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::query::Reply;
+
+/// How long past its deadline a query stays open to tell a late plan from a lost one.
+pub const LATE_GRACE: Duration = Duration::from_secs(5);
+
+/// Counts of the plans that missed their deadline, for one planner (all its UAVs' decisions).
+#[derive(Default)]
+pub struct LateReplies {
+    late: AtomicU64,
+    lost: AtomicU64,
+    watching: AtomicU64,
+    /// The slowest late plan's time from asking, in µs.
+    worst_late_us: AtomicU64,
+}
+
+/// What [`LateReplies`] has seen so far.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Misses {
+    /// Plans that came after their deadline but within [`LATE_GRACE`] of it.
+    pub late: u64,
+    /// Queries that ended, or ran out the grace, with no answer.
+    pub lost: u64,
+    /// Queries past their deadline still being watched.
+    pub watching: u64,
+    /// The slowest late plan, from asking, in ms.
+    pub worst_late_ms: f64,
+}
+
+impl LateReplies {
+    /// The counts now.
+    pub fn misses(&self) -> Misses {
+        Misses {
+            late: self.late.load(Ordering::Relaxed),
+            lost: self.lost.load(Ordering::Relaxed),
+            watching: self.watching.load(Ordering::Relaxed),
+            worst_late_ms: self.worst_late_us.load(Ordering::Relaxed) as f64 / 1e3,
+        }
+    }
+
+    /// Waits (at most `patience`) until every watched query has been answered or given up.
+    pub async fn settled(&self, patience: Duration) -> Misses {
+        let until = Instant::now() + patience;
+        while self.watching.load(Ordering::Relaxed) > 0 && Instant::now() < until {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        self.misses()
+    }
+}
+
+/// One query in flight: its replies, and what to say if it is given up before it settles.
+pub(crate) struct Pending {
+    pub(crate) replies: Option<FifoChannelHandler<Reply>>,
+    pub(crate) asked: Instant,
+    pub(crate) key: String,
+    pub(crate) deadline_ms: u32,
+    pub(crate) watcher: Arc<LateReplies>,
+}
+
+impl Pending {
+    /// The query settled (answered, or ended): nothing to watch.
+    pub(crate) fn settle(&mut self) {
+        self.replies = None;
+    }
+}
+
+impl Drop for Pending {
+    /// Given up unsettled (its deadline passed, here or in the flight loop that dropped the
+    /// decision): watch it for a late answer.
+    fn drop(&mut self) {
+        let Some(replies) = self.replies.take() else { return };
+        let Ok(runtime) = tokio::runtime::Handle::try_current() else { return };
+        let (watcher, key, asked, deadline_ms) =
+            (self.watcher.clone(), std::mem::take(&mut self.key), self.asked, self.deadline_ms);
+        watcher.watching.fetch_add(1, Ordering::Relaxed);
+        runtime.spawn(async move {
+            // Ends with the first answer, or when Zenoh closes the query (its timeout is the
+            // deadline plus the grace, or the instance went).
+            match replies.recv_async().await {
+                Ok(reply) if !is_zenoh_timeout(&reply) => {
+                    let after = asked.elapsed();
+                    watcher.late.fetch_add(1, Ordering::Relaxed);
+                    watcher.worst_late_us.fetch_max(after.as_micros() as u64, Ordering::Relaxed);
+                    tracing::warn!(
+                        "{key}: the answer came {:.0} ms after asking, past its {deadline_ms} ms deadline (the decision was hovered)",
+                        after.as_secs_f64() * 1e3
+                    );
+                }
+                _ => {
+                    watcher.lost.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(
+                        "{key}: no answer {:.1} s after asking (deadline {deadline_ms} ms): the plan was lost",
+                        asked.elapsed().as_secs_f64()
+                    );
+                }
+            }
+            watcher.watching.fetch_sub(1, Ordering::Relaxed);
+        });
+    }
+}
+
+/// Zenoh's own answer to a query whose timeout passed: an error reply that says "Timeout" and
+/// is not one of ours (ours decode as `ErrorReply`).
+pub(crate) fn is_zenoh_timeout(reply: &Reply) -> bool {
+    match reply.result() {
+        Ok(_) => false,
+        Err(err) => {
+            let raw = err.payload().to_bytes();
+            dreamfly_proto::decode::<dreamfly_proto::ErrorReply>(&raw).is_err()
+                && String::from_utf8_lossy(&raw).contains("Timeout")
+        }
+    }
+}
