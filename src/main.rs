@@ -80,11 +80,13 @@ enum Command {
 
 fn main() {
     let cli = Cli::parse();
-    // A router (the fleet's hub) logs every link it accepts, with the peer's address, and every
-    // refused login (bad password, unknown user, no credentials): Zenoh says both only at debug,
-    // in its link-accepting module.
+    // A router (the fleet's hub) logs every connection it accepts, with the peer's address (Zenoh's
+    // TCP and TLS links), every refused login (bad password, unknown user, no credentials) and
+    // every session it admits: Zenoh says these only at debug.
     let default_filter = match cli.command {
-        Command::Router(_) => "info,zenoh=warn,zenoh_transport::unicast::establishment::accept=debug",
+        Command::Router(_) => {
+            "info,zenoh=warn,zenoh_link_tcp::unicast=debug,zenoh_link_tls::unicast=debug,zenoh_transport::unicast::establishment::accept=debug"
+        }
         _ => "info,zenoh=warn",
     };
     tracing_subscriber::fmt()

@@ -120,13 +120,14 @@ async fn fly_all(
     futures_util::future::join_all(flights).await
 }
 
-/// The late and the lost plans of `planners`, once every query past its deadline has settled.
-async fn late_and_lost(planners: &[ZenohPlanner]) -> (u64, u64) {
-    let mut sum = (0, 0);
+/// The late, dropped and unanswered plans of `planners`, once every query past its deadline
+/// has settled.
+async fn late_and_lost(planners: &[ZenohPlanner]) -> (u64, u64, u64) {
+    let mut sum = (0, 0, 0);
     for p in planners {
         let m = p.late_replies().settled(LATE_GRACE + Duration::from_secs(2)).await;
         assert_eq!(m.watching, 0, "a query outlived its grace");
-        sum = (sum.0 + m.late, sum.1 + m.lost);
+        sum = (sum.0 + m.late, sum.1 + m.dropped, sum.2 + m.unanswered);
     }
     sum
 }
@@ -166,7 +167,7 @@ async fn two_instances_behind_two_routers_plan_each_uav_once() {
     let watching = planners.clone();
     let reports = fly_all(planners, &city, &e, Duration::ZERO, steps).await;
     check_flown(&reports, &reference);
-    assert_eq!(late_and_lost(&watching).await, (0, 0), "no plan late, none lost");
+    assert_eq!(late_and_lost(&watching).await, (0, 0, 0), "no plan late, none lost");
 
     let decisions = |who: &str| -> u64 {
         UAVS.iter()
@@ -293,8 +294,7 @@ async fn a_hung_instance_costs_its_uavs_one_decision_then_they_move_on() {
     check_flown(&reports, &reference);
     // The hung instance answered every query it held, after the deadline: late, none lost.
     let fallbacks: usize = reports.iter().map(|r| r.fallbacks.len()).sum();
-    let (late, lost) = late_and_lost(&watching).await;
-    assert_eq!((late, lost), (fallbacks as u64, 0), "every missed plan came late");
+    assert_eq!(late_and_lost(&watching).await, (fallbacks as u64, 0, 0), "every missed plan came late");
     // The hung instance keeps its token (its session is alive): each of its UAVs loses the
     // decisions in flight when it hung (one, or two when a worker was mid-decision) to a
     // timeout, then asks b. The others never notice.
@@ -367,9 +367,10 @@ async fn an_instance_that_never_answers_costs_its_uavs_one_decision_each() {
     let mut watching = planners.clone();
     let reports = fly_all(planners, &city, &e, Duration::ZERO, steps).await;
     check_flown(&reports, &reference);
-    // No answer ever came: each held query (the probe's too, dropped by its caller) is lost.
+    // No answer ever came from the live instance: each held query (the probe's too, given up
+    // by its caller) is unanswered.
     watching.push(probe);
-    assert_eq!(late_and_lost(&watching).await, (0, of_c.len() as u64 + 1));
+    assert_eq!(late_and_lost(&watching).await, (0, 0, of_c.len() as u64 + 1));
     for (i, r) in reports.iter().enumerate() {
         let expected = usize::from(of_c.contains(&i));
         assert_eq!(r.fallbacks.len(), expected, "{}: {:?}", UAVS[i], r.fallbacks);

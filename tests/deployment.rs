@@ -188,7 +188,12 @@ fn bridged_sites(router: Router) {
     if matches!(router, Router::Dreamfly) {
         // `dreamfly router` logs the refused login (zenohd logs it only with RUST_LOG=debug).
         let log = stop(site_b_router);
-        assert!(log.contains("UsrPwd extension - Recv"), "site B's router did not log the refused login:\n{log}");
+        let refused = log.find("UsrPwd extension - Recv");
+        assert!(refused.is_some(), "site B's router did not log the refused login:\n{log}");
+        // Zenoh names no peer in that line: the connection it refused was logged, with the
+        // peer's address, when it was accepted.
+        let connected = log.find("Accepted TCP connection on 127.0.0.1:");
+        assert!(connected.is_some() && connected < refused, "the refused peer's address was not logged before:\n{log}");
     }
     let m = scrape(metrics);
     let answered: f64 = m

@@ -6,7 +6,8 @@
 //! know, and the deadline alone cannot say. So the planner keeps each query open
 //! [`LATE_GRACE`] past its deadline and, when the deadline passes, hands the query to a
 //! background watcher: an answer within the grace (a plan or the cloud's error) is counted late,
-//! with how late; none, lost.
+//! with how late; a query that Zenoh closes with no answer (the instance holding it went) is
+//! dropped; one that runs out the grace with none is unanswered.
 //! The late answer itself is never used: its decision has already been hovered.
 
 use std::sync::Arc;
@@ -22,9 +23,10 @@ pub const LATE_GRACE: Duration = Duration::from_secs(5);
 #[derive(Default)]
 pub struct LateReplies {
     late: AtomicU64,
-    lost: AtomicU64,
+    dropped: AtomicU64,
+    unanswered: AtomicU64,
     watching: AtomicU64,
-    /// The slowest late plan's time from asking, in µs.
+    /// The slowest late plan's time from its decision's first query, in µs.
     worst_late_us: AtomicU64,
 }
 
@@ -33,11 +35,14 @@ pub struct LateReplies {
 pub struct Misses {
     /// Plans that came after their deadline but within [`LATE_GRACE`] of it.
     pub late: u64,
-    /// Queries that ended, or ran out the grace, with no answer.
-    pub lost: u64,
+    /// Queries closed with no answer before the grace ran out: the instance holding them went
+    /// (or this session closed).
+    pub dropped: u64,
+    /// Queries that ran out the grace with no answer from a live instance.
+    pub unanswered: u64,
     /// Queries past their deadline still being watched.
     pub watching: u64,
-    /// The slowest late plan, from asking, in ms.
+    /// The slowest late plan, from its decision's first query, in ms.
     pub worst_late_ms: f64,
 }
 
@@ -46,7 +51,8 @@ impl LateReplies {
     pub fn misses(&self) -> Misses {
         Misses {
             late: self.late.load(Ordering::Relaxed),
-            lost: self.lost.load(Ordering::Relaxed),
+            dropped: self.dropped.load(Ordering::Relaxed),
+            unanswered: self.unanswered.load(Ordering::Relaxed),
             watching: self.watching.load(Ordering::Relaxed),
             worst_late_ms: self.worst_late_us.load(Ordering::Relaxed) as f64 / 1e3,
         }
@@ -65,7 +71,8 @@ impl LateReplies {
 /// One query in flight: its replies, and what to say if it is given up before it settles.
 pub(crate) struct Pending {
     pub(crate) replies: Option<FifoChannelHandler<Reply>>,
-    pub(crate) asked: Instant,
+    /// When the decision asked its first instance (its deadline counts from then).
+    pub(crate) decision: Instant,
     pub(crate) key: String,
     pub(crate) deadline_ms: u32,
     pub(crate) watcher: Arc<LateReplies>,
@@ -84,27 +91,36 @@ impl Drop for Pending {
     fn drop(&mut self) {
         let Some(replies) = self.replies.take() else { return };
         let Ok(runtime) = tokio::runtime::Handle::try_current() else { return };
-        let (watcher, key, asked, deadline_ms) =
-            (self.watcher.clone(), std::mem::take(&mut self.key), self.asked, self.deadline_ms);
+        let (watcher, key, decision, deadline_ms) =
+            (self.watcher.clone(), std::mem::take(&mut self.key), self.decision, self.deadline_ms);
         watcher.watching.fetch_add(1, Ordering::Relaxed);
         runtime.spawn(async move {
             // Ends with the first answer, or when Zenoh closes the query (its timeout is the
             // deadline plus the grace, or the instance went).
             match replies.recv_async().await {
+                // Given up before its deadline (the flight ended or was cut short): on time.
+                Ok(reply) if !is_zenoh_timeout(&reply) && decision.elapsed() <= Duration::from_millis(deadline_ms as u64) => {}
                 Ok(reply) if !is_zenoh_timeout(&reply) => {
-                    let after = asked.elapsed();
+                    let after = decision.elapsed();
                     watcher.late.fetch_add(1, Ordering::Relaxed);
                     watcher.worst_late_us.fetch_max(after.as_micros() as u64, Ordering::Relaxed);
                     tracing::warn!(
-                        "{key}: the answer came {:.0} ms after asking, past its {deadline_ms} ms deadline (the decision was hovered)",
+                        "{key}: the answer came {:.0} ms after the decision asked, past its {deadline_ms} ms deadline (it was hovered)",
                         after.as_secs_f64() * 1e3
                     );
                 }
-                _ => {
-                    watcher.lost.fetch_add(1, Ordering::Relaxed);
+                Ok(_) => {
+                    watcher.unanswered.fetch_add(1, Ordering::Relaxed);
                     tracing::warn!(
-                        "{key}: no answer {:.1} s after asking (deadline {deadline_ms} ms): the plan was lost",
-                        asked.elapsed().as_secs_f64()
+                        "{key}: no answer {:.1} s after the decision asked (deadline {deadline_ms} ms): the plan was lost",
+                        decision.elapsed().as_secs_f64()
+                    );
+                }
+                Err(_) => {
+                    watcher.dropped.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(
+                        "{key}: the query closed with no answer {:.1} s after the decision asked (deadline {deadline_ms} ms): the instance holding it went",
+                        decision.elapsed().as_secs_f64()
                     );
                 }
             }

@@ -50,14 +50,15 @@ impl ZenohPlanner {
         &self.late
     }
 
-    /// One query on `key` with `timeout`; `deadline_ms` is the request's, for the error.
+    /// One query on `key`, for the decision that first asked at `decision` with `deadline_ms`.
     async fn ask(
         &self,
         key: String,
         bytes: &[u8],
-        timeout: Duration,
+        decision: Instant,
         deadline_ms: u32,
     ) -> Result<PlanReply, PlanError> {
+        let timeout = Duration::from_millis(deadline_ms as u64).saturating_sub(decision.elapsed());
         let asked = Instant::now();
         let replies = self
             .session
@@ -70,7 +71,7 @@ impl ZenohPlanner {
         let timed_out = PlanError::Timeout { after_ms: deadline_ms };
         // Dropped unsettled (the deadline passed here, or the flight loop gave up first), the
         // query is watched for a late answer.
-        let mut pending = Pending { replies: Some(replies), asked, key, deadline_ms, watcher: self.late.clone() };
+        let mut pending = Pending { replies: Some(replies), decision, key, deadline_ms, watcher: self.late.clone() };
         let Some(replies) = pending.replies.as_ref() else { return Err(timed_out) };
         let Ok(answer) = tokio::time::timeout(timeout, replies.recv_async()).await else { return Err(timed_out) };
         pending.settle();
@@ -130,7 +131,7 @@ impl Planner for ZenohPlanner {
             // The edge loop may give up on this decision first (its own deadline), dropping this
             // future mid-query: the guard then ranks the instance last all the same.
             let mut asking = Asking { instances: &self.instances, instance: &instance, settled: false };
-            let answer = self.ask(key, &bytes, left(), req.deadline_ms).await;
+            let answer = self.ask(key, &bytes, asked, req.deadline_ms).await;
             asking.settled = true;
             match answer {
                 Err(e @ PlanError::NoPlanner { .. }) => {
@@ -156,6 +157,6 @@ impl Planner for ZenohPlanner {
             _ => {}
         }
         // No instance seen yet (or none left): the fleet's key reaches whichever serves it.
-        self.ask(uav.key(Topic::Plan), &bytes, left(), req.deadline_ms).await
+        self.ask(uav.key(Topic::Plan), &bytes, asked, req.deadline_ms).await
     }
 }

@@ -276,6 +276,9 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                                 )
                                 .await;
                             }
+                            // Plans past their deadline are watched a grace longer (late, or
+                            // lost): closing the session first would lose them.
+                            planner.late_replies().settled(LATE_GRACE + Duration::from_secs(1)).await;
                             let _ = edge.close().await;
                         },
                         edges.handle(),
@@ -293,12 +296,13 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                     usage = change_clouds(p, &hub, measure_from, stop_at, &changes).await?;
                 }
                 while set.join_next().await.is_some() {}
-                // Plans past their deadline are watched a grace longer: late, or lost.
-                for p in &planners {
-                    p.late_replies().settled(LATE_GRACE + Duration::from_secs(1)).await;
-                }
                 let (end, start) = (total(&planners), warmed_up.await.unwrap_or_default());
-                misses = Misses { late: end.late - start.late, lost: end.lost - start.lost, ..end };
+                misses = Misses {
+                    late: end.late - start.late,
+                    dropped: end.dropped - start.dropped,
+                    unanswered: end.unanswered - start.unanswered,
+                    ..end
+                };
                 if let Some(serving) = serving {
                     serving.abort();
                 }
@@ -327,10 +331,11 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
             }
             if misses != Misses::default() {
                 println!(
-                    "  plans past their deadline: {} came late (the slowest of the run {:.0} ms after asking), {} lost (no answer within {} s more){}",
+                    "  plans past their deadline: {} came late (the slowest of the run {:.0} ms after its decision asked), {} dropped by an instance that went, {} unanswered (no answer within {} s more){}",
                     misses.late,
                     misses.worst_late_ms,
-                    misses.lost,
+                    misses.dropped,
+                    misses.unanswered,
                     LATE_GRACE.as_secs(),
                     if misses.watching > 0 { format!(", {} still unanswered", misses.watching) } else { String::new() }
                 );
@@ -358,7 +363,8 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
 fn total(planners: &[ZenohPlanner]) -> Misses {
     planners.iter().map(|p| p.late_replies().misses()).fold(Misses::default(), |a, m| Misses {
         late: a.late + m.late,
-        lost: a.lost + m.lost,
+        dropped: a.dropped + m.dropped,
+        unanswered: a.unanswered + m.unanswered,
         watching: a.watching + m.watching,
         worst_late_ms: a.worst_late_ms.max(m.worst_late_ms),
     })
