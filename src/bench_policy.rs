@@ -3,8 +3,8 @@
 //! Replays held-out expert routes as a flying UAV would send them (JPEG observations, the
 //! memory snapshot of the previous reply), through the plan service with the shipped
 //! checkpoint: router + memory + origin sampler + LiteStop per decision at batch 1, the
-//! network forwards actually run, the ratio to one full forward, and throughput when 16
-//! UAVs share each call.
+//! network forwards actually run, the ratio to one full forward, and full forwards and
+//! decisions when 1, 4, 16 or 64 UAVs share each call.
 
 use crate::models::ModelArgs;
 use crate::stats::quantile;
@@ -22,6 +22,9 @@ use dreamfly_sim::render::POLICY_RESOLUTION;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
+
+/// The batch sizes timed: one UAV, a few, a busy instance's usual batch, a large one.
+const BATCHES: [usize; 4] = [1, 4, 16, 64];
 
 #[derive(Args)]
 pub struct BenchPolicyArgs {
@@ -173,30 +176,45 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         quantile(&fwd, 0.5),
         median / quantile(&fwd, 0.5)
     );
-    // Batch 16: sixteen UAVs at the same step of different episodes share each call.
-    if episodes.len() < 16 {
-        bail!("need 16 episodes for the batch benchmark, have {}", episodes.len());
+    // Batches: B UAVs at the same step of different episodes share each call. The forward is
+    // the full one (context + backbone) on B copies of one observation; the decision is the
+    // plan service's, B fresh requests then their next 7 steps (each with its snapshot).
+    let most = BATCHES[BATCHES.len() - 1];
+    if episodes.len() < most {
+        bail!("need {most} episodes for the batch benchmark, have {}", episodes.len());
     }
-    let mut batch = Vec::with_capacity(16);
-    for e in episodes.chunks(1).take(16) {
-        batch.extend(requests(e, &frames, 1)?);
-    }
-    let t = Instant::now();
-    let mut done = 0usize;
-    for _ in 0..8 {
-        let answers = service.handle_batch(&batch, &[0.0; 16]);
-        for (r, a) in batch.iter_mut().zip(answers) {
-            let (reply, _) = a.map_err(|e| anyhow!("{:?}: {}", e.code, e.message))?;
-            r.step += 1;
-            r.memory_snapshot = reply.memory_snapshot;
-            done += 1;
+    println!("| batch | one full forward (ms) | per row (ms) | one decision call (ms) | per UAV (ms) | decisions/s |");
+    println!("|---:|---:|---:|---:|---:|---:|");
+    for b in BATCHES {
+        let (batch_rows, contexts) = (vec![rows.as_rows(); b], vec![&words; b]);
+        let slots = vec![vec![None; cfg.k]; b];
+        let mut fwd = Vec::new();
+        for _ in 0..(256 / b).clamp(8, 50) {
+            let t = Instant::now();
+            let ctx = planner.model.encode_context(&inputs(cfg, &batch_rows, &dev)?)?;
+            planner.model.forward(&ctx, &tokens(cfg, &contexts, &slots, &dev)?)?;
+            fwd.push(t.elapsed().as_secs_f64() * 1e3);
         }
+        fwd.sort_by(f64::total_cmp);
+        let mut batch = Vec::with_capacity(b);
+        for e in episodes.chunks(1).take(b) {
+            batch.extend(requests(e, &frames, 1)?);
+        }
+        let mut calls = Vec::new();
+        for _ in 0..8 {
+            let t = Instant::now();
+            let answers = service.handle_batch(&batch, &vec![0.0; b]);
+            calls.push(t.elapsed().as_secs_f64() * 1e3);
+            for (r, a) in batch.iter_mut().zip(answers) {
+                let (reply, _) = a.map_err(|e| anyhow!("{:?}: {}", e.code, e.message))?;
+                r.step += 1;
+                r.memory_snapshot = reply.memory_snapshot;
+            }
+        }
+        calls.sort_by(f64::total_cmp);
+        let (f, c) = (quantile(&fwd, 0.5), quantile(&calls, 0.5));
+        println!("| {b} | {f:.2} | {:.3} | {c:.2} | {:.2} | {:.1} |", f / b as f64, c / b as f64, 1e3 * b as f64 / c);
     }
-    println!(
-        "batch 16: {:.1} decisions/s ({} decisions in {:.2} s)",
-        done as f64 / t.elapsed().as_secs_f64(),
-        done,
-        t.elapsed().as_secs_f64()
-    );
+    println!("(medians; a decision call includes the router, memory, sampler and LiteStop for every UAV of the batch)");
     Ok(())
 }

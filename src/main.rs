@@ -78,7 +78,22 @@ enum Command {
     Lab(dreamfly_lab::cli::LabCommand),
 }
 
+/// Keeps the networks' buffers in the heap. candle allocates a fresh buffer for every tensor
+/// op, megabytes each at batch 16 and up; glibc's malloc maps blocks that large from the kernel
+/// and unmaps them on free, so every op paid its page faults again (the kernel took a third of
+/// `bench-policy`'s time). With both thresholds raised a freed buffer serves the next op: one
+/// full forward at batch 16 went from 116–125 to 76–80 ms (docs/benchmarks.md, `bench-policy`).
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets the allocator's tunables; it is called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+    }
+}
+
 fn main() {
+    keep_freed_memory();
     let cli = Cli::parse();
     // A router (the fleet's hub) logs every connection it accepts, with the peer's address (Zenoh's
     // TCP and TLS links), every refused login (bad password, unknown user, no credentials) and
