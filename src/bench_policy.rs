@@ -32,6 +32,9 @@ pub struct BenchPolicyArgs {
     models: ModelArgs,
     #[arg(long, default_value = "data")]
     data: PathBuf,
+    /// The split whose routes are replayed.
+    #[arg(long, default_value = "test_unseen")]
+    split: String,
     /// Decisions measured at batch 1.
     #[arg(long, default_value_t = 300)]
     decisions: usize,
@@ -77,7 +80,7 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         eprintln!("note: {} has no LiteStop head; timing the policy alone", a.models.model.display());
     }
     let planner = Arc::new(planner);
-    let (episodes, frames) = dreamfly_sim::dataset::open_split(&a.data, "test_unseen")
+    let (episodes, frames) = dreamfly_sim::dataset::open_split(&a.data, &a.split)
         .map_err(|e| anyhow!("{e} (generate data with `dreamfly datagen`)"))?;
     let reqs = requests(&episodes, &frames, a.decisions)?;
     let dim = router.model().cfg.dim;
@@ -179,13 +182,13 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     // Batches: B UAVs at the same step of different episodes share each call. The forward is
     // the full one (context + backbone) on B copies of one observation; the decision is the
     // plan service's, B fresh requests then their next 7 steps (each with its snapshot).
-    let most = BATCHES[BATCHES.len() - 1];
-    if episodes.len() < most {
-        bail!("need {most} episodes for the batch benchmark, have {}", episodes.len());
-    }
     println!("| batch | one full forward (ms) | per row (ms) | one decision call (ms) | per UAV (ms) | decisions/s |");
     println!("|---:|---:|---:|---:|---:|---:|");
     for b in BATCHES {
+        if b > episodes.len() {
+            println!("| {b} | – | – | – | – | – |  (the split has {} episodes)", episodes.len());
+            continue;
+        }
         let (batch_rows, contexts) = (vec![rows.as_rows(); b], vec![&words; b]);
         let slots = vec![vec![None; cfg.k]; b];
         let mut fwd = Vec::new();

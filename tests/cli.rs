@@ -176,6 +176,35 @@ fn demo_flies_three_uavs_over_zenoh_with_the_shipped_policy() {
 }
 
 #[test]
+fn bench_policy_times_a_decision_and_the_batches_its_split_can_fill() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+    let o = dreamfly(&["datagen", "--config", "tiny.toml", "--out", "data"], dir.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let models = [
+        "--model",
+        &repo("models/policy"),
+        "--router",
+        &repo("models/router"),
+        "--text-encoder",
+        &repo("models/text-encoder"),
+    ];
+    let o = dreamfly(
+        &[&["bench-policy", "--data", "data", "--split", "calibration", "--decisions", "20"][..], &models].concat(),
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("one decision at batch 1") && t.contains("20 decisions"), "{t}");
+    // A tiny split has a few episodes: batches 1 and 4 are timed, the larger ones say why not.
+    let row = |b: &str| t.lines().find(|l| l.starts_with(&format!("| {b} |"))).unwrap_or_default().to_string();
+    for b in ["1", "4"] {
+        let cells: Vec<f64> = row(b).split('|').filter_map(|c| c.trim().parse().ok()).collect();
+        assert!(cells.len() == 6 && cells[1..].iter().all(|ms| *ms > 0.0), "batch {b}: {}", row(b));
+    }
+    assert!(row("64").contains("the split has"), "{t}");
+}
+
+#[test]
 fn policy_trains_litestop_calibrates_and_eval_prints_the_tables() {
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
