@@ -181,7 +181,8 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     );
     // Batches: B UAVs at the same step of different episodes share each call. The forward is
     // the full one (context + backbone) on B copies of one observation; the decision is the
-    // plan service's, B fresh requests then their next 7 steps (each with its snapshot).
+    // plan service's on B episodes' first frames, then 7 more steps of the same frames, each
+    // carrying the snapshot of the reply before.
     println!("| batch | one full forward (ms) | per row (ms) | one decision call (ms) | per UAV (ms) | decisions/s |");
     println!("|---:|---:|---:|---:|---:|---:|");
     for b in BATCHES {
