@@ -139,14 +139,20 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     let read = planner.text.read(&reqs[0].instruction).map_err(|e| anyhow!("{e}"))?;
     let words = context_of(cfg, &read, &[]).map_err(|e| anyhow!(e))?;
     let dev = candle_core::Device::Cpu;
-    let mut fwd = Vec::new();
-    for _ in 0..50 {
-        let t = Instant::now();
-        let ctx = planner.model.encode_context(&inputs(cfg, &[rows.as_rows()], &dev)?)?;
-        planner.model.forward(&ctx, &tokens(cfg, &[&words], &[vec![None; cfg.k]], &dev)?)?;
-        fwd.push(t.elapsed().as_secs_f64() * 1e3);
-    }
-    fwd.sort_by(f64::total_cmp);
+    // The median of `reps` full forwards at batch `b`, on b copies of that observation.
+    let full_forward_ms = |b: usize, reps: usize| -> Result<f64> {
+        let (batch_rows, contexts, slots) = (vec![rows.as_rows(); b], vec![&words; b], vec![vec![None; cfg.k]; b]);
+        let mut ms = Vec::with_capacity(reps);
+        for _ in 0..reps {
+            let t = Instant::now();
+            let ctx = planner.model.encode_context(&inputs(cfg, &batch_rows, &dev)?)?;
+            planner.model.forward(&ctx, &tokens(cfg, &contexts, &slots, &dev)?)?;
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        ms.sort_by(f64::total_cmp);
+        Ok(quantile(&ms, 0.5))
+    };
+    let forward = full_forward_ms(1, 50)?;
     times.sort_by(f64::total_cmp);
     {
         let (mut context_ms, mut slot_ms) = (Vec::new(), Vec::new());
@@ -176,8 +182,8 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         quantile(&times, 0.99),
         forwards as f64 / decisions.max(1) as f64,
         planner.sampler.steps,
-        quantile(&fwd, 0.5),
-        median / quantile(&fwd, 0.5)
+        forward,
+        median / forward
     );
     // Batches: B UAVs at the same step of different episodes share each call. The forward is
     // the full one (context + backbone) on B copies of one observation; the decision is the
@@ -190,16 +196,7 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
             println!("| {b} | – | – | – | – | – |  (the split has {} episodes)", episodes.len());
             continue;
         }
-        let (batch_rows, contexts) = (vec![rows.as_rows(); b], vec![&words; b]);
-        let slots = vec![vec![None; cfg.k]; b];
-        let mut fwd = Vec::new();
-        for _ in 0..(256 / b).clamp(8, 50) {
-            let t = Instant::now();
-            let ctx = planner.model.encode_context(&inputs(cfg, &batch_rows, &dev)?)?;
-            planner.model.forward(&ctx, &tokens(cfg, &contexts, &slots, &dev)?)?;
-            fwd.push(t.elapsed().as_secs_f64() * 1e3);
-        }
-        fwd.sort_by(f64::total_cmp);
+        let f = full_forward_ms(b, (256 / b).clamp(8, 50))?;
         let mut batch = Vec::with_capacity(b);
         for e in episodes.chunks(1).take(b) {
             batch.extend(requests(e, &frames, 1)?);
@@ -216,7 +213,7 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
             }
         }
         calls.sort_by(f64::total_cmp);
-        let (f, c) = (quantile(&fwd, 0.5), quantile(&calls, 0.5));
+        let c = quantile(&calls, 0.5);
         println!("| {b} | {f:.2} | {:.3} | {c:.2} | {:.2} | {:.1} |", f / b as f64, c / b as f64, 1e3 * b as f64 / c);
     }
     println!("(medians; a decision call includes the router, memory, sampler and LiteStop for every UAV of the batch)");

@@ -94,6 +94,21 @@ fn edge_config(dir: &Path, uav: &str, index: usize, zenoh: &str) -> String {
     path.display().to_string()
 }
 
+/// The shipped policy as a `dreamfly cloud` config in `dir`, with its metrics on `metrics` and
+/// the `[zenoh]` table given; returns its path.
+fn cloud_config(dir: &Path, metrics: u16, zenoh: &str) -> String {
+    let text = format!(
+        "fleet = \"fleet0\"\nrouter = \"{}\"\npolicy = \"dreamfly\"\ncheckpoint = \"{}\"\ntext_encoder = \"{}\"\nchunk = 4\nmax_steps = 100\nsnapshot_keys = \"{}\"\n\n[metrics]\nhttp = \"127.0.0.1:{metrics}\"\n\n{zenoh}",
+        repo("models/router"),
+        repo("models/policy"),
+        repo("models/text-encoder"),
+        dir.join("snapshot-keys").display(),
+    );
+    let path = dir.join("cloud.toml");
+    std::fs::write(&path, text).unwrap();
+    path.display().to_string()
+}
+
 fn scrape(port: u16) -> String {
     let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
     s.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").unwrap();
@@ -146,21 +161,9 @@ fn bridged_sites(router: Router) {
     let (hub, site_b) = (format!("tcp/127.0.0.1:{port}"), format!("tcp/127.0.0.1:{port_b}"));
     let _router = router.start("config/zenoh/hub-secure.json5", &hub, None);
     let site_b_router = router.start("config/zenoh/site-b.json5", &site_b, Some(&hub));
-    let cloud_cfg = dir.path().join("cloud.toml");
-    std::fs::write(
-        &cloud_cfg,
-        format!(
-            "fleet = \"fleet0\"\nrouter = \"{}\"\npolicy = \"dreamfly\"\ncheckpoint = \"{}\"\ntext_encoder = \"{}\"\nchunk = 4\nmax_steps = 100\nsnapshot_keys = \"{}\"\n\n[metrics]\nhttp = \"127.0.0.1:{metrics}\"\n\n{}",
-            repo("models/router"),
-            repo("models/policy"),
-            repo("models/text-encoder"),
-            dir.path().join("snapshot-keys").display(),
-            zenoh_table(port, "cloud")
-        ),
-    )
-    .unwrap();
+    let cloud_cfg = cloud_config(dir.path(), metrics, &zenoh_table(port, "cloud"));
     std::thread::sleep(Duration::from_millis(500));
-    let _cloud = spawn(&["cloud", "--config", &cloud_cfg.display().to_string()]);
+    let _cloud = spawn(&["cloud", "--config", &cloud_cfg]);
     std::thread::sleep(Duration::from_secs(2));
 
     // uav0 at site A, uav1 at site B.
@@ -249,20 +252,7 @@ async fn an_edge_process_tells_the_truth_when_its_cloud_process_dies_and_returns
         .await
         .unwrap();
     let client = format!("[zenoh]\nmode = \"client\"\nconnect = [\"{hub}\"]\n");
-    let cloud_cfg = dir.path().join("cloud.toml");
-    std::fs::write(
-        &cloud_cfg,
-        format!(
-            "fleet = \"fleet0\"\nrouter = \"{}\"\npolicy = \"dreamfly\"\ncheckpoint = \"{}\"\ntext_encoder = \"{}\"\nchunk = 4\nmax_steps = 100\nsnapshot_keys = \"{}\"\n\n[metrics]\nhttp = \"127.0.0.1:{}\"\n\n{client}",
-            repo("models/router"),
-            repo("models/policy"),
-            repo("models/text-encoder"),
-            dir.path().join("snapshot-keys").display(),
-            free_port(),
-        ),
-    )
-    .unwrap();
-    let cloud_cfg = cloud_cfg.display().to_string();
+    let cloud_cfg = cloud_config(dir.path(), free_port(), &client);
     let cloud = spawn(&["cloud", "--config", &cloud_cfg]);
     let edge_cfg = dir.path().join("uav0.toml");
     std::fs::write(

@@ -79,9 +79,13 @@ pub(crate) struct Pending {
 }
 
 impl Pending {
-    /// The query settled (answered, or ended): nothing to watch.
-    pub(crate) fn settle(&mut self) {
+    /// The first answer within `within` (`Some(None)`: the query ended with none), settling the
+    /// query; `None` when `within` passed first, and the query is watched once this is dropped.
+    pub(crate) async fn first_within(&mut self, within: Duration) -> Option<Option<Reply>> {
+        let replies = self.replies.as_ref()?;
+        let answer = tokio::time::timeout(within, replies.recv_async()).await.ok()?;
         self.replies = None;
+        Some(answer.ok())
     }
 }
 

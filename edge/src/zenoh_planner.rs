@@ -11,7 +11,7 @@
 //! longer, watched by [`LateReplies`], which tells a late plan from a lost one.
 
 use crate::cloud_instances::CloudInstances;
-use crate::late_replies::{LATE_GRACE, LateReplies, Pending};
+use crate::late_replies::{LATE_GRACE, LateReplies, Pending, is_zenoh_timeout};
 use dreamfly_proto::keys::{Topic, UavKey};
 use dreamfly_proto::{ErrorCode, ErrorReply, PlanError, PlanReply, PlanRequest, Planner, decode, encode};
 use std::sync::Arc;
@@ -72,10 +72,8 @@ impl ZenohPlanner {
         // Dropped unsettled (the deadline passed here, or the flight loop gave up first), the
         // query is watched for a late answer.
         let mut pending = Pending { replies: Some(replies), decision, key, deadline_ms, watcher: self.late.clone() };
-        let Some(replies) = pending.replies.as_ref() else { return Err(timed_out) };
-        let Ok(answer) = tokio::time::timeout(timeout, replies.recv_async()).await else { return Err(timed_out) };
-        pending.settle();
-        let Ok(reply) = answer else {
+        let Some(answer) = pending.first_within(timeout).await else { return Err(timed_out) };
+        let Some(reply) = answer else {
             // The query ends early when no queryable matches (no cloud, or it just died): say
             // so, rather than blame a deadline that has not passed.
             let after = asked.elapsed();
@@ -85,14 +83,15 @@ impl ZenohPlanner {
                 timed_out
             });
         };
+        if is_zenoh_timeout(&reply) {
+            return Err(timed_out);
+        }
         match reply.into_result() {
             Ok(sample) => Ok(decode::<PlanReply>(&sample.payload().to_bytes())?),
             Err(err) => {
                 let raw = err.payload().to_bytes();
                 match decode::<ErrorReply>(&raw) {
                     Ok(e) => Err(PlanError::Rejected { code: e.code, message: e.message }),
-                    // Zenoh's own error replies ("Timeout") are not ours.
-                    Err(_) if String::from_utf8_lossy(&raw).contains("Timeout") => Err(timed_out),
                     Err(_) => Err(PlanError::Transport(format!("error reply: {}", String::from_utf8_lossy(&raw)))),
                 }
             }
