@@ -5,6 +5,7 @@
 //! `--hover-s`, land until on the ground — and prints, from the vehicle's own reported poses,
 //! how far each action landed from where the action model says.
 
+use crate::config;
 use anyhow::{Context, Result, anyhow, bail};
 use clap::Args;
 use dreamfly_edge::mavlink::Firmware;
@@ -13,13 +14,21 @@ use dreamfly_edge::mavlink::check::{EVERY_KIND, fly_check};
 use dreamfly_edge::vehicle::Vehicle;
 use dreamfly_proto::Action;
 use dreamfly_sim::city::{City, CitySpec, Style};
+use serde::Deserialize;
+use std::path::PathBuf;
 use std::sync::Arc;
 
 #[derive(Args)]
 pub struct PreflightArgs {
-    /// The vehicle: `udpout:HOST:PORT`, `udpin:HOST:PORT` or `tcpout:HOST:PORT`.
-    #[arg(long, default_value = "udpout:127.0.0.1:14550")]
-    url: String,
+    /// An edge config (e.g. config/edge-px4-sih.toml) whose `[mavlink]` table says how to fly
+    /// the vehicle: URL, tolerances, timeouts, the autopilot parameters to set. The options
+    /// below override it; left out, the defaults of `[mavlink]`.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// The vehicle: `udpout:HOST:PORT`, `udpin:HOST:PORT` or `tcpout:HOST:PORT` (default: the
+    /// config's, or udpout:127.0.0.1:14550).
+    #[arg(long)]
+    url: Option<String>,
     /// Take-off altitude, metres above the take-off point.
     #[arg(long, default_value_t = 10.0)]
     alt: f64,
@@ -65,20 +74,33 @@ fn parse_action(s: &str) -> Result<Action, String> {
     }
 }
 
+/// The one table of an edge config the preflight reads.
+#[derive(Deserialize)]
+struct MavlinkTable {
+    mavlink: AutopilotConfig,
+}
+
 pub fn run(a: PreflightArgs) -> Result<()> {
-    let cfg = AutopilotConfig {
-        url: a.url.clone(),
-        takeoff_alt_m: a.alt,
-        firmware: a.firmware,
-        system_id: a.system_id,
-        ..AutopilotConfig::default()
+    let mut cfg = match &a.config {
+        Some(path) => {
+            let text =
+                std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
+            config::parse::<MavlinkTable>(&text, &path.display().to_string())?.mavlink
+        }
+        None => AutopilotConfig { url: "udpout:127.0.0.1:14550".into(), ..AutopilotConfig::default() },
     };
+    cfg.takeoff_alt_m = a.alt;
+    if let Some(url) = &a.url {
+        cfg.url = url.clone();
+    }
+    cfg.firmware = a.firmware.or(cfg.firmware);
+    cfg.system_id = a.system_id.or(cfg.system_id);
     let actions = if a.actions.is_empty() { EVERY_KIND.to_vec() } else { a.actions.clone() };
     let runtime = tokio::runtime::Runtime::new().context("cannot start the async runtime")?;
     let report = runtime.block_on(async {
         // The camera is not used here; any city will do.
         let city = Arc::new(City::generate(CitySpec::new(0, Style::SmallCity)));
-        println!("connecting to {} (waiting up to {} s for a position estimate)", a.url, cfg.ready_timeout_s);
+        println!("connecting to {} (waiting up to {} s for a position estimate)", cfg.url, cfg.ready_timeout_s);
         let mut v = MavlinkVehicle::connect(cfg, city, 0.0, 32).await.map_err(|e| anyhow!("connect: {e}"))?;
         println!("connected ({:?}): mode {}", v.firmware(), v.mode());
         let report = fly_check(&mut v, &actions, a.hover_s, &mut |line| println!("{line}")).await;

@@ -51,10 +51,25 @@ fn mission_route(actions: &[Action]) -> (Arc<City>, Episode) {
     (city, e)
 }
 
+/// The shipped PX4 SIH edge config's `[mavlink]` table: its position gains, tolerance and
+/// settle speed are what these tests fly PX4 with.
+fn px4_sih() -> AutopilotConfig {
+    #[derive(serde::Deserialize)]
+    struct Table {
+        mavlink: AutopilotConfig,
+    }
+    let text = include_str!("../config/edge-px4-sih.toml");
+    toml::from_str::<Table>(text).expect("config/edge-px4-sih.toml parses").mavlink
+}
+
 /// The autopilot config for flying `e` from its start: the take-off point is the route start,
-/// ALT_M below it.
+/// ALT_M below it. PX4 is flown as config/edge-px4-sih.toml says.
 fn autopilot(url: &str, firmware: Firmware, e: &Episode) -> AutopilotConfig {
     let start = e.start();
+    let base = match firmware {
+        Firmware::ArduPilot => AutopilotConfig::default(),
+        Firmware::Px4 => px4_sih(),
+    };
     AutopilotConfig {
         url: url.into(),
         firmware: Some(firmware),
@@ -62,7 +77,7 @@ fn autopilot(url: &str, firmware: Firmware, e: &Episode) -> AutopilotConfig {
         city_origin: [start.x, start.y, start.z - ALT_M],
         move_timeout_s: 60.0,
         ready_timeout_s: 120.0,
-        ..AutopilotConfig::default()
+        ..base
     }
 }
 
@@ -206,8 +221,8 @@ async fn px4_flies_every_action_survives_its_failsafe_and_flies_a_second_mission
     let start = v.intended_pose().unwrap();
     let (report, tel) = fly_through_an_outage(&mut v, &e, "px0", 4, Duration::from_secs(10)).await;
     assert_eq!(report.end, EndReason::ActionStop, "resumed after the outage and flew to the end");
-    // PX4 SIH wanders 0.5-0.9 m around a fixed setpoint; an action is done within 0.6 m.
-    let lines = check_actions("PX4", start, &report, 0.8);
+    // With the shipped config's position gains an action is done within 0.25 m.
+    let lines = check_actions("PX4", start, &report, 0.3);
     let drift = check_hold(&tel, start, &report, 1.0);
     assert!(tel.iter().all(|t| t.mode == "OFFBOARD"), "OFFBOARD all along, the hover included");
 
@@ -227,16 +242,16 @@ async fn px4_flies_every_action_survives_its_failsafe_and_flies_a_second_mission
     assert!(across <= 1.5 && (-1.0..=8.0).contains(&sank), "the new edge places it where it was: {here:?} vs {last:?}");
     let want = Action::Forward3.apply(&v.intended_pose().unwrap());
     let done = v.execute(Action::Forward3).await.unwrap();
-    assert!(metres(&done.pose, &want) <= 0.8, "{:?} vs {want:?}", done.pose);
+    assert!(metres(&done.pose, &want) <= 0.3, "{:?} vs {want:?}", done.pose);
     v.land_and_wait().await.unwrap();
 
     // A second mission on the same vehicle, from where the first landed: the city frame is
     // anchored at this take-off point, so it starts at the route start again.
     v.take_off().await.unwrap_or_else(|err| panic!("second take-off: {err}\n{}", sitl.log()));
-    assert!(metres(&v.pose(), &e.start()) <= 0.8, "second mission starts at the route start: {:?}", v.pose());
+    assert!(metres(&v.pose(), &e.start()) <= 0.3, "second mission starts at the route start: {:?}", v.pose());
     let want = Action::Right.apply(&v.intended_pose().unwrap());
     let done = v.execute(Action::Right).await.unwrap();
-    assert!(metres(&done.pose, &want) <= 0.8, "{:?} vs {want:?}", done.pose);
+    assert!(metres(&done.pose, &want) <= 0.3, "{:?} vs {want:?}", done.pose);
     v.land_and_wait().await.unwrap();
     assert_eq!(v.landed_state(), Some(MavLandedState::MAV_LANDED_STATE_ON_GROUND));
     eprintln!("PX4 SIH: hover drift {drift:.3} m\n{}", lines.join("\n"));
@@ -290,7 +305,7 @@ async fn three_vehicles_of_each_firmware_fly_at_once_against_one_cloud() {
     // Every vehicle checked (and reported) before any failure is.
     let checked: Vec<std::thread::Result<Vec<String>>> = flown
         .iter()
-        .map(|(firmware, url, start, report)| {
+        .map(|(_, url, start, report)| {
             std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                 assert_eq!(report.end, EndReason::ActionStop, "{url}");
                 assert!(
@@ -299,8 +314,7 @@ async fn three_vehicles_of_each_firmware_fly_at_once_against_one_cloud() {
                     report.fallbacks
                 );
                 assert_eq!(report.actions, actions[..4].to_vec(), "{url}");
-                let max_m = if *firmware == Firmware::Px4 { 0.8 } else { 0.3 };
-                check_actions(url, *start, report, max_m)
+                check_actions(url, *start, report, 0.3)
             }))
         })
         .collect();

@@ -176,6 +176,56 @@ async fn bad_urls_silent_vehicles_and_refusals_are_clear_errors() {
     sim.abort();
 }
 
+/// `[mavlink.params]`: each parameter read for its type, set (packed as the firmware packs it:
+/// PX4 integers bytewise, ArduPilot's cast) and confirmed by the vehicle's echo; and the bad
+/// cases — a name the vehicle does not have, a value its type cannot hold, a name no PARAM_SET
+/// can carry — each a clear error at connect.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn autopilot_parameters_are_set_at_connect_and_confirmed() {
+    let c = city();
+    let with = |port, params: &[(&str, f64)]| AutopilotConfig {
+        params: params.iter().map(|&(k, v)| (k.to_string(), v)).collect(),
+        ack_timeout_s: 0.3,
+        ..autopilot(port)
+    };
+
+    let port = free_port();
+    let (sim, state) = start_vehicle(port, Firmware::Px4);
+    let v = MavlinkVehicle::connect(with(port, &[("COM_OF_LOSS_T", 2.5), ("COM_RC_IN_MODE", 4.0)]), c.clone(), 0.0, 32)
+        .await
+        .unwrap();
+    let kept = state.borrow().params.clone();
+    assert_eq!(kept["COM_OF_LOSS_T"].1, 2.5);
+    assert_eq!(kept["COM_RC_IN_MODE"].1, 4.0, "an INT32 sent bytewise arrives as 4, not as 4's float bits");
+    drop(v);
+    // Already at the value: connects again without a change.
+    MavlinkVehicle::connect(with(port, &[("COM_RC_IN_MODE", 4.0)]), c.clone(), 0.0, 32).await.unwrap();
+    let e = MavlinkVehicle::connect(with(port, &[("NO_SUCH_PARAM", 1.0)]), c.clone(), 0.0, 32)
+        .await
+        .err()
+        .expect("an unknown parameter fails the connect");
+    assert!(e.to_string().contains("NO_SUCH_PARAM") && e.to_string().contains("no such parameter"), "{e}");
+    let e = MavlinkVehicle::connect(with(port, &[("COM_RC_IN_MODE", 1.5)]), c.clone(), 0.0, 32)
+        .await
+        .err()
+        .expect("a fraction for an integer fails");
+    assert!(e.to_string().contains("COM_RC_IN_MODE") && e.to_string().contains("integer"), "{e}");
+    let e = MavlinkVehicle::connect(with(port, &[("MPC XY P", 1.0)]), c.clone(), 0.0, 32)
+        .await
+        .err()
+        .expect("a name PARAM_SET cannot carry");
+    assert!(e.to_string().contains("ASCII letters"), "{e}");
+    assert_eq!(state.borrow().params["COM_RC_IN_MODE"].1, 4.0, "nothing changed by the refusals");
+    sim.abort();
+
+    // ArduPilot: WP_YAW_BEHAVIOR = 0 keeps the heading on a position-only target.
+    let port = free_port();
+    let (sim, state) = start_vehicle(port, Firmware::ArduPilot);
+    let _v = MavlinkVehicle::connect(with(port, &[("WP_YAW_BEHAVIOR", 0.0)]), c, 0.0, 32).await.unwrap();
+    assert_eq!(state.borrow().params["WP_YAW_BEHAVIOR"].1, 0.0);
+    sim.abort();
+}
+
 /// The flight loop itself on the MAVLink backend: a late plan makes the edge hover, which the
 /// vehicle holds in GUIDED at the pose it had reached (no creeping); the next plan flies on.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

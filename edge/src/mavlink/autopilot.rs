@@ -26,15 +26,20 @@
 
 use super::Firmware;
 use super::frame::{Ned, from_ned, to_ned};
-use super::streams::{Link, Notice, OUR_HEADER, Seen, announce, lock, position_target, read, stream_setpoints};
+use super::params::{self, ParamValue};
+use super::streams::{Link, Notice, OUR_HEADER, Reply, Seen, announce, lock, position_target, read, stream_setpoints};
 use crate::vehicle::{Executed, Vehicle, VehicleError};
 use ::mavlink::AsyncMavConnection;
-use ::mavlink::dialects::ardupilotmega::{COMMAND_LONG_DATA, MavCmd, MavLandedState, MavMessage, MavResult};
+use ::mavlink::dialects::ardupilotmega::{
+    COMMAND_LONG_DATA, MavCmd, MavLandedState, MavMessage, MavParamType, MavResult, PARAM_REQUEST_READ_DATA,
+    PARAM_SET_DATA,
+};
 use dreamfly_proto::pose::wrap_yaw;
 use dreamfly_proto::{Action, ImageEncoding, ImagePayload, Pose};
 use dreamfly_sim::city::City;
 use dreamfly_sim::render::{Camera, render};
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::broadcast;
@@ -86,6 +91,12 @@ pub struct AutopilotConfig {
     /// How long a landing may take before [`MavlinkVehicle::land_and_wait`] gives up.
     #[serde(default = "default_land_timeout_s")]
     pub land_timeout_s: f64,
+    /// Autopilot parameters set at connect, by name (`[mavlink.params]`): each is read first
+    /// (its type decides how the value is sent), set, and confirmed by the autopilot's echo; a
+    /// name the autopilot does not know, a value its type cannot hold or a set it does not keep
+    /// fails the connect. The autopilot keeps them (both firmwares save parameters).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub params: BTreeMap<String, f64>,
 }
 
 fn default_ready_timeout_s() -> f64 {
@@ -117,6 +128,7 @@ impl Default for AutopilotConfig {
             ready_timeout_s: default_ready_timeout_s(),
             setpoint_hz: default_setpoint_hz(),
             land_timeout_s: default_land_timeout_s(),
+            params: BTreeMap::new(),
         }
     }
 }
@@ -137,7 +149,7 @@ const REASON_GRACE: Duration = Duration::from_millis(150);
 pub struct MavlinkVehicle {
     link: Arc<Link>,
     seen: Arc<Mutex<Seen>>,
-    acks: broadcast::Sender<(MavCmd, MavResult)>,
+    replies: broadcast::Sender<Reply>,
     cfg: AutopilotConfig,
     firmware: Firmware,
     city: Arc<City>,
@@ -200,13 +212,13 @@ impl MavlinkVehicle {
             .map_err(|e| link_err(format!("cannot open {:?}: {e}", cfg.url)))?;
         let link = Arc::new(link);
         let seen = Arc::new(Mutex::new(Seen { only_system: cfg.system_id, ..Seen::default() }));
-        let (acks, _) = broadcast::channel(64);
-        let reader = tokio::spawn(read(link.clone(), seen.clone(), acks.clone()));
+        let (replies, _) = broadcast::channel(64);
+        let reader = tokio::spawn(read(link.clone(), seen.clone(), replies.clone()));
         let heartbeat = tokio::spawn(announce(link.clone()));
         let mut v = MavlinkVehicle {
             link,
             seen,
-            acks,
+            replies,
             firmware: cfg.firmware.unwrap_or_default(),
             cfg,
             city,
@@ -234,6 +246,7 @@ impl MavlinkVehicle {
             v.tasks.push(tokio::spawn(stream_setpoints(v.link.clone(), v.seen.clone(), period, v.cfg.link_timeout_s)));
         }
         v.request_streams().await?;
+        v.set_params().await?;
         let ready = Duration::from_secs_f64(v.cfg.ready_timeout_s);
         v.wait_until(ready, "LOCAL_POSITION_NED (the autopilot's position estimate)", |s| s.ned.is_some()).await?;
         v.anchor = v.find_anchor().await?;
@@ -334,6 +347,76 @@ impl MavlinkVehicle {
         Ok(())
     }
 
+    /// Sets the config's `params` (see [`AutopilotConfig::params`]), each read first for its
+    /// type and confirmed by the autopilot's echo.
+    async fn set_params(&self) -> Result<(), VehicleError> {
+        for (name, &want) in &self.cfg.params {
+            let refuse = |why: String| VehicleError::Refused { what: format!("parameter {name}"), why };
+            params::check_name(name).map_err(refuse)?;
+            let was = self.exchange_param(name, None).await?;
+            let old = was.value(self.firmware);
+            if params::same(was.kind, old, want) {
+                tracing::info!("parameter {name} is already {want}");
+                continue;
+            }
+            let raw = params::encode(self.firmware, was.kind, want).map_err(refuse)?;
+            let now = self.exchange_param(name, Some((raw, was.kind))).await?;
+            let got = now.value(self.firmware);
+            if !params::same(now.kind, got, want) {
+                return Err(refuse(format!("asked for {want}, the autopilot kept {got}")));
+            }
+            tracing::info!("parameter {name}: {old} -> {got}");
+        }
+        Ok(())
+    }
+
+    /// PARAM_REQUEST_READ (`set` None) or PARAM_SET, and the PARAM_VALUE that answers it: up to
+    /// three tries of `ack_timeout_s` each (the request or its answer may be lost on UDP).
+    async fn exchange_param(&self, name: &str, set: Option<(f32, MavParamType)>) -> Result<ParamValue, VehicleError> {
+        const TRIES: u32 = 3;
+        let wait = Duration::from_secs_f64(self.cfg.ack_timeout_s);
+        for _ in 0..TRIES {
+            let (sys, comp) = self.check_link()?;
+            let mut replies = self.replies.subscribe();
+            let msg = match set {
+                None => MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+                    param_index: -1,
+                    target_system: sys,
+                    target_component: comp,
+                    param_id: name.into(),
+                }),
+                Some((raw, kind)) => MavMessage::PARAM_SET(PARAM_SET_DATA {
+                    param_value: raw,
+                    target_system: sys,
+                    target_component: comp,
+                    param_id: name.into(),
+                    param_type: kind,
+                }),
+            };
+            self.send(&msg).await?;
+            let answer = tokio::time::timeout(wait, async {
+                loop {
+                    match replies.recv().await {
+                        Ok(Reply::Param(p)) if p.name == name => return Some(p),
+                        Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                        Err(broadcast::error::RecvError::Closed) => return None,
+                    }
+                }
+            })
+            .await;
+            if let Ok(Some(p)) = answer {
+                return Ok(p);
+            }
+        }
+        let asked = if set.is_some() { "PARAM_SET" } else { "PARAM_REQUEST_READ" };
+        Err(VehicleError::Refused {
+            what: format!("parameter {name}"),
+            why: format!(
+                "no PARAM_VALUE answered {TRIES} tries of {asked} ({wait:?} each): the autopilot has no such parameter, or the link drops it"
+            ),
+        })
+    }
+
     fn check_link(&self) -> Result<(u8, u8), VehicleError> {
         lock(&self.seen)
             .live_target(self.cfg.link_timeout_s)
@@ -348,7 +431,7 @@ impl MavlinkVehicle {
     /// carries the STATUSTEXT lines the autopilot sent about it ("PreArm: ...").
     pub async fn command(&self, command: MavCmd, p: [f32; 7]) -> Result<(), VehicleError> {
         let (sys, comp) = self.check_link()?;
-        let mut acks = self.acks.subscribe();
+        let mut replies = self.replies.subscribe();
         let msg = MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
             param1: p[0],
             param2: p[1],
@@ -367,8 +450,8 @@ impl MavlinkVehicle {
         let wait = Duration::from_secs_f64(self.cfg.ack_timeout_s);
         let answer = tokio::time::timeout(wait, async {
             loop {
-                match acks.recv().await {
-                    Ok((c, r)) if c == command => return Some(r),
+                match replies.recv().await {
+                    Ok(Reply::Ack(c, r)) if c == command => return Some(r),
                     Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => continue,
                     Err(broadcast::error::RecvError::Closed) => return None,
                 }

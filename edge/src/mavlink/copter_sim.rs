@@ -8,24 +8,29 @@
 //! direction of travel, as ArduCopter does — or position + yaw) and CONDITION_YAW only in GUIDED
 //! and airborne. PX4: modes OFFBOARD / POSCTL / AUTO.LOITER / AUTO.RTL / AUTO.LAND;
 //! OFFBOARD only while LOCAL_NED setpoints (position, or position + yaw) are streaming, and
-//! left for AUTO.LOITER when they stop for [`OFFBOARD_LOSS_S`]; arming in OFFBOARD climbs to
+//! left for AUTO.LOITER when they stop for COM_OF_LOSS_T (default [`OFFBOARD_LOSS_S`]); arming in OFFBOARD climbs to
 //! the setpoint; no NAV_TAKEOFF or CONDITION_YAW (PX4 ignores them in OFFBOARD). Both: every
 //! COMMAND_LONG answered by a COMMAND_ACK; motion rate-limited (horizontal speed, climb rate, yaw
 //! rate); HEARTBEAT at 1 Hz, EXTENDED_SYS_STATE at 2 Hz, LOCAL_POSITION_NED and ATTITUDE at
-//! 10 Hz. It talks to whoever last sent it something.
+//! 10 Hz; PARAM_REQUEST_READ / PARAM_SET answered with PARAM_VALUE (packed as its firmware packs
+//! it) for the few parameters it has ([`Copter::params`]), unknown names with silence, as the
+//! autopilots do. It talks to whoever last sent it something.
 
 use super::Firmware;
 use super::frame::body_to_ned;
 use super::frame::{BODY_OFFSET_NED, POSITION_AND_YAW, POSITION_ONLY};
+use super::params;
 use super::{mode, px4};
 use ::mavlink::dialects::ardupilotmega::{
     ATTITUDE_DATA, COMMAND_ACK_DATA, COMMAND_LONG_DATA, EXTENDED_SYS_STATE_DATA, HEARTBEAT_DATA,
-    LOCAL_POSITION_NED_DATA, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity,
-    MavState, MavType, MavVtolState, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA, SYS_STATUS_DATA,
+    LOCAL_POSITION_NED_DATA, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavParamType, MavResult,
+    MavSeverity, MavState, MavType, MavVtolState, PARAM_SET_DATA, PARAM_VALUE_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA,
+    STATUSTEXT_DATA, SYS_STATUS_DATA,
 };
 use ::mavlink::{AsyncMavConnection, MavHeader};
 use dreamfly_proto::pose::wrap_yaw;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
@@ -90,6 +95,8 @@ pub struct Copter {
     setpoint_at: Option<f64>,
     /// Why the last command was refused, as the autopilot's STATUSTEXT would say it.
     said: Option<String>,
+    /// Its parameters: type and value, by name.
+    pub params: BTreeMap<String, (MavParamType, f64)>,
 }
 
 const TICK: Duration = Duration::from_millis(20);
@@ -112,7 +119,50 @@ impl Copter {
             clock: 0.0,
             setpoint_at: None,
             said: None,
+            params: Copter::default_params(firmware),
         }
+    }
+
+    /// The parameters it has, as its firmware types them: two that change how it flies —
+    /// ArduCopter's WP_YAW_BEHAVIOR (0: a position-only target keeps the heading; default 1,
+    /// face the way it goes) and PX4's COM_OF_LOSS_T (how long OFFBOARD outlives its setpoints,
+    /// s) — and an integer PX4 only keeps (COM_RC_IN_MODE).
+    fn default_params(firmware: Firmware) -> BTreeMap<String, (MavParamType, f64)> {
+        let named: &[(&str, MavParamType, f64)] = match firmware {
+            Firmware::ArduPilot => &[("WP_YAW_BEHAVIOR", MavParamType::MAV_PARAM_TYPE_INT8, 1.0)],
+            Firmware::Px4 => &[
+                ("COM_OF_LOSS_T", MavParamType::MAV_PARAM_TYPE_REAL32, OFFBOARD_LOSS_S),
+                ("COM_RC_IN_MODE", MavParamType::MAV_PARAM_TYPE_INT32, 0.0),
+            ],
+        };
+        named.iter().map(|&(name, kind, v)| (name.to_string(), (kind, v))).collect()
+    }
+
+    fn param(&self, name: &str) -> f64 {
+        self.params.get(name).map_or(0.0, |&(_, v)| v)
+    }
+
+    /// The PARAM_VALUE for `name`, if it has that parameter.
+    pub fn param_value(&self, name: &str) -> Option<MavMessage> {
+        let index = self.params.keys().position(|k| k == name)?;
+        let &(kind, value) = self.params.get(name)?;
+        let raw = params::encode(self.firmware, kind, value).ok()?;
+        Some(MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+            param_value: raw,
+            param_count: self.params.len() as u16,
+            param_index: index as u16,
+            param_id: name.into(),
+            param_type: kind,
+        }))
+    }
+
+    /// A PARAM_SET: a known parameter takes the value (read as its own type, whatever the
+    /// message says) and is echoed; an unknown one gets nothing.
+    pub fn set_param(&mut self, p: &PARAM_SET_DATA) -> Option<MavMessage> {
+        let name = p.param_id.to_str().ok()?;
+        let (kind, value) = self.params.get_mut(name)?;
+        *value = params::decode(self.firmware, *kind, p.param_value);
+        self.param_value(name)
     }
 
     fn airborne(&self) -> bool {
@@ -266,7 +316,7 @@ impl Copter {
             // A body-frame target's yaw is relative to the heading, a local one's absolute.
             let relative = t.coordinate_frame == BODY_OFFSET_NED;
             wrap_yaw(if relative { self.yaw + t.yaw as f64 } else { t.yaw as f64 })
-        } else if dn.hypot(de) >= 1.0 {
+        } else if dn.hypot(de) >= 1.0 && self.param("WP_YAW_BEHAVIOR") != 0.0 {
             // Yaw ignored: ArduCopter turns to face where it is going (WP_YAW_BEHAVIOR's default).
             de.atan2(dn)
         } else {
@@ -278,7 +328,8 @@ impl Copter {
     /// Moves toward the target for `dt` at the configured rates.
     pub fn step(&mut self, cfg: &CopterSimConfig, dt: f64) {
         self.clock += dt;
-        if self.mode == px4::OFFBOARD && self.firmware == Firmware::Px4 && !self.streaming(OFFBOARD_LOSS_S) {
+        if self.mode == px4::OFFBOARD && self.firmware == Firmware::Px4 && !self.streaming(self.param("COM_OF_LOSS_T"))
+        {
             tracing::warn!("sim-vehicle: offboard setpoints lost; AUTO.LOITER");
             self.enter(px4::AUTO_LOITER);
         }
@@ -377,6 +428,10 @@ pub async fn serve(cfg: CopterSimConfig, state: watch::Sender<Copter>) -> std::i
                     });
                     reason.into_iter().chain([MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command: c.command, result })]).collect()
                 }
+                Some(MavMessage::PARAM_REQUEST_READ(r)) => {
+                    r.param_id.to_str().ok().and_then(|name| copter.param_value(name)).into_iter().collect()
+                }
+                Some(MavMessage::PARAM_SET(p)) => copter.set_param(&p).into_iter().collect(),
                 Some(MavMessage::SET_POSITION_TARGET_LOCAL_NED(t)) => {
                     let taken = copter.position_target(&t);
                     tracing::info!(frame = ?t.coordinate_frame, taken, "sim-vehicle position target");

@@ -10,6 +10,7 @@ pub mod autopilot;
 pub mod check;
 pub mod copter_sim;
 pub mod frame;
+pub mod params;
 mod streams;
 
 /// The landed state [`autopilot::MavlinkVehicle::landed_state`] reports.

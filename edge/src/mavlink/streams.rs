@@ -1,9 +1,10 @@
 //! The MAVLink backend's background tasks and what they share: a reader keeping the latest
 //! vehicle state ([`Seen`]), the autopilot's STATUSTEXT lines ([`Notice`]) and forwarding
-//! COMMAND_ACKs, our 1 Hz GCS heartbeat, and PX4's setpoint stream (which, like every command,
+//! COMMAND_ACKs and PARAM_VALUEs ([`Reply`]), our 1 Hz GCS heartbeat, and PX4's setpoint stream (which, like every command,
 //! stops while the vehicle's heartbeat is stale).
 
 use super::frame::{Ned, POSITION_AND_YAW};
+use super::params::ParamValue;
 use ::mavlink::dialects::ardupilotmega::{
     HEARTBEAT_DATA, MavAutopilot, MavCmd, MavFrame, MavLandedState, MavMessage, MavModeFlag, MavResult, MavSeverity,
     MavState, MavType, PositionTargetTypemask, SET_POSITION_TARGET_LOCAL_NED_DATA,
@@ -24,6 +25,14 @@ pub struct Notice {
     pub severity: MavSeverity,
     /// The text, as the autopilot wrote it.
     pub text: String,
+}
+
+/// What the reader hands to whoever waits on an answer: a command's COMMAND_ACK or a
+/// parameter's PARAM_VALUE.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) enum Reply {
+    Ack(MavCmd, MavResult),
+    Param(ParamValue),
 }
 
 /// How many STATUSTEXT lines are kept.
@@ -58,9 +67,9 @@ pub(super) struct Seen {
 }
 
 impl Seen {
-    /// Folds one message from the link into what is known of the vehicle; a COMMAND_ACK is
-    /// handed back for whoever waits on it. Only the vehicle's own messages count.
-    pub(super) fn absorb(&mut self, header: &MavHeader, msg: MavMessage) -> Option<(MavCmd, MavResult)> {
+    /// Folds one message from the link into what is known of the vehicle; a COMMAND_ACK or a
+    /// PARAM_VALUE is handed back for whoever waits on it. Only the vehicle's own messages count.
+    pub(super) fn absorb(&mut self, header: &MavHeader, msg: MavMessage) -> Option<Reply> {
         // System ids are one byte on the wire; the crate widens them.
         let system = u8::try_from(header.system_id).unwrap_or(u8::MAX);
         let autopilot_beat = matches!(&msg, MavMessage::HEARTBEAT(h)
@@ -121,7 +130,12 @@ impl Seen {
                 };
                 self.notice(t.severity, text);
             }
-            MavMessage::COMMAND_ACK(a) => return Some((a.command, a.result)),
+            MavMessage::COMMAND_ACK(a) => return Some(Reply::Ack(a.command, a.result)),
+            // A name that is not text names no parameter the edge asked for.
+            MavMessage::PARAM_VALUE(p) => {
+                let name = p.param_id.to_str().ok()?.to_string();
+                return Some(Reply::Param(ParamValue { name, raw: p.param_value, kind: p.param_type }));
+            }
             _ => {}
         }
         None
@@ -200,7 +214,7 @@ pub(super) async fn stream_setpoints(link: Arc<Link>, seen: Arc<Mutex<Seen>>, pe
     }
 }
 
-pub(super) async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcast::Sender<(MavCmd, MavResult)>) {
+pub(super) async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, replies: broadcast::Sender<Reply>) {
     loop {
         let (header, msg) = match link.recv().await {
             Ok(m) => m,
@@ -210,9 +224,9 @@ pub(super) async fn read(link: Arc<Link>, seen: Arc<Mutex<Seen>>, acks: broadcas
                 continue;
             }
         };
-        let ack = lock(&seen).absorb(&header, msg);
-        if let Some(ack) = ack {
-            let _ = acks.send(ack);
+        let reply = lock(&seen).absorb(&header, msg);
+        if let Some(reply) = reply {
+            let _ = replies.send(reply);
         }
     }
 }
