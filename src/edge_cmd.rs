@@ -152,5 +152,9 @@ mod tests {
         assert!(e.contains("edge.toml") && e.contains("panic"), "{e}");
         let m: EdgeConfig = config::parse(include_str!("../config/edge-mavlink.toml"), "edge-mavlink.toml").unwrap();
         assert_eq!(m.mavlink.map(|a| a.url), Some("udpout:127.0.0.1:14550".to_string()));
+        let px4: EdgeConfig = config::parse(include_str!("../config/edge-px4-sih.toml"), "edge-px4-sih.toml").unwrap();
+        let px4 = px4.mavlink.unwrap();
+        assert_eq!((px4.firmware, px4.position_tolerance_m), (Some(dreamfly_edge::mavlink::Firmware::Px4), Some(0.25)));
+        assert_eq!(px4.params.get("MPC_XY_P"), Some(&1.8));
     }
 }

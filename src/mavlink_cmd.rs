@@ -50,7 +50,7 @@ pub struct PreflightArgs {
     #[arg(long, default_value_t = 2.0)]
     max_heading_error_deg: f64,
     /// Fail if the hover drifts further than this, metres (left out: 0.3 on ArduPilot, 1.0 on
-    /// PX4, whose SIH wanders 0.5-0.9 m around a fixed setpoint).
+    /// PX4, whose SIH wanders up to ~0.7 m around a fixed setpoint with its default gains).
     #[arg(long)]
     max_drift_m: Option<f64>,
     /// Fail if the route ends further than this from its dead reckoning, metres.

@@ -459,3 +459,43 @@ fn bench_zenoh_reports_the_added_latency() {
     let t = text(&o);
     assert!(o.status.success() && t.contains("added by zenoh: median"), "{t}");
 }
+
+/// `mavlink-preflight --config`: the edge config's `[mavlink]` table flies the check — here
+/// against `dreamfly sim-vehicle` as PX4, with a parameter set at connect and confirmed; an
+/// unknown parameter fails the check before anything flies, naming it.
+#[test]
+fn mavlink_preflight_flies_as_an_edge_config_says_and_sets_its_parameters() {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let mut vehicle = Command::new(env!("CARGO_BIN_EXE_dreamfly"))
+        .args(["sim-vehicle", "--firmware", "px4", "--speed", "10", "--url", &format!("udpin:127.0.0.1:{port}")])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("start sim-vehicle");
+    let config = |params: &str| {
+        let path = dir.path().join("edge.toml");
+        let text = format!(
+            "[mavlink]\nurl = \"udpout:127.0.0.1:{port}\"\nfirmware = \"px4\"\ntakeoff_alt_m = 5.0\n\
+             city_origin = [0.0, 0.0, 0.0]\nyaw_tolerance_deg = 1.0\nmove_timeout_s = 20.0\n\
+             link_timeout_s = 3.0\nack_timeout_s = 0.5\n\n[mavlink.params]\n{params}\n"
+        );
+        std::fs::write(&path, text).unwrap();
+        path.display().to_string()
+    };
+    let cfg = config("COM_OF_LOSS_T = 2.5");
+    let o = dreamfly(
+        &["mavlink-preflight", "--config", &cfg, "--actions", "forward_3m,left", "--hover-s", "1"],
+        dir.path(),
+    );
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("preflight passed"), "{t}");
+    assert!(t.contains("parameter COM_OF_LOSS_T: 1 -> 2.5"), "the set is logged: {t}");
+    assert!(t.contains("connecting to udpout:127.0.0.1:"), "the config's URL: {t}");
+    let cfg = config("NO_SUCH_PARAM = 1");
+    let o = dreamfly(&["mavlink-preflight", "--config", &cfg], dir.path());
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("NO_SUCH_PARAM") && !t.contains("airborne"), "{t}");
+    let _ = vehicle.kill();
+    let _ = vehicle.wait();
+}

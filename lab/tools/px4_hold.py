@@ -3,7 +3,7 @@
 with others (docs/sitl.md, "PX4 position gains").
 
 usage: px4_hold.py INSTANCE TRIAL [TRIAL ...]     (needs pymavlink)
-  TRIAL: "default" (the parameters as they are) or NAME=VALUE[,NAME=VALUE...] set before it;
+  TRIAL: "unchanged" (the parameters as they are) or NAME=VALUE[,NAME=VALUE...] set before it;
          trials run in order on one flight, so a set parameter stays for the trials after it.
 
 Start PX4 first: ../shared/sitl/px4/start_px4_sih.sh /tmp/px4 INSTANCE. The script takes off in
@@ -84,7 +84,7 @@ def metres_ne(a, b):
     return ((a[0] - b[0]) * 111319.5, (a[1] - b[1]) * 111319.5 * math.cos(math.radians(b[0])))
 
 for trial in trials:
-    if trial != "default":
+    if trial != "unchanged":
         for kv in trial.split(","):
             k, v = kv.split("=")
             set_param(k, v)

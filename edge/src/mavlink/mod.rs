@@ -92,8 +92,9 @@ impl Firmware {
     }
 
     /// How close to its target an action must get before it is done, metres, unless the config
-    /// says otherwise. PX4 (SIH) wanders 0.5-0.9 m around a fixed setpoint (docs/sitl.md), so a
-    /// tighter radius there only waits for a lucky moment.
+    /// says otherwise. With PX4's default position gains SIH wanders up to ~0.7 m around a fixed
+    /// setpoint (docs/sitl.md, "PX4 position gains"), so a tighter radius there only waits for
+    /// a lucky moment; config/edge-px4-sih.toml raises the gains and takes 0.25 m.
     pub fn position_tolerance_m(self) -> f64 {
         match self {
             Firmware::ArduPilot => 0.2,
