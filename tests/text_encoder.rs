@@ -40,7 +40,7 @@ fn cosine(a: &[f32], b: &[f32]) -> f32 {
 #[test]
 fn it_reads_as_the_reference_implementation_does() {
     let enc = encoder();
-    let width = enc.width();
+    let row = enc.feature_width();
     let mut sentences = Vec::new();
     for case in reference().cases {
         let pieces = case.ids.len() - 2;
@@ -53,7 +53,7 @@ fn it_reads_as_the_reference_implementation_does() {
         // f16 weights against float64: hidden values of magnitude ~1 agree to a few hundredths.
         for (i, want) in case.hidden_first4[1..=pieces].iter().enumerate() {
             for (j, w) in want.iter().enumerate() {
-                let g = got.features[i * width + j];
+                let g = got.features[i * row + j];
                 assert!((g - w).abs() < 0.05, "{:?} piece {i} value {j}: {g} vs {w}", case.text);
             }
         }
@@ -63,6 +63,25 @@ fn it_reads_as_the_reference_implementation_does() {
     }
     // A paraphrase is nearer than another instruction.
     assert!(cosine(&sentences[0], &sentences[1]) > cosine(&sentences[0], &sentences[2]) + 0.2);
+}
+
+/// Each piece's features: its hidden state (the context) and then its input word embedding
+/// (the word itself): the same word in two sentences has one lexical half and two hidden ones.
+#[test]
+fn a_piece_brings_its_context_and_its_word() {
+    let enc = encoder();
+    let (w, row) = (enc.width(), enc.feature_width());
+    assert_eq!(row, 2 * w);
+    let a = enc.encode("fly left now").unwrap();
+    let b = enc.encode("turn left quickly").unwrap();
+    assert_eq!((a.pieces(), b.pieces(), a.features.len()), (3, 3, 3 * row));
+    let piece = |e: &dreamfly_cloud::text::encoder::EncodedText, i: usize| e.features[i * row..(i + 1) * row].to_vec();
+    let (left_a, left_b) = (piece(&a, 1), piece(&b, 1));
+    assert_eq!(left_a[w..], left_b[w..], "one word, one lexical half");
+    assert!(cosine(&left_a[..w], &left_b[..w]) < 0.999, "two contexts, two hidden halves");
+    let twenty = enc.encode("twenty").unwrap();
+    let thirty = enc.encode("thirty").unwrap();
+    assert_ne!(twenty.features[w..], thirty.features[w..]);
 }
 
 #[test]

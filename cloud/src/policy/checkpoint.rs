@@ -157,13 +157,13 @@ pub fn text_encoder_for(text: &TextInput, encoder_dir: &Path) -> Result<Option<T
         err(format!("{e} (models/README.md says how to build {})", encoder_dir.join(META_FILE).display()))
     })?;
     let meta = encoder.meta();
-    if meta.sha256 != *sha256 || meta.width != *width {
+    if meta.sha256 != *sha256 || encoder.feature_width() != *width {
         return Err(err(format!(
-            "{} holds {} (sha256 {}, width {}); give the encoder the policy was trained with",
+            "{} holds {} (sha256 {}, {} features a piece, this policy reads {width}); give the encoder the policy was trained with",
             encoder_dir.display(),
             meta.name,
             meta.sha256,
-            meta.width
+            encoder.feature_width()
         )));
     }
     Ok(Some(encoder))

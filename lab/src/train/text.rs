@@ -36,6 +36,9 @@ pub enum TrainingText {
 #[derive(Serialize, Deserialize)]
 struct StoreIndex {
     encoder_sha256: String,
+    /// Features per piece (a store of another layout is not read: it is rebuilt).
+    #[serde(default)]
+    width: usize,
     texts: Vec<(String, usize)>,
 }
 
@@ -47,7 +50,11 @@ pub fn with_encoder(cfg: Config, encoder: &TextEncoder) -> Config {
     Config {
         word_vocab: 2,
         max_text: encoder.max_pieces(),
-        text: TextInput::Encoder { name: meta.name.clone(), sha256: meta.sha256.clone(), width: meta.width },
+        text: TextInput::Encoder {
+            name: meta.name.clone(),
+            sha256: meta.sha256.clone(),
+            width: encoder.feature_width(),
+        },
         ..cfg
     }
 }
@@ -66,7 +73,8 @@ impl TrainingText {
     pub fn encoder(encoder: TextEncoder, data: &Path) -> Result<Self> {
         let sha256 = encoder.meta().sha256.clone();
         let store = data.join("cache").join(format!("text-{}", &sha256[..sha256.len().min(12)]));
-        let read = load_store(&store, &sha256).with_context(|| format!("reading {}", store.display()))?;
+        let read = load_store(&store, &sha256, encoder.feature_width())
+            .with_context(|| format!("reading {}", store.display()))?;
         if !read.is_empty() {
             eprintln!("text features of {} instructions from {}", read.len(), store.display());
         }
@@ -114,19 +122,21 @@ impl TrainingText {
     }
 }
 
-fn load_store(stem: &Path, sha256: &str) -> Result<HashMap<String, Arc<Instruction>>> {
+fn load_store(stem: &Path, sha256: &str, width: usize) -> Result<HashMap<String, Arc<Instruction>>> {
     let (index_file, rows_file) = (stem.with_extension("json"), stem.with_extension("safetensors"));
     if !index_file.exists() || !rows_file.exists() {
         return Ok(HashMap::new());
     }
     let index: StoreIndex = serde_json::from_slice(&std::fs::read(&index_file)?)?;
-    if index.encoder_sha256 != sha256 {
+    if index.encoder_sha256 != sha256 || index.width != width {
         return Ok(HashMap::new());
     }
     let tensors = candle_core::safetensors::load(&rows_file, &Device::Cpu)?;
     let get = |name: &str| tensors.get(name).ok_or_else(|| anyhow!("{}: no tensor {name}", rows_file.display()));
     let features = get("features")?.to_dtype(DType::F32)?;
-    let width = features.dim(1)?;
+    if features.dim(1)? != width {
+        return Err(anyhow!("{}: features {} wide, its index says {width}", rows_file.display(), features.dim(1)?));
+    }
     let features = features.flatten_all()?.to_vec1::<f32>()?;
     let piece_clauses = get("clauses")?.to_vec1::<u32>()?;
     let total: usize = index.texts.iter().map(|t| t.1).sum();
@@ -169,6 +179,7 @@ fn save_store(stem: &Path, sha256: &str, map: &HashMap<String, Arc<Instruction>>
     candle_core::safetensors::save(&tensors, stem.with_extension("safetensors"))?;
     let index = StoreIndex {
         encoder_sha256: sha256.to_string(),
+        width,
         texts: texts.iter().map(|(t, r)| ((*t).clone(), r.ids.len())).collect(),
     };
     std::fs::write(stem.with_extension("json"), serde_json::to_vec(&index)?)?;
@@ -192,10 +203,11 @@ mod tests {
         };
         let map = HashMap::from([("fly up".to_string(), read(2, 0.5)), ("land now.".to_string(), read(3, -1.0))]);
         save_store(&stem, "abc", &map).unwrap();
-        let back = load_store(&stem, "abc").unwrap();
+        let back = load_store(&stem, "abc", 3).unwrap();
         assert_eq!(back, map);
-        assert!(load_store(&stem, "another").unwrap().is_empty(), "another encoder's store is not read");
-        assert!(load_store(&dir.path().join("none"), "abc").unwrap().is_empty());
+        assert!(load_store(&stem, "another", 3).unwrap().is_empty(), "another encoder's store is not read");
+        assert!(load_store(&stem, "abc", 6).unwrap().is_empty(), "a store of another feature layout is not read");
+        assert!(load_store(&dir.path().join("none"), "abc", 3).unwrap().is_empty());
     }
 
     #[test]
