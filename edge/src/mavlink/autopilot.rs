@@ -184,6 +184,29 @@ fn heading_error_deg(a: &Ned, b: &Ned) -> f64 {
     wrap_yaw(a.yaw - b.yaw).abs().to_degrees()
 }
 
+/// The first reply `pick` takes within `wait` (skipping the others), or `None`.
+async fn first_reply<T>(
+    replies: &mut broadcast::Receiver<Reply>,
+    wait: Duration,
+    pick: impl Fn(Reply) -> Option<T>,
+) -> Option<T> {
+    let found = tokio::time::timeout(wait, async {
+        loop {
+            match replies.recv().await {
+                Ok(r) => {
+                    if let Some(t) = pick(r) {
+                        return Some(t);
+                    }
+                }
+                Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(broadcast::error::RecvError::Closed) => return None,
+            }
+        }
+    })
+    .await;
+    found.ok().flatten()
+}
+
 /// What [`MavlinkVehicle::wait_for`] checks: position alone (the climb of a take-off, whose
 /// heading is the autopilot's business) or position and heading.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -394,17 +417,12 @@ impl MavlinkVehicle {
                 }),
             };
             self.send(&msg).await?;
-            let answer = tokio::time::timeout(wait, async {
-                loop {
-                    match replies.recv().await {
-                        Ok(Reply::Param(p)) if p.name == name => return Some(p),
-                        Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => continue,
-                        Err(broadcast::error::RecvError::Closed) => return None,
-                    }
-                }
+            let answer = first_reply(&mut replies, wait, |r| match r {
+                Reply::Param(p) if p.name == name => Some(p),
+                _ => None,
             })
             .await;
-            if let Ok(Some(p)) = answer {
+            if let Some(p) = answer {
                 return Ok(p);
             }
         }
@@ -448,19 +466,14 @@ impl MavlinkVehicle {
         let sent = Instant::now();
         self.send(&msg).await?;
         let wait = Duration::from_secs_f64(self.cfg.ack_timeout_s);
-        let answer = tokio::time::timeout(wait, async {
-            loop {
-                match replies.recv().await {
-                    Ok(Reply::Ack(c, r)) if c == command => return Some(r),
-                    Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => continue,
-                    Err(broadcast::error::RecvError::Closed) => return None,
-                }
-            }
+        let answer = first_reply(&mut replies, wait, |r| match r {
+            Reply::Ack(c, r) if c == command => Some(r),
+            _ => None,
         })
         .await;
         match answer {
-            Ok(Some(MavResult::MAV_RESULT_ACCEPTED)) => Ok(()),
-            Ok(Some(r)) => {
+            Some(MavResult::MAV_RESULT_ACCEPTED) => Ok(()),
+            Some(r) => {
                 // The reason is a STATUSTEXT, which may trail the ACK by a moment.
                 tokio::time::sleep(REASON_GRACE).await;
                 let said = lock(&self.seen).notices_since(sent);
@@ -471,7 +484,7 @@ impl MavlinkVehicle {
                 };
                 Err(VehicleError::Refused { what: format!("{command:?}"), why })
             }
-            Ok(None) | Err(_) => Err(link_err(format!("no COMMAND_ACK for {command:?} within {wait:?}"))),
+            None => Err(link_err(format!("no COMMAND_ACK for {command:?} within {wait:?}"))),
         }
     }
 
