@@ -82,11 +82,7 @@ struct MavlinkTable {
 
 pub fn run(a: PreflightArgs) -> Result<()> {
     let mut cfg = match &a.config {
-        Some(path) => {
-            let text =
-                std::fs::read_to_string(path).with_context(|| format!("cannot read config {}", path.display()))?;
-            config::parse::<MavlinkTable>(&text, &path.display().to_string())?.mavlink
-        }
+        Some(path) => config::load::<MavlinkTable>(Some(path), "", "")?.mavlink,
         None => AutopilotConfig { url: "udpout:127.0.0.1:14550".into(), ..AutopilotConfig::default() },
     };
     cfg.takeoff_alt_m = a.alt;
