@@ -71,7 +71,6 @@ pub fn run(a: CloudArgs) -> Result<()> {
     if cfg.batch.max_batch == 0 || cfg.batch.workers == 0 {
         bail!("config [batch]: max_batch and workers must be at least 1");
     }
-    crate::compute::set_kernel_threads(cfg.batch.workers);
     let router =
         DualEncoderRouter::load(&cfg.router).map_err(|e| anyhow!("{e} (train it with `dreamfly lab train router`)"))?;
     let dim = router.model().cfg.dim;

@@ -110,9 +110,12 @@ fn main() {
         )
         .with_writer(std::io::stderr)
         .init();
-    // The two commands with planning workers set the kernel threads from their own config.
-    if !matches!(cli.command, Command::Cloud(_) | Command::BenchFleet(_)) {
-        compute::set_kernel_threads(1);
+    // What plans runs its kernels on its planning threads alone; what trains uses every core.
+    match cli.command {
+        Command::Lab(_) | Command::Datagen(_) | Command::Check(_) | Command::Sim(_) => {
+            compute::kernel_thread_per_core()
+        }
+        _ => compute::plan_on_one_kernel_thread(),
     }
     let result: Result<()> = match cli.command {
         Command::Demo(a) => demo::run(a),

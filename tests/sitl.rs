@@ -282,7 +282,7 @@ async fn three_vehicles_of_each_firmware_fly_at_once_against_one_cloud() {
         let (firmware, url) = (*firmware, sitl.url.clone());
         async move {
             let mut v = connect(autopilot(&url, firmware, &e), city, &e).await;
-            v.take_off().await.unwrap_or_else(|err| panic!("{url}: take-off: {err}"));
+            v.take_off().await.unwrap_or_else(|err| panic!("{url}: take-off: {err}\n{}", sitl.log()));
             v.face(e.start().yaw).await.unwrap();
             let start = v.intended_pose().unwrap();
             let edge = open("client", vec![], vec![endpoint]).await;

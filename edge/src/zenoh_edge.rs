@@ -140,7 +140,13 @@ impl Link for ZenohLink {
 }
 
 /// Publishes what the loop sends, numbering telemetry, and re-sends the latest telemetry
-/// (without its ack and notices, which are said once) whenever `heartbeat` passes without one.
+/// (without its notices, which are said once) whenever `heartbeat` passes without one.
+///
+/// The latest command's ack rides on every telemetry after it until the next command's: a put
+/// is dropped when Zenoh's queue is full and the outbox drops its oldest when the network is
+/// behind, and an ack said once was lost that way on a loaded machine (the operator saw
+/// "waiting for the edge" for a command the edge had carried out). Receivers key an ack by its
+/// command id, so hearing it again changes nothing.
 async fn publish(session: Session, uav: UavKey, mut rx: OutboxReader<Out>, heartbeat: Option<Duration>) {
     let (tkey, ckey) = (uav.key(Topic::Telemetry), uav.key(Topic::Camera));
     let mut last: Option<Telemetry> = None;
@@ -154,7 +160,6 @@ async fn publish(session: Session, uav: UavKey, mut rx: OutboxReader<Out>, heart
             },
             _ = tokio::time::sleep(beat), if heartbeat.is_some() && last.is_some() => {
                 let Some(mut t) = last.clone() else { continue };
-                t.ack = None;
                 t.notices.clear();
                 t.time_us = now_us();
                 Out::Telemetry(Box::new(t))
@@ -164,6 +169,9 @@ async fn publish(session: Session, uav: UavKey, mut rx: OutboxReader<Out>, heart
             Out::Telemetry(mut t) => {
                 seq += 1;
                 t.seq = seq;
+                if t.ack.is_none() {
+                    t.ack = last.as_ref().and_then(|l| l.ack.clone());
+                }
                 last = Some((*t).clone());
                 (&tkey, encode(&*t))
             }
@@ -278,5 +286,71 @@ async fn next_mission<V: Vehicle>(
         if let Some(next) = next {
             return Ok(next);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dreamfly_proto::transport::ZenohSettings;
+    use dreamfly_proto::{PROTOCOL_VERSION, Pose};
+
+    fn telemetry(ack: Option<&str>) -> Telemetry {
+        Telemetry {
+            version: PROTOCOL_VERSION,
+            uav: "u".into(),
+            time_us: 1,
+            seq: 0,
+            status: FlightStatus::Flying,
+            reason: None,
+            pose: Pose::new(0.0, 0.0, 30.0, 0.0),
+            mode: "sim".into(),
+            episode: Some("ep".into()),
+            step: 1,
+            instruction: None,
+            last_latency_ms: None,
+            consecutive_misses: 0,
+            collisions: 0,
+            ack: ack.map(|id| CommandAck { command_id: id.into(), accepted: true, message: "ok".into() }),
+            notices: vec!["said once".into()],
+            world: None,
+            battery: None,
+            goal: None,
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_latest_ack_rides_on_every_telemetry_after_it_and_notices_are_said_once() {
+        let session = zenoh::open(ZenohSettings::default().to_config().unwrap()).await.unwrap();
+        let uav = UavKey::new("f", "u").unwrap();
+        let heard = session.declare_subscriber(uav.key(Topic::Telemetry)).await.unwrap();
+        let cfg = LinkConfig { telemetry_hz: 20.0, camera_hz: 0.0, outbox: 64 };
+        let mut link = ZenohLink::open(&session, &uav, cfg).await.unwrap();
+        // The next message: its ack's command id, and whether it is a step's (with its notice)
+        // or a heartbeat (notices cleared).
+        let next = async || {
+            let sample = tokio::time::timeout(Duration::from_secs(10), heard.recv_async()).await.unwrap().unwrap();
+            let t: Telemetry = decode(&sample.payload().to_bytes()).unwrap();
+            (t.ack.map(|a| a.command_id), !t.notices.is_empty())
+        };
+        // Steps' telemetry, with heartbeats between them wherever the scheduler puts them.
+        let step = async || loop {
+            let (heard_ack, is_step) = next().await;
+            if is_step {
+                return heard_ack;
+            }
+        };
+        link.telemetry(telemetry(None));
+        assert_eq!(step().await, None, "no command yet");
+        link.telemetry(telemetry(Some("c1")));
+        assert_eq!(step().await.as_deref(), Some("c1"));
+        link.telemetry(telemetry(None));
+        assert_eq!(step().await.as_deref(), Some("c1"), "the next step's telemetry repeats it");
+        let (heartbeat, is_step) = next().await;
+        assert!(!is_step, "a step's telemetry nobody sent");
+        assert_eq!(heartbeat.as_deref(), Some("c1"), "so does the heartbeat");
+        link.telemetry(telemetry(Some("c2")));
+        assert_eq!(step().await.as_deref(), Some("c2"), "a newer ack replaces it");
+        link.close().await;
     }
 }

@@ -139,7 +139,6 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
     if a.clouds > 0 && a.batching.as_deref().is_some_and(|b| b != "off") {
         bail!("--clouds runs with batching off (the shipped cloud config's)");
     }
-    crate::compute::set_kernel_threads(a.workers);
     let (router, planner) = a.models.load()?;
     let planner = Arc::new(planner);
     let modes: Vec<bool> = match a.batching.as_deref() {

@@ -1,7 +1,7 @@
-//! What the fused CPU loops (softmax, SiLU) share: a branch-free f32 exp that the
+//! What the fused CPU loops (softmax, SiLU, layer norm) share: a branch-free f32 exp that the
 //! compiler vectorises (libm's `expf` is a call per element and was a fifth of a decision's
-//! time), and `avx2_dispatch!`, which runs a loop compiled for 8-wide vectors where the CPU has
-//! them.
+//! time), a reduction in eight lanes, and `avx2_dispatch!`, which runs a loop compiled for
+//! 8-wide vectors where the CPU has them.
 
 /// `avx2_dispatch!(fn name(args) => body)` defines `name`, which runs `body` (an
 /// `#[inline(always)]` fn) compiled for AVX2 when the CPU has it. The binary's baseline is
@@ -26,6 +26,23 @@ macro_rules! avx2_dispatch {
     };
 }
 pub(crate) use avx2_dispatch;
+
+/// Folds `xs` with `f` in eight independent lanes, then folds the lanes. A plain fold is one
+/// dependency chain (float addition is not reassociated by the compiler), which made the row
+/// maximum and sum cost more than the exps: about 8 cycles per element.
+#[inline(always)]
+pub(crate) fn lane_fold(xs: &[f32], init: f32, f: impl Fn(f32, f32) -> f32) -> f32 {
+    const LANES: usize = 8;
+    let mut acc = [init; LANES];
+    let chunks = xs.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a = f(*a, x);
+        }
+    }
+    rest.iter().fold(acc.into_iter().fold(init, &f), |a, &x| f(a, x))
+}
 
 /// Below this, e^x is taken as 0. A masked key's score (−1e9) must give exactly 0: a tiny
 /// weight, once normalised, becomes a subnormal float, and matrix products over subnormals run

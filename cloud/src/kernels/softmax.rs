@@ -12,7 +12,7 @@
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, D, Layout, Result, Shape, Tensor, bail};
 
-use super::exp::{avx2_dispatch, exp};
+use super::exp::{avx2_dispatch, exp, lane_fold};
 
 /// softmax(scale · scores + bias) along the last dimension; `bias` broadcasts to `scores`
 /// (a key mask (b, 1, 1, m) or a full (1, 1, n, m) one) and gets no gradient. f32, CPU.
@@ -97,23 +97,6 @@ fn softmax_row_body(s: &[f32], bias: &[f32], scale: f32, d: &mut [f32]) {
     d.iter_mut().for_each(|y| *y = exp(*y - max));
     let inv = 1.0 / lane_fold(d, 0.0, |a, b| a + b);
     d.iter_mut().for_each(|y| *y *= inv);
-}
-
-/// Folds `xs` with `f` in eight independent lanes, then folds the lanes. A plain fold is one
-/// dependency chain (float addition is not reassociated by the compiler), which made the row
-/// maximum and sum cost more than the exps: about 8 cycles per element.
-#[inline(always)]
-fn lane_fold(xs: &[f32], init: f32, f: impl Fn(f32, f32) -> f32) -> f32 {
-    const LANES: usize = 8;
-    let mut acc = [init; LANES];
-    let chunks = xs.chunks_exact(LANES);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for (a, &x) in acc.iter_mut().zip(c) {
-            *a = f(*a, x);
-        }
-    }
-    rest.iter().fold(acc.into_iter().fold(init, &f), |a, &x| f(a, x))
 }
 
 #[cfg(test)]

@@ -118,27 +118,24 @@ impl Cost {
 
 /// The planning threads: each takes a batch, answers it, and reports itself idle again.
 ///
-/// With more than one worker, each plans inside a rayon pool of its own single thread, so the
-/// kernels' data-parallel loops (candle's softmax, for one) run inline on that worker instead
-/// of all workers queueing for the one process-wide pool.
+/// Each worker plans inside a rayon pool of its own single thread, so the kernels'
+/// data-parallel loops (the layer norm's, for one) run inline on that worker instead of all
+/// workers queueing for the one process-wide pool (a process that plans runs candle's kernels
+/// on one thread per worker: `src/compute.rs` says why).
 fn start_workers(service: Arc<PlanService>, n: usize, cost: &Arc<Cost>) -> Receiver<Sender<Vec<Job>>> {
     let (idle_tx, idle_rx) = channel::<Sender<Vec<Job>>>();
     for i in 0..n {
         let (service, cost, idle) = (service.clone(), cost.clone(), idle_tx.clone());
-        let pool = if n > 1 {
-            match rayon::ThreadPoolBuilder::new()
-                .num_threads(1)
-                .thread_name(move |_| format!("plan-kernels-{i}"))
-                .build()
-            {
-                Ok(p) => Some(p),
-                Err(e) => {
-                    tracing::warn!("planning worker {i} shares the global thread pool: {e}");
-                    None
-                }
+        let pool = match rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .thread_name(move |_| format!("plan-kernels-{i}"))
+            .build()
+        {
+            Ok(p) => Some(p),
+            Err(e) => {
+                tracing::warn!("planning worker {i} shares the global thread pool: {e}");
+                None
             }
-        } else {
-            None
         };
         // A fresh channel per batch, so the worker holds no sender of its own and ends as soon
         // as the dispatcher drops the one it was handed.
