@@ -6,7 +6,10 @@ use dreamfly_proto::{Action, ImageEncoding, ImagePayload, Pose};
 use dreamfly_sim::city::City;
 use dreamfly_sim::dynamics::{self, Blocked, Limits};
 use dreamfly_sim::render::{Camera, render};
+use std::collections::HashMap;
 use std::sync::Arc;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 /// A simulated UAV in a city. Hovering is instantaneous; landing puts it on the ground below.
@@ -28,6 +31,56 @@ pub struct SimVehicle {
     pub hovers: u32,
     /// Charge used so far, percent ([`DRAIN_PER_METRE`], [`DRAIN_PER_ACTION`]).
     drained: f64,
+    /// Frames already rendered, shared with other vehicles in the same city.
+    frames: Option<Arc<FrameCache>>,
+}
+
+/// Encoded frames by the exact camera they were rendered from, shared by simulated vehicles of
+/// one city: the fleet benchmark's UAVs fly the same routes from the same starts on a 3 m, 30°
+/// lattice, so they see the same views again and again, and rendering them all anew would make
+/// the benchmark measure its own ray caster rather than the cloud. Cameras are matched to the
+/// millimetre and the microradian: the same lattice point reached by other turns and moves
+/// differs only in float rounding (wrapping the yaw, summing the steps), and a hit is the frame
+/// rendered from there. The cache stops filling at its capacity.
+pub struct FrameCache {
+    frames: Mutex<HashMap<FrameKey, ImagePayload>>,
+    capacity: usize,
+    hits: AtomicU64,
+    misses: AtomicU64,
+}
+
+/// The camera: position in millimetres, yaw and pitch in microradians, resolution, encoding.
+type FrameKey = ([i64; 5], u32, ImageEncoding);
+
+fn frame_key(p: Pose, pitch_deg: f64, resolution: u32, encoding: ImageEncoding) -> FrameKey {
+    let (mm, urad) = (|m: f64| (m * 1e3).round() as i64, |r: f64| (r * 1e6).round() as i64);
+    ([mm(p.x), mm(p.y), mm(p.z), urad(p.yaw), urad(pitch_deg.to_radians())], resolution, encoding)
+}
+
+impl FrameCache {
+    /// A cache of at most `capacity` frames.
+    pub fn new(capacity: usize) -> Self {
+        FrameCache { frames: Mutex::default(), capacity, hits: AtomicU64::new(0), misses: AtomicU64::new(0) }
+    }
+
+    /// Frames served from the cache and frames rendered, so far.
+    pub fn hits_and_misses(&self) -> (u64, u64) {
+        (self.hits.load(Ordering::Relaxed), self.misses.load(Ordering::Relaxed))
+    }
+
+    fn get(&self, key: &FrameKey) -> Option<ImagePayload> {
+        let found = self.frames.lock().unwrap_or_else(|p| p.into_inner()).get(key).cloned();
+        let counter = if found.is_some() { &self.hits } else { &self.misses };
+        counter.fetch_add(1, Ordering::Relaxed);
+        found
+    }
+
+    fn put(&self, key: FrameKey, frame: &ImagePayload) {
+        let mut frames = self.frames.lock().unwrap_or_else(|p| p.into_inner());
+        if frames.len() < self.capacity {
+            frames.insert(key, frame.clone());
+        }
+    }
 }
 
 /// The modelled battery: percent used per metre flown...
@@ -53,7 +106,14 @@ impl SimVehicle {
             last_frame: None,
             hovers: 0,
             drained: 0.0,
+            frames: None,
         }
+    }
+
+    /// Frames from `cache` where a vehicle there rendered the same camera before.
+    pub fn with_frame_cache(mut self, cache: Arc<FrameCache>) -> Self {
+        self.frames = Some(cache);
+        self
     }
 
     /// Frames in this encoding instead of JPEG (raw RGB for bit-exact checks).
@@ -108,8 +168,18 @@ impl Vehicle for SimVehicle {
             }
             self.last_frame = Some(tokio::time::Instant::now());
         }
-        let f = render(&self.city, &Camera::new(self.pose, self.pitch_deg, self.resolution, self.resolution));
-        ImagePayload::encode(self.encoding, f.width, f.height, &f.rgb).map_err(|e| VehicleError::Camera(e.to_string()))
+        let p = self.pose;
+        let key = frame_key(p, self.pitch_deg, self.resolution, self.encoding);
+        if let Some(frame) = self.frames.as_ref().and_then(|c| c.get(&key)) {
+            return Ok(frame);
+        }
+        let f = render(&self.city, &Camera::new(p, self.pitch_deg, self.resolution, self.resolution));
+        let frame = ImagePayload::encode(self.encoding, f.width, f.height, &f.rgb)
+            .map_err(|e| VehicleError::Camera(e.to_string()))?;
+        if let Some(cache) = &self.frames {
+            cache.put(key, &frame);
+        }
+        Ok(frame)
     }
 
     async fn execute(&mut self, action: Action) -> Result<Executed, VehicleError> {
@@ -145,5 +215,50 @@ impl Vehicle for SimVehicle {
             self.pose.z = self.start.z;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dreamfly_sim::city::{CitySpec, Style};
+
+    async fn frames_along(mut v: SimVehicle, actions: &[Action]) -> Vec<ImagePayload> {
+        let mut frames = Vec::new();
+        for &a in actions {
+            frames.push(v.observe().await.expect("a frame"));
+            v.execute(a).await.expect("a step");
+        }
+        frames
+    }
+
+    #[tokio::test]
+    async fn cached_frames_are_the_frames_a_render_gives() {
+        let city = Arc::new(City::generate(CitySpec::new(0, Style::SmallCity)));
+        let start = Pose { x: 0.0, y: 0.0, z: 30.0, yaw: 0.0 };
+        let route = [Action::TurnLeft, Action::Forward3, Action::TurnRight, Action::TurnLeft, Action::Up];
+        let cache = Arc::new(FrameCache::new(16));
+        let vehicle = || SimVehicle::new(city.clone(), start, -45.0, 32);
+        let rendered = frames_along(vehicle(), &route).await;
+        let first = frames_along(vehicle().with_frame_cache(cache.clone()), &route).await;
+        let (hits, misses) = cache.hits_and_misses();
+        assert_eq!(hits + misses, 5);
+        assert_eq!((hits, misses), (1, 4), "TurnRight, TurnLeft came back to a camera seen before");
+        let second = frames_along(vehicle().with_frame_cache(cache.clone()), &route).await;
+        assert_eq!(first, rendered);
+        assert_eq!(second, rendered);
+        // Everything the second vehicle saw, the first had rendered.
+        assert_eq!(cache.hits_and_misses(), (hits + 5, misses));
+    }
+
+    #[tokio::test]
+    async fn a_full_cache_renders_without_keeping() {
+        let city = Arc::new(City::generate(CitySpec::new(0, Style::SmallCity)));
+        let start = Pose { x: 0.0, y: 0.0, z: 30.0, yaw: 0.0 };
+        let cache = Arc::new(FrameCache::new(1));
+        let route = [Action::Forward3, Action::Forward3];
+        frames_along(SimVehicle::new(city.clone(), start, 0.0, 32).with_frame_cache(cache.clone()), &route).await;
+        frames_along(SimVehicle::new(city, start, 0.0, 32).with_frame_cache(cache.clone()), &route).await;
+        assert_eq!(cache.hits_and_misses(), (1, 3));
     }
 }

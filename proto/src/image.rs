@@ -13,7 +13,7 @@ pub const MAX_SIDE: u32 = 4096;
 pub const MAX_IMAGE_BYTES: usize = 8 * 1024 * 1024;
 
 /// How an [`ImagePayload`]'s bytes are compressed; `"jpeg"` or `"png"` on the wire.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ImageEncoding {
     /// Lossy, small: observations and camera frames.

@@ -12,7 +12,10 @@
 //! decisions/s for the fleet and per UAV, the edge-measured round trip median and p99, hover
 //! fallbacks, and the mean batch the cloud formed.
 //!
-//! The simulated edges (their flight loops, ray casting and JPEG encoding) run on a runtime of
+//! The simulated edges share one [`FrameCache`]: a camera that some UAV rendered before (to the
+//! millimetre) gives the same JPEG again without rendering it, so that the edges' CPU (ray casting and JPEG
+//! encoding were ≈ 78 % of it) stays out of the cores the cloud is measured on; the hit rate is
+//! printed. The simulated edges (their flight loops, the renders they miss) run on a runtime of
 //! their own whose threads have a lower priority (`--edge-nice`): they stand in for the drones'
 //! own computers, so they take the cores the cloud leaves idle instead of splitting them with
 //! its planning workers, as separate machines would. They still have to keep up: a starved
@@ -31,7 +34,7 @@ use dreamfly_cloud::serve::service::PlanService;
 use dreamfly_cloud::serve::zenoh_server;
 use dreamfly_edge::flight::{FlightConfig, Mission, fly};
 use dreamfly_edge::late_replies::{LATE_GRACE, Misses};
-use dreamfly_edge::sim_vehicle::SimVehicle;
+use dreamfly_edge::sim_vehicle::{FrameCache, SimVehicle};
 use dreamfly_edge::zenoh_planner::ZenohPlanner;
 use dreamfly_proto::{FlightStatus, Telemetry};
 use dreamfly_sim::city::{City, CitySpec, Style};
@@ -88,6 +91,9 @@ pub struct BenchFleetArgs {
     #[arg(long)]
     restart_every: Option<f64>,
 }
+
+/// Frames the simulated edges keep (a 128×128 JPEG is ≈ 9 KB: ≈ 75 MB at most).
+const FRAME_CACHE: usize = 8192;
 
 #[derive(Default)]
 struct Record {
@@ -197,6 +203,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
             let mut usage = Vec::new();
             let mut planners = Vec::new();
             let mut misses = Misses::default();
+            let frames = Arc::new(FrameCache::new(FRAME_CACHE));
             runtime.block_on(async {
                 // In this process: the cloud, listening. As processes: a router they and the edges meet at.
                 let hub = crate::loopback::session(vec![endpoint.clone()], vec![]).await?;
@@ -226,6 +233,7 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                     let planner = ZenohPlanner::new(edge.clone(), "fleet").await?;
                     planners.push(planner.clone());
                     let (city, episodes, record) = (city.clone(), episodes.clone(), record.clone());
+                    let frames = frames.clone();
                     set.spawn_on(
                         async move {
                             // Independent UAVs are not in step: spread their frame phases over a period.
@@ -236,7 +244,8 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                                 k += n;
                                 let mut vehicle =
                                     SimVehicle::new(city.clone(), e.start(), e.pitch_deg(), POLICY_RESOLUTION)
-                                        .with_frame_period(period);
+                                        .with_frame_period(period)
+                                        .with_frame_cache(frames.clone());
                                 let mission = Mission {
                                     uav: format!("u{u}"),
                                     episode: format!("u{u}-{k}"),
@@ -323,6 +332,11 @@ pub fn run(a: BenchFleetArgs) -> Result<()> {
                 quantile(&r.latencies_ms, 0.99),
                 r.fallbacks,
                 mean_batch
+            );
+            let (hits, renders) = frames.hits_and_misses();
+            println!(
+                "  camera frames: {:.0} % from the shared cache, {renders} rendered",
+                100.0 * hits as f64 / (hits + renders).max(1) as f64
             );
             if !r.causes.is_empty() {
                 let causes: Vec<String> = r.causes.iter().map(|(c, n)| format!("{n} {c}")).collect();

@@ -4,7 +4,10 @@
 //! memory snapshot of the previous reply), through the plan service with the shipped
 //! checkpoint: router + memory + origin sampler + LiteStop per decision at batch 1, the
 //! network forwards actually run, the ratio to one full forward, and full forwards and
-//! decisions when 1, 4, 16 or 64 UAVs share each call.
+//! decisions when 1, 4, 16 or 64 UAVs share each call. `--export-passes` also times the
+//! network's passes on fixed inputs and writes them out for a side-by-side run ([`passes`]).
+
+mod passes;
 
 use crate::models::ModelArgs;
 use crate::stats::quantile;
@@ -41,6 +44,10 @@ pub struct BenchPolicyArgs {
     /// Run all S forwards instead of reusing unchanged logits.
     #[arg(long)]
     every_step: bool,
+    /// Also time each network pass on fixed inputs and write the inputs, candle's outputs and
+    /// times to this folder (`lab/tools/torch_policy.py` reruns them in PyTorch).
+    #[arg(long)]
+    export_passes: Option<PathBuf>,
 }
 
 /// Each step of the episodes as the request a UAV would send (snapshots filled in later).
@@ -217,5 +224,9 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         println!("| {b} | {f:.2} | {:.3} | {c:.2} | {:.2} | {:.1} |", f / b as f64, c / b as f64, 1e3 * b as f64 / c);
     }
     println!("(medians; a decision call includes the router, memory, sampler and LiteStop for every UAV of the batch)");
+    if let Some(dir) = &a.export_passes {
+        let slot_passes = (forwards as f64 / decisions.max(1) as f64).round().max(1.0) as usize;
+        passes::export(dir, &BATCHES, slot_passes, (&episodes, &frames), &router, &planner, &a.models.model)?;
+    }
     Ok(())
 }
