@@ -250,6 +250,8 @@ def main():
     ap.add_argument("--decisions", type=int, default=60, help="bench-policy's batch-1 decisions per round")
     args = ap.parse_args()
 
+    if not Path(args.bin).is_file():
+        sys.exit(f"no dreamfly binary at {args.bin}: `cargo build --release`, or name it with --bin or DREAMFLY_BIN")
     torch.set_num_threads(args.threads)
     cfg = json.loads(Path(args.model, "policy.json").read_text())["model"]
     weights = load_file(str(Path(args.model, "policy.safetensors")))
