@@ -123,14 +123,28 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
     // Batch 1, episodes in order, each request carrying the previous reply's snapshot (the
     // first decision of an episode also encodes its instruction).
     let mut times = Vec::with_capacity(reqs.len());
+    // Per decision, from the reply's timing: router, memory, sampler, LiteStop, and the rest
+    // (decoding the JPEG, opening and sealing the snapshot, encoding the instruction for the
+    // router, the reply).
+    let mut parts: [Vec<f64>; 5] = Default::default();
     let mut snapshot = None;
     for r in &reqs {
         let mut r = r.clone();
         r.memory_snapshot = if r.step == 0 { None } else { snapshot.take() };
         let t = Instant::now();
         let (reply, _) = service.handle(&r).map_err(|e| anyhow!("{:?}: {}", e.code, e.message))?;
-        times.push(t.elapsed().as_secs_f64() * 1e3);
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        times.push(ms);
+        let tm = &reply.timing;
+        let timed = [tm.router_ms, tm.memory_ms, tm.sampler_ms, tm.litestop_ms].map(f64::from);
+        for (part, v) in parts.iter_mut().zip(timed) {
+            part.push(v);
+        }
+        parts[4].push(ms - timed.iter().sum::<f64>());
         snapshot = reply.memory_snapshot;
+    }
+    for part in &mut parts {
+        part.sort_by(f64::total_cmp);
     }
     let c = planner.counters();
     let (forwards, decisions) = (c.forwards, c.decisions);
@@ -191,6 +205,10 @@ pub fn run(a: BenchPolicyArgs) -> Result<()> {
         planner.sampler.steps,
         forward,
         median / forward
+    );
+    let [router_ms, memory_ms, sampler_ms, litestop_ms, rest_ms] = parts.each_ref().map(|p| quantile(p, 0.5));
+    println!(
+        "  where it goes (medians): router {router_ms:.2} ms, memory {memory_ms:.2}, sampler {sampler_ms:.2}, LiteStop {litestop_ms:.2}, the rest {rest_ms:.2} (JPEG decode, snapshot open and seal, the router's instruction encoding, the reply)"
     );
     // Batches: B UAVs at the same step of different episodes share each call. The forward is
     // the full one (context + backbone) on B copies of one observation; the decision is the

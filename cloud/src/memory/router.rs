@@ -12,11 +12,13 @@
 //! feature space by the paper's area formula in `candidates`).
 
 use super::dual_encoder::{Config, DualEncoder};
+use crate::text::cache::{EncodingCache, get_or_encode};
 use crate::text::{self, Vocab};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use std::sync::Mutex;
 
 /// The router's output for one observation.
 #[derive(Debug, Clone, PartialEq)]
@@ -143,14 +145,28 @@ pub struct DualEncoderRouter {
     bias: f32,
     region_threshold: f32,
     device: Device,
+    /// Instructions already encoded: a decision asks for its episode's instruction again at
+    /// every step.
+    instructions: Mutex<EncodingCache<EncodedInstruction>>,
 }
+
+/// Instructions the router keeps encoded (a few KB each): the episodes of 256 UAVs.
+const INSTRUCTION_CACHE: usize = 256;
 
 impl DualEncoderRouter {
     /// A router over a loaded model and its vocabulary; fails only if the logit scale and bias
     /// cannot be read.
     pub fn new(model: DualEncoder, vocab: Vocab, region_threshold: f32) -> Result<Self, RouterError> {
         let (scale, bias) = model.scale_and_bias()?;
-        Ok(DualEncoderRouter { model, vocab, scale, bias, region_threshold, device: Device::Cpu })
+        Ok(DualEncoderRouter {
+            model,
+            vocab,
+            scale,
+            bias,
+            region_threshold,
+            device: Device::Cpu,
+            instructions: Mutex::new(EncodingCache::new(INSTRUCTION_CACHE)),
+        })
     }
 
     /// Loads `<dir>/router.safetensors`, `router.json` and `vocab.json`.
@@ -215,15 +231,18 @@ pub fn window_tensors(windows: &[&[u32]], size: usize, device: &Device) -> candl
 
 impl Router for DualEncoderRouter {
     fn encode_instruction(&self, instruction: &str) -> Result<EncodedInstruction, RouterError> {
-        let ids = self.vocab.encode(instruction);
-        if ids.is_empty() {
-            return Err(RouterError::EmptyInstruction);
-        }
-        let cfg = &self.model.cfg;
-        let wins = text::windows(&ids, cfg.window, cfg.stride);
-        let (t, m) = window_tensors(&wins, cfg.window, &self.device)?;
-        let e = self.model.text.forward(&t, &m)?; // (windows, dim)
-        Ok(EncodedInstruction { windows: wins.len(), dim: cfg.dim, embeddings: e.flatten_all()?.to_vec1()? })
+        let encoded = get_or_encode(&self.instructions, instruction, |instruction| {
+            let ids = self.vocab.encode(instruction);
+            if ids.is_empty() {
+                return Err(RouterError::EmptyInstruction);
+            }
+            let cfg = &self.model.cfg;
+            let wins = text::windows(&ids, cfg.window, cfg.stride);
+            let (t, m) = window_tensors(&wins, cfg.window, &self.device)?;
+            let e = self.model.text.forward(&t, &m)?; // (windows, dim)
+            Ok(EncodedInstruction { windows: wins.len(), dim: cfg.dim, embeddings: e.flatten_all()?.to_vec1()? })
+        })?;
+        Ok(EncodedInstruction::clone(&encoded))
     }
 
     fn route(

@@ -7,6 +7,7 @@
 //! their own. Any word it was not built from is `[UNK]`, which is why policies read through
 //! the encoder.
 
+pub mod cache;
 pub mod encoder;
 pub mod reader;
 

@@ -5,9 +5,9 @@
 //! The cache is only a cache: a miss recomputes the same features, so the cloud stays
 //! stateless for correctness and any cloud instance can serve any decision.
 
+use super::cache::{CacheCounters, EncodingCache, get_or_encode};
 use super::encoder::{EncoderError, TextEncoder};
 use super::{Vocab, clauses};
-use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 
 /// The id every encoder-read piece carries in the policy's token row: the vocabulary path's
@@ -43,59 +43,6 @@ impl Instruction {
     }
 }
 
-/// Counts of the cache's work since start.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct CacheCounters {
-    /// Instructions found in the cache.
-    pub hits: u64,
-    /// Instructions encoded.
-    pub misses: u64,
-}
-
-/// Instructions read through the encoder, the newest `capacity` kept. Keyed by a hash of the
-/// text, with the text kept beside it so that two texts of one hash are told apart.
-pub struct EncodingCache {
-    capacity: usize,
-    entries: HashMap<u64, (String, Arc<Instruction>)>,
-    order: VecDeque<u64>,
-    counters: CacheCounters,
-}
-
-/// FNV-1a over the text's bytes: stable across runs and Rust versions.
-fn text_hash(text: &str) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in text.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    h
-}
-
-impl EncodingCache {
-    fn get(&mut self, text: &str) -> Option<Arc<Instruction>> {
-        let found = self.entries.get(&text_hash(text)).filter(|(t, _)| t == text).map(|(_, i)| i.clone());
-        if found.is_some() {
-            self.counters.hits += 1;
-        }
-        found
-    }
-
-    fn put(&mut self, text: &str, read: Arc<Instruction>) {
-        let key = text_hash(text);
-        if self.entries.insert(key, (text.to_string(), read)).is_none() {
-            self.order.push_back(key);
-        }
-        while self.entries.len() > self.capacity {
-            match self.order.pop_front() {
-                Some(old) => {
-                    self.entries.remove(&old);
-                }
-                None => break,
-            }
-        }
-    }
-}
-
 /// Instructions a cloud keeps encoded: 40-step episodes of 256 UAVs at about 60 KB each.
 pub const CACHE_CAPACITY: usize = 256;
 
@@ -108,7 +55,7 @@ pub enum TextReader {
         /// The encoder.
         encoder: Arc<TextEncoder>,
         /// Instructions already read.
-        cache: Mutex<EncodingCache>,
+        cache: Mutex<EncodingCache<Instruction>>,
     },
 }
 
@@ -126,13 +73,7 @@ pub enum ReadError {
 impl TextReader {
     /// The encoder path over `encoder`, keeping the newest `capacity` instructions.
     pub fn encoder(encoder: Arc<TextEncoder>, capacity: usize) -> Self {
-        let cache = EncodingCache {
-            capacity: capacity.max(1),
-            entries: HashMap::new(),
-            order: VecDeque::new(),
-            counters: CacheCounters::default(),
-        };
-        TextReader::Encoder { encoder, cache: Mutex::new(cache) }
+        TextReader::Encoder { encoder, cache: Mutex::new(EncodingCache::new(capacity)) }
     }
 
     /// Reads `text`; the encoder path encodes it only if the cache does not hold it.
@@ -145,21 +86,12 @@ impl TextReader {
                 }
                 Ok(Arc::new(read))
             }
-            TextReader::Encoder { encoder, cache } => {
-                // A poisoned lock only means another decision panicked mid-insert; the map is
-                // still a valid cache.
-                if let Some(hit) = cache.lock().unwrap_or_else(|p| p.into_inner()).get(text) {
-                    return Ok(hit);
-                }
-                let read = Arc::new(Instruction::from_encoded(encoder.encode(text).map_err(|e| match e {
+            TextReader::Encoder { encoder, cache } => get_or_encode(cache, text, |text| {
+                Ok(Instruction::from_encoded(encoder.encode(text).map_err(|e| match e {
                     EncoderError::Empty => ReadError::Empty,
                     e => ReadError::Encoder(e),
-                })?));
-                let mut c = cache.lock().unwrap_or_else(|p| p.into_inner());
-                c.counters.misses += 1;
-                c.put(text, read.clone());
-                Ok(read)
-            }
+                })?))
+            }),
         }
     }
 
@@ -167,7 +99,7 @@ impl TextReader {
     pub fn counters(&self) -> CacheCounters {
         match self {
             TextReader::Vocabulary(_) => CacheCounters::default(),
-            TextReader::Encoder { cache, .. } => cache.lock().unwrap_or_else(|p| p.into_inner()).counters,
+            TextReader::Encoder { cache, .. } => cache.lock().unwrap_or_else(|p| p.into_inner()).counters(),
         }
     }
 }
@@ -175,31 +107,6 @@ impl TextReader {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn instruction(n: usize) -> Arc<Instruction> {
-        Arc::new(Instruction { ids: vec![PIECE; n], clauses: vec![1; n], features: Some(vec![0.5; n].into()) })
-    }
-
-    #[test]
-    fn the_cache_keeps_the_newest_and_tells_texts_apart() {
-        let mut c = EncodingCache {
-            capacity: 2,
-            entries: HashMap::new(),
-            order: VecDeque::new(),
-            counters: Default::default(),
-        };
-        c.put("a", instruction(1));
-        c.put("b", instruction(2));
-        c.put("c", instruction(3));
-        assert!(c.get("a").is_none(), "the oldest is dropped");
-        assert_eq!(c.get("c").map(|i| i.ids.len()), Some(3));
-        assert_eq!(c.entries.len(), 2);
-        // The same hash with another text is a miss, never another instruction's features.
-        let key = text_hash("b");
-        c.entries.insert(key, ("not b".into(), instruction(9)));
-        assert!(c.get("b").is_none());
-        assert_eq!(c.counters.hits, 1);
-    }
 
     #[test]
     fn the_vocabulary_path_reads_words_and_refuses_none() {
