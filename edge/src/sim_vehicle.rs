@@ -35,7 +35,7 @@ pub struct SimVehicle {
     frames: Option<Arc<FrameCache>>,
 }
 
-/// Encoded frames by the exact camera they were rendered from, shared by simulated vehicles of
+/// Encoded frames by the camera they were rendered from, shared by simulated vehicles of
 /// one city: the fleet benchmark's UAVs fly the same routes from the same starts on a 3 m, 30°
 /// lattice, so they see the same views again and again, and rendering them all anew would make
 /// the benchmark measure its own ray caster rather than the cloud. Cameras are matched to the
