@@ -21,7 +21,6 @@ use candle_core::{DType, Device, Tensor};
 use dreamfly_cloud::memory::{CausalMemory, DualEncoderRouter, Observation, Router};
 use dreamfly_cloud::policy::DreamFlyPlanner;
 use dreamfly_cloud::policy::features::{OwnedRows, Rows, context_of, context_tokens, inputs, slot_ids, tokens};
-use dreamfly_cloud::policy::model::Marks;
 use dreamfly_proto::Action;
 use dreamfly_sim::dataset::{Episode, FrameSource};
 use dreamfly_sim::render::POLICY_RESOLUTION;
@@ -185,15 +184,11 @@ pub fn export(
         put("cells", x.cells.clone());
         put("slots", x.slots.clone());
         put("slot_valid", x.slot_valid.clone());
-        let mut put_marks = |prefix: &str, m: &Marks| -> candle_core::Result<()> {
-            out.insert(format!("b{b}.{prefix}.place"), long(&m.place)?);
-            out.insert(format!("b{b}.{prefix}.leg"), long(&m.leg)?);
-            out.insert(format!("b{b}.{prefix}.clause"), long(&m.clause)?);
-            Ok(())
-        };
-        put_marks("full", &t.marks)?;
-        put_marks("context", &c.marks)?;
-        let mut put = |name: &str, tensor: Tensor| out.insert(format!("b{b}.{name}"), tensor);
+        for (prefix, m) in [("full", &t.marks), ("context", &c.marks)] {
+            put(&format!("{prefix}.place"), long(&m.place)?);
+            put(&format!("{prefix}.leg"), long(&m.leg)?);
+            put(&format!("{prefix}.clause"), long(&m.clause)?);
+        }
         put("full.ids", long(&t.ids)?);
         put("full.key_mask", t.key_mask.clone());
         put("full.queries", long(&t.queries)?);
